@@ -1,0 +1,145 @@
+"""``@wp.func`` twins of ``mocap.geometry`` and ``mocap.camera`` used inside kernels.
+
+Only functions here (no kernels), so this file adds no compiled module of its own: Warp
+inlines the functions into the modules of the kernels that call them.
+
+Conventions as in ``mocap.geometry``: twists ``(omega, v)`` as a pair of vec3, rigid
+motions as ``wp.transform``-free (R: mat33, t: vec3) pairs, Plücker lines ``(n, m)``.
+Camera parameters are passed batched over cameras (see ``mocap.camera.stack_cameras``):
+``K`` (C,) mat33, ``dist`` (C, 5) float32, ``R`` (C,) mat33, ``t`` (C,) vec3.
+"""
+
+import warp as wp
+
+# below this angle sin(t)/t etc. use their series (float32 round-off)
+SMALL_ANGLE = wp.constant(1.0e-4)
+
+
+@wp.func
+def hat(w: wp.vec3) -> wp.mat33:
+    """Skew matrix (3.7)."""
+    return wp.mat33(0.0, -w[2], w[1], w[2], 0.0, -w[0], -w[1], w[0], 0.0)
+
+
+@wp.func
+def exp_so3(w: wp.vec3) -> wp.mat33:
+    """Rotation of the rotation vector w, Rodrigues (3.10)."""
+    theta = wp.length(w)
+    W = hat(w)
+    a = float(1.0)
+    b = float(0.5)
+    if theta < SMALL_ANGLE:
+        a = 1.0 - theta * theta / 6.0
+        b = 0.5 - theta * theta / 24.0
+    else:
+        a = wp.sin(theta) / theta
+        b = (1.0 - wp.cos(theta)) / (theta * theta)
+    return wp.identity(n=3, dtype=float) + a * W + b * (W @ W)
+
+
+@wp.func
+def exp_twist_R(w: wp.vec3, v: wp.vec3, theta: float) -> wp.mat33:
+    """Rotation part of exp(theta xi^) (3.9)."""
+    return exp_so3(w * theta)
+
+
+@wp.func
+def exp_twist_t(w: wp.vec3, v: wp.vec3, theta: float) -> wp.vec3:
+    """Translation part of exp(theta xi^) (3.9), valid for omega = 0 and tiny angles."""
+    ww = w * theta
+    vv = v * theta
+    angle = wp.length(ww)
+    W = hat(ww)
+    b = float(0.5)
+    c = float(1.0 / 6.0)
+    if angle < SMALL_ANGLE:
+        b = 0.5 - angle * angle / 24.0
+        c = 1.0 / 6.0 - angle * angle / 120.0
+    else:
+        b = (1.0 - wp.cos(angle)) / (angle * angle)
+        c = (angle - wp.sin(angle)) / (angle * angle * angle)
+    V = wp.identity(n=3, dtype=float) + b * W + c * (W @ W)
+    return V @ vv
+
+
+@wp.func
+def point_line_vector(x: wp.vec3, n: wp.vec3, m: wp.vec3) -> wp.vec3:
+    """x x n - m (3.2); its length is the point-line distance (3.4)."""
+    return wp.cross(x, n) - m
+
+
+@wp.func
+def distort(xn: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.vec2:
+    """OpenCV distortion (k1, k2, p1, p2, k3) of normalised coordinates."""
+    k1 = dist[cam, 0]
+    k2 = dist[cam, 1]
+    p1 = dist[cam, 2]
+    p2 = dist[cam, 3]
+    k3 = dist[cam, 4]
+    x = xn[0]
+    y = xn[1]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return wp.vec2(xd, yd)
+
+
+@wp.func
+def undistort(xd: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.vec2:
+    """Inverse of :func:`distort` by fixed-point iteration (as OpenCV's undistortPoints);
+    20 iterations reach float32 precision for the lens distortions of lab cameras."""
+    k1 = dist[cam, 0]
+    k2 = dist[cam, 1]
+    p1 = dist[cam, 2]
+    p2 = dist[cam, 3]
+    k3 = dist[cam, 4]
+    x = xd[0]
+    y = xd[1]
+    for _it in range(20):
+        r2 = x * x + y * y
+        icdist = 1.0 / (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x = (xd[0] - dx) * icdist
+        y = (xd[1] - dy) * icdist
+    return wp.vec2(x, y)
+
+
+@wp.func
+def project(
+    X: wp.vec3,
+    K: wp.array(dtype=wp.mat33),
+    dist: wp.array2d(dtype=wp.float32),
+    R: wp.array(dtype=wp.mat33),
+    t: wp.array(dtype=wp.vec3),
+    cam: int,
+) -> wp.vec3:
+    """Pixel (u, v) of world point X in camera ``cam`` with distortion, and its depth z
+    as the third component (z <= 0: behind the camera, u and v are then meaningless)."""
+    Xc = R[cam] @ X + t[cam]
+    z = Xc[2]
+    if z <= 1.0e-9:
+        return wp.vec3(0.0, 0.0, z)
+    xd = distort(wp.vec2(Xc[0] / z, Xc[1] / z), dist, cam)
+    k = K[cam]
+    return wp.vec3(k[0, 0] * xd[0] + k[0, 1] * xd[1] + k[0, 2], k[1, 1] * xd[1] + k[1, 2], z)
+
+
+@wp.func
+def pixel_ray_n(
+    u: float,
+    v: float,
+    K: wp.array(dtype=wp.mat33),
+    dist: wp.array2d(dtype=wp.float32),
+    R: wp.array(dtype=wp.mat33),
+    cam: int,
+) -> wp.vec3:
+    """Unit world direction of the ray through pixel (u, v) of camera ``cam`` (undistorted
+    first). With the camera centre C the Plücker line is (n, C x n) (3.1.1)."""
+    k = K[cam]
+    yd = (v - k[1, 2]) / k[1, 1]
+    xd = (u - k[0, 2] - k[0, 1] * yd) / k[0, 0]
+    xn = undistort(wp.vec2(xd, yd), dist, cam)
+    d = wp.transpose(R[cam]) @ wp.vec3(xn[0], xn[1], 1.0)
+    return wp.normalize(d)

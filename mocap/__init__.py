@@ -1,0 +1,50 @@
+"""mocap: markerless, silhouette-based multi-view human motion capture.
+
+After Rosenhahn, Kersting, He, Smith, Brox, Klette, Seidel, "A Silhouette Based Human
+Motion Tracking System". Public names are imported lazily so that ``import mocap`` stays
+cheap (Warp initialises only when a kernel is first needed).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+__version__ = "0.1.0"
+
+# public name -> defining module (one import path per name)
+_EXPORTS = {
+    "Camera": "mocap.camera",
+    "load_calibration": "mocap.calibration",
+    "save_calibration": "mocap.calibration",
+    "CalibrationError": "mocap.calibration",
+    "estimate_rigid_pose": "mocap.pointpose",
+    "BodyModel": "mocap.model",
+    "load_model": "mocap.model",
+    "available_models": "mocap.model",
+    "ModelError": "mocap.model",
+    "NodeBuffer": "mocap.render",
+    "Sequence": "mocap.sequence",
+    "open_sequence": "mocap.sequence",
+    "SequenceError": "mocap.sequence",
+    "Segmenter": "mocap.segment",
+    "SegmentConfig": "mocap.segment",
+    "Tracker": "mocap.tracker",
+    "TrackerConfig": "mocap.tracker",
+    "TrackResult": "mocap.tracker",
+    "evaluate": "mocap.evaluate",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mocap' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
