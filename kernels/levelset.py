@@ -1,0 +1,406 @@
+"""Level-set segmentation kernels: region histograms, evolution (4.20), re-initialisation.
+
+Paper section 4.1. Phi (C, H, W) float32, in pixels, is positive inside the person
+(region Omega_1) and negative outside (Omega_2); the zero level is the image silhouette.
+Every kernel is batched over cameras: one thread per (camera, pixel) or per
+(camera, region, histogram bin), so all cameras advance in the same launch.
+
+Histogram layout: ``hist[cam, region, bin]`` (C, 2, NB) float32 with region 0 = Omega_1
+(foreground), region 1 = Omega_2 (background). For colour images NB = bins**3, the joint
+RGB bin ``(r * bins + g) * bins + b`` with ``r = R * bins // 256``; for grey images NB = bins.
+The per-pixel bin index is computed once per image (:func:`image_bins_rgb`,
+:func:`image_bins_grey`) so that every later kernel is the same for colour and grey.
+
+Regularised Heaviside (Chan-Vese): ``H(s) = 1/2 + atan(s / eps) / pi`` and
+``H'(s) = eps / (pi (eps^2 + s^2))``. Its long tail lets pixels a few eps away from the
+contour still move, which makes the evolution less sensitive to the initial placement
+than a compactly supported H'.
+
+Re-initialisation to a signed distance uses jump flooding (Rong and Tan 2006): seeds are the
+sub-pixel zero crossings of Phi (:func:`jfa_seed`), ``ceil(log2(max(H, W)))`` passes with
+halving steps plus one pass of step 1 propagate the nearest seed (:func:`jfa_pass`), and
+:func:`jfa_finish` writes the signed distance. Every pass is a fixed launch, so the whole
+re-initialisation can be captured in a CUDA graph.
+"""
+
+import warp as wp
+
+PI = wp.constant(3.14159265358979)
+# seed coordinate marking "no seed here" (any real pixel coordinate is >= -1)
+NO_SEED = wp.constant(-1.0e9)
+
+
+@wp.func
+def heaviside(s: float, eps: float) -> float:
+    """Regularised Heaviside H(s) of (4.19)."""
+    return 0.5 + wp.atan(s / eps) / PI
+
+
+@wp.func
+def heaviside_prime(s: float, eps: float) -> float:
+    """H'(s), the factor of (4.20)."""
+    return eps / (PI * (eps * eps + s * s))
+
+
+@wp.func
+def clamp_phi(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int) -> float:
+    """Phi with replicated borders (Neumann boundary for the finite differences)."""
+    h = phi.shape[1]
+    w = phi.shape[2]
+    r = wp.min(wp.max(row, 0), h - 1)
+    c = wp.min(wp.max(col, 0), w - 1)
+    return phi[cam, r, c]
+
+
+@wp.func
+def curvature(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int, kappa_max: float) -> float:
+    """div(grad Phi / |grad Phi|) of (4.20) by central differences, clamped to +-kappa_max
+    (no pixel contour bends faster than 1/pixel; the clamp keeps ridges of Phi, where the
+    gradient vanishes, from blowing up)."""
+    c0 = clamp_phi(phi, cam, row, col)
+    xm = clamp_phi(phi, cam, row, col - 1)
+    xp = clamp_phi(phi, cam, row, col + 1)
+    ym = clamp_phi(phi, cam, row - 1, col)
+    yp = clamp_phi(phi, cam, row + 1, col)
+    fx = 0.5 * (xp - xm)
+    fy = 0.5 * (yp - ym)
+    fxx = xp - 2.0 * c0 + xm
+    fyy = yp - 2.0 * c0 + ym
+    fxy = 0.25 * (
+        clamp_phi(phi, cam, row + 1, col + 1)
+        - clamp_phi(phi, cam, row - 1, col + 1)
+        - clamp_phi(phi, cam, row + 1, col - 1)
+        + clamp_phi(phi, cam, row - 1, col - 1)
+    )
+    g2 = fx * fx + fy * fy + 1.0e-8
+    k = (fxx * fy * fy - 2.0 * fx * fy * fxy + fyy * fx * fx) / (g2 * wp.sqrt(g2))
+    return wp.clamp(k, -kappa_max, kappa_max)
+
+
+@wp.kernel
+def image_bins_rgb(
+    image: wp.array4d(dtype=wp.uint8),  # (C, H, W, 3) RGB
+    bins: int,  # histogram bins per channel
+    # outputs
+    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W) joint RGB bin in [0, bins**3)
+):
+    """Joint colour bin of each pixel. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    r = int(image[cam, row, col, 0]) * bins // 256
+    g = int(image[cam, row, col, 1]) * bins // 256
+    b = int(image[cam, row, col, 2]) * bins // 256
+    bin_index[cam, row, col] = (r * bins + g) * bins + b
+
+
+@wp.kernel
+def image_bins_grey(
+    image: wp.array3d(dtype=wp.uint8),  # (C, H, W) grey
+    bins: int,  # histogram bins
+    # outputs
+    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W) grey bin in [0, bins)
+):
+    """Grey-value bin of each pixel. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    bin_index[cam, row, col] = int(image[cam, row, col]) * bins // 256
+
+
+@wp.kernel
+def mask_to_sign(
+    mask: wp.array3d(dtype=wp.uint8),  # (C, H, W) nonzero = foreground
+    # outputs
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W) +1 inside, -1 outside
+):
+    """Binary mask as a two-valued level set; :func:`jfa_seed` then puts the zero crossing
+    half-way between a foreground and a background pixel. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    if mask[cam, row, col] != wp.uint8(0):
+        phi[cam, row, col] = 1.0
+    else:
+        phi[cam, row, col] = -1.0
+
+
+@wp.kernel
+def jfa_seed(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    # outputs
+    seed: wp.array3d(dtype=wp.vec2),  # (C, H, W) (row, col) of the nearest zero crossing, NO_SEED if none
+):
+    """Sub-pixel zero crossing next to each contour pixel. One thread per (camera, pixel).
+
+    A pixel whose 4-neighbour lies on the other side (inside = Phi > 0) finds the crossing
+    along each axis by linear interpolation (t in [0, 1]); with crossings along both axes the
+    seed is the foot of the perpendicular on the line through the two, which is the first-order
+    closest interface point also for slanted contours."""
+    cam, row, col = wp.tid()
+    h = phi.shape[1]
+    w = phi.shape[2]
+    p = phi[cam, row, col]
+    inside = p > 0.0
+    tx = float(2.0)
+    sx = float(0.0)
+    ty = float(2.0)
+    sy = float(0.0)
+    for k in range(2):
+        d = 2 * k - 1
+        c = col + d
+        if c >= 0 and c < w:
+            q = phi[cam, row, c]
+            if (q > 0.0) != inside:
+                t = p / (p - q)
+                if t < tx:
+                    tx = t
+                    sx = float(d)
+        r = row + d
+        if r >= 0 and r < h:
+            q = phi[cam, r, col]
+            if (q > 0.0) != inside:
+                t = p / (p - q)
+                if t < ty:
+                    ty = t
+                    sy = float(d)
+    off = wp.vec2(0.0, 0.0)
+    found = bool(True)
+    if sx != 0.0 and sy != 0.0:
+        if tx < 1.0e-6 or ty < 1.0e-6:
+            off = wp.vec2(0.0, 0.0)
+        else:
+            ix = 1.0 / tx
+            iy = 1.0 / ty
+            off = wp.vec2(sy * iy, sx * ix) / (ix * ix + iy * iy)
+    elif sx != 0.0:
+        off = wp.vec2(0.0, sx * tx)
+    elif sy != 0.0:
+        off = wp.vec2(sy * ty, 0.0)
+    else:
+        found = False
+    if found:
+        seed[cam, row, col] = wp.vec2(float(row), float(col)) + off
+    else:
+        seed[cam, row, col] = wp.vec2(NO_SEED, NO_SEED)
+
+
+@wp.kernel
+def jfa_pass(
+    seed_in: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest seed so far
+    step: int,  # jump length in pixels
+    # outputs
+    seed_out: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest seed after this pass
+):
+    """One jump-flooding pass: keep the nearest of the seeds held by the 3x3 pixels at
+    distance ``step``. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    h = seed_in.shape[1]
+    w = seed_in.shape[2]
+    here = wp.vec2(float(row), float(col))
+    best = seed_in[cam, row, col]
+    best_d2 = float(1.0e30)
+    if best[0] > NO_SEED:
+        best_d2 = wp.length_sq(best - here)
+    for dy in range(-1, 2):
+        for dx in range(-1, 2):
+            r = row + dy * step
+            c = col + dx * step
+            if r >= 0 and r < h and c >= 0 and c < w:
+                s = seed_in[cam, r, c]
+                if s[0] > NO_SEED:
+                    d2 = wp.length_sq(s - here)
+                    if d2 < best_d2:
+                        best_d2 = d2
+                        best = s
+    seed_out[cam, row, col] = best
+
+
+@wp.kernel
+def jfa_finish(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W) level set giving the sign
+    seed: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest zero crossing
+    cap: float,  # distance written where no contour exists, pixels
+    # outputs
+    phi_out: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance, pixels, |.| <= cap
+):
+    """Signed distance to the nearest zero crossing. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    s = seed[cam, row, col]
+    d = cap
+    if s[0] > NO_SEED:
+        d = wp.min(wp.length(s - wp.vec2(float(row), float(col))), cap)
+    if phi[cam, row, col] > 0.0:
+        phi_out[cam, row, col] = d
+    else:
+        phi_out[cam, row, col] = -d
+
+
+@wp.kernel
+def hist_accumulate(
+    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    # outputs
+    hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) counts, zeroed by the caller
+):
+    """E-step of the EM re-estimation: each pixel counts in the histogram of the region it
+    is currently assigned to (Phi > 0: region 0). One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    region = 1
+    if phi[cam, row, col] > 0.0:
+        region = 0
+    wp.atomic_add(hist, cam, region, bin_index[cam, row, col], 1.0)
+
+
+@wp.kernel
+def hist_blur(
+    hist_in: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    weights: wp.array1d(dtype=wp.float32),  # (2 * radius + 1,) Gaussian taps
+    radius: int,  # taps either side
+    bins: int,  # bins along the blurred axis
+    stride: int,  # distance in NB between neighbouring bins along that axis
+    # outputs
+    hist_out: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+):
+    """One separable pass of the Gaussian K_sigma smoothing of a histogram (section 4.1),
+    zero outside the colour cube. One thread per (camera, region, bin)."""
+    cam, region, b = wp.tid()
+    coord = (b // stride) % bins
+    acc = float(0.0)
+    for k in range(-radius, radius + 1):
+        c = coord + k
+        if c >= 0 and c < bins:
+            acc += weights[k + radius] * hist_in[cam, region, b + k * stride]
+    hist_out[cam, region, b] = acc
+
+
+@wp.kernel
+def hist_total(
+    hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    # outputs
+    total: wp.array2d(dtype=wp.float32),  # (C, 2) sum over bins, zeroed by the caller
+):
+    """Mass of each smoothed histogram. One thread per (camera, region, bin)."""
+    cam, region, b = wp.tid()
+    wp.atomic_add(total, cam, region, hist[cam, region, b])
+
+
+@wp.kernel
+def hist_log_density(
+    hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) smoothed counts
+    total: wp.array2d(dtype=wp.float32),  # (C, 2) their sums
+    floor: float,  # fraction of a uniform density mixed in, in (0, 1)
+    # outputs
+    log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB) log p_1, log p_2
+):
+    """M-step: log density ``log((1 - floor) h / N + floor / NB)``; an empty region gets the
+    uniform density, so log p is always finite. One thread per (camera, region, bin)."""
+    cam, region, b = wp.tid()
+    nb = float(hist.shape[2])
+    n = total[cam, region]
+    p = 1.0 / nb
+    if n > 0.5:
+        p = (1.0 - floor) * hist[cam, region, b] / n + floor / nb
+    log_p[cam, region, b] = wp.log(p)
+
+
+@wp.kernel
+def evolve_step(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
+    log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance of the prior mask
+    dt: float,  # time step
+    nu: float,  # curvature weight of (4.19)
+    eps: float,  # Heaviside width, pixels
+    clip: float,  # bound on |log p1/p2|, nats
+    shape_lambda: float,  # weight of the shape term (0: off)
+    # outputs
+    phi_out: wp.array3d(dtype=wp.float32),  # (C, H, W)
+):
+    """One explicit gradient-descent step of (4.20) plus the shape term. One thread per
+    (camera, pixel).
+
+    (4.20): dPhi/dt = H'(Phi) (log p1/p2 + nu div(grad Phi / |grad Phi|)).
+    Shape term: descent on lambda/2 sum (H(Phi) - H(Phi_prior))^2 adds
+    lambda (H(Phi_prior) - H(Phi)) inside the bracket, a pull of at most lambda nats toward
+    the prior silhouette."""
+    cam, row, col = wp.tid()
+    p = phi[cam, row, col]
+    b = bin_index[cam, row, col]
+    ratio = wp.clamp(log_p[cam, 0, b] - log_p[cam, 1, b], -clip, clip)
+    force = ratio + nu * curvature(phi, cam, row, col, 1.0)
+    if shape_lambda > 0.0:
+        force += shape_lambda * (heaviside(prior_phi[cam, row, col], eps) - heaviside(p, eps))
+    phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
+
+
+@wp.kernel
+def energy_terms(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
+    log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    nu: float,
+    eps: float,
+    clip: float,
+    shape_lambda: float,
+    iteration: int,  # row of ``energy`` to add to
+    # outputs
+    energy: wp.array2d(dtype=wp.float32),  # (iterations, C), zeroed by the caller
+):
+    """Energy (4.19) of the current Phi, summed per camera (with the same clipped log ratio
+    as :func:`evolve_step`, and the shape term when on). One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    p = phi[cam, row, col]
+    b = bin_index[cam, row, col]
+    lp2 = log_p[cam, 1, b]
+    ratio = wp.clamp(log_p[cam, 0, b] - lp2, -clip, clip)
+    hp = heaviside(p, eps)
+    fx = 0.5 * (clamp_phi(phi, cam, row, col + 1) - clamp_phi(phi, cam, row, col - 1))
+    fy = 0.5 * (clamp_phi(phi, cam, row + 1, col) - clamp_phi(phi, cam, row - 1, col))
+    grad_h = heaviside_prime(p, eps) * wp.sqrt(fx * fx + fy * fy)
+    e = -(hp * ratio + lp2) + nu * grad_h
+    if shape_lambda > 0.0:
+        dh = hp - heaviside(prior_phi[cam, row, col], eps)
+        e += 0.5 * shape_lambda * dh * dh
+    wp.atomic_add(energy, iteration, cam, e)
+
+
+@wp.kernel
+def phi_to_mask(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    # outputs
+    mask: wp.array3d(dtype=wp.uint8),  # (C, H, W) 255 where Phi > 0, else 0
+):
+    """The silhouette: Omega_1 = {Phi > 0}. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    if phi[cam, row, col] > 0.0:
+        mask[cam, row, col] = wp.uint8(255)
+    else:
+        mask[cam, row, col] = wp.uint8(0)
+
+
+@wp.kernel
+def label_changes(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    # outputs
+    labels: wp.array3d(dtype=wp.uint8),  # (C, H, W) labels of the last check, updated in place
+    counts: wp.array2d(dtype=wp.int32),  # (C, 2) [changed pixels, contour pixels], zeroed by the caller
+):
+    """Stopping rule: pixels whose side changed since the last check, and the contour length
+    (pixels with a 4-neighbour on the other side) to compare them with. One thread per
+    (camera, pixel)."""
+    cam, row, col = wp.tid()
+    h = phi.shape[1]
+    w = phi.shape[2]
+    inside = phi[cam, row, col] > 0.0
+    lab = wp.uint8(0)
+    if inside:
+        lab = wp.uint8(1)
+    if labels[cam, row, col] != lab:
+        wp.atomic_add(counts, cam, 0, 1)
+    labels[cam, row, col] = lab
+    edge = bool(False)
+    if col + 1 < w:
+        if (phi[cam, row, col + 1] > 0.0) != inside:
+            edge = True
+    if row + 1 < h:
+        if (phi[cam, row + 1, col] > 0.0) != inside:
+            edge = True
+    if edge:
+        wp.atomic_add(counts, cam, 1, 1)

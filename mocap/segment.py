@@ -1,0 +1,423 @@
+"""Level-set silhouette segmentation with region statistics (paper section 4.1, 4.19, 4.20).
+
+Each camera's level set Phi (pixels, > 0 inside the person) starts as the signed distance of
+an initial mask (the model projected at the predicted pose, DESIGN section 3 step 3) and
+descends the energy (4.19)
+
+    E(Phi, p1, p2) = -sum( H(Phi) log p1 + (1 - H(Phi)) log p2 + nu |grad H(Phi)| )
+
+by explicit steps of (4.20), ``dPhi/dt = H'(Phi) (log p1/p2 + nu div(grad Phi/|grad Phi|))``.
+The region densities p1, p2 are re-estimated EM style every ``hist_every`` iterations: every
+pixel counts in the histogram of the side of the zero level it is on (hard E-step), the
+histograms are smoothed with a Gaussian K_sigma (section 4.1) and normalised with a small
+uniform floor (M-step). Phi is reset to a signed distance every ``reinit_every`` iterations by
+jump flooding. All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
+cameras in each launch.
+
+Colour space and binning. A joint RGB histogram with ``bins = 16`` per channel (4096 bins per
+region): the joint histogram keeps the colour correlations that tell a shirt from a wall of
+the same brightness, which a product of per-channel marginals loses (a red shirt on a
+green-and-blue background has the same marginals as a grey one). 16 levels per channel
+(a bin is 16 grey levels wide) with sigma = 1 bin still gives a smooth density from the
+~10^4 foreground pixels of a 656x490 view; 32 bins (32768 bins per region) leaves the
+foreground histogram mostly empty before smoothing. RGB rather than a luminance-chroma space:
+with a joint histogram any colour transform only re-shapes the bins, and skipping the
+conversion keeps the binning a pure integer operation on the camera's bytes. Grey images use
+a 1-D histogram of ``bins`` levels (the paper's grey-value histograms).
+
+Additions to the paper:
+- a shape term ``lambda/2 sum (H(Phi) - H(Phi_prior))^2`` pulling toward the prior mask (by
+  default the initial mask), so clutter with the person's colours far from the prediction
+  is not annexed; its pull is at most ``shape_lambda`` nats per pixel;
+- the log ratio is clipped to +-``clip`` nats so that one step moves the contour by at most
+  ``dt * clip / (pi * eps)`` pixels;
+- a stopping rule: every ``check_every`` iterations, stop once at most ``tol`` times the
+  contour length of pixels changed side in every camera.
+
+Degenerate inputs. An empty or full initial mask raises :class:`SegmentError` in
+:meth:`Segmenter.segment` (there is no second region to estimate a density from); on the
+device path (:meth:`Segmenter.bind`) such a camera's Phi is the constant +-(H + W), H'(Phi) is
+~0 and its mask stays empty (or full). A constant image gives p1 = p2, log p1/p2 = 0, and only
+the curvature term acts: the initial mask is smoothed and slowly shrinks. Nothing produces
+NaN: every density has the uniform floor and the curvature is clamped to +-1/pixel.
+
+Where it fails on real footage (``docs/segmentation_real.png``, the pose2sim lab video):
+the cluttered lab has dark equipment and shadows of the same colours as the subject's
+clothing, so with only colour statistics and no shape term the contour leaks into the
+treadmill and dark background next to the legs and loses thin low-contrast parts (hands).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from mocap.kernels import levelset as K
+
+__all__ = ["SegmentConfig", "SegmentError", "SegmentResult", "SegmentState", "Segmenter"]
+
+
+class SegmentError(ValueError):
+    """Bad input to the segmentation (shapes, dtypes, degenerate masks, bad options)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SegmentConfig:
+    """Options of the level-set segmentation; lengths in pixels, log densities in nats.
+
+    iterations: maximum number of evolution steps of (4.20).
+    nu: curvature weight of (4.19), nats per pixel of contour length.
+    dt: time step; ``dt * nu / (pi * eps)`` must be <= 0.5 for a stable curvature flow.
+    eps: width of the regularised Heaviside H, pixels.
+    bins: histogram bins per colour channel (joint RGB: bins**3) or grey levels.
+    hist_sigma: standard deviation of the Gaussian smoothing of the histograms, bins.
+    reinit_every: re-initialise Phi to a signed distance every this many iterations.
+    hist_every: re-estimate p1, p2 (EM) every this many iterations.
+    shape_lambda: weight of the shape term toward the prior mask (0: off), nats.
+    tol: stop when at most tol * contour length pixels changed side over ``check_every``
+        iterations in every camera (0: run all iterations).
+    check_every: iterations between two checks of the stopping rule.
+    clip: bound on |log p1/p2|, nats.
+    floor: fraction of the uniform density mixed into p1, p2 (keeps log p finite).
+    """
+
+    iterations: int = 100
+    nu: float = 0.5
+    dt: float = 1.0
+    eps: float = 1.0
+    bins: int = 16
+    hist_sigma: float = 1.0
+    reinit_every: int = 10
+    hist_every: int = 10
+    shape_lambda: float = 0.1
+    tol: float = 0.01
+    check_every: int = 10
+    clip: float = 4.0
+    floor: float = 0.01
+
+    def __post_init__(self):
+        ints = ("iterations", "reinit_every", "hist_every", "check_every")
+        for name in ints:
+            if int(getattr(self, name)) < 1:
+                raise SegmentError(f"SegmentConfig.{name} = {getattr(self, name)}; it must be >= 1")
+        for name in ("dt", "eps", "clip"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0.0):
+                raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number > 0")
+        for name in ("nu", "hist_sigma", "shape_lambda", "tol"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0.0):
+                raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number >= 0")
+        if not 0.0 < self.floor < 1.0:
+            raise SegmentError(f"SegmentConfig.floor = {self.floor}; it must lie in (0, 1)")
+        if not 2 <= int(self.bins) <= 256:
+            raise SegmentError(f"SegmentConfig.bins = {self.bins}; use 2..64 for colour, 2..256 for grey")
+        diffusion = self.dt * self.nu / (math.pi * self.eps)
+        if diffusion > 0.5:
+            raise SegmentError(
+                f"dt * nu / (pi * eps) = {diffusion:.3g} > 0.5: the curvature flow of (4.20) is unstable; "
+                "lower dt or nu, or raise eps"
+            )
+
+
+@dataclass
+class SegmentResult:
+    """Output of :meth:`Segmenter.segment`.
+
+    masks: (C, H, W) uint8, 255 inside the silhouette (Phi > 0), 0 outside.
+    phi: (C, H, W) float32, the final level set, pixels.
+    energy: (iterations, C) float32, energy (4.19) after each iteration; None unless
+        ``extended_output=True``.
+    iterations: number of iterations run (the stopping rule may end before the maximum).
+    converged: True when the stopping rule ended the evolution.
+    """
+
+    masks: np.ndarray
+    phi: np.ndarray
+    energy: np.ndarray | None
+    iterations: int
+    converged: bool
+
+
+def _gaussian_taps(sigma: float) -> np.ndarray:
+    radius = int(math.ceil(3.0 * sigma))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    return (w / w.sum()).astype(np.float32)
+
+
+class SegmentState:
+    """Preallocated device buffers of a segmentation of C cameras of H x W pixels.
+
+    Made by :meth:`Segmenter.bind`. Its methods only launch kernels and copy on the device
+    (no host reads), so a tracker can capture ``set_images``/``init_from_mask``/``run`` in a
+    CUDA graph (``wp.ScopedCapture``). Fields (all on ``device``):
+
+    image: (C, H, W, 3) or (C, H, W) uint8, the current images.
+    bin_index: (C, H, W) int32, histogram bin of each pixel.
+    phi: (C, H, W) float32, the level set, pixels (> 0 inside).
+    prior_phi: (C, H, W) float32, signed distance of the shape prior mask, pixels.
+    log_p: (C, 2, NB) float32, log p1 (region 0) and log p2 (region 1) per bin.
+    mask: (C, H, W) uint8, 255 where Phi > 0; written at the end of :meth:`run`.
+    energy: (config.iterations, C) float32, filled by ``run(..., record_energy=True)``.
+    counts: (C, 2) int32, [changed pixels, contour pixels] of the last :meth:`check_launch`.
+    """
+
+    def __init__(self, config: SegmentConfig, cameras: int, height: int, width: int, channels: int, device):
+        if cameras < 1 or height < 2 or width < 2:
+            raise SegmentError(f"need at least 1 camera of 2 x 2 pixels, got C={cameras}, H={height}, W={width}")
+        if channels not in (1, 3):
+            raise SegmentError(f"channels = {channels}; images must be grey (1) or RGB (3)")
+        if channels == 3 and config.bins > 64:
+            raise SegmentError(f"bins = {config.bins} per channel is too many for a joint RGB histogram; use <= 64")
+        self.config = config
+        self.device = wp.get_device(device)
+        self.shape = (cameras, height, width)
+        self.channels = channels
+        self.n_bins = config.bins**3 if channels == 3 else config.bins
+        C, H, W = self.shape
+        dev = self.device
+        img_shape = (C, H, W, 3) if channels == 3 else (C, H, W)
+        self.image = wp.zeros(img_shape, dtype=wp.uint8, device=dev)
+        self.bin_index = wp.zeros(self.shape, dtype=wp.int32, device=dev)
+        self.phi = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        self._phi_tmp = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        self.prior_phi = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        self._seed = (wp.zeros(self.shape, dtype=wp.vec2, device=dev), wp.zeros(self.shape, dtype=wp.vec2, device=dev))
+        self._hist = (
+            wp.zeros((C, 2, self.n_bins), dtype=wp.float32, device=dev),
+            wp.zeros((C, 2, self.n_bins), dtype=wp.float32, device=dev),
+        )
+        self._total = wp.zeros((C, 2), dtype=wp.float32, device=dev)
+        self.log_p = wp.zeros((C, 2, self.n_bins), dtype=wp.float32, device=dev)
+        self.mask = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
+        self._labels = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
+        self.counts = wp.zeros((C, 2), dtype=wp.int32, device=dev)
+        self.energy = wp.zeros((config.iterations, C), dtype=wp.float32, device=dev)
+        self._taps = None
+        if config.hist_sigma > 0.0:
+            self._taps = wp.array(_gaussian_taps(config.hist_sigma), dtype=wp.float32, device=dev)
+        # separable blur: (bins along the axis, stride of that axis in the flat bin index)
+        b = config.bins
+        self._blur_axes = [(b, b * b), (b, b), (b, 1)] if channels == 3 else [(b, 1)]
+        self._jfa_steps = []
+        step = 1 << max(0, int(math.ceil(math.log2(max(H, W)))) - 1)
+        while step >= 1:
+            self._jfa_steps.append(step)
+            step //= 2
+        self._jfa_steps.append(1)  # JFA+1: one extra unit pass repairs most jump-flooding misses
+        self.iteration = 0  # iterations since init_from_mask (host counter: a fixed schedule)
+
+    # -- inputs --------------------------------------------------------------------------
+    def set_images(self, images: wp.array):
+        """Copy new images ((C, H, W, 3) or (C, H, W) uint8 Warp array) and bin them."""
+        if tuple(images.shape) != tuple(self.image.shape) or images.dtype != wp.uint8:
+            raise SegmentError(
+                f"images of shape {tuple(images.shape)} and dtype {images.dtype}; this state was bound "
+                f"for {tuple(self.image.shape)} uint8"
+            )
+        wp.copy(self.image, images)
+        kernel = K.image_bins_rgb if self.channels == 3 else K.image_bins_grey
+        wp.launch(kernel, dim=self.shape, inputs=[self.image, self.config.bins], outputs=[self.bin_index],
+                  device=self.device)
+
+    def init_from_mask(self, mask: wp.array):
+        """Phi = signed distance of ``mask`` ((C, H, W) uint8, nonzero = inside); the mask is
+        also the shape prior until :meth:`set_prior`. Resets the iteration counter."""
+        self._check_mask(mask)
+        wp.launch(K.mask_to_sign, dim=self.shape, inputs=[mask], outputs=[self.phi], device=self.device)
+        self.reinitialise()
+        wp.copy(self.prior_phi, self.phi)
+        wp.launch(K.phi_to_mask, dim=self.shape, inputs=[self.phi], outputs=[self.mask], device=self.device)
+        wp.launch(K.label_changes, dim=self.shape, inputs=[self.phi], outputs=[self._labels, self.counts],
+                  device=self.device)
+        self.energy.zero_()
+        self.iteration = 0
+
+    def set_prior(self, mask: wp.array):
+        """Shape prior of the shape term: the signed distance of ``mask`` ((C, H, W) uint8)."""
+        self._check_mask(mask)
+        wp.launch(K.mask_to_sign, dim=self.shape, inputs=[mask], outputs=[self.prior_phi], device=self.device)
+        self._signed_distance(self.prior_phi)
+
+    def _check_mask(self, mask):
+        if tuple(mask.shape) != self.shape or mask.dtype != wp.uint8:
+            raise SegmentError(f"mask of shape {tuple(mask.shape)} and dtype {mask.dtype}; expected {self.shape} uint8")
+
+    # -- stages --------------------------------------------------------------------------
+    def _signed_distance(self, phi: wp.array):
+        C, H, W = self.shape
+        wp.launch(K.jfa_seed, dim=self.shape, inputs=[phi], outputs=[self._seed[0]], device=self.device)
+        src = 0
+        for step in self._jfa_steps:
+            wp.launch(K.jfa_pass, dim=self.shape, inputs=[self._seed[src], step], outputs=[self._seed[1 - src]],
+                      device=self.device)
+            src = 1 - src
+        # in place: each thread reads only its own pixel of phi
+        wp.launch(K.jfa_finish, dim=self.shape, inputs=[phi, self._seed[src], float(H + W)], outputs=[phi],
+                  device=self.device)
+
+    def reinitialise(self):
+        """Reset Phi to the signed distance of its zero level (jump flooding)."""
+        self._signed_distance(self.phi)
+
+    def update_histograms(self):
+        """EM re-estimation of log p1, log p2 from the current regions (section 4.1)."""
+        C = self.shape[0]
+        nb = self.n_bins
+        h_cur, h_other = self._hist
+        h_cur.zero_()
+        wp.launch(K.hist_accumulate, dim=self.shape, inputs=[self.bin_index, self.phi], outputs=[h_cur],
+                  device=self.device)
+        if self._taps is not None:
+            radius = (self._taps.shape[0] - 1) // 2
+            for bins, stride in self._blur_axes:
+                wp.launch(K.hist_blur, dim=(C, 2, nb), inputs=[h_cur, self._taps, radius, bins, stride],
+                          outputs=[h_other], device=self.device)
+                h_cur, h_other = h_other, h_cur
+        self._total.zero_()
+        wp.launch(K.hist_total, dim=(C, 2, nb), inputs=[h_cur], outputs=[self._total], device=self.device)
+        wp.launch(K.hist_log_density, dim=(C, 2, nb), inputs=[h_cur, self._total, self.config.floor],
+                  outputs=[self.log_p], device=self.device)
+
+    def step(self):
+        """One step of (4.20) (Phi -> Phi), without the schedule of :meth:`run`."""
+        cfg = self.config
+        wp.launch(
+            K.evolve_step,
+            dim=self.shape,
+            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
+                    cfg.shape_lambda],
+            outputs=[self._phi_tmp],
+            device=self.device,
+        )
+        self.phi, self._phi_tmp = self._phi_tmp, self.phi
+
+    def record_energy(self, row: int):
+        cfg = self.config
+        wp.launch(
+            K.energy_terms,
+            dim=self.shape,
+            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, cfg.nu, cfg.eps, cfg.clip,
+                    cfg.shape_lambda, row],
+            outputs=[self.energy],
+            device=self.device,
+        )
+
+    def run(self, n_iterations: int, *, record_energy: bool = False):
+        """Run a fixed number of iterations (no host reads; graph-capturable), then write
+        :attr:`mask`. Histograms are re-estimated at iterations 0, hist_every, ... and Phi
+        re-initialised after every reinit_every-th iteration, counted from init_from_mask.
+        With ``record_energy`` the energy after iteration i goes to ``energy[i]`` (rows past
+        ``config.iterations`` are not recorded)."""
+        cfg = self.config
+        start_buffer = self.phi
+        for _ in range(int(n_iterations)):
+            it = self.iteration
+            if it % cfg.hist_every == 0:
+                self.update_histograms()
+            self.step()
+            if (it + 1) % cfg.reinit_every == 0:
+                self.reinitialise()
+            if record_energy and it < cfg.iterations:
+                self.record_energy(it)
+            self.iteration += 1
+        if self.phi is not start_buffer:
+            # keep Phi in the same buffer across calls so captured graphs and later calls agree
+            wp.copy(self._phi_tmp, self.phi)
+            self.phi, self._phi_tmp = self._phi_tmp, self.phi
+        wp.launch(K.phi_to_mask, dim=self.shape, inputs=[self.phi], outputs=[self.mask], device=self.device)
+
+    def check_launch(self):
+        """Count the pixels that changed side since the last check, and the contour length,
+        into :attr:`counts` (device only)."""
+        self.counts.zero_()
+        wp.launch(K.label_changes, dim=self.shape, inputs=[self.phi], outputs=[self._labels, self.counts],
+                  device=self.device)
+
+
+class Segmenter:
+    """Level-set segmentation of C same-size camera images at once (section 4.1).
+
+    ``Segmenter(config=None, device="cpu")``; :meth:`segment` takes NumPy images and masks
+    and returns a :class:`SegmentResult`; :meth:`bind` returns a :class:`SegmentState` for
+    a tracker that keeps everything on the device.
+    """
+
+    def __init__(self, config: SegmentConfig | None = None, device: str = "cpu"):
+        if config is not None and not isinstance(config, SegmentConfig):
+            raise SegmentError(f"config must be a SegmentConfig, got {type(config).__name__}")
+        self.config = config if config is not None else SegmentConfig()
+        self.device = wp.get_device(device)
+        self._states: dict[tuple, SegmentState] = {}
+
+    def bind(self, cameras: int, height: int, width: int, *, channels: int = 3) -> SegmentState:
+        """Preallocated device state for C cameras of H x W pixels, ``channels`` 3 (RGB) or 1."""
+        return SegmentState(self.config, int(cameras), int(height), int(width), int(channels), self.device)
+
+    def segment(self, images, init_masks, *, prior_masks=None, extended_output: bool = False) -> SegmentResult:
+        """Segment ``images`` ((C, H, W, 3) RGB or (C, H, W) grey, uint8) starting from
+        ``init_masks`` ((C, H, W), nonzero = person). ``prior_masks`` (same shape) is the
+        shape prior of the shape term; by default the initial masks. Cameras of different
+        sizes must be padded to one size by the caller."""
+        images = np.asarray(images)
+        if images.dtype != np.uint8:
+            raise SegmentError(f"images have dtype {images.dtype}; convert to uint8 (0..255)")
+        if images.ndim == 4 and images.shape[-1] == 3:
+            channels = 3
+        elif images.ndim == 3:
+            channels = 1
+        else:
+            raise SegmentError(f"images of shape {images.shape}; expected (C, H, W, 3) RGB or (C, H, W) grey")
+        shape = images.shape[:3]
+        init = self._as_mask(init_masks, shape, "init_masks")
+        fg = init.reshape(shape[0], -1).astype(bool).sum(axis=1)
+        for cam, n in enumerate(fg):
+            if n == 0 or n == shape[1] * shape[2]:
+                what = "empty" if n == 0 else "full"
+                raise SegmentError(
+                    f"init mask of camera {cam} is {what}: there is no second region to estimate a density from; "
+                    "give a mask with both person and background pixels (e.g. a box around the person)"
+                )
+        key = (*shape, channels)
+        state = self._states.get(key)
+        if state is None:
+            state = self._states[key] = self.bind(*shape, channels=channels)
+        dev = self.device
+        state.set_images(wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev))
+        state.init_from_mask(wp.array(init, dtype=wp.uint8, device=dev))
+        if prior_masks is not None:
+            state.set_prior(wp.array(self._as_mask(prior_masks, shape, "prior_masks"), dtype=wp.uint8, device=dev))
+        cfg = self.config
+        done = 0
+        converged = False
+        while done < cfg.iterations:
+            n = min(cfg.check_every, cfg.iterations - done)
+            state.run(n, record_energy=extended_output)
+            done += n
+            if cfg.tol > 0.0:
+                state.check_launch()
+                counts = state.counts.numpy()
+                if np.all(counts[:, 0] <= cfg.tol * np.maximum(counts[:, 1], 1)):
+                    converged = True
+                    break
+        energy = state.energy.numpy()[:done].copy() if extended_output else None
+        return SegmentResult(
+            masks=state.mask.numpy().copy(),
+            phi=state.phi.numpy().copy(),
+            energy=energy,
+            iterations=done,
+            converged=converged,
+        )
+
+    @staticmethod
+    def _as_mask(mask, shape, name) -> np.ndarray:
+        m = np.asarray(mask)
+        if m.shape != tuple(shape):
+            raise SegmentError(f"{name} has shape {m.shape}; expected {tuple(shape)} (C, H, W) like the images")
+        if m.dtype == np.bool_ or np.issubdtype(m.dtype, np.number):
+            return np.ascontiguousarray((m != 0).astype(np.uint8))
+        raise SegmentError(f"{name} has dtype {m.dtype}; give a boolean or numeric mask")
