@@ -1,0 +1,389 @@
+"""Level-set segmentation: each kernel of mocap.kernels.levelset against a NumPy reference,
+then the Segmenter on small synthetic scenes and degenerate inputs."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+from scipy import ndimage
+
+from mocap.kernels import levelset as K
+from mocap.segment import SegmentConfig, SegmentError, Segmenter
+
+# float32 evaluation of the same formulas as the float64 references; Phi is O(10) pixels
+_STEP_RTOL = 1e-5
+_STEP_ATOL = 2e-5
+# histogram counts are sums of ~10^3 ones (exact in float32), the blur adds a few float32 roundings
+_HIST_RTOL = 1e-5
+# energy sums ~10^4 float32 terms of O(10) by atomic adds in arbitrary order
+_ENERGY_RTOL = 1e-4
+# signed distances are float32 lengths of at most ~100 pixels
+_SDF_ATOL = 1e-4
+
+
+# -- NumPy references ------------------------------------------------------------------------
+def ref_heaviside(s, eps):
+    return 0.5 + np.arctan(s / eps) / np.pi
+
+
+def ref_heaviside_prime(s, eps):
+    return eps / (np.pi * (eps * eps + s * s))
+
+
+def _pad(phi):
+    return np.pad(phi, ((0, 0), (1, 1), (1, 1)), mode="edge")
+
+
+def ref_curvature(phi, kappa_max=1.0):
+    p = _pad(phi.astype(np.float64))
+    c0 = p[:, 1:-1, 1:-1]
+    xm, xp = p[:, 1:-1, :-2], p[:, 1:-1, 2:]
+    ym, yp = p[:, :-2, 1:-1], p[:, 2:, 1:-1]
+    fx, fy = 0.5 * (xp - xm), 0.5 * (yp - ym)
+    fxx, fyy = xp - 2 * c0 + xm, yp - 2 * c0 + ym
+    fxy = 0.25 * (p[:, 2:, 2:] - p[:, :-2, 2:] - p[:, 2:, :-2] + p[:, :-2, :-2])
+    g2 = fx * fx + fy * fy + 1e-8
+    k = (fxx * fy * fy - 2 * fx * fy * fxy + fyy * fx * fx) / g2**1.5
+    return np.clip(k, -kappa_max, kappa_max)
+
+
+def ref_bins(image, bins):
+    im = image.astype(np.int64) * bins // 256
+    if image.ndim == 4:
+        return ((im[..., 0] * bins + im[..., 1]) * bins + im[..., 2]).astype(np.int32)
+    return im.astype(np.int32)
+
+
+def ref_log_density(bin_index, phi, bins, n_bins, sigma, floor, colour):
+    C = phi.shape[0]
+    hist = np.zeros((C, 2, n_bins))
+    for c in range(C):
+        inside = phi[c] > 0
+        hist[c, 0] = np.bincount(bin_index[c][inside], minlength=n_bins)
+        hist[c, 1] = np.bincount(bin_index[c][~inside], minlength=n_bins)
+    if sigma > 0:
+        shape = (C, 2, bins, bins, bins) if colour else (C, 2, bins)
+        h = hist.reshape(shape)
+        radius = int(math.ceil(3 * sigma))
+        x = np.arange(-radius, radius + 1)
+        taps = np.exp(-0.5 * (x / sigma) ** 2)
+        taps /= taps.sum()
+        for axis in range(2, h.ndim):
+            h = ndimage.convolve1d(h, taps, axis=axis, mode="constant", cval=0.0)
+        hist = h.reshape(C, 2, n_bins)
+    total = hist.sum(axis=2, keepdims=True)
+    p = np.where(total > 0.5, (1 - floor) * hist / np.maximum(total, 1e-30) + floor / n_bins, 1.0 / n_bins)
+    return np.log(p)
+
+
+def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam):
+    phi64 = phi.astype(np.float64)
+    C = phi.shape[0]
+    cam = np.arange(C)[:, None, None]
+    ratio = np.clip(log_p[cam, 0, bin_index] - log_p[cam, 1, bin_index], -clip, clip)
+    force = ratio + nu * ref_curvature(phi)
+    if lam > 0:
+        force += lam * (ref_heaviside(prior_phi, eps) - ref_heaviside(phi64, eps))
+    return phi64 + dt * ref_heaviside_prime(phi64, eps) * force
+
+
+def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam):
+    phi64 = phi.astype(np.float64)
+    C = phi.shape[0]
+    cam = np.arange(C)[:, None, None]
+    lp2 = log_p[cam, 1, bin_index]
+    ratio = np.clip(log_p[cam, 0, bin_index] - lp2, -clip, clip)
+    p = _pad(phi64)
+    fx = 0.5 * (p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
+    fy = 0.5 * (p[:, 2:, 1:-1] - p[:, :-2, 1:-1])
+    hp = ref_heaviside(phi64, eps)
+    e = -(hp * ratio + lp2) + nu * ref_heaviside_prime(phi64, eps) * np.hypot(fx, fy)
+    if lam > 0:
+        e += 0.5 * lam * (hp - ref_heaviside(prior_phi, eps)) ** 2
+    return e.reshape(C, -1).sum(axis=1)
+
+
+def ref_seeds(phi):
+    """Sub-pixel zero crossings of each contour pixel, as jfa_seed."""
+    C, H, W = phi.shape
+    seed = np.full((C, H, W, 2), -1e9)
+    for c in range(C):
+        for r in range(H):
+            for q in range(W):
+                p = float(phi[c, r, q])
+                inside = p > 0
+                tx, sx, ty, sy = 2.0, 0, 2.0, 0
+                for d in (-1, 1):
+                    if 0 <= q + d < W and (phi[c, r, q + d] > 0) != inside:
+                        t = p / (p - float(phi[c, r, q + d]))
+                        if t < tx:
+                            tx, sx = t, d
+                    if 0 <= r + d < H and (phi[c, r + d, q] > 0) != inside:
+                        t = p / (p - float(phi[c, r + d, q]))
+                        if t < ty:
+                            ty, sy = t, d
+                if sx and sy:
+                    if tx < 1e-6 or ty < 1e-6:
+                        off = (0.0, 0.0)
+                    else:
+                        ix, iy = 1 / tx, 1 / ty
+                        off = (sy * iy / (ix * ix + iy * iy), sx * ix / (ix * ix + iy * iy))
+                elif sx:
+                    off = (0.0, sx * tx)
+                elif sy:
+                    off = (sy * ty, 0.0)
+                else:
+                    continue
+                seed[c, r, q] = (r + off[0], q + off[1])
+    return seed
+
+
+def ref_signed_distance(phi):
+    """Jump flooding with the same steps as SegmentState, then the signed distance."""
+    C, H, W = phi.shape
+    seed = ref_seeds(phi)
+    steps = []
+    step = 1 << max(0, int(math.ceil(math.log2(max(H, W)))) - 1)
+    while step >= 1:
+        steps.append(step)
+        step //= 2
+    steps.append(1)
+    rows, cols = np.mgrid[:H, :W]
+    here = np.stack([rows, cols], axis=-1).astype(np.float64)
+    for step in steps:
+        best = seed.copy()
+        d2 = np.where(best[..., 0] > -1e9, ((best - here) ** 2).sum(-1), 1e30)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                r = rows + dy * step
+                q = cols + dx * step
+                ok = (r >= 0) & (r < H) & (q >= 0) & (q < W)
+                cand = np.full_like(seed, -1e9)
+                cand[:, ok] = seed[:, r[ok], q[ok]]
+                cd2 = np.where(cand[..., 0] > -1e9, ((cand - here) ** 2).sum(-1), 1e30)
+                better = cd2 < d2
+                best[better] = cand[better]
+                d2 = np.where(better, cd2, d2)
+        seed = best
+    dist = np.where(seed[..., 0] > -1e9, np.sqrt(((seed - here) ** 2).sum(-1)), H + W)
+    dist = np.minimum(dist, H + W)
+    return np.where(phi > 0, dist, -dist)
+
+
+# -- helpers -----------------------------------------------------------------------------------
+def _blobs(rng, C, H, W, n=3):
+    """Random union of ellipses per camera (bool (C, H, W)), never touching the border."""
+    yy, xx = np.mgrid[:H, :W]
+    out = np.zeros((C, H, W), bool)
+    for c in range(C):
+        for _ in range(n):
+            cy, cx = rng.uniform(0.35, 0.65) * H, rng.uniform(0.35, 0.65) * W
+            ay, ax = rng.uniform(0.12, 0.25) * H, rng.uniform(0.12, 0.25) * W
+            out[c] |= ((yy - cy) / ay) ** 2 + ((xx - cx) / ax) ** 2 < 1
+    return out
+
+
+def _scene(rng, C, H, W, grey=False, noise=12.0):
+    truth = _blobs(rng, C, H, W)
+    bg = ndimage.uniform_filter(rng.uniform(0, 255, (C, H, W, 3)), size=(1, 3, 3, 1)) * 0.6
+    fg = np.array([210.0, 150.0, 40.0]) + rng.normal(0, 15, (C, H, W, 3))
+    img = np.where(truth[..., None], fg, bg) + rng.normal(0, noise, (C, H, W, 3))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    if grey:
+        img = img.mean(axis=-1).astype(np.uint8)
+    return img, truth
+
+
+def _iou(a, b):
+    a, b = a.astype(bool), b.astype(bool)
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def _sdf(mask):
+    return np.where(mask, ndimage.distance_transform_edt(mask), -ndimage.distance_transform_edt(~mask)).astype(
+        np.float32
+    )
+
+
+# -- kernels against references -------------------------------------------------------------------
+def test_evolve_step_matches_numpy(device, rng):
+    C, H, W, nb = 2, 24, 30, 64
+    phi = (_sdf(_blobs(rng, C, H, W)) + rng.normal(0, 0.3, (C, H, W))).astype(np.float32)
+    prior = _sdf(_blobs(rng, C, H, W))
+    bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
+    log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
+    dt, nu, eps, clip, lam = 0.8, 0.7, 1.5, 3.0, 0.4
+    out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
+    wp.launch(
+        K.evolve_step,
+        dim=(C, H, W),
+        inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
+                wp.array(prior, device=device), dt, nu, eps, clip, lam],
+        outputs=[out],
+        device=device,
+    )
+    ref = ref_evolve_step(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), dt, nu, eps, clip, lam)
+    np.testing.assert_allclose(out.numpy(), ref, rtol=_STEP_RTOL, atol=_STEP_ATOL)
+
+
+@pytest.mark.parametrize("colour", [True, False])
+def test_histograms_match_numpy(device, rng, colour):
+    C, H, W = 2, 20, 26
+    cfg = SegmentConfig(bins=8 if colour else 32, hist_sigma=1.3, floor=0.02)
+    state = Segmenter(cfg, device=device).bind(C, H, W, channels=3 if colour else 1)
+    shape = (C, H, W, 3) if colour else (C, H, W)
+    image = rng.integers(0, 256, shape).astype(np.uint8)
+    phi = rng.normal(0, 2, (C, H, W)).astype(np.float32)
+    phi[1] = -1.0  # camera 1: empty foreground, so its p1 is the uniform density
+    state.set_images(wp.array(image, dtype=wp.uint8, device=device))
+    np.testing.assert_array_equal(state.bin_index.numpy(), ref_bins(image, cfg.bins))
+    wp.copy(state.phi, wp.array(phi, device=device))
+    state.update_histograms()
+    ref = ref_log_density(ref_bins(image, cfg.bins), phi, cfg.bins, state.n_bins, cfg.hist_sigma, cfg.floor, colour)
+    np.testing.assert_allclose(state.log_p.numpy(), ref, rtol=_HIST_RTOL, atol=_HIST_RTOL)
+    np.testing.assert_allclose(state.log_p.numpy()[1, 0], -math.log(state.n_bins), rtol=_HIST_RTOL)
+
+
+def test_energy_matches_numpy(device, rng):
+    C, H, W, nb = 2, 22, 28, 27
+    phi = _sdf(_blobs(rng, C, H, W))
+    prior = _sdf(_blobs(rng, C, H, W))
+    bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
+    log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
+    nu, eps, clip, lam = 0.9, 1.2, 2.5, 0.3
+    energy = wp.zeros((3, C), dtype=wp.float32, device=device)
+    wp.launch(
+        K.energy_terms,
+        dim=(C, H, W),
+        inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
+                wp.array(prior, device=device), nu, eps, clip, lam, 1],
+        outputs=[energy],
+        device=device,
+    )
+    e = energy.numpy()
+    ref = ref_energy(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), nu, eps, clip, lam)
+    np.testing.assert_allclose(e[1], ref, rtol=_ENERGY_RTOL)
+    np.testing.assert_array_equal(e[[0, 2]], 0.0)
+
+
+def test_signed_distance_matches_jump_flooding_reference(device, rng):
+    C, H, W = 2, 23, 31
+    phi = (_sdf(_blobs(rng, C, H, W)) + rng.normal(0, 0.2, (C, H, W))).astype(np.float32)
+    state = Segmenter(device=device).bind(C, H, W)
+    wp.copy(state.phi, wp.array(phi, device=device))
+    state.reinitialise()
+    np.testing.assert_allclose(state.phi.numpy(), ref_signed_distance(phi), atol=_SDF_ATOL)
+
+
+def test_mask_init_is_a_signed_distance(device):
+    """A disc mask becomes its signed distance: within half a pixel of the analytic one
+    (the mask itself only resolves the circle to a pixel)."""
+    C, H, W, radius = 1, 64, 80, 17.3
+    yy, xx = np.mgrid[:H, :W]
+    r = np.hypot(yy - 31.6, xx - 40.2)
+    mask = (r < radius).astype(np.uint8)[None] * 255
+    state = Segmenter(device=device).bind(C, H, W)
+    state.init_from_mask(wp.array(mask, dtype=wp.uint8, device=device))
+    phi = state.phi.numpy()[0]
+    assert np.all((phi > 0) == (mask[0] > 0))
+    np.testing.assert_array_equal(state.mask.numpy(), np.where(mask > 0, 255, 0))
+    assert np.max(np.abs(phi - (radius - r))) < 0.5
+    assert np.allclose(state.prior_phi.numpy(), state.phi.numpy())
+
+
+def test_label_changes_counts(device, rng):
+    C, H, W = 2, 15, 19
+    state = Segmenter(device=device).bind(C, H, W)
+    a = _blobs(rng, C, H, W)
+    b = _blobs(rng, C, H, W)
+    state.init_from_mask(wp.array(a.astype(np.uint8), dtype=wp.uint8, device=device))
+    wp.copy(state.phi, wp.array(np.where(b, 1.0, -1.0).astype(np.float32), device=device))
+    state.check_launch()
+    counts = state.counts.numpy()
+    changed = (a != b).reshape(C, -1).sum(1)
+    edge = np.zeros_like(b)
+    edge[:, :, :-1] |= b[:, :, :-1] != b[:, :, 1:]
+    edge[:, :-1, :] |= b[:, :-1, :] != b[:, 1:, :]
+    np.testing.assert_array_equal(counts[:, 0], changed)
+    np.testing.assert_array_equal(counts[:, 1], edge.reshape(C, -1).sum(1))
+
+
+# -- the segmenter ------------------------------------------------------------------------------
+@pytest.mark.parametrize("grey", [False, True])
+def test_segment_recovers_shifted_and_dilated_masks(rng, grey):
+    C, H, W = 2, 72, 96
+    img, truth = _scene(rng, C, H, W, grey=grey)
+    shifted = np.roll(truth, (3, -4), axis=(1, 2))
+    dilated = ndimage.binary_dilation(truth, structure=np.ones((1, 9, 9), bool))
+    seg = Segmenter(SegmentConfig(bins=16 if not grey else 64), device="cpu")
+    for init in (shifted, dilated):
+        res = seg.segment(img, init, extended_output=True)
+        for c in range(C):
+            assert _iou(res.masks[c], truth[c]) > 0.93, (c, _iou(res.masks[c], truth[c]), _iou(init[c], truth[c]))
+        assert res.energy.shape == (res.iterations, C)
+        assert np.all(np.isfinite(res.energy)) and np.all(np.isfinite(res.phi))
+        assert set(np.unique(res.masks)) <= {0, 255}
+
+
+def test_device_state_run_equals_segment(rng):
+    C, H, W = 2, 40, 52
+    img, truth = _scene(rng, C, H, W)
+    init = np.roll(truth, (2, 2), axis=(1, 2))
+    cfg = SegmentConfig(iterations=23, tol=0.0)
+    seg = Segmenter(cfg)
+    res = seg.segment(img, init)
+    state = seg.bind(C, H, W)
+    state.set_images(wp.array(img, dtype=wp.uint8))
+    state.init_from_mask(wp.array(init.astype(np.uint8), dtype=wp.uint8))
+    state.run(10)
+    state.run(13)
+    assert res.iterations == 23 and not res.converged
+    np.testing.assert_array_equal(state.mask.numpy(), res.masks)
+    np.testing.assert_allclose(state.phi.numpy(), res.phi, atol=1e-6)
+
+
+def test_constant_image_gives_finite_smoothed_mask(rng):
+    C, H, W = 1, 40, 50
+    img = np.full((C, H, W, 3), 128, np.uint8)
+    init = _blobs(rng, C, H, W)
+    res = Segmenter(SegmentConfig(iterations=30, tol=0.0)).segment(img, init, extended_output=True)
+    assert np.all(np.isfinite(res.phi)) and np.all(np.isfinite(res.energy))
+    # only curvature (and the shape pull) act: the contour stays where it was, to a pixel or two
+    assert _iou(res.masks[0], init[0]) > 0.85
+
+
+@pytest.mark.parametrize("fill", [0, 1])
+def test_empty_or_full_init_mask(rng, fill):
+    C, H, W = 2, 20, 24
+    img, truth = _scene(rng, C, H, W)
+    init = truth.copy()
+    init[1] = fill
+    with pytest.raises(SegmentError, match="camera 1 is (empty|full)"):
+        Segmenter().segment(img, init)
+    # the device path keeps such a camera as it was, with a finite Phi
+    state = Segmenter(SegmentConfig(tol=0.0)).bind(C, H, W)
+    state.set_images(wp.array(img, dtype=wp.uint8))
+    state.init_from_mask(wp.array(init.astype(np.uint8), dtype=wp.uint8))
+    state.run(12)
+    assert np.all(np.isfinite(state.phi.numpy()))
+    np.testing.assert_array_equal(state.mask.numpy()[1], 255 * fill)
+
+
+def test_bad_inputs_raise(rng):
+    img, truth = _scene(rng, 2, 16, 16)
+    seg = Segmenter()
+    with pytest.raises(SegmentError, match="dtype"):
+        seg.segment(img.astype(np.float32), truth)
+    with pytest.raises(SegmentError, match="shape"):
+        seg.segment(img, truth[:, :8])
+    with pytest.raises(SegmentError, match="expected"):
+        seg.segment(img[..., :2], truth)
+    with pytest.raises(SegmentError, match="unstable"):
+        SegmentConfig(dt=10.0, nu=2.0, eps=1.0)
+    with pytest.raises(SegmentError, match="iterations"):
+        SegmentConfig(iterations=0)
+    with pytest.raises(SegmentError, match="bins"):
+        Segmenter(SegmentConfig(bins=128)).bind(1, 8, 8, channels=3)
