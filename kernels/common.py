@@ -22,19 +22,35 @@ def hat(w: wp.vec3) -> wp.mat33:
 
 
 @wp.func
+def _b_term(theta: float) -> float:
+    """(1 - cos t) / t^2 as 0.5 (sin(t/2) / (t/2))^2: no cancellation in float32."""
+    if theta < SMALL_ANGLE:
+        return 0.5 - theta * theta / 24.0
+    h = 0.5 * theta
+    s = wp.sin(h) / h
+    return 0.5 * s * s
+
+
+@wp.func
+def _c_term(theta: float) -> float:
+    """(t - sin t) / t^3; its series below 0.2 rad, where the difference cancels in float32."""
+    t2 = theta * theta
+    if theta < 0.2:
+        return 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
+    return (theta - wp.sin(theta)) / (t2 * theta)
+
+
+@wp.func
 def exp_so3(w: wp.vec3) -> wp.mat33:
     """Rotation of the rotation vector w, Rodrigues (3.10)."""
     theta = wp.length(w)
     W = hat(w)
     a = float(1.0)
-    b = float(0.5)
     if theta < SMALL_ANGLE:
         a = 1.0 - theta * theta / 6.0
-        b = 0.5 - theta * theta / 24.0
     else:
         a = wp.sin(theta) / theta
-        b = (1.0 - wp.cos(theta)) / (theta * theta)
-    return wp.identity(n=3, dtype=float) + a * W + b * (W @ W)
+    return wp.identity(n=3, dtype=float) + a * W + _b_term(theta) * (W @ W)
 
 
 @wp.func
@@ -50,14 +66,8 @@ def exp_twist_t(w: wp.vec3, v: wp.vec3, theta: float) -> wp.vec3:
     vv = v * theta
     angle = wp.length(ww)
     W = hat(ww)
-    b = float(0.5)
-    c = float(1.0 / 6.0)
-    if angle < SMALL_ANGLE:
-        b = 0.5 - angle * angle / 24.0
-        c = 1.0 / 6.0 - angle * angle / 120.0
-    else:
-        b = (1.0 - wp.cos(angle)) / (angle * angle)
-        c = (angle - wp.sin(angle)) / (angle * angle * angle)
+    b = _b_term(angle)
+    c = _c_term(angle)
     V = wp.identity(n=3, dtype=float) + b * W + c * (W @ W)
     return V @ vv
 

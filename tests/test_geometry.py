@@ -216,12 +216,6 @@ def test_warp_geometry_twins(rng, device):
     np.testing.assert_allclose(plv, g.point_line_vector(x, n, m), atol=F32_TOL * 4)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="common.exp_twist_t forms (1 - cos a) / a^2 directly: in float32 1 - cos a is quantised "
-    "to 6e-8, so for 1e-4 < a < ~0.1 the translation is off by ~6e-8 |v| / a (5e-5 m at a = 3e-4). "
-    "Fix: b = 0.5 * (sin(a/2) / (a/2))^2, which has no cancellation.",
-)
 def test_warp_exp_twist_t_small_angles(device):
     angles = np.array([1.5e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1])
     N = len(angles)
