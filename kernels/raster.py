@@ -1,0 +1,188 @@
+"""Rasterise posed triangle meshes into the node look-up buffer F (paper Fig. 11, 3.1.5).
+
+Three kernels, launched by ``mocap.render.NodeBuffer``:
+
+1. ``project_vertices`` — every vertex into every camera with the distorted projection of
+   ``mocap.camera.Camera`` (``kernels.common.project``), once per (hypothesis, camera,
+   vertex) so that the per-triangle work below does no lens arithmetic.
+2. ``raster_faces`` — one thread per (hypothesis, camera, triangle). The triangle's edges are
+   straight in the (distorted) image; every pixel centre inside it gets a packed 64-bit key
+   ``(float32 bits of depth) << 32 | face`` through an atomic minimum. Positive floats order
+   as their bit patterns do, so the minimum key is the front-most face, ties going to the
+   lower face id: a correct depth test under any thread order, deterministic on CPU and CUDA.
+3. ``resolve`` — one thread per (hypothesis, camera, row, column): decodes the key, recomputes
+   the winning face's perspective-correct barycentrics and depth with the same function the
+   raster pass used (so the depth is bit-identical to the one that won), and picks the node.
+
+Conventions:
+- Pixel (row, col) is sampled at its centre, (u, v) = (col, row) — OpenCV's convention and
+  ``Camera``'s, i.e. the "+0.5" of an area grid whose pixel corners are integers.
+- A pixel belongs to a triangle when its centre is inside or on the triangle's edges; shared
+  edges are claimed by both triangles and the depth test picks one, so closed meshes have no
+  cracks. Triangles of zero image area are skipped.
+- Near plane: a triangle with any vertex at camera depth z < ``near`` is skipped whole (not
+  clipped). Bodies stay metres from lab cameras, so only triangles behind or grazing the
+  camera are affected, and nothing projected through z <= 0 reaches the buffer.
+- Distortion: vertices are projected with distortion, edges are straight between the
+  distorted vertex images. For body-scale triangles (a few pixels) the bowing of a true
+  distorted edge is far below a pixel.
+- Barycentrics (b0, b1, b2) are perspective-correct, i.e. of the 3D point on the face seen
+  through the pixel centre; the buffer stores (b1, b2), b0 = 1 - b1 - b2, and the face's
+  vertex order is that of ``faces[face]``. Depth is the camera-frame z of that point.
+- ``node_id`` is the face vertex nearest (3D distance) to that point: the paper's node
+  C(F(x, y)).
+"""
+
+import warp as wp
+
+from .common import project
+
+# key of a pixel no triangle covers: every real key is smaller
+EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+# below this image area (px^2) a triangle is degenerate and skipped
+MIN_AREA = wp.constant(1.0e-12)
+
+
+@wp.func_native(
+    """
+union { float f; unsigned int u; } bits;
+bits.f = x;
+return bits.u;
+"""
+)
+def float_bits(x: float) -> wp.uint32:
+    """The IEEE-754 bit pattern of a float32 (monotone in x for x >= 0)."""
+    ...
+
+
+@wp.func
+def cross2(a: wp.vec2, b: wp.vec2) -> float:
+    return a[0] * b[1] - a[1] * b[0]
+
+
+@wp.func
+def face_sample(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, u: float, v: float) -> wp.vec4:
+    """Perspective-correct barycentrics and depth of pixel centre (u, v) in the projected
+    triangle (p_i = (u_i, v_i, z_i)). Returns (b0, b1, b2, depth); depth < 0 when the centre
+    is outside the triangle or the triangle is degenerate."""
+    a0 = wp.vec2(p0[0], p0[1])
+    a1 = wp.vec2(p1[0], p1[1])
+    a2 = wp.vec2(p2[0], p2[1])
+    area = cross2(a1 - a0, a2 - a0)
+    if wp.abs(area) < MIN_AREA:
+        return wp.vec4(0.0, 0.0, 0.0, -1.0)
+    p = wp.vec2(u, v)
+    # screen-space barycentrics: signed sub-areas opposite each vertex over the whole area
+    l0 = cross2(a1 - p, a2 - p) / area
+    l1 = cross2(a2 - p, a0 - p) / area
+    l2 = cross2(a0 - p, a1 - p) / area
+    if l0 < 0.0 or l1 < 0.0 or l2 < 0.0:
+        return wp.vec4(0.0, 0.0, 0.0, -1.0)
+    # 1/z is affine in the image of a plane: perspective-correct interpolation
+    w0 = l0 / p0[2]
+    w1 = l1 / p1[2]
+    w2 = l2 / p2[2]
+    inv_z = w0 + w1 + w2
+    if inv_z <= 0.0:
+        return wp.vec4(0.0, 0.0, 0.0, -1.0)
+    depth = 1.0 / inv_z
+    return wp.vec4(w0 * depth, w1 * depth, w2 * depth, depth)
+
+
+@wp.kernel
+def project_vertices(
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
+    K: wp.array(dtype=wp.mat33),  # (C,)
+    dist: wp.array2d(dtype=wp.float32),  # (C, 5)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    t: wp.array(dtype=wp.vec3),  # (C,)
+    # outputs
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) pixel (u, v) and camera depth z
+):
+    """One thread per (hypothesis, camera, vertex)."""
+    hyp, cam, vert = wp.tid()
+    uvz[hyp, cam, vert] = project(vertices[hyp, vert], K, dist, R, t, cam)
+
+
+@wp.kernel
+def raster_faces(
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
+    faces: wp.array(dtype=wp.vec3i),  # (F,) vertex indices
+    width: int,
+    height: int,
+    near: float,  # metres; triangles with a vertex nearer than this are skipped
+    # outputs
+    keys: wp.array4d(dtype=wp.uint64),  # (B, C, H, W) depth bits << 32 | face; EMPTY_KEY cleared
+):
+    """One thread per (hypothesis, camera, triangle): visit the pixel centres of the
+    triangle's clamped bounding box and atomically keep the minimum (depth, face) key."""
+    hyp, cam, face = wp.tid()
+    f = faces[face]
+    p0 = uvz[hyp, cam, f[0]]
+    p1 = uvz[hyp, cam, f[1]]
+    p2 = uvz[hyp, cam, f[2]]
+    if p0[2] < near or p1[2] < near or p2[2] < near:
+        return
+    # clamp before converting to int: projections of vertices near the camera plane are huge
+    wf = float(width)
+    hf = float(height)
+    umin = wp.clamp(wp.min(wp.min(p0[0], p1[0]), p2[0]), -1.0, wf)
+    umax = wp.clamp(wp.max(wp.max(p0[0], p1[0]), p2[0]), -1.0, wf)
+    vmin = wp.clamp(wp.min(wp.min(p0[1], p1[1]), p2[1]), -1.0, hf)
+    vmax = wp.clamp(wp.max(wp.max(p0[1], p1[1]), p2[1]), -1.0, hf)
+    col0 = wp.max(int(wp.ceil(umin)), 0)
+    col1 = wp.min(int(wp.floor(umax)), width - 1)
+    row0 = wp.max(int(wp.ceil(vmin)), 0)
+    row1 = wp.min(int(wp.floor(vmax)), height - 1)
+    face_bits = wp.uint64(face)
+    for row in range(row0, row1 + 1):
+        for col in range(col0, col1 + 1):
+            s = face_sample(p0, p1, p2, float(col), float(row))
+            if s[3] > 0.0:
+                key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
+                wp.atomic_min(keys, hyp, cam, row, col, key)
+
+
+@wp.kernel
+def resolve(
+    keys: wp.array4d(dtype=wp.uint64),  # (B, C, H, W) from raster_faces
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V)
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
+    faces: wp.array(dtype=wp.vec3i),  # (F,)
+    # outputs
+    face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) front-most face, -1 = background
+    bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2); (0, 0) on background
+    depth: wp.array4d(dtype=wp.float32),  # (B, C, H, W) camera z, metres; -1 on background
+    node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) nearest face vertex, -1 = background
+    mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) 255 where a face is seen, else 0
+):
+    """One thread per (hypothesis, camera, row, column)."""
+    hyp, cam, row, col = wp.tid()
+    key = keys[hyp, cam, row, col]
+    if key == EMPTY_KEY:
+        face_id[hyp, cam, row, col] = -1
+        bary[hyp, cam, row, col] = wp.vec2(0.0, 0.0)
+        depth[hyp, cam, row, col] = -1.0
+        node_id[hyp, cam, row, col] = -1
+        mask[hyp, cam, row, col] = wp.uint8(0)
+        return
+    face = int(key & wp.uint64(0xFFFFFFFF))
+    f = faces[face]
+    s = face_sample(uvz[hyp, cam, f[0]], uvz[hyp, cam, f[1]], uvz[hyp, cam, f[2]], float(col), float(row))
+    X0 = vertices[hyp, f[0]]
+    X1 = vertices[hyp, f[1]]
+    X2 = vertices[hyp, f[2]]
+    X = s[0] * X0 + s[1] * X1 + s[2] * X2
+    d0 = wp.length_sq(X - X0)
+    d1 = wp.length_sq(X - X1)
+    d2 = wp.length_sq(X - X2)
+    node = f[0]
+    if d1 < d0 and d1 <= d2:
+        node = f[1]
+    elif d2 < d0 and d2 < d1:
+        node = f[2]
+    face_id[hyp, cam, row, col] = face
+    bary[hyp, cam, row, col] = wp.vec2(s[1], s[2])
+    depth[hyp, cam, row, col] = s[3]
+    node_id[hyp, cam, row, col] = node
+    mask[hyp, cam, row, col] = wp.uint8(255)

@@ -1,0 +1,501 @@
+"""The node look-up buffer F (paper Fig. 11, 3.1.5), the model rim and image contours.
+
+``NodeBuffer`` rasterises posed triangle meshes into all cameras in one launch (kernels in
+``mocap.kernels.raster``; conventions — pixel centres, edge rule, near plane, distortion — are
+documented there). A leading batch axis of pose hypotheses is one more thread index: with
+``batch=1`` the buffers are (C, H, W), with ``batch=B`` they are (B, C, H, W). All cameras
+must share one image size; pad calibrations of mixed sizes to the largest (principal point
+unchanged, ``Camera.with_size``) and crop afterwards.
+
+``RimBuffer`` extracts the model silhouette's boundary pixels with their 3D surface points and
+segments, ``ContourBuffer`` the boundary pixels of any (C, H, W) uint8 mask; both write into
+fixed-capacity buffers with device-side counts (``mocap.kernels.contour``).
+
+Every launch here is asynchronous and allocation-free after the first call with a given
+vertex count, so a whole tracking iteration can be captured as a CUDA graph.
+
+References for tests: ``raycast_reference`` (trimesh ray casting, Embree when available) for
+the rasteriser, ``boundary_reference`` and ``rim_reference`` (NumPy) for the contour kernels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from .camera import Camera, stack_cameras
+
+__all__ = [
+    "RenderError",
+    "NodeBuffer",
+    "NodeBufferArrays",
+    "RimBuffer",
+    "ContourBuffer",
+    "raycast_reference",
+    "boundary_reference",
+    "rim_reference",
+    "DEFAULT_NEAR",
+]
+
+# metres: triangles with a vertex nearer to a camera than this are not drawn (see raster.py)
+DEFAULT_NEAR = 0.01
+
+
+class RenderError(ValueError):
+    """Inputs to the rasteriser or contour extraction are malformed."""
+
+
+def _raster_module():
+    from .kernels import raster
+
+    return raster
+
+
+def _contour_module():
+    from .kernels import contour
+
+    return contour
+
+
+@dataclass
+class NodeBufferArrays:
+    """Host copy of a node look-up buffer; leading axes (C, H, W) or (B, C, H, W).
+
+    Fields:
+        face_id: int32, front-most face per pixel, -1 = background.
+        bary: float32 (..., 2), barycentrics (b1, b2) of that face; b0 = 1 - b1 - b2.
+        depth: float32, camera-frame z in metres, -1 on background.
+        node_id: int32, the face vertex nearest to the pixel's surface point, -1 = background.
+    """
+
+    face_id: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+    node_id: np.ndarray
+
+
+def _faces_array(faces, device) -> wp.array:
+    """Faces as a (F,) vec3i Warp array on ``device`` (a view when already there)."""
+    if isinstance(faces, wp.array):
+        if faces.dtype == wp.vec3i and faces.ndim == 1:
+            arr = faces
+        elif faces.dtype == wp.int32 and faces.ndim == 2 and faces.shape[1] == 3:
+            arr = faces.view(wp.vec3i) if faces.is_contiguous else faces.contiguous().view(wp.vec3i)
+        else:
+            raise RenderError(
+                f"faces must be a (F,) vec3i or (F, 3) int32 array, got dtype {faces.dtype} "
+                f"shape {faces.shape}"
+            )
+        if str(arr.device) != str(wp.get_device(device)):
+            raise RenderError(f"faces live on {arr.device}, the buffer on {device}: copy them first")
+        return arr
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise RenderError(f"faces must be an integer (F, 3) array, got {f.dtype} {f.shape}")
+    return wp.array(f.astype(np.int32), dtype=wp.vec3i, device=device)
+
+
+class NodeBuffer:
+    """Per-pixel front-most face, barycentrics, depth and node for C cameras (and B poses).
+
+    Args:
+        cameras: list of ``Camera``, all of one image size (width, height).
+        batch: pose hypotheses per launch; 1 gives (C, H, W) buffers, B > 1 gives (B, C, H, W).
+        device: Warp device ("cpu", "cuda:0").
+        near: metres; triangles with a vertex nearer to a camera are skipped.
+
+    Buffers (Warp arrays, preallocated; (B,) leading only when batch > 1):
+        face_id (C, H, W) int32, -1 = background;
+        bary (C, H, W) vec2 (b1, b2); depth (C, H, W) float32 camera z, -1 = background;
+        node_id (C, H, W) int32 vertex index, -1 = background;
+        silhouette (C, H, W) uint8, 255 on the model, 0 elsewhere.
+    """
+
+    def __init__(self, cameras, *, batch: int = 1, device="cpu", near: float = DEFAULT_NEAR):
+        cams = list(cameras)
+        if not cams or not all(isinstance(c, Camera) for c in cams):
+            raise RenderError("cameras must be a non-empty list of mocap.Camera")
+        sizes = {c.size for c in cams}
+        if len(sizes) != 1:
+            raise RenderError(
+                f"all cameras must share one image size, got {sorted(sizes)}: pad the smaller "
+                "ones with Camera.with_size(largest) and crop the buffers afterwards"
+            )
+        if int(batch) < 1:
+            raise RenderError(f"batch must be >= 1, got {batch}")
+        if not near > 0:
+            raise RenderError(f"near must be a positive distance in metres, got {near}")
+        self.cameras = cams
+        self.batch = int(batch)
+        self.device = wp.get_device(device)
+        self.near = float(near)
+        self.width, self.height = cams[0].size
+        self.n_cameras = len(cams)
+        stacked = stack_cameras(cams)
+        dev = self.device
+        self.K = wp.array(stacked["K"], dtype=wp.mat33, device=dev)
+        self.dist = wp.array(stacked["dist"], dtype=wp.float32, device=dev)
+        self.R = wp.array(stacked["R"], dtype=wp.mat33, device=dev)
+        self.t = wp.array(stacked["t"], dtype=wp.vec3, device=dev)
+        shape = (self.batch, self.n_cameras, self.height, self.width)
+        self._keys = wp.zeros(shape, dtype=wp.uint64, device=dev)
+        self._face_id = wp.zeros(shape, dtype=wp.int32, device=dev)
+        self._bary = wp.zeros(shape, dtype=wp.vec2, device=dev)
+        self._depth = wp.zeros(shape, dtype=wp.float32, device=dev)
+        self._node_id = wp.zeros(shape, dtype=wp.int32, device=dev)
+        self._mask = wp.zeros(shape, dtype=wp.uint8, device=dev)
+        self._uvz = None  # (B, C, V) vec3, allocated on the first rasterize
+        self.vertices4 = None  # (B, V) vec3 view of the last vertices rasterised
+        self.faces = None  # (F,) vec3i of the last faces rasterised
+
+    # --- views ------------------------------------------------------------------------
+    def _view(self, arr):
+        return arr[0] if self.batch == 1 else arr
+
+    @property
+    def face_id(self) -> wp.array:
+        return self._view(self._face_id)
+
+    @property
+    def bary(self) -> wp.array:
+        return self._view(self._bary)
+
+    @property
+    def depth(self) -> wp.array:
+        return self._view(self._depth)
+
+    @property
+    def node_id(self) -> wp.array:
+        return self._view(self._node_id)
+
+    @property
+    def silhouette(self) -> wp.array:
+        return self._view(self._mask)
+
+    @property
+    def batched(self) -> dict[str, wp.array]:
+        """The buffers with their (B, C, H, W) shape whatever ``batch`` is (for kernels)."""
+        return {
+            "face_id": self._face_id,
+            "bary": self._bary,
+            "depth": self._depth,
+            "node_id": self._node_id,
+            "mask": self._mask,
+        }
+
+    @property
+    def uvz(self) -> wp.array | None:
+        """(B, C, V) vec3: projected vertices (u, v, z) of the last rasterisation."""
+        return self._uvz
+
+    # --- work ----------------------------------------------------------------------------
+    def _vertices2d(self, vertices) -> wp.array:
+        if not isinstance(vertices, wp.array):
+            v = np.asarray(vertices, dtype=np.float32)
+            if v.ndim == 2 and v.shape[-1] == 3:
+                v = v[None]
+            if v.ndim != 3 or v.shape[-1] != 3:
+                raise RenderError(f"vertices must be (V, 3) or (B, V, 3), got {v.shape}")
+            vertices = wp.array(v, dtype=wp.vec3, device=self.device)
+        if vertices.dtype != wp.vec3:
+            raise RenderError(f"vertices must have dtype vec3, got {vertices.dtype}")
+        if str(vertices.device) != str(self.device):
+            raise RenderError(f"vertices live on {vertices.device}, the buffer on {self.device}")
+        if vertices.ndim == 1:
+            vertices = vertices.reshape((1, vertices.shape[0]))
+        if vertices.ndim != 2 or vertices.shape[0] != self.batch:
+            raise RenderError(
+                f"vertices must be (V,) (batch 1) or ({self.batch}, V) vec3 for this buffer, "
+                f"got shape {vertices.shape}"
+            )
+        return vertices
+
+    def rasterize(self, vertices, faces) -> "NodeBuffer":
+        """Rasterise the posed mesh(es) into every camera.
+
+        Args:
+            vertices: posed vertices, world metres: wp.array (V,) vec3 for batch 1 or (B, V)
+                vec3 (a NumPy (V, 3) / (B, V, 3) array is copied over, which synchronises).
+            faces: wp.array (F,) vec3i or (F, 3) int32 (or a NumPy (F, 3) integer array).
+
+        No host synchronisation; allocation only when the vertex count changes.
+        """
+        raster = _raster_module()
+        verts = self._vertices2d(vertices)
+        faces = _faces_array(faces, self.device)
+        n_vert = verts.shape[1]
+        if self._uvz is None or self._uvz.shape[2] != n_vert:
+            self._uvz = wp.zeros((self.batch, self.n_cameras, n_vert), dtype=wp.vec3, device=self.device)
+        self.vertices4 = verts
+        self.faces = faces
+        B, C, H, W = self.batch, self.n_cameras, self.height, self.width
+        dev = self.device
+        self._keys.fill_(0xFFFFFFFFFFFFFFFF)
+        wp.launch(raster.project_vertices, dim=(B, C, n_vert),
+                  inputs=[verts, self.K, self.dist, self.R, self.t], outputs=[self._uvz], device=dev)
+        if faces.shape[0] > 0:
+            wp.launch(raster.raster_faces, dim=(B, C, faces.shape[0]),
+                      inputs=[self._uvz, faces, W, H, self.near], outputs=[self._keys], device=dev)
+        wp.launch(raster.resolve, dim=(B, C, H, W),
+                  inputs=[self._keys, self._uvz, verts, faces],
+                  outputs=[self._face_id, self._bary, self._depth, self._node_id, self._mask],
+                  device=dev)
+        return self
+
+    # --- host helpers ----------------------------------------------------------------------
+    def mask(self) -> np.ndarray:
+        """bool (C, H, W) (or (B, C, H, W)): pixels where the model is seen."""
+        return self.face_id.numpy() >= 0
+
+    def to_numpy(self) -> NodeBufferArrays:
+        """Host copies of the buffers (synchronises)."""
+        return NodeBufferArrays(
+            face_id=self.face_id.numpy(),
+            bary=self.bary.numpy(),
+            depth=self.depth.numpy(),
+            node_id=self.node_id.numpy(),
+        )
+
+
+# --- rim and contours ----------------------------------------------------------------------
+
+
+class _BoundaryScan:
+    """Row counts, offsets, totals and strides shared by the two contour buffers."""
+
+    def __init__(self, batch: int, n_cameras: int, height: int, capacity: int, device):
+        if int(capacity) < 1:
+            raise RenderError(f"capacity must be >= 1, got {capacity}")
+        self.capacity = int(capacity)
+        dev = wp.get_device(device)
+        self.device = dev
+        self._row_count = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev)
+        self._row_offset = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev)
+        self._total = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
+        self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
+        self._count = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
+
+    def scan(self, mask4: wp.array):
+        contour = _contour_module()
+        B, C, H, _ = mask4.shape
+        wp.launch(contour.count_boundary_rows, dim=(B, C, H), inputs=[mask4],
+                  outputs=[self._row_count], device=self.device)
+        wp.launch(contour.scan_boundary_rows, dim=(B, C), inputs=[self._row_count, self.capacity],
+                  outputs=[self._row_offset, self._total, self._stride, self._count],
+                  device=self.device)
+
+
+class RimBuffer:
+    """The model's 3D rim (3.1.5): silhouette boundary pixels of a ``NodeBuffer`` with the 3D
+    surface point seen there (barycentric blend of the posed face) and its segment.
+
+    Buffers ((B,) leading only when the node buffer's batch > 1), ``cap`` = capacity:
+        uv (C, cap) vec2 pixel centres (u, v) = (col, row);
+        points (C, cap) vec3 world metres; node (C, cap) int32 vertex; segment (C, cap) int32;
+        count (C,) int32 slots filled; total (C,) int32 boundary pixels before subsampling
+        (a uniform subsample is kept when total > cap, see ``mocap.kernels.contour``).
+    Slots past ``count`` hold stale data.
+    """
+
+    def __init__(self, node_buffer: NodeBuffer, *, capacity: int):
+        nb = node_buffer
+        self.node_buffer = nb
+        self.batch = nb.batch
+        self._scan = _BoundaryScan(nb.batch, nb.n_cameras, nb.height, capacity, nb.device)
+        self.capacity = self._scan.capacity
+        shape = (nb.batch, nb.n_cameras, self.capacity)
+        dev = nb.device
+        self._uv = wp.zeros(shape, dtype=wp.vec2, device=dev)
+        self._points = wp.zeros(shape, dtype=wp.vec3, device=dev)
+        self._node = wp.zeros(shape, dtype=wp.int32, device=dev)
+        self._segment = wp.zeros(shape, dtype=wp.int32, device=dev)
+
+    def _view(self, arr):
+        return arr[0] if self.batch == 1 else arr
+
+    uv = property(lambda self: self._view(self._uv))
+    points = property(lambda self: self._view(self._points))
+    node = property(lambda self: self._view(self._node))
+    segment = property(lambda self: self._view(self._segment))
+    count = property(lambda self: self._view(self._scan._count))
+    total = property(lambda self: self._view(self._scan._total))
+
+    def extract(self, vertex_segment) -> "RimBuffer":
+        """Rim of the node buffer's last rasterisation. ``vertex_segment``: (V,) int32 Warp
+        array on the buffer's device (dominant segment per vertex; a NumPy array is copied)."""
+        nb = self.node_buffer
+        if nb.vertices4 is None:
+            raise RenderError("rasterize the node buffer before extracting its rim")
+        if not isinstance(vertex_segment, wp.array):
+            vertex_segment = wp.array(np.asarray(vertex_segment, dtype=np.int32), dtype=wp.int32,
+                                      device=nb.device)
+        if vertex_segment.shape != (nb.vertices4.shape[1],) or vertex_segment.dtype != wp.int32:
+            raise RenderError(
+                f"vertex_segment must be a ({nb.vertices4.shape[1]},) int32 array, got "
+                f"{vertex_segment.dtype} {vertex_segment.shape}"
+            )
+        contour = _contour_module()
+        bufs = nb.batched
+        self._scan.scan(bufs["mask"])
+        B, C, H, _ = bufs["mask"].shape
+        wp.launch(contour.write_rim, dim=(B, C, H),
+                  inputs=[bufs["mask"], self._scan._row_offset, self._scan._stride, bufs["face_id"],
+                          bufs["bary"], bufs["node_id"], nb.vertices4, nb.faces, vertex_segment],
+                  outputs=[self._uv, self._points, self._node, self._segment], device=nb.device)
+        return self
+
+    def to_numpy(self) -> list[dict[str, np.ndarray]]:
+        """The filled slots per camera (flattened hypothesis-major, b * C + c when batched):
+        dicts of uv (n, 2), points (n, 3), node (n,), segment (n,). Synchronises."""
+        cnt = self._scan._count.numpy().reshape(-1)
+        fields = {}
+        for name in ("uv", "points", "node", "segment"):
+            a = getattr(self, "_" + name).numpy()
+            fields[name] = a.reshape((-1, self.capacity) + a.shape[3:])
+        return [{k: v[i, : cnt[i]] for k, v in fields.items()} for i in range(cnt.size)]
+
+
+class ContourBuffer:
+    """Boundary pixels of a (C, H, W) uint8 mask (nonzero = foreground), e.g. the image
+    silhouette from segmentation or given masks.
+
+    Buffers: uv (C, cap) vec2 pixel centres (u, v) = (col, row); count (C,) int32 slots
+    filled; total (C,) int32 boundary pixels before subsampling.
+    """
+
+    def __init__(self, n_cameras: int, height: int, width: int, *, capacity: int, device="cpu"):
+        self.shape = (int(n_cameras), int(height), int(width))
+        self.device = wp.get_device(device)
+        self._scan = _BoundaryScan(1, self.shape[0], self.shape[1], capacity, self.device)
+        self.capacity = self._scan.capacity
+        self._uv = wp.zeros((1, self.shape[0], self.capacity), dtype=wp.vec2, device=self.device)
+
+    uv = property(lambda self: self._uv[0])
+    count = property(lambda self: self._scan._count[0])
+    total = property(lambda self: self._scan._total[0])
+
+    def extract(self, mask) -> "ContourBuffer":
+        """Boundary pixels of ``mask``: wp.array (C, H, W) uint8 on this device (NumPy is
+        copied over)."""
+        if not isinstance(mask, wp.array):
+            m = np.asarray(mask)
+            if m.dtype == bool:
+                m = m.astype(np.uint8)
+            mask = wp.array(np.ascontiguousarray(m, dtype=np.uint8), dtype=wp.uint8, device=self.device)
+        if mask.dtype != wp.uint8 or tuple(mask.shape) != self.shape:
+            raise RenderError(f"mask must be a {self.shape} uint8 array, got {mask.dtype} {mask.shape}")
+        if str(mask.device) != str(self.device):
+            raise RenderError(f"mask lives on {mask.device}, the buffer on {self.device}")
+        mask4 = mask.reshape((1,) + self.shape)
+        contour = _contour_module()
+        self._scan.scan(mask4)
+        C, H, _ = self.shape
+        wp.launch(contour.write_boundary, dim=(1, C, H),
+                  inputs=[mask4, self._scan._row_offset, self._scan._stride],
+                  outputs=[self._uv], device=self.device)
+        return self
+
+    def to_numpy(self) -> list[np.ndarray]:
+        """Per camera the filled (n, 2) pixel positions (synchronises)."""
+        cnt = self.count.numpy()
+        uv = self.uv.numpy()
+        return [uv[c, : cnt[c]] for c in range(cnt.size)]
+
+
+# --- references ----------------------------------------------------------------------------
+
+
+def raycast_reference(vertices, faces, camera: Camera, *, near: float = DEFAULT_NEAR):
+    """Front-most face, depth and barycentrics of every pixel centre by ray casting (trimesh,
+    Embree through embreex when installed, else trimesh's triangle intersector), in float64.
+
+    The same rules as the rasteriser: faces with a vertex nearer than ``near`` are left out;
+    rays go through pixel centres (u, v) = (col, row), undistorted. With lens distortion the
+    rasteriser's straight image edges differ from these exact rays by the edges' bowing.
+
+    Returns (face_id (H, W) int32 -1 = background, depth (H, W) float64 -1 = background,
+    bary (H, W, 2) float64 (b1, b2)).
+    """
+    import trimesh
+
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    w, h = camera.size
+    face_id = np.full((h, w), -1, np.int32)
+    depth = np.full((h, w), -1.0)
+    bary = np.zeros((h, w, 2))
+    z = camera.to_camera(V)[:, 2]
+    keep = np.flatnonzero(np.all(z[F] >= near, axis=1))
+    if keep.size == 0:
+        return face_id, depth, bary
+    mesh = trimesh.Trimesh(V, F[keep], process=False, validate=False)
+    try:
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+    except ImportError:  # no Embree: the exact but slower pure-NumPy intersector
+        from trimesh.ray.ray_triangle import RayMeshIntersector
+    caster = RayMeshIntersector(mesh)
+    rows, cols = np.mgrid[0:h, 0:w]
+    uv = np.stack([cols.ravel(), rows.ravel()], axis=-1).astype(np.float64)
+    n, _ = camera.pixel_rays(uv)
+    origins = np.broadcast_to(camera.center, n.shape).copy()
+    loc, ray_idx, tri_idx = caster.intersects_location(origins, n, multiple_hits=False)
+    if ray_idx.size:
+        f_orig = keep[tri_idx]
+        d = camera.to_camera(loc)[:, 2]
+        r, c = rows.ravel()[ray_idx], cols.ravel()[ray_idx]
+        face_id[r, c] = f_orig
+        depth[r, c] = d
+        bary[r, c] = _barycentric(loc, V[F[f_orig]])[:, 1:]
+    return face_id, depth, bary
+
+
+def _barycentric(X: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """Barycentrics (n, 3) of points X (n, 3) in triangles tri (n, 3, 3), least squares."""
+    e1 = tri[:, 1] - tri[:, 0]
+    e2 = tri[:, 2] - tri[:, 0]
+    p = X - tri[:, 0]
+    d11 = np.einsum("ij,ij->i", e1, e1)
+    d12 = np.einsum("ij,ij->i", e1, e2)
+    d22 = np.einsum("ij,ij->i", e2, e2)
+    p1 = np.einsum("ij,ij->i", p, e1)
+    p2 = np.einsum("ij,ij->i", p, e2)
+    det = d11 * d22 - d12 * d12
+    b1 = (d22 * p1 - d12 * p2) / det
+    b2 = (d11 * p2 - d12 * p1) / det
+    return np.stack([1.0 - b1 - b2, b1, b2], axis=-1)
+
+
+def boundary_reference(mask, capacity: int) -> list[np.ndarray]:
+    """NumPy twin of ``ContourBuffer``: per camera the (count, 2) (u, v) boundary pixels of a
+    (C, H, W) mask, row-major, every ``ceil(total / capacity)``-th kept."""
+    m = np.asarray(mask) != 0
+    padded = np.pad(m, ((0, 0), (1, 1), (1, 1)), constant_values=False)
+    interior = (padded[:, :-2, 1:-1] & padded[:, 2:, 1:-1] & padded[:, 1:-1, :-2] & padded[:, 1:-1, 2:])
+    boundary = m & ~interior
+    out = []
+    for c in range(m.shape[0]):
+        rows, cols = np.nonzero(boundary[c])
+        stride = max(1, -(-rows.size // capacity))
+        out.append(np.stack([cols, rows], axis=-1)[::stride].astype(np.float32))
+    return out
+
+
+def rim_reference(face_id, bary, node_id, vertices, faces, vertex_segment, capacity: int):
+    """NumPy twin of ``RimBuffer.extract`` for (C, H, W) buffers: per camera a dict of uv
+    (n, 2), points (n, 3), node (n,), segment (n,)."""
+    face_id = np.asarray(face_id)
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces)
+    seg = np.asarray(vertex_segment)
+    out = []
+    for c, uv in enumerate(boundary_reference(face_id >= 0, capacity)):
+        cols, rows = uv[:, 0].astype(int), uv[:, 1].astype(int)
+        f = face_id[c, rows, cols]
+        b = np.asarray(bary, dtype=np.float64)[c, rows, cols]
+        w = np.concatenate([1.0 - b.sum(-1, keepdims=True), b], axis=-1)
+        X = np.einsum("nk,nkd->nd", w, V[F[f]])
+        n = np.asarray(node_id)[c, rows, cols]
+        out.append({"uv": uv, "points": X, "node": n, "segment": seg[n]})
+    return out

@@ -1,0 +1,186 @@
+"""NodeBuffer rasteriser against trimesh ray casting (the reference) and Camera.project."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+from mocap.camera import Camera
+from mocap.geometry import exp_so3
+from mocap.render import NodeBuffer, RenderError, raycast_reference
+
+# a pixel centre this close (px) to a projected triangle edge may go either way
+EDGE_PX = 1e-3
+# float32 depth (one rounding of 1/sum(l_i/z_i)) against float64 ray casting
+DEPTH_RTOL = 1e-4
+# float32 screen-space barycentrics of few-pixel triangles lose ~5 digits
+BARY_ATOL = 1e-4
+SIZE = (64, 48)
+
+
+def _scene(rng):
+    """Closed primitives at random poses plus a layered triangle soup that overlaps them in
+    the images without intersecting anything (so every pixel has a unique front face)."""
+    parts = []
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=rng.uniform(0.3, 0.5))
+    parts.append((np.asarray(sphere.vertices) @ exp_so3(rng.normal(size=3)).T + [0.0, 0.0, 0.1], sphere.faces))
+    box = trimesh.creation.box(extents=rng.uniform(0.2, 0.5, size=3))
+    parts.append((np.asarray(box.vertices) @ exp_so3(rng.normal(size=3)).T + [0.9, 0.2, 0.0], box.faces))
+    # soup: each triangle in its own slab of x so none intersect; seen by cameras along +-x
+    tri = rng.uniform(-0.4, 0.4, size=(12, 3, 3))
+    tri[:, :, 0] = 0.05 * tri[:, :, 0] + (-1.6 + 0.12 * np.arange(12))[:, None]
+    parts.append((tri.reshape(-1, 3) + [0.0, -0.3, 0.2], np.arange(36).reshape(12, 3)))
+    V, F, off = [], [], 0
+    for v, f in parts:
+        V.append(v)
+        F.append(np.asarray(f) + off)
+        off += len(v)
+    return np.concatenate(V), np.concatenate(F).astype(np.int32)
+
+
+def _cameras(rng, n=3, dist=None):
+    cams = []
+    for i in range(n):
+        a = rng.uniform(0, 2 * np.pi)
+        eye = [3.0 * np.cos(a) - 0.3, 3.0 * np.sin(a), rng.uniform(-0.5, 1.0)]
+        cams.append(Camera.look_at(f"cam{i}", eye, [-0.3, 0.0, 0.0], focal=rng.uniform(90, 110),
+                                   size=SIZE, dist=dist))
+    return cams
+
+
+def _edge_distance(uv, tri_uv):
+    """Distance (n,) from points uv (n, 2) to the nearest edge of triangles tri_uv (n, 3, 2)."""
+    best = np.full(len(uv), np.inf)
+    for i in range(3):
+        a, b = tri_uv[:, i], tri_uv[:, (i + 1) % 3]
+        ab = b - a
+        s = np.clip(np.einsum("ij,ij->i", uv - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300), 0, 1)
+        best = np.minimum(best, np.linalg.norm(uv - (a + s[:, None] * ab), axis=1))
+    return best
+
+
+def _check_against_reference(nb_arrays, cams, V, F):
+    checked = 0
+    for c, cam in enumerate(cams):
+        ref_face, ref_depth, ref_bary = raycast_reference(V, F, cam)
+        face = nb_arrays.face_id[c]
+        uv_vert = cam.project(V)
+        rows, cols = np.nonzero(face != ref_face)
+        if rows.size:
+            uv = np.stack([cols, rows], axis=-1).astype(float)
+            near_edge = np.zeros(rows.size, bool)
+            for fid in (face[rows, cols], ref_face[rows, cols]):
+                has = fid >= 0
+                d = np.full(rows.size, np.inf)
+                d[has] = _edge_distance(uv[has], uv_vert[F[fid[has]]])
+                near_edge |= d < EDGE_PX
+            assert near_edge.all(), f"camera {c}: face ids differ away from edges at {uv[~near_edge][:5]}"
+        same = (face == ref_face) & (face >= 0)
+        checked += same.sum()
+        np.testing.assert_allclose(nb_arrays.depth[c][same], ref_depth[same], rtol=DEPTH_RTOL)
+        np.testing.assert_allclose(nb_arrays.bary[c][same], ref_bary[same], atol=BARY_ATOL)
+        assert np.all(nb_arrays.depth[c][face < 0] == -1.0)
+    return checked
+
+
+def test_face_ids_and_depths_match_raycast(device, rng):
+    V, F = _scene(rng)
+    cams = _cameras(rng)
+    nb = NodeBuffer(cams, device=device)
+    nb.rasterize(wp.array(V.astype(np.float32), dtype=wp.vec3, device=device),
+                 wp.array(F, dtype=wp.vec3i, device=device))
+    arrays = nb.to_numpy()
+    assert arrays.face_id.shape == (3, SIZE[1], SIZE[0])
+    # the scene must cover a fair part of the images, or the comparison proves little
+    assert _check_against_reference(arrays, cams, V, F) > 0.08 * 3 * SIZE[0] * SIZE[1]
+
+
+def test_node_is_nearest_face_vertex(device, rng):
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=2)
+    a = NodeBuffer(cams, device=device).rasterize(V, F).to_numpy()
+    fg = a.face_id >= 0
+    f = F[a.face_id[fg]]
+    w = np.concatenate([1 - a.bary[fg].sum(-1, keepdims=True), a.bary[fg]], axis=-1)
+    X = np.einsum("nk,nkd->nd", w, V[f])
+    nearest = f[np.arange(len(f)), np.argmin(np.linalg.norm(V[f] - X[:, None], axis=-1), axis=1)]
+    # exact ties between two vertices are measure zero for random scenes
+    assert np.array_equal(a.node_id[fg], nearest)
+    assert np.all(a.node_id[~fg] == -1)
+
+
+def test_batch_axis_equals_separate_launches(device, rng):
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=2)
+    shifts = rng.uniform(-0.2, 0.2, size=(3, 3))
+    batched = (V[None] + shifts[:, None]).astype(np.float32)
+    nb = NodeBuffer(cams, batch=3, device=device).rasterize(batched, F)
+    out = nb.to_numpy()
+    assert out.face_id.shape == (3, 2, SIZE[1], SIZE[0])
+    single = NodeBuffer(cams, device=device)
+    for b in range(3):
+        one = single.rasterize(batched[b], F).to_numpy()
+        assert np.array_equal(out.face_id[b], one.face_id)
+        assert np.array_equal(out.node_id[b], one.node_id)
+        # the same kernel arithmetic on the same device: bit-identical
+        assert np.array_equal(out.depth[b], one.depth)
+
+
+def test_faces_as_int32_pairs_equal_vec3i(device, rng):
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=1)
+    nb = NodeBuffer(cams, device=device)
+    verts = wp.array(V.astype(np.float32), dtype=wp.vec3, device=device)
+    a = nb.rasterize(verts, wp.array(F, dtype=wp.int32, device=device)).to_numpy()
+    b = nb.rasterize(verts, wp.array(F, dtype=wp.vec3i, device=device)).to_numpy()
+    assert np.array_equal(a.face_id, b.face_id)
+
+
+def test_near_plane_skips_crossing_triangles(device, rng):
+    """A camera inside a large box: the walls beside it cross the near plane and are skipped
+    whole; the rest equals the reference under the same rule, and no skipped face shows."""
+    V, F = _scene(rng)
+    box = trimesh.creation.box(extents=[12.0, 12.0, 12.0])
+    V = np.concatenate([V, box.vertices])
+    F = np.concatenate([F, box.faces + len(V) - len(box.vertices)]).astype(np.int32)
+    cams = _cameras(rng, n=2)
+    arrays = NodeBuffer(cams, device=device).rasterize(V, F).to_numpy()
+    for c, cam in enumerate(cams):
+        z = cam.to_camera(V)[:, 2]
+        crossing = np.flatnonzero(np.any(z[F] < 0.01, axis=1))
+        assert crossing.size > 0  # the scene does exercise the rule
+        assert not np.isin(arrays.face_id[c], crossing).any()
+    _check_against_reference(arrays, cams, V, F)
+
+
+def test_distortion_projects_like_camera(device, rng):
+    dist = [-0.2, 0.05, 1e-3, -1e-3, 0.0]
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=2, dist=dist)
+    nb = NodeBuffer(cams, device=device).rasterize(V, F)
+    uvz = nb.uvz.numpy()[0]
+    for c, cam in enumerate(cams):
+        uv, z = cam.project(V, return_depth=True)
+        # float32 projection of coordinates of ~100 px
+        np.testing.assert_allclose(uvz[c, :, :2], uv, atol=2e-3)
+        np.testing.assert_allclose(uvz[c, :, 2], z, rtol=1e-6)
+    # straight image edges vs curved true edges: only boundary pixels may differ
+    a = nb.to_numpy()
+    for c, cam in enumerate(cams):
+        ref_face, _, _ = raycast_reference(V, F, cam)
+        agree = (a.face_id[c] >= 0) == (ref_face >= 0)
+        assert agree.mean() > 0.98
+
+
+def test_bad_inputs_raise(device):
+    cams = [Camera.look_at("a", [3, 0, 0], [0, 0, 0], focal=50, size=(32, 24)),
+            Camera.look_at("b", [0, 3, 0], [0, 0, 0], focal=50, size=(40, 24))]
+    with pytest.raises(RenderError, match="one image size"):
+        NodeBuffer(cams, device=device)
+    nb = NodeBuffer(cams[:1], batch=2, device=device)
+    with pytest.raises(RenderError, match=r"\(2, V\)"):
+        nb.rasterize(np.zeros((5, 3), np.float32), np.zeros((1, 3), np.int32))
+    with pytest.raises(RenderError, match="faces"):
+        nb.rasterize(np.zeros((2, 5, 3), np.float32), np.zeros((4,), np.int32))
