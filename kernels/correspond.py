@@ -1,0 +1,182 @@
+"""Contour correspondences between the image silhouette and the model rim (3.1.4, 3.4).
+
+Thread mappings are stated per kernel. Every array carries a leading problem axis ``b``
+(a sequence or a pose hypothesis; 1 in the plain tracker) and a camera axis ``c``.
+
+Pairs. For every camera the tracker keeps ``NI`` image-contour points (sampled, low-passed
+contour pixels; their Plücker rays (3.1.1)) and up to ``NR`` rim points (3D surface points
+on the model silhouette's boundary, from ``contour.py``). A pair is a rim point and a ray:
+- pair ``p < NI``: image point ``p`` and the rim point nearest to its ray, by the point-line
+  distance ``||X x n - m||`` (3.4);
+- pair ``p = NI + j``: rim point ``j`` and the image ray nearest to it (the second direction,
+  DESIGN section 3: the rim of a fast limb pulls towards the image even where the sampled
+  image contour has few points).
+Distances are also expressed in pixels (``d * f / z``) so that the outlier threshold
+``max(k * median, floor)`` is resolution-aware; the median comes from a per-camera
+histogram on the device, so no host round trip is needed (DESIGN section 4).
+"""
+
+import warp as wp
+
+from .common import pixel_ray_n
+
+# log-spaced histogram of pair distances in pixels: bin = floor(HIST_SCALE * log2(1 + d))
+HIST_BINS = wp.constant(128)
+HIST_SCALE = wp.constant(12.0)
+
+
+@wp.func
+def _hist_bin(d_px: float) -> int:
+    b = int(wp.floor(HIST_SCALE * wp.log2(1.0 + d_px)))
+    return wp.clamp(b, 0, HIST_BINS - 1)
+
+
+@wp.func
+def _bin_value(b: int) -> float:
+    # centre of bin b in pixels
+    return wp.pow(2.0, (float(b) + 0.5) / HIST_SCALE) - 1.0
+
+
+@wp.kernel
+def contour_rays(
+    img_pts: wp.array3d(dtype=wp.vec2),  # (B, C, NI) pixel coordinates (u, v)
+    img_count: wp.array2d(dtype=wp.int32),  # (B, C) valid points per camera
+    K: wp.array(dtype=wp.mat33),  # (C,)
+    dist: wp.array2d(dtype=wp.float32),  # (C, 5)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
+    # outputs
+    img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI) unit ray directions, world
+    img_m: wp.array3d(dtype=wp.vec3),  # (B, C, NI) moments C x n (3.1)
+):
+    """Plücker rays of image-contour points. One thread per (problem, camera, point)."""
+    b, c, i = wp.tid()
+    if i >= img_count[b, c]:
+        img_n[b, c, i] = wp.vec3(0.0)
+        img_m[b, c, i] = wp.vec3(0.0)
+        return
+    p = img_pts[b, c, i]
+    n = pixel_ray_n(p[0], p[1], K, dist, R, c)
+    img_n[b, c, i] = n
+    img_m[b, c, i] = wp.cross(center[c], n)
+
+
+@wp.kernel
+def match_pairs(
+    img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_m: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR) 3D rim points, world, current pose
+    rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    t: wp.array(dtype=wp.vec3),  # (C,)
+    focal: wp.array(dtype=wp.float32),  # (C,) mean focal length, pixels
+    two_sided: int,  # 1: also rim -> image pairs
+    # outputs
+    pair_rim: wp.array3d(dtype=wp.int32),  # (B, C, NI + NR) rim index, -1 = no pair
+    pair_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI + NR)
+    pair_m: wp.array3d(dtype=wp.vec3),  # (B, C, NI + NR)
+    pair_dist: wp.array3d(dtype=wp.float32),  # (B, C, NI + NR) distance in pixels
+    hist: wp.array3d(dtype=wp.int32),  # (B, C, HIST_BINS) histogram of pair_dist (accumulated)
+):
+    """Nearest-neighbour pairs by point-line distance (3.4), brute force over the camera's
+    other contour. One thread per (problem, camera, pair slot)."""
+    b, c, p = wp.tid()
+    ni = img_n.shape[2]
+    nr_count = rim_count[b, c]
+    ni_count = img_count[b, c]
+    best = int(-1)
+    best_d = float(1.0e30)
+    n = wp.vec3(0.0)
+    m = wp.vec3(0.0)
+    if p < ni:
+        if p < ni_count:
+            n = img_n[b, c, p]
+            m = img_m[b, c, p]
+            for j in range(nr_count):
+                d = wp.length(wp.cross(rim_point[b, c, j], n) - m)
+                if d < best_d:
+                    best_d = d
+                    best = j
+    else:
+        j = p - ni
+        if two_sided != 0 and j < nr_count:
+            X = rim_point[b, c, j]
+            best_k = int(-1)
+            for k in range(ni_count):
+                d = wp.length(wp.cross(X, img_n[b, c, k]) - img_m[b, c, k])
+                if d < best_d:
+                    best_d = d
+                    best_k = k
+            if best_k >= 0:
+                best = j
+                n = img_n[b, c, best_k]
+                m = img_m[b, c, best_k]
+    if best < 0:
+        pair_rim[b, c, p] = -1
+        pair_dist[b, c, p] = 0.0
+        pair_n[b, c, p] = wp.vec3(0.0)
+        pair_m[b, c, p] = wp.vec3(0.0)
+        return
+    X = rim_point[b, c, best]
+    z = (R[c] @ X + t[c])[2]
+    d_px = best_d * focal[c] / wp.max(z, 1.0e-3)
+    pair_rim[b, c, p] = best
+    pair_n[b, c, p] = n
+    pair_m[b, c, p] = m
+    pair_dist[b, c, p] = d_px
+    wp.atomic_add(hist, b, c, _hist_bin(d_px), 1)
+
+
+@wp.kernel
+def pair_thresholds(
+    hist: wp.array3d(dtype=wp.int32),  # (B, C, HIST_BINS)
+    k_median: float,  # reject pairs farther than k * median ...
+    floor_px: float,  # ... but never closer than this (DESIGN section 3: fast limbs)
+    # outputs
+    threshold: wp.array2d(dtype=wp.float32),  # (B, C) pixels
+    n_pairs: wp.array2d(dtype=wp.int32),  # (B, C) pairs with a partner
+):
+    """Outlier threshold from the median pair distance. One thread per (problem, camera)."""
+    b, c = wp.tid()
+    total = int(0)
+    for i in range(HIST_BINS):
+        total += hist[b, c, i]
+    n_pairs[b, c] = total
+    half = (total + 1) / 2
+    acc = int(0)
+    med = float(0.0)
+    for i in range(HIST_BINS):
+        acc += hist[b, c, i]
+        if acc >= half and half > 0:
+            med = _bin_value(i)
+            break
+    threshold[b, c] = wp.max(k_median * med, floor_px)
+
+
+@wp.kernel
+def silhouette_overlap(
+    image_mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) image silhouette, 0 / nonzero
+    face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) model node buffer, -1 background
+    # outputs
+    counts: wp.array3d(dtype=wp.int32),  # (B, C, 3): [intersection, union, image area] (accumulated)
+):
+    """Overlap of the image and model silhouettes, for camera plausibility and hypothesis
+    scores. One thread per (problem, camera, pixel row); rows keep atomics few."""
+    b, c, y = wp.tid()
+    inter = int(0)
+    union = int(0)
+    area = int(0)
+    for x in range(image_mask.shape[3]):
+        a = image_mask[b, c, y, x] != wp.uint8(0)
+        m = face_id[b, c, y, x] >= 0
+        if a and m:
+            inter += 1
+        if a or m:
+            union += 1
+        if a:
+            area += 1
+    if union > 0:
+        wp.atomic_add(counts, b, c, 0, inter)
+        wp.atomic_add(counts, b, c, 1, union)
+        wp.atomic_add(counts, b, c, 2, area)

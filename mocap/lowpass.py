@@ -1,0 +1,118 @@
+"""Fourier low-pass of closed contours (paper 3.15, Fig. 12).
+
+A closed planar contour ``C(phi)`` is written as the Fourier series (3.15) of the complex
+signal ``x + i y`` sampled at equal arc length; keeping the harmonics ``|k| <= N`` gives its
+band-limited approximation. The tracker matches the band-limited image contour first and
+raises ``N`` over the ICP iterations (coarse to fine, Fig. 12): early iterations see the
+overall shape and are not trapped by small details (fingers, folds, segmentation noise).
+
+This module is host code (NumPy and OpenCV's contour tracing): contours are extracted once
+per frame and level, then uploaded, so the ICP iterations themselves need no host
+synchronisation.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["fourier_lowpass", "resample_closed", "trace_contours", "contour_levels", "harmonic_schedule"]
+
+
+def resample_closed(points, n: int) -> np.ndarray:
+    """``n`` points at equal arc length along the closed polyline ``points`` (M, 2)."""
+    p = np.asarray(points, np.float64)
+    if len(p) == 0:
+        return np.zeros((0, 2))
+    if len(p) == 1:
+        return np.repeat(p, n, axis=0)
+    seg = np.linalg.norm(np.diff(np.vstack([p, p[:1]]), axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    total = s[-1]
+    if total <= 0:
+        return np.repeat(p[:1], n, axis=0)
+    q = np.linspace(0.0, total, n, endpoint=False)
+    closed = np.vstack([p, p[:1]])
+    x = np.interp(q, s, closed[:, 0])
+    y = np.interp(q, s, closed[:, 1])
+    return np.stack([x, y], axis=1)
+
+
+def fourier_lowpass(points, n_harmonics: int | None, n_out: int | None = None) -> np.ndarray:
+    """Band-limit a closed contour (3.15): resample at equal arc length, keep the Fourier
+    coefficients ``p_k`` with ``|k| <= n_harmonics`` and synthesise ``n_out`` points.
+    ``n_harmonics=None`` keeps every harmonic (only resampling)."""
+    p = np.asarray(points, np.float64)
+    n_out = len(p) if n_out is None else int(n_out)
+    m = max(len(p), 2 * (n_harmonics or 0) + 1, n_out)
+    z = resample_closed(p, m)
+    if n_harmonics is None:
+        return resample_closed(z, n_out)
+    c = np.fft.fft(z[:, 0] + 1j * z[:, 1])
+    k = np.fft.fftfreq(m, d=1.0 / m)
+    c[np.abs(k) > n_harmonics] = 0.0
+    zs = np.fft.ifft(c)
+    out = np.stack([zs.real, zs.imag], axis=1)
+    return resample_closed(out, n_out)
+
+
+def trace_contours(mask, min_length: float = 12.0) -> list[np.ndarray]:
+    """Closed boundaries (outer and holes) of a binary mask as ordered pixel centres
+    (OpenCV convention, u = column, v = row); boundaries shorter than ``min_length``
+    pixels (speckle) are dropped."""
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    contours, _ = cv2.findContours(m, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    out = []
+    for cnt in contours:
+        pts = cnt[:, 0, :].astype(np.float64)
+        if len(pts) >= 3 and cv2.arcLength(cnt, True) >= min_length:
+            out.append(pts)
+    return out
+
+
+def harmonic_schedule(n_iterations: int, *, start: int = 4, growth: float = 1.5, full: int | None = None):
+    """Cut-offs over the ICP iterations, rising geometrically from ``start`` (Fig. 12);
+    ``None`` (no low-pass) once the cut-off reaches ``full``."""
+    out = []
+    h = float(start)
+    for _ in range(n_iterations):
+        hi = int(round(h))
+        out.append(None if (full is not None and hi >= full) else hi)
+        h *= growth
+    return out
+
+
+def contour_levels(mask, capacity: int, harmonics) -> tuple[np.ndarray, np.ndarray]:
+    """Sampled image contours of one mask at several cut-offs.
+
+    Args:
+        mask: (H, W) binary silhouette.
+        capacity: points per level; spread over the boundaries in proportion to length.
+        harmonics: cut-off per level (``None`` = unfiltered); a boundary's cut-off is
+            scaled by its length relative to the longest one, so small holes stay small.
+    Returns:
+        points (L, capacity, 2) float32 pixel coordinates and counts (L,) int32.
+    """
+    contours = trace_contours(mask)
+    L = len(harmonics)
+    pts = np.zeros((L, capacity, 2), np.float32)
+    counts = np.zeros(L, np.int32)
+    if not contours:
+        return pts, counts
+    lengths = np.array([cv2.arcLength(c.astype(np.float32).reshape(-1, 1, 2), True) for c in contours])
+    share = np.maximum(3, np.floor(capacity * lengths / lengths.sum())).astype(int)
+    while share.sum() > capacity:
+        share[np.argmax(share)] -= 1
+    longest = lengths.max()
+    for li, h in enumerate(harmonics):
+        chunks = []
+        for cnt, n_pts, length in zip(contours, share, lengths):
+            if h is None:
+                chunks.append(resample_closed(cnt, n_pts))
+            else:
+                hh = max(1, int(round(h * length / longest)))
+                chunks.append(fourier_lowpass(cnt, hh, n_pts))
+        allp = np.concatenate(chunks, axis=0)[:capacity]
+        pts[li, : len(allp)] = allp
+        counts[li] = len(allp)
+    return pts, counts

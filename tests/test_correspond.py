@@ -1,0 +1,94 @@
+"""Contour correspondences (kernels/correspond.py) against NumPy references."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from mocap.camera import Camera
+from mocap.kernels import correspond as kk
+from mocap.pose import match_pairs_numpy
+from mocap.tracker import _device_cameras
+
+# float32 distances of points a few metres away: ~1e-6 relative
+_DIST_TOL = 1e-4  # pixels
+
+
+def _cams():
+    return [
+        Camera.look_at("a", [3.0, 0.2, 1.2], [0, 0, 1.0], focal=500.0, size=(160, 120),
+                       dist=[-0.1, 0.02, 0.001, 0.0005, 0.0]),
+        Camera.look_at("b", [-0.3, 3.2, 1.5], [0, 0, 1.0], focal=520.0, size=(160, 120)),
+    ]
+
+
+def test_match_pairs_equals_reference(device, rng):
+    cams = _cams()
+    C, NI, NR = len(cams), 40, 60
+    dc = _device_cameras(cams, device)
+    # image points: projections of random points near the body plus noise
+    X = rng.normal([0, 0, 1.0], 0.3, size=(C, NR, 3)).astype(np.float32)
+    img = np.zeros((1, C, NI, 2), np.float32)
+    for c, cam in enumerate(cams):
+        img[0, c] = cam.project(rng.normal([0, 0, 1.0], 0.3, size=(NI, 3)))
+    img_count = np.array([[NI - 5, NI]], np.int32)
+    rim_count = np.array([[NR, NR - 7]], np.int32)
+    img_n = wp.zeros((1, C, NI), dtype=wp.vec3, device=device)
+    img_m = wp.zeros((1, C, NI), dtype=wp.vec3, device=device)
+    wp_img = wp.array(img, dtype=wp.vec2, device=device)
+    wp_icount = wp.array(img_count, dtype=wp.int32, device=device)
+    wp.launch(kk.contour_rays, dim=(1, C, NI),
+              inputs=[wp_img, wp_icount, dc["K"], dc["dist"], dc["R"], dc["center"]],
+              outputs=[img_n, img_m], device=device)
+    # rays agree with Camera.pixel_rays
+    for c, cam in enumerate(cams):
+        n_ref, m_ref = cam.pixel_rays(img[0, c, : img_count[0, c]].astype(np.float64))
+        np.testing.assert_allclose(img_n.numpy()[0, c, : img_count[0, c]], n_ref, atol=1e-5)
+        np.testing.assert_allclose(img_m.numpy()[0, c, : img_count[0, c]], m_ref, atol=1e-4)
+    NP = NI + NR
+    outs = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+    hist = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
+    wp.launch(kk.match_pairs, dim=(1, C, NP),
+              inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
+                      wp.array(rim_count, dtype=wp.int32, device=device), dc["R"], dc["t"], dc["focal"], 1],
+              outputs=outs + [hist], device=device)
+    rim, n, m, d = (o.numpy()[0] for o in outs)
+    ref = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X, rim_count[0],
+                            np.stack([c.R for c in cams]), np.stack([c.t for c in cams]),
+                            dc["focal"].numpy())
+    valid = ref[0] >= 0
+    np.testing.assert_array_equal(rim >= 0, valid)
+    # nearest indices agree except for float32 near-ties; distances always agree
+    np.testing.assert_allclose(d[valid], ref[3][valid], atol=_DIST_TOL, rtol=1e-4)
+    assert np.mean(rim[valid] == ref[0][valid]) > 0.98
+    assert hist.numpy().sum() == valid.sum()
+
+
+def test_threshold_is_floored_median(device, rng):
+    d = rng.exponential(4.0, size=(1, 2, 500)).astype(np.float32)
+    hist = np.zeros((1, 2, kk.HIST_BINS), np.int32)
+    bins = np.clip(np.floor(12.0 * np.log2(1.0 + d)), 0, kk.HIST_BINS - 1).astype(int)
+    for c in range(2):
+        np.add.at(hist[0, c], bins[0, c], 1)
+    thr = wp.zeros((1, 2), dtype=wp.float32, device=device)
+    cnt = wp.zeros((1, 2), dtype=wp.int32, device=device)
+    wp.launch(kk.pair_thresholds, dim=(1, 2), inputs=[wp.array(hist, dtype=wp.int32, device=device), 3.0, 5.0],
+              outputs=[thr, cnt], device=device)
+    med = np.median(d, axis=2)[0]
+    # the histogram median is within one log bin (2^(1/12) - 1 ~ 6 %) of the true median
+    np.testing.assert_allclose(thr.numpy()[0], np.maximum(3.0 * med, 5.0), rtol=0.08)
+    np.testing.assert_array_equal(cnt.numpy()[0], [500, 500])
+    wp.launch(kk.pair_thresholds, dim=(1, 2), inputs=[wp.array(hist, dtype=wp.int32, device=device), 3.0, 500.0],
+              outputs=[thr, cnt], device=device)
+    np.testing.assert_allclose(thr.numpy()[0], [500.0, 500.0])
+
+
+def test_silhouette_overlap_counts(device, rng):
+    img = (rng.random((2, 3, 20, 30)) > 0.5).astype(np.uint8)
+    face = np.where(rng.random((2, 3, 20, 30)) > 0.4, 7, -1).astype(np.int32)
+    counts = wp.zeros((2, 3, 3), dtype=wp.int32, device=device)
+    wp.launch(kk.silhouette_overlap, dim=(2, 3, 20),
+              inputs=[wp.array(img, dtype=wp.uint8, device=device), wp.array(face, dtype=wp.int32, device=device)],
+              outputs=[counts], device=device)
+    a, m = img > 0, face >= 0
+    ref = np.stack([(a & m).sum((2, 3)), (a | m).sum((2, 3)), a.sum((2, 3))], axis=-1)
+    np.testing.assert_array_equal(counts.numpy(), ref)
