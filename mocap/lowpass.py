@@ -103,6 +103,12 @@ def contour_levels(mask, capacity: int, harmonics) -> tuple[np.ndarray, np.ndarr
     share = np.maximum(3, np.floor(capacity * lengths / lengths.sum())).astype(int)
     while share.sum() > capacity:
         share[np.argmax(share)] -= 1
+    # hand the rounding remainder to the longest boundaries so every slot is used
+    order = np.argsort(-lengths)
+    i = 0
+    while share.sum() < capacity:
+        share[order[i % len(order)]] += 1
+        i += 1
     longest = lengths.max()
     for li, h in enumerate(harmonics):
         chunks = []

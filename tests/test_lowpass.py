@@ -1,0 +1,56 @@
+"""Fourier low-pass of closed contours (3.15)."""
+
+import numpy as np
+
+from mocap.lowpass import contour_levels, fourier_lowpass, harmonic_schedule, resample_closed
+
+
+def _ellipse(n, a=40.0, b=25.0, phase=0.0):
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False) + phase
+    return np.stack([100 + a * np.cos(t), 80 + b * np.sin(t)], axis=1)
+
+
+def test_band_limited_contour_is_kept_exactly():
+    # a smooth contour is (nearly) band-limited: with many harmonics it comes back unchanged
+    # up to the corners of its 256-point polyline (~2e-3 px)
+    pts = _ellipse(256)
+    out = fourier_lowpass(pts, 60, 256)
+    ref = resample_closed(pts, 256)
+    np.testing.assert_allclose(out, ref, atol=5e-3)
+    # few harmonics visibly change it
+    assert np.abs(fourier_lowpass(pts, 1, 256) - ref).max() > 1.0
+
+
+def test_lowpass_removes_high_frequency_noise(rng):
+    pts = _ellipse(400)
+    t = np.linspace(0, 2 * np.pi, 400, endpoint=False)
+    normal = np.stack([np.cos(t) / 40.0, np.sin(t) / 25.0], axis=1)
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    noisy = pts + normal * (2.0 * np.sin(37 * t))[:, None]
+    smooth = fourier_lowpass(noisy, 8, 400)
+    # distance of every smoothed point to the clean ellipse (dense sampling)
+    dense = _ellipse(20000)
+    d = np.min(np.linalg.norm(smooth[:, None] - dense[None], axis=-1), axis=1)
+    d_noisy = np.min(np.linalg.norm(noisy[:, None] - dense[None], axis=-1), axis=1)
+    assert d.max() < 0.35 * d_noisy.max()
+
+
+def test_schedule_rises_to_unfiltered():
+    s = harmonic_schedule(12, start=4, growth=1.5, full=40)
+    hs = [h for h in s if h is not None]
+    assert hs == sorted(hs) and hs[0] == 4
+    assert s[-1] is None
+
+
+def test_contour_levels_of_mask_with_hole():
+    mask = np.zeros((120, 160), np.uint8)
+    mask[20:100, 30:130] = 255
+    mask[50:70, 60:90] = 0  # a hole: its boundary must be sampled too
+    pts, cnt = contour_levels(mask, 300, [4, None])
+    assert cnt.tolist() == [300, 300]
+    p = pts[1]
+    on_hole = (p[:, 0] > 55) & (p[:, 0] < 95) & (p[:, 1] > 45) & (p[:, 1] < 75)
+    # boundary lengths 2*(100+80) outer and 2*(30+20) inner: ~1/4.6 of the points on the hole
+    assert 0.15 < on_hole.mean() < 0.3
+    # unfiltered points lie on boundary pixels
+    assert np.all(mask[np.round(p[:, 1]).astype(int), np.round(p[:, 0]).astype(int)] > 0)
