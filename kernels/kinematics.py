@@ -1,0 +1,179 @@
+"""Posing along kinematic chains (paper 3.9-3.11, 4.21) with pose-steered morphs (4.23-4.28).
+
+Three kernels, all batched over poses ``B``:
+
+* :func:`joint_transforms` -- one thread per (pose, joint): walks the joint's chain from the
+  root motion, ``T_post[j] = M exp(theta_1 xi_1) ... exp(theta_j xi_j)``, and writes the
+  world axis / point of the joint (4.21) and the axis a solver uses for three-axis groups.
+* :func:`pose_vertices` -- one thread per (pose, vertex): morph offsets, then the linear
+  blend of the segment transforms (rigid skinning = one weight of 1).
+* :func:`pose_centres` -- one thread per (pose, centre).
+
+Joint points may move with morphs (shoulder migration): ``q_j(theta) = q_j + sum_m w_m dq_mj``.
+The NumPy reference is ``mocap.model.body.pose``; the host driver ``mocap.model.poser.Poser``.
+Rigid motions are (R: mat33, t: vec3) pairs.
+"""
+
+import warp as wp
+
+from mocap.kernels.common import exp_so3
+
+
+@wp.func
+def morph_weight(
+    theta: wp.array2d(dtype=wp.float32),  # (B, J) radians
+    pose: int,
+    dof: int,
+    angle_range: wp.vec2,
+    weighting: int,
+) -> float:
+    """omega(t), t = clip((theta[dof] - a0) / (a1 - a0), 0, 1); weighting 0 linear, 1 sqrt, 2 square (4.26)."""
+    t = (theta[pose, dof] - angle_range[0]) / (angle_range[1] - angle_range[0])
+    t = wp.clamp(t, 0.0, 1.0)
+    if weighting == 1:
+        return wp.sqrt(t)
+    if weighting == 2:
+        return t * t
+    return t
+
+
+@wp.func
+def morphed_point(
+    joint_point: wp.array(dtype=wp.vec3),  # (J,) metres
+    joint: int,
+    theta: wp.array2d(dtype=wp.float32),  # (B, J)
+    pose: int,
+    n_morph: int,
+    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
+    morph_range: wp.array(dtype=wp.vec2),  # (nM,)
+    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J)
+) -> wp.vec3:
+    q = joint_point[joint]
+    for m in range(n_morph):
+        w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
+        q = q + w * morph_joint_offset[m, joint]
+    return q
+
+
+@wp.kernel
+def joint_transforms(
+    M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation
+    M_t: wp.array(dtype=wp.vec3),  # (B,) root translation, metres
+    theta: wp.array2d(dtype=wp.float32),  # (B, J) radians
+    joint_axis: wp.array(dtype=wp.vec3),  # (J,) unit rest axes
+    joint_point: wp.array(dtype=wp.vec3),  # (J,) rest points, metres
+    joint_chain: wp.array2d(dtype=wp.int32),  # (J, D) root .. joint, -1 padded
+    joint_group: wp.array(dtype=wp.int32),  # (J,) first joint of the joint's group
+    n_morph: int,
+    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
+    morph_range: wp.array(dtype=wp.vec2),  # (nM,) radians
+    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J) metres
+    # outputs
+    R_post: wp.array2d(dtype=wp.mat33),  # (B, J) rotation after the joint
+    t_post: wp.array2d(dtype=wp.vec3),  # (B, J) translation after the joint, metres
+    axes: wp.array2d(dtype=wp.vec3),  # (B, J) world axis R_pre a_j (4.21)
+    points: wp.array2d(dtype=wp.vec3),  # (B, J) world point T_pre q_j, metres
+    solver_axes: wp.array2d(dtype=wp.vec3),  # (B, J) R_pre[group first] a_j
+):
+    """One thread per (pose, joint): walk the chain, product of exponentials (3.11)."""
+    pose, joint = wp.tid()
+    R = M_R[pose]
+    t = M_t[pose]
+    R_pre = R
+    t_pre = t
+    R_first = R
+    q_own = joint_point[joint]
+    first = joint_group[joint]
+    for d in range(joint_chain.shape[1]):
+        k = joint_chain[joint, d]
+        if k >= 0:
+            if k == first:
+                R_first = R
+            q = morphed_point(joint_point, k, theta, pose, n_morph, morph_dof, morph_range,
+                              morph_weighting, morph_joint_offset)
+            if k == joint:
+                R_pre = R
+                t_pre = t
+                q_own = q
+            Rk = exp_so3(joint_axis[k] * theta[pose, k])
+            # exp(theta xi) with xi = (a, -a x q) is (Rk, (I - Rk) q) (3.9)
+            t = R @ (q - Rk @ q) + t
+            R = R @ Rk
+    R_post[pose, joint] = R
+    t_post[pose, joint] = t
+    axes[pose, joint] = R_pre @ joint_axis[joint]
+    points[pose, joint] = R_pre @ q_own + t_pre
+    solver_axes[pose, joint] = R_first @ joint_axis[joint]
+
+
+@wp.kernel
+def pose_vertices(
+    rest: wp.array(dtype=wp.vec3),  # (V,) rest vertices, metres
+    skin_index: wp.array2d(dtype=wp.int32),  # (V, K) segment of each weight
+    skin_weight: wp.array2d(dtype=wp.float32),  # (V, K) weights, rows sum to 1
+    segment_joint: wp.array(dtype=wp.int32),  # (S,) last joint moving the segment, -1 = M
+    M_R: wp.array(dtype=wp.mat33),  # (B,)
+    M_t: wp.array(dtype=wp.vec3),  # (B,)
+    R_post: wp.array2d(dtype=wp.mat33),  # (B, J)
+    t_post: wp.array2d(dtype=wp.vec3),  # (B, J)
+    theta: wp.array2d(dtype=wp.float32),  # (B, J) radians (steers the morphs)
+    n_morph: int,
+    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
+    morph_range: wp.array(dtype=wp.vec2),  # (nM,)
+    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    morph_vertex_offset: wp.array2d(dtype=wp.vec3),  # (nM, V) metres
+    # outputs
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) world, metres
+):
+    """One thread per (pose, vertex): morphs (4.26, 4.28), then blended segment motions."""
+    pose, vertex = wp.tid()
+    x = rest[vertex]
+    for m in range(n_morph):
+        w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
+        x = x + w * morph_vertex_offset[m, vertex]
+    out = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(skin_index.shape[1]):
+        wk = skin_weight[vertex, k]
+        if wk > 0.0:
+            j = segment_joint[skin_index[vertex, k]]
+            if j < 0:
+                out = out + wk * (M_R[pose] @ x + M_t[pose])
+            else:
+                out = out + wk * (R_post[pose, j] @ x + t_post[pose, j])
+    vertices[pose, vertex] = out
+
+
+@wp.kernel
+def pose_centres(
+    centre_rest: wp.array(dtype=wp.vec3),  # (N,) metres
+    centre_segment: wp.array(dtype=wp.int32),  # (N,) carrying segment
+    centre_joint: wp.array(dtype=wp.int32),  # (N,) joint whose (morphed) point it is, -1
+    segment_joint: wp.array(dtype=wp.int32),  # (S,)
+    joint_point: wp.array(dtype=wp.vec3),  # (J,)
+    M_R: wp.array(dtype=wp.mat33),  # (B,)
+    M_t: wp.array(dtype=wp.vec3),  # (B,)
+    R_post: wp.array2d(dtype=wp.mat33),  # (B, J)
+    t_post: wp.array2d(dtype=wp.vec3),  # (B, J)
+    theta: wp.array2d(dtype=wp.float32),  # (B, J)
+    n_morph: int,
+    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
+    morph_range: wp.array(dtype=wp.vec2),  # (nM,)
+    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J)
+    # outputs
+    centres: wp.array2d(dtype=wp.vec3),  # (B, N) world, metres
+):
+    """One thread per (pose, centre)."""
+    pose, centre = wp.tid()
+    c = centre_rest[centre]
+    jc = centre_joint[centre]
+    if jc >= 0:
+        c = morphed_point(joint_point, jc, theta, pose, n_morph, morph_dof, morph_range,
+                          morph_weighting, morph_joint_offset)
+    j = segment_joint[centre_segment[centre]]
+    if j < 0:
+        centres[pose, centre] = M_R[pose] @ c + M_t[pose]
+    else:
+        centres[pose, centre] = R_post[pose, j] @ c + t_post[pose, j]
