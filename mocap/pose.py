@@ -1,0 +1,265 @@
+"""Pose estimation of kinematic chains from contour correspondences (3.1.3, 3.2, 5).
+
+``ChainSolver`` holds the device buffers of one linear step of the silhouette ICP and
+launches, in order and without host synchronisation (so a CUDA graph can capture it):
+
+1. ``correspond.match_pairs``: image ray <-> rim point pairs by point-line distance (3.4),
+   both directions, with a per-camera histogram of the pair distances;
+2. ``correspond.pair_thresholds``: outlier threshold ``max(k * median, floor)``;
+3. ``constraints.chain_rows``: three rows per pair for the root twist and the joints of
+   the point's chain (DESIGN section 3 step 4e);
+4. ``constraints.normal_equations``: ``A^T A | A^T r`` of all cameras together;
+5. ``constraints.solve_damped``: damping, temporal prior, Cholesky solve on the device;
+6. ``constraints.update_pose``: ``M <- exp(xi^) M``, joint angles clamped to limits,
+   three-axis joints by a rotation increment (no gimbal lock).
+
+The NumPy functions at the bottom are the references the tests compare the kernels with.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from . import geometry
+from .kernels import constraints as kc
+from .kernels import correspond as kk
+
+__all__ = [
+    "SolverOptions",
+    "ChainSolver",
+    "match_pairs_numpy",
+    "chain_rows_numpy",
+    "solve_damped_numpy",
+]
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolverOptions:
+    """Options of one linear step.
+
+    Fields:
+        k_median: pairs farther than k times the median pair distance are outliers.
+        floor_px: ... but the threshold is never below this many pixels (DESIGN section 3:
+            once the torso fits, a fast arm's pairs would otherwise all be rejected).
+        two_sided: also pair every rim point with its nearest image ray.
+        damping: Levenberg-Marquardt factor on the diagonal of the normal equations.
+        damping_abs: absolute diagonal term; joints without correspondences keep their value.
+        max_step: largest change of any angle (rad) or translation (m) in one step.
+        prior_weight: temporal-smoothness weight pulling joint angles to the prediction.
+    """
+
+    k_median: float = 3.0
+    floor_px: float = 20.0
+    two_sided: bool = True
+    damping: float = 1e-3
+    damping_abs: float = 1e-7
+    max_step: float = 0.25
+    prior_weight: float = 1e-6
+
+
+class ChainSolver:
+    """Device buffers and launches of one ICP step for ``B`` problems and ``C`` cameras.
+
+    Args:
+        model: the ``BodyModel`` being fitted.
+        n_problems: leading batch size B (sequences or hypotheses).
+        n_cameras: C.
+        image_capacity: NI, sampled image-contour points per camera.
+        rim_capacity: NR, rim points per camera (the rim buffer's capacity).
+        device: Warp device.
+    """
+
+    def __init__(self, model, *, n_problems: int, n_cameras: int, image_capacity: int,
+                 rim_capacity: int, device, options: SolverOptions | None = None):
+        self.model = model
+        self.device = wp.get_device(device)
+        self.options = options or SolverOptions()
+        B, C, NI, NR = n_problems, n_cameras, image_capacity, rim_capacity
+        self.shape = (B, C, NI, NR)
+        NP = NI + NR
+        n = model.n_dofs
+        if n > 64:
+            raise ValueError(f"model {model.name!r} has {n} DOFs; the device solver supports at most 64")
+        dev = self.device
+        self.n_rows = 3 * C * NP
+        self.chunk = 256
+        self.n_chunks = (self.n_rows + self.chunk - 1) // self.chunk
+        # model constants
+        self.faces = wp.array(np.asarray(model.faces, np.int32), dtype=wp.vec3i, device=dev)
+        self.face_open = wp.array(np.asarray(model.face_open, np.int32), dtype=wp.int32, device=dev)
+        self.rest_vertices = wp.array(np.asarray(model.rest_vertices, np.float32), dtype=wp.vec3, device=dev)
+        self.set_skinning(model)
+        self.chain = wp.array(np.asarray(model.chain, np.int32), dtype=wp.int32, device=dev)
+        self.joint_axis = wp.array(np.asarray(model.joint_axis, np.float32), dtype=wp.vec3, device=dev)
+        self.joint_group = wp.array(np.asarray(model.joint_group, np.int32), dtype=wp.int32, device=dev)
+        self.joint_limits = wp.array(np.asarray(model.joint_limits, np.float32), dtype=wp.float32, device=dev)
+        self.prior_weight = wp.full(model.n_joints, self.options.prior_weight, dtype=wp.float32, device=dev)
+        # per-step buffers
+        self.img_n = wp.zeros((B, C, NI), dtype=wp.vec3, device=dev)
+        self.img_m = wp.zeros((B, C, NI), dtype=wp.vec3, device=dev)
+        self.pair_rim = wp.zeros((B, C, NP), dtype=wp.int32, device=dev)
+        self.pair_n = wp.zeros((B, C, NP), dtype=wp.vec3, device=dev)
+        self.pair_m = wp.zeros((B, C, NP), dtype=wp.vec3, device=dev)
+        self.pair_dist = wp.zeros((B, C, NP), dtype=wp.float32, device=dev)
+        self.hist = wp.zeros((B, C, kk.HIST_BINS), dtype=wp.int32, device=dev)
+        self.threshold = wp.zeros((B, C), dtype=wp.float32, device=dev)
+        self.n_pairs = wp.zeros((B, C), dtype=wp.int32, device=dev)
+        self.A = wp.zeros((B, self.n_rows, n), dtype=wp.float32, device=dev)
+        self.rhs = wp.zeros((B, self.n_rows), dtype=wp.float32, device=dev)
+        self.n_used = wp.zeros(B, dtype=wp.int32, device=dev)
+        self.H = wp.zeros((B, n, n + 1), dtype=wp.float32, device=dev)
+        self.L = wp.zeros((B, n, n), dtype=wp.float32, device=dev)
+        self.delta = wp.zeros((B, n), dtype=wp.float32, device=dev)
+        self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
+
+    def set_skinning(self, model):
+        """(Re)load the skin weights (rigid or blended) the constraint rows use."""
+        dev = self.device
+        idx, w = model.effective_skin()
+        self.skin_index = wp.array(np.asarray(idx, np.int32), dtype=wp.int32, device=dev)
+        self.skin_weight = wp.array(np.asarray(w, np.float32), dtype=wp.float32, device=dev)
+
+    def set_image_points(self, cams, img_pts, img_count):
+        """Rays of the sampled image contours (B, C, NI) for the coming steps (3.1.1)."""
+        B, C, NI, _ = self.shape
+        wp.launch(kk.contour_rays, dim=(B, C, NI),
+                  inputs=[img_pts, img_count, cams["K"], cams["dist"], cams["R"], cams["center"]],
+                  outputs=[self.img_n, self.img_m], device=self.device)
+
+    def step(self, cams, img_count, rim_point, rim_uv, rim_count, face_id, bary, cam_weight,
+             seg_R, seg_t, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t):
+        """One linear step (launches only). Updates ``M_R``, ``M_t`` and ``theta`` in place."""
+        B, C, NI, NR = self.shape
+        o = self.options
+        dev = self.device
+        n = self.model.n_dofs
+        self.hist.zero_()
+        self.n_used.zero_()
+        self.H.zero_()
+        wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
+                  inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count,
+                          cams["R"], cams["t"], cams["focal"], int(o.two_sided)],
+                  outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist],
+                  device=dev)
+        wp.launch(kk.pair_thresholds, dim=(B, C),
+                  inputs=[self.hist, float(o.k_median), float(o.floor_px)],
+                  outputs=[self.threshold, self.n_pairs], device=dev)
+        wp.launch(kc.chain_rows, dim=(B, C, NI + NR),
+                  inputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold,
+                          cam_weight, rim_point, rim_uv, face_id, bary, self.faces, self.face_open,
+                          self.rest_vertices, seg_R, seg_t, self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t,
+                          wp.vec3(*pivot_rest)],
+                  outputs=[self.A, self.rhs, self.n_used], device=dev)
+        wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
+                  inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
+        wp.launch(kc.solve_damped, dim=B,
+                  inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight,
+                          float(o.damping), float(o.damping_abs), float(o.max_step)],
+                  outputs=[self.L, self.delta], device=dev)
+        wp.launch(kc.update_pose, dim=B,
+                  inputs=[self.delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
+                          self.joint_limits],
+                  outputs=[M_R, M_t, theta, self.step_norm], device=dev)
+
+
+# ------------------------------------------------------------------------------------
+# NumPy references
+# ------------------------------------------------------------------------------------
+
+def match_pairs_numpy(img_n, img_m, img_count, rim_point, rim_count, R, t, focal, two_sided=True):
+    """Reference of ``correspond.match_pairs`` for one problem: arrays (C, ...)."""
+    C, NI = img_n.shape[:2]
+    NR = rim_point.shape[1]
+    pair_rim = -np.ones((C, NI + NR), np.int64)
+    pair_n = np.zeros((C, NI + NR, 3))
+    pair_m = np.zeros((C, NI + NR, 3))
+    pair_d = np.zeros((C, NI + NR))
+    for c in range(C):
+        X = rim_point[c, : rim_count[c]].astype(np.float64)
+        n = img_n[c, : img_count[c]].astype(np.float64)
+        m = img_m[c, : img_count[c]].astype(np.float64)
+        if len(X) == 0 or len(n) == 0:
+            continue
+        # D[i, j] = || X_j x n_i - m_i ||
+        D = np.linalg.norm(np.cross(X[None, :, :], n[:, None, :]) - m[:, None, :], axis=-1)
+        z = (X @ np.asarray(R[c], np.float64).T + t[c])[:, 2]
+        j = np.argmin(D, axis=1)
+        pair_rim[c, : len(n)] = j
+        pair_n[c, : len(n)], pair_m[c, : len(n)] = n, m
+        pair_d[c, : len(n)] = D[np.arange(len(n)), j] * focal[c] / np.maximum(z[j], 1e-3)
+        if two_sided:
+            k = np.argmin(D, axis=0)
+            sl = slice(NI, NI + len(X))
+            pair_rim[c, sl] = np.arange(len(X))
+            pair_n[c, sl], pair_m[c, sl] = n[k], m[k]
+            pair_d[c, sl] = D[k, np.arange(len(X))] * focal[c] / np.maximum(z, 1e-3)
+    return pair_rim, pair_n, pair_m, pair_d
+
+
+def chain_rows_numpy(pair_rim, pair_n, pair_m, pair_dist, threshold, cam_weight, rim_point,
+                     rim_face, rim_bary, faces, face_open, rest_vertices, T_segment, skin_index,
+                     skin_weight, chain, axis_w, point_w, pivot, n_dofs):
+    """Reference of ``constraints.chain_rows`` for one problem (arrays without the B axis).
+    ``rim_face`` (C, NR) and ``rim_bary`` (C, NR, 3) are the node-buffer face and
+    barycentrics at each rim pixel; ``T_segment`` (S, 4, 4) the segments' transforms."""
+    C, NP = pair_rim.shape
+    A = np.zeros((3 * C * NP, n_dofs))
+    r = np.zeros(3 * C * NP)
+    used = 0
+    eye = np.eye(3)
+    for c in range(C):
+        for p in range(NP):
+            j = pair_rim[c, p]
+            if j < 0 or cam_weight[c] <= 0 or pair_dist[c, p] > threshold[c]:
+                continue
+            f = rim_face[c, j]
+            if f < 0 or face_open[f]:
+                continue
+            w = cam_weight[c]
+            row = (c * NP + p) * 3
+            X = rim_point[c, j].astype(np.float64)
+            n = pair_n[c, p].astype(np.float64)
+            r[row : row + 3] = -w * (np.cross(X, n) - pair_m[c, p])
+            for k in range(3):
+                A[row : row + 3, k] = w * np.cross(np.cross(eye[k], X - pivot), n)
+                A[row : row + 3, 3 + k] = w * np.cross(eye[k], n)
+            for corner in range(3):
+                v = faces[f, corner]
+                for s in range(skin_index.shape[1]):
+                    ws = skin_weight[v, s] * rim_bary[c, j, corner] * w
+                    if ws <= 0:
+                        continue
+                    seg = skin_index[v, s]
+                    Xs = T_segment[seg, :3, :3] @ rest_vertices[v] + T_segment[seg, :3, 3]
+                    for jj in chain[seg]:
+                        if jj < 0:
+                            break
+                        col = np.cross(np.cross(axis_w[jj], Xs - point_w[jj]), n)
+                        A[row : row + 3, 6 + jj] += ws * col
+            used += 1
+    return A, r, used
+
+
+def solve_damped_numpy(A, rhs, used, theta, theta_prior, prior_weight, damping, damping_abs, max_step):
+    """Reference of ``normal_equations`` + ``solve_damped`` for one problem."""
+    n = A.shape[1]
+    s = 1.0 / max(used, 1)
+    H = (A.T @ A) * s
+    g = (A.T @ rhs) * s
+    H[np.diag_indices(n)] = H[np.diag_indices(n)] * (1.0 + damping) + damping_abs
+    J = n - 6
+    H[6 + np.arange(J), 6 + np.arange(J)] += prior_weight
+    g[6:] += prior_weight * (np.asarray(theta_prior) - np.asarray(theta))
+    return np.clip(np.linalg.solve(H, g), -max_step, max_step)
+
+
+def update_root_numpy(M, delta, pivot):
+    """Reference of the root part of ``constraints.update_pose``."""
+    Rw = geometry.exp_so3(delta[:3])
+    out = np.eye(4)
+    out[:3, :3] = Rw @ M[:3, :3]
+    out[:3, 3] = Rw @ (M[:3, 3] - pivot) + pivot + delta[3:6]
+    return out

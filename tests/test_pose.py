@@ -1,0 +1,213 @@
+"""Constraint rows, normal equations, solve and update of kinematic chains (3.1.3, 3.2)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import warp as wp
+
+from mocap import geometry
+from mocap.kernels import constraints as kc
+from mocap.model import apply_update, load_model, pose
+from mocap.pose import chain_rows_numpy, solve_damped_numpy, update_root_numpy
+
+# finite differences of float64 residuals: relative 1e-3 is the issue's bound
+_FD_REL = 1e-3
+# float32 kernels against float64 references on metre-scale rows
+_F32_ROWS = 2e-5
+
+
+def _model(skinning):
+    # morph offsets are held fixed within one linear step, so compare without morphs
+    return dataclasses.replace(load_model("upper_torso").with_skinning(skinning), morphs=[])
+
+
+def _random_pose(model, rng, spread=0.5):
+    lim = model.joint_limits.astype(np.float64)
+    mid, half = lim.mean(axis=1), 0.5 * (lim[:, 1] - lim[:, 0])
+    theta = mid + spread * half * rng.uniform(-1, 1, model.n_joints)
+    M = geometry.exp_twist(np.concatenate([rng.normal(0, 0.5, 3), rng.normal(0, 0.3, 3)]))
+    return M, theta
+
+
+def _setup(model, rng, n=60):
+    M, theta = _random_pose(model, rng)
+    posed = pose(model, M, theta)
+    F = len(model.faces)
+    faces = rng.choice(np.flatnonzero(~model.face_open.astype(bool)), n, replace=False)
+    bary = rng.dirichlet([2, 2, 2], n)
+    n_dir = rng.normal(size=(n, 3))
+    n_dir /= np.linalg.norm(n_dir, axis=1, keepdims=True)
+    origin = rng.normal(0, 2.0, (n, 3))
+    m = np.cross(origin, n_dir)
+    return M, theta, posed, faces, bary, n_dir, m
+
+
+def _point(model, M, theta, faces, bary):
+    V = pose(model, M, theta).vertices
+    return np.einsum("ni,nij->nj", bary, V[model.faces[faces]])
+
+
+def _rows(model, M, theta, posed, faces, bary, n_dir, m, pivot):
+    n = len(faces)
+    X = _point(model, M, theta, faces, bary)
+    idx, w = model.effective_skin()
+    return chain_rows_numpy(
+        np.arange(n)[None], n_dir[None], m[None], np.zeros((1, n)), np.array([1.0]), np.array([1.0]),
+        X[None], faces[None], bary[None], model.faces, model.face_open, model.rest_vertices,
+        posed.T_segment, idx, w, model.chain, posed.solver_axes, posed.points, pivot, model.n_dofs)
+
+
+@pytest.mark.parametrize("skinning", ["rigid", "blend"])
+def test_rows_equal_finite_differences(skinning, rng):
+    model = _model(skinning)
+    M, theta, posed, faces, bary, n_dir, m = _setup(model, rng)
+    pivot = geometry.transform_points(M, model.rest_vertices.mean(axis=0))
+    A, r, used = _rows(model, M, theta, posed, faces, bary, n_dir, m, pivot)
+    assert used == len(faces)
+    T = np.eye(4)
+    T[:3, 3] = pivot
+
+    def residual(delta):
+        # the root step is a twist about the pivot, as update_pose applies it
+        Mn = update_root_numpy(M, delta, pivot)
+        _, th = apply_update(model, M, theta, np.concatenate([np.zeros(6), delta[6:]]))
+        X = _point(model, Mn, th, faces, bary)
+        return (np.cross(X, n_dir) - m).reshape(-1)
+
+    eps = 1e-4  # large enough that the ~3e-8 rad decomposition round-off stays below 1e-3
+    fd = np.zeros_like(A)
+    for d in range(model.n_dofs):
+        e = np.zeros(model.n_dofs)
+        e[d] = eps
+        fd[:, d] = (residual(e) - residual(-e)) / (2 * eps)
+    np.testing.assert_allclose(-r, residual(np.zeros(model.n_dofs)), atol=2e-6)  # float32 group axes: decomposition round-off ~3e-8 rad
+    scale = np.abs(fd).max(axis=0) + 1e-12
+    err = np.abs(A - fd).max(axis=0) / scale
+    assert err.max() < _FD_REL, f"worst DOF {model.dof_names[int(np.argmax(err))]}: {err.max():.2e}"
+
+
+def test_one_step_recovers_small_perturbation(rng):
+    model = _model("blend")
+    M_true, th_true = _random_pose(model, rng, spread=0.3)
+    faces = rng.choice(np.flatnonzero(~model.face_open.astype(bool)), 400, replace=False)
+    bary = rng.dirichlet([2, 2, 2], len(faces))
+    X_true = _point(model, M_true, th_true, faces, bary)
+    # rays through the true points from four camera centres
+    centres = np.array([[3, 0, 1.2], [-3, 0, 1.2], [0, 3, 1.5], [0, -3, 1.5]], float)
+    origin = centres[rng.integers(0, 4, len(faces))]
+    n_dir, m = geometry.plucker_from_points(origin, X_true)
+    # perturb: 2 degrees per joint, 1 cm and 1 degree of the root
+    dth = np.radians(2.0) * rng.choice([-1, 1], model.n_joints)
+    M0 = geometry.exp_twist(np.concatenate([np.radians(1.0) * rng.normal(size=3) / 1.7, [0.01, -0.005, 0.008]])) @ M_true
+    th0 = np.clip(th_true + dth, model.joint_limits[:, 0], model.joint_limits[:, 1])
+    err0 = np.abs(th0 - th_true).max()
+    M, th = M0, th0
+    for step in range(3):
+        posed = pose(model, M, th)
+        pivot = geometry.transform_points(M, model.rest_vertices.mean(axis=0))
+        A, r, used = _rows(model, M, th, posed, faces, bary, n_dir, m, pivot)
+        delta = solve_damped_numpy(A, r, used, th, th, 0.0, 1e-9, 0.0, 1.0)
+        M = update_root_numpy(M, delta, pivot)
+        _, th = apply_update(model, M0, th, np.concatenate([np.zeros(6), delta[6:]]))
+        if step == 1:
+            err2 = np.abs(th - th_true).max()
+    assert err2 < 0.01 * err0  # Gauss-Newton on exact pairs converges quadratically
+    assert np.abs(th - th_true).max() < 1e-5
+    np.testing.assert_allclose(M, M_true, atol=1e-6)
+
+
+def _wp(a, dtype, device):
+    return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
+
+
+def test_chain_rows_and_solve_warp_equal_reference(device, rng):
+    model = dataclasses.replace(load_model("upper_torso"), morphs=[])
+    M, theta, posed, faces, bary, n_dir, m = _setup(model, rng, n=50)
+    X = _point(model, M, theta, faces, bary)
+    n = len(faces)
+    C, H, W = 1, 4, 64  # rim pixel p sits at (u, v) = (p, 1) of a tiny node buffer
+    face_id = -np.ones((1, C, H, W), np.int32)
+    b12 = np.zeros((1, C, H, W, 2), np.float32)
+    face_id[0, 0, 1, :n] = faces
+    b12[0, 0, 1, :n] = bary[:, 1:]
+    rim_uv = np.stack([np.arange(n), np.ones(n)], axis=1).astype(np.float32)
+    pair_dist = rng.uniform(0, 10, n).astype(np.float32)
+    thr = np.array([[7.0]], np.float32)
+    idx, w = model.effective_skin()
+    pivot = model.rest_vertices.mean(axis=0).astype(np.float64)
+    pivot_w = geometry.transform_points(M, pivot)
+    n_dofs = model.n_dofs
+    A = wp.zeros((1, 3 * C * n, n_dofs), dtype=wp.float32, device=device)
+    rhs = wp.zeros((1, 3 * C * n), dtype=wp.float32, device=device)
+    used = wp.zeros(1, dtype=wp.int32, device=device)
+    Mf = M.astype(np.float32)
+    Tseg = posed.T_segment
+    wp.launch(kc.chain_rows, dim=(1, C, n), inputs=[
+        _wp(np.arange(n, dtype=np.int32)[None, None], wp.int32, device),
+        _wp(n_dir[None, None].astype(np.float32), wp.vec3, device),
+        _wp(m[None, None].astype(np.float32), wp.vec3, device),
+        _wp(pair_dist[None, None], wp.float32, device), _wp(thr, wp.float32, device),
+        _wp(np.ones((1, C), np.float32), wp.float32, device),
+        _wp(X[None, None].astype(np.float32), wp.vec3, device), _wp(rim_uv[None, None], wp.vec2, device),
+        _wp(face_id, wp.int32, device), _wp(b12, wp.vec2, device),
+        _wp(model.faces.astype(np.int32), wp.vec3i, device), _wp(model.face_open.astype(np.int32), wp.int32, device),
+        _wp(model.rest_vertices, wp.vec3, device),
+        _wp(Tseg[None, :, :3, :3].astype(np.float32), wp.mat33, device),
+        _wp(Tseg[None, :, :3, 3].astype(np.float32), wp.vec3, device),
+        _wp(idx.astype(np.int32), wp.int32, device), _wp(w.astype(np.float32), wp.float32, device),
+        _wp(model.chain.astype(np.int32), wp.int32, device),
+        _wp(posed.solver_axes[None].astype(np.float32), wp.vec3, device),
+        _wp(posed.points[None].astype(np.float32), wp.vec3, device),
+        _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
+        wp.vec3(*pivot.astype(np.float32)),
+    ], outputs=[A, rhs, used], device=device)
+    A_ref, r_ref, used_ref = chain_rows_numpy(
+        np.arange(n)[None], n_dir[None], m[None], pair_dist[None], thr[0], np.ones(1), X[None],
+        faces[None], bary[None], model.faces, model.face_open, model.rest_vertices, Tseg, idx, w,
+        model.chain, posed.solver_axes, posed.points, pivot_w, n_dofs)
+    assert int(used.numpy()[0]) == used_ref == int((pair_dist <= 7.0).sum())
+    np.testing.assert_allclose(A.numpy()[0], A_ref, atol=_F32_ROWS)
+    np.testing.assert_allclose(rhs.numpy()[0], r_ref, atol=_F32_ROWS)
+
+    # normal equations and the damped solve on the device
+    Hn = wp.zeros((1, n_dofs, n_dofs + 1), dtype=wp.float32, device=device)
+    chunk = 32
+    wp.launch(kc.normal_equations, dim=(1, (3 * n + chunk - 1) // chunk, n_dofs, n_dofs + 1),
+              inputs=[A, rhs, chunk], outputs=[Hn], device=device)
+    Href = A_ref.T @ A_ref
+    Hd = Hn.numpy()[0]
+    iu = np.triu_indices(n_dofs)
+    np.testing.assert_allclose(Hd[:, :n_dofs][iu], Href[iu], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(Hd[:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
+    th32 = theta.astype(np.float32)[None]
+    prior = (th32 + 0.01).astype(np.float32)
+    pw = np.full(model.n_joints, 1e-3, np.float32)
+    L = wp.zeros((1, n_dofs, n_dofs), dtype=wp.float32, device=device)
+    delta = wp.zeros((1, n_dofs), dtype=wp.float32, device=device)
+    wp.launch(kc.solve_damped, dim=1, inputs=[Hn, used, _wp(th32, wp.float32, device), _wp(prior, wp.float32, device),
+                                              _wp(pw, wp.float32, device), 0.01, 1e-6, 10.0],
+              outputs=[L, delta], device=device)
+    ref = solve_damped_numpy(A_ref, r_ref, used_ref, theta, prior[0], pw, 0.01, 1e-6, 10.0)
+    np.testing.assert_allclose(delta.numpy()[0], ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
+
+
+def test_update_pose_warp_equals_reference(device, rng):
+    model = load_model("upper_torso")
+    M, theta = _random_pose(model, rng, spread=0.4)
+    delta = np.concatenate([rng.normal(0, 0.05, 6), rng.normal(0, 0.05, model.n_joints)])
+    pivot = model.rest_vertices.mean(axis=0).astype(np.float64)
+    M_R = _wp(M[None, :3, :3].astype(np.float32), wp.mat33, device)
+    M_t = _wp(M[None, :3, 3].astype(np.float32), wp.vec3, device)
+    th = _wp(theta[None].astype(np.float32), wp.float32, device)
+    step = wp.zeros(1, dtype=wp.float32, device=device)
+    wp.launch(kc.update_pose, dim=1, inputs=[
+        _wp(delta[None].astype(np.float32), wp.float32, device), wp.vec3(*pivot.astype(np.float32)),
+        _wp(model.joint_axis, wp.vec3, device), _wp(model.joint_group.astype(np.int32), wp.int32, device),
+        _wp(model.joint_limits, wp.float32, device)], outputs=[M_R, M_t, th, step], device=device)
+    M_ref = update_root_numpy(M, delta, geometry.transform_points(M, pivot))
+    _, th_ref = apply_update(model, M, theta, np.concatenate([np.zeros(6), delta[6:]]))
+    np.testing.assert_allclose(M_R.numpy()[0], M_ref[:3, :3], atol=2e-6)
+    np.testing.assert_allclose(M_t.numpy()[0], M_ref[:3, 3], atol=2e-6)
+    np.testing.assert_allclose(th.numpy()[0], th_ref, atol=2e-5)
+    assert step.numpy()[0] == pytest.approx(np.abs(delta).max(), rel=1e-6)
