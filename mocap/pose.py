@@ -92,6 +92,7 @@ class ChainSolver:
         self.face_open = wp.array(np.asarray(model.face_open, np.int32), dtype=wp.int32, device=dev)
         self.rest_vertices = wp.array(np.asarray(model.rest_vertices, np.float32), dtype=wp.vec3, device=dev)
         self.set_skinning(model)
+        self.segment_joint = wp.array(np.asarray(model.segment_joint, np.int32), dtype=wp.int32, device=dev)
         self.chain = wp.array(np.asarray(model.chain, np.int32), dtype=wp.int32, device=dev)
         self.joint_axis = wp.array(np.asarray(model.joint_axis, np.float32), dtype=wp.vec3, device=dev)
         self.joint_group = wp.array(np.asarray(model.joint_group, np.int32), dtype=wp.int32, device=dev)
@@ -130,7 +131,7 @@ class ChainSolver:
                   outputs=[self.img_n, self.img_m], device=self.device)
 
     def step(self, cams, img_count, rim_point, rim_uv, rim_count, face_id, bary, cam_weight,
-             seg_R, seg_t, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t):
+             R_post, t_post, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t):
         """One linear step (launches only). Updates ``M_R``, ``M_t`` and ``theta`` in place."""
         B, C, NI, NR = self.shape
         o = self.options
@@ -150,7 +151,7 @@ class ChainSolver:
         wp.launch(kc.chain_rows, dim=(B, C, NI + NR),
                   inputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold,
                           cam_weight, rim_point, rim_uv, face_id, bary, self.faces, self.face_open,
-                          self.rest_vertices, seg_R, seg_t, self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t,
+                          self.rest_vertices, self.segment_joint, R_post, t_post, self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t,
                           wp.vec3(*pivot_rest)],
                   outputs=[self.A, self.rhs, self.n_used], device=dev)
         wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),

@@ -1,0 +1,527 @@
+"""The tracking loop (paper Fig. 13 and 24; DESIGN section 3).
+
+Per frame, all cameras at once:
+
+1. predict the pose from the previous frames (constant velocity, damped);
+2. image silhouettes: given masks, or level-set segmentation (4.19, 4.20) initialised from
+   the model projected at the predicted pose;
+3. cameras whose silhouette disagrees wildly with the prediction (a corrupted frame, paper
+   Fig. 33) are skipped for this frame;
+4. ICP with low-pass refinement: the image contours are band-limited by their Fourier series
+   (3.15) with a cut-off that rises over the iterations (Fig. 12); every iteration poses the
+   model, rasterises the node buffer (Fig. 11), re-extracts the rim (so self-occlusion is
+   handled, 3.1.5), pairs rays and rim points (3.4) and takes one damped linear step of the
+   kinematic chain (3.1.3, 3.2) — all as Warp launches without a host synchronisation;
+5. segmentation and pose alternate (Fig. 24): the new pose initialises the next segmentation;
+6. when the silhouettes still disagree, a sampling step scores perturbed hypotheses in one
+   batched rasterisation and ICP continues from the best.
+
+The loop state lives in Warp arrays; the host reads the pose once per ICP round.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import warp as wp
+
+from . import geometry
+from .camera import Camera
+from .kernels import correspond as kk
+from .lowpass import contour_levels, harmonic_schedule
+from .pose import ChainSolver, SolverOptions
+
+__all__ = ["TrackerConfig", "Tracker", "TrackResult", "TrackerError"]
+
+
+class TrackerError(ValueError):
+    """Inputs the tracker cannot work with (cameras, image sizes, initial pose)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackerConfig:
+    """Tracker options (keyword-only).
+
+    Fields:
+        iterations: ICP iterations per frame (DESIGN section 3: 25-40 for fast arms).
+        harmonics_start: Fourier cut-off (harmonics) of the first ICP iteration (3.15).
+        harmonics_growth: factor by which the cut-off rises per iteration (Fig. 12).
+        harmonics_full: cut-off from which contours are used unfiltered.
+        lowpass: False disables the low-pass schedule (contours always unfiltered).
+        image_capacity: sampled image-contour points per camera.
+        rim_capacity: rim points per camera.
+        solver: options of the linear step (outlier threshold, damping, prior).
+        tol: stop the ICP of a frame once every update is below this (rad / m); checked on
+            the CPU device only, CUDA runs the fixed count (graph-capturable).
+        segmentation_rounds: alternations of segmentation and ICP (Fig. 24) when no masks.
+        segment: a ``SegmentConfig`` for the level set (None: its defaults).
+        camera_min_iou: a camera whose image silhouette overlaps the predicted model
+            silhouette less than this is skipped for the frame (corrupted frame).
+        velocity_damping: constant-velocity prediction factor (0 = constant pose).
+        sampling: enable the sampling step.
+        sampling_iou: run it when the mean final silhouette IoU is below this.
+        n_hypotheses: pose hypotheses per sampling step.
+        max_image_size: images (and cameras) are scaled down so that their longer side
+            is at most this many pixels (the contours need no more).
+        seed: random seed of the sampling step.
+    """
+
+    iterations: int = 30
+    harmonics_start: int = 6
+    harmonics_growth: float = 1.25
+    harmonics_full: int = 120
+    lowpass: bool = True
+    image_capacity: int = 600
+    rim_capacity: int = 1500
+    solver: SolverOptions = field(default_factory=SolverOptions)
+    tol: float = 2e-4
+    segmentation_rounds: int = 2
+    segment: object = None
+    camera_min_iou: float = 0.35
+    velocity_damping: float = 0.5
+    sampling: bool = True
+    sampling_iou: float = 0.6
+    n_hypotheses: int = 24
+    max_image_size: int = 700
+    seed: int = 0
+
+    def schedule(self) -> list:
+        """The per-iteration Fourier cut-offs (None = unfiltered)."""
+        if not self.lowpass:
+            return [None] * self.iterations
+        return harmonic_schedule(self.iterations, start=self.harmonics_start,
+                                 growth=self.harmonics_growth, full=self.harmonics_full)
+
+
+@dataclass
+class TrackResult:
+    """Per-frame results of :meth:`Tracker.track`.
+
+    Fields:
+        frames: (F,) int frame indices of the sequence.
+        M: (F, 4, 4) float64 root motion per frame.
+        theta: (F, J) float64 joint angles, radians.
+        centres: (F, N, 3) float64 joint centres, world metres.
+        centre_names: names of the N centres.
+        dof_names: joint DOF names (J).
+        model_name: the body model.
+        fps: frames per second of the sequence.
+        diagnostics: dict of per-frame arrays: iou (F, C), pairs (F, C), cameras_used (F, C),
+            iterations (F,), step (F,) last update size, sampled (F,) bool, failed (F,)
+            bool, seconds (F,).
+        camera_names: names of the C cameras.
+    """
+
+    frames: np.ndarray
+    M: np.ndarray
+    theta: np.ndarray
+    centres: np.ndarray
+    centre_names: list
+    dof_names: list
+    model_name: str
+    fps: float
+    diagnostics: dict
+    camera_names: list
+
+    def joints(self) -> dict:
+        """Joint centres as ``{name: (F, 3)}``."""
+        return {n: self.centres[:, i] for i, n in enumerate(self.centre_names)}
+
+    def summary(self) -> dict:
+        d = self.diagnostics
+        secs = np.asarray(d.get("seconds", []), float)
+        return {
+            "model": self.model_name,
+            "frames": int(len(self.frames)),
+            "fps_sequence": float(self.fps),
+            "tracking_fps": float(len(secs) / secs.sum()) if secs.size and secs.sum() > 0 else None,
+            "mean_iou": float(np.nanmean(d["iou"])) if len(self.frames) else None,
+            "frames_sampled": [int(f) for f, s in zip(self.frames, d["sampled"]) if s],
+            "frames_failed": [int(f) for f, s in zip(self.frames, d["failed"]) if s],
+            "frames_with_skipped_cameras": [
+                int(f) for f, u in zip(self.frames, d["cameras_used"]) if not np.all(u)
+            ],
+            "cameras": list(self.camera_names),
+        }
+
+    def save(self, out) -> Path:
+        """Write the results folder of DESIGN section 5: joints.csv, angles.csv, pose.npz,
+        summary.json."""
+        from .evaluate import write_joints_csv
+
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        write_joints_csv(out / "joints.csv", self.frames, self.joints())
+        with open(out / "angles.csv", "w") as fh:
+            fh.write("frame," + ",".join(self.dof_names) + "\n")
+            for f, th in zip(self.frames, self.theta):
+                fh.write(f"{int(f)}," + ",".join(f"{np.degrees(a):.4f}" for a in th) + "\n")
+        np.savez_compressed(
+            out / "pose.npz", frames=self.frames, M=self.M, theta=self.theta, centres=self.centres,
+            centre_names=np.array(self.centre_names), dof_names=np.array(self.dof_names),
+            model=self.model_name, fps=self.fps, camera_names=np.array(self.camera_names),
+            **{f"diag_{k}": np.asarray(v) for k, v in self.diagnostics.items()},
+        )
+        with open(out / "summary.json", "w") as fh:
+            json.dump(self.summary(), fh, indent=2)
+        return out
+
+
+def _device_cameras(cams, device) -> dict:
+    dev = wp.get_device(device)
+    return {
+        "K": wp.array(np.stack([c.K for c in cams]).astype(np.float32), dtype=wp.mat33, device=dev),
+        "dist": wp.array(np.stack([c.dist for c in cams]).astype(np.float32), dtype=wp.float32, device=dev),
+        "R": wp.array(np.stack([c.R for c in cams]).astype(np.float32), dtype=wp.mat33, device=dev),
+        "t": wp.array(np.stack([c.t for c in cams]).astype(np.float32), dtype=wp.vec3, device=dev),
+        "center": wp.array(np.stack([c.center for c in cams]).astype(np.float32), dtype=wp.vec3, device=dev),
+        "focal": wp.array(np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], np.float32),
+                          dtype=wp.float32, device=dev),
+    }
+
+
+def _resize_mask(mask, size):
+    w, h = size
+    if mask.shape[1] == w and mask.shape[0] == h:
+        return (mask > 0).astype(np.uint8) * 255
+    return (cv2.resize((mask > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) >= 0.5).astype(np.uint8) * 255
+
+
+class Tracker:
+    """Silhouette-based tracker of one body model seen by calibrated cameras.
+
+    Args:
+        model: a ``BodyModel`` (``mocap.load_model``) — its skinning is the one fitted.
+        cameras: the calibrated cameras, in the order of the images given to ``track``.
+        config: a ``TrackerConfig``.
+        device: Warp device, e.g. "cpu" or "cuda:0".
+    """
+
+    def __init__(self, model, cameras, *, config: TrackerConfig | None = None, device="cpu"):
+        from .model import Poser
+        from .render import NodeBuffer, RimBuffer
+
+        cams = list(cameras)
+        if not cams:
+            raise TrackerError("no cameras given: the tracker needs at least one calibrated camera")
+        sizes = {c.size for c in cams}
+        if len(sizes) != 1:
+            raise TrackerError(f"all cameras must have the same image size, got {sorted(sizes)}; "
+                               "resize or pad the images and their calibration")
+        self.config = config or TrackerConfig()
+        self.model = model
+        self.device = wp.get_device(device)
+        self.full_cameras = cams
+        w, h = cams[0].size
+        scale = min(1.0, self.config.max_image_size / max(w, h))
+        self.scale = scale
+        self.cameras = [c.scaled(scale) for c in cams] if scale < 1.0 else cams
+        self.size = self.cameras[0].size
+        C = len(cams)
+        dev = self.device
+        cfg = self.config
+        self.dcams = _device_cameras(self.cameras, dev)
+        self.poser = Poser(model, device=dev)
+        self.nb = NodeBuffer(self.cameras, batch=1, device=dev)
+        self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
+        self.solver = ChainSolver(model, n_problems=1, n_cameras=C, image_capacity=cfg.image_capacity,
+                                  rim_capacity=self.rim.capacity, device=dev, options=cfg.solver)
+        self.vertex_segment = wp.array(np.asarray(model.vertex_segment, np.int32), dtype=wp.int32, device=dev)
+        self.faces = wp.array(np.asarray(model.faces, np.int32), dtype=wp.vec3i, device=dev)
+        J = model.n_joints
+        self.M_R = wp.zeros(1, dtype=wp.mat33, device=dev)
+        self.M_t = wp.zeros(1, dtype=wp.vec3, device=dev)
+        self.theta = wp.zeros((1, J), dtype=wp.float32, device=dev)
+        self.theta_prior = wp.zeros((1, J), dtype=wp.float32, device=dev)
+        self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
+        self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
+        self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
+        self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
+        self._segmenter = None
+        self._rng = np.random.default_rng(cfg.seed)
+
+    # ----------------------------------------------------------------------------------
+    def _upload_pose(self, M, theta):
+        M = np.asarray(M, np.float64)
+        theta = np.asarray(theta, np.float64)
+        if M.shape != (4, 4) or not np.all(np.isfinite(M)) or not geometry.is_rotation(M[:3, :3], 1e-4):
+            raise TrackerError("the pose's root motion M must be a finite 4x4 rigid motion")
+        if theta.shape != (self.model.n_joints,) or not np.all(np.isfinite(theta)):
+            raise TrackerError(f"theta must be {self.model.n_joints} finite joint angles, got shape "
+                               f"{theta.shape}; check the initial pose for NaN")
+        self.M_R.assign(wp.array(M[None, :3, :3].astype(np.float32), dtype=wp.mat33, device=self.device))
+        self.M_t.assign(wp.array(M[None, :3, 3].astype(np.float32), dtype=wp.vec3, device=self.device))
+        self.theta.assign(wp.array(theta[None].astype(np.float32), dtype=wp.float32, device=self.device))
+
+    def _download_pose(self):
+        R = self.M_R.numpy()[0].astype(np.float64)
+        # re-orthonormalise the float32 rotation
+        u, _, vt = np.linalg.svd(R)
+        M = np.eye(4)
+        M[:3, :3] = u @ vt
+        M[:3, 3] = self.M_t.numpy()[0]
+        return M, self.theta.numpy()[0].astype(np.float64)
+
+    def _pose_and_render(self):
+        out = self.poser.pose_device(self.M_R, self.M_t, self.theta)
+        self.nb.rasterize(out.vertices, self.faces)
+        self.rim.extract(self.vertex_segment)
+        return out
+
+    def _set_level(self, pts, counts):
+        self.img_pts.assign(wp.array(pts[None].astype(np.float32), dtype=wp.vec2, device=self.device))
+        self.img_count.assign(wp.array(counts[None].astype(np.int32), dtype=wp.int32, device=self.device))
+        self.solver.set_image_points(self.dcams, self.img_pts, self.img_count)
+
+    def _icp(self, masks, n_iter):
+        """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run."""
+        cfg = self.config
+        sched = cfg.schedule()[-n_iter:] if n_iter < cfg.iterations else cfg.schedule()
+        levels = list(dict.fromkeys(sched))
+        C = len(self.cameras)
+        L = len(levels)
+        pts = np.zeros((L, C, cfg.image_capacity, 2), np.float32)
+        cnt = np.zeros((L, C), np.int32)
+        for c in range(C):
+            p, k = contour_levels(masks[c], cfg.image_capacity, levels)
+            pts[:, c], cnt[:, c] = p, k
+        current = None
+        is_cpu = self.device.is_cpu
+        it = 0
+        for it, h in enumerate(sched, start=1):
+            li = levels.index(h)
+            if li != current:
+                self._set_level(pts[li], cnt[li])
+                current = li
+            out = self._pose_and_render()
+            rim = self.rim
+            self.solver.step(self.dcams, self.img_count, rim._points, rim._uv, rim._scan._count,
+                             self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
+                             out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest, self.theta,
+                             self.theta_prior, self.M_R, self.M_t)
+            if is_cpu and h == sched[-1] and it % 3 == 0:
+                if float(self.solver.step_norm.numpy()[0]) < cfg.tol:
+                    break
+        return it
+
+    def _silhouette_iou(self, masks):
+        """(C,) IoU of the image masks and the model at the current device pose."""
+        self._pose_and_render()
+        model = self.nb.face_id.numpy() >= 0
+        img = masks > 0
+        inter = np.logical_and(model, img).sum(axis=(1, 2))
+        union = np.logical_or(model, img).sum(axis=(1, 2))
+        return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+
+    def _segment(self, images):
+        from .segment import Segmenter
+
+        if self._segmenter is None:
+            self._segmenter = Segmenter(self.config.segment, device=self.device)
+        self._pose_and_render()
+        init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
+        res = self._segmenter.segment(images, init, prior_masks=init)
+        return res.masks
+
+    def _prepare_images(self, images):
+        if images is None:
+            return None
+        imgs = np.asarray(images)
+        C = len(self.cameras)
+        if imgs.shape[0] != C:
+            raise TrackerError(f"got images of {imgs.shape[0]} cameras, the tracker has {C}")
+        w, h = self.size
+        if imgs.shape[1:3] != (h, w):
+            imgs = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in imgs])
+        return imgs
+
+    def _sample(self, masks, M, theta, iou):
+        """Sampling step: perturbed hypotheses, scored by silhouette agreement; the best
+        replaces the pose when it beats the current one."""
+        cfg = self.config
+        best = (float(np.mean(iou)), M, theta)
+        J = self.model.n_joints
+        lim = np.asarray(self.model.joint_limits, np.float64)
+        for _ in range(cfg.n_hypotheses):
+            dM = geometry.exp_twist(np.concatenate([
+                self._rng.normal(0, [0.0, 0.0, 0.15]), self._rng.normal(0, 0.03, 3)]))
+            c = np.asarray(self.pivot_rest)
+            pc = geometry.transform_points(M, c)
+            T = np.eye(4)
+            T[:3, 3] = pc
+            Mh = T @ dM @ geometry.invert(T) @ M
+            th = np.clip(theta + self._rng.normal(0, 0.25, J) * (self._rng.random(J) < 0.3), lim[:, 0], lim[:, 1])
+            self._upload_pose(Mh, th)
+            s = float(np.mean(self._silhouette_iou(masks)))
+            if s > best[0]:
+                best = (s, Mh, th)
+        return best
+
+    # ----------------------------------------------------------------------------------
+    def track_frame(self, M_pred, theta_pred, *, images=None, masks=None):
+        """Track one frame from the predicted pose. Returns (M, theta, info dict)."""
+        cfg = self.config
+        t0 = time.perf_counter()
+        self._upload_pose(M_pred, theta_pred)
+        self.theta_prior.assign(self.theta)
+        C = len(self.cameras)
+        w, h = self.size
+        info = {"sampled": False}
+        if masks is not None:
+            masks = np.stack([_resize_mask(m, (w, h)) for m in np.asarray(masks)])
+            rounds = 1
+        else:
+            if images is None:
+                raise TrackerError("track_frame needs images or masks")
+            images = self._prepare_images(images)
+            masks = self._segment(images)
+            rounds = max(1, cfg.segmentation_rounds)
+        # camera plausibility against the prediction (paper Fig. 33)
+        iou_pred = self._silhouette_iou(masks)
+        used = iou_pred >= cfg.camera_min_iou
+        if not np.any(used):
+            used[:] = True  # nothing plausible: trust every camera rather than none
+        self.cam_weight.assign(wp.array(used[None].astype(np.float32), dtype=wp.float32, device=self.device))
+        iters = 0
+        for r in range(rounds):
+            n_iter = cfg.iterations if r == 0 else max(5, cfg.iterations // 2)
+            iters += self._icp(masks, n_iter)
+            if r + 1 < rounds:
+                masks = self._segment(images)
+        M, theta = self._download_pose()
+        iou = self._silhouette_iou(masks)
+        if cfg.sampling and float(np.mean(iou[used])) < cfg.sampling_iou:
+            s, Ms, ths = self._sample(masks, M, theta, iou)
+            if s > float(np.mean(iou)):
+                self._upload_pose(Ms, ths)
+                iters += self._icp(masks, cfg.iterations)
+                M2, th2 = self._download_pose()
+                iou2 = self._silhouette_iou(masks)
+                if np.mean(iou2) > np.mean(iou):
+                    M, theta, iou = M2, th2, iou2
+                    info["sampled"] = True
+            self._upload_pose(M, theta)
+        info.update(iou=iou, cameras_used=used, iterations=iters,
+                    step=float(self.solver.step_norm.numpy()[0]),
+                    pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0)
+        return M, theta, info
+
+    def track(self, sequence, *, init=None, frames=None, use_masks=None, out=None,
+              progress=None, save_every: int = 25) -> TrackResult:
+        """Track a sequence.
+
+        Args:
+            sequence: a ``mocap.Sequence`` (``mocap.open_sequence``).
+            init: the pose of the first frame: ``(M, theta)``, or a dict of first-frame joint
+                centres ``{name: (3,)}`` fitted by inverse kinematics; None uses the
+                sequence's ground-truth joints of its first frame when it has them.
+            frames: an iterable of frame indices (default: all).
+            use_masks: use the sequence's masks instead of segmenting (default: when present).
+            out: a results folder; written every ``save_every`` frames and at the end, so an
+                interrupted run keeps the frames done.
+            progress: a callable ``progress(i, n)`` or None.
+        """
+        from .model import pose as pose_numpy
+
+        frames = list(range(sequence.n_frames)) if frames is None else list(frames)
+        if not frames:
+            raise TrackerError("no frames to track")
+        has_masks = getattr(sequence, "has_masks", False)
+        if use_masks is None:
+            use_masks = has_masks
+        if use_masks and not has_masks:
+            raise TrackerError("use_masks=True but the sequence has no masks/ folder")
+        M, theta = self.initial_pose(sequence, init, frames[0])
+        model = self.model
+        names = list(model.centre_names)
+        rec = {k: [] for k in ("frames", "M", "theta", "centres")}
+        diag = {k: [] for k in ("iou", "pairs", "cameras_used", "iterations", "step", "sampled",
+                                "failed", "seconds")}
+        hist = []
+
+        def result():
+            return TrackResult(
+                frames=np.array(rec["frames"], int), M=np.array(rec["M"]).reshape(-1, 4, 4),
+                theta=np.array(rec["theta"]).reshape(-1, model.n_joints),
+                centres=np.array(rec["centres"]).reshape(-1, len(names), 3),
+                centre_names=names, dof_names=list(model.joint_names), model_name=model.name,
+                fps=float(getattr(sequence, "fps", 30.0) or 30.0),
+                diagnostics={k: np.array(v) for k, v in diag.items()},
+                camera_names=[c.name for c in self.full_cameras])
+
+        C = len(self.cameras)
+        for i, f in enumerate(frames):
+            # prediction: damped constant velocity (DESIGN section 3 step 1)
+            if len(hist) >= 2 and self.config.velocity_damping > 0:
+                (M1, t1), (M0, t0) = hist[-1], hist[-2]
+                a = self.config.velocity_damping
+                dM = geometry.exp_twist(a * geometry.log_twist(M1 @ geometry.invert(M0)))
+                M_pred, th_pred = dM @ M1, t1 + a * (t1 - t0)
+                lim = np.asarray(model.joint_limits, np.float64)
+                th_pred = np.clip(th_pred, lim[:, 0], lim[:, 1])
+            elif hist:
+                M_pred, th_pred = hist[-1]
+            else:
+                M_pred, th_pred = M, theta
+            failed = False
+            try:
+                if use_masks:
+                    Mf, thf, info = self.track_frame(M_pred, th_pred, masks=sequence.masks(f))
+                else:
+                    Mf, thf, info = self.track_frame(M_pred, th_pred, images=sequence.frame(f))
+            except (OSError, ValueError) as exc:
+                # one unreadable frame must not lose the run: hold the prediction
+                warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
+                Mf, thf, failed = M_pred, th_pred, True
+                info = {"iou": np.full(C, np.nan), "pairs": np.zeros(C, int),
+                        "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan,
+                        "sampled": False, "seconds": 0.0}
+            hist.append((Mf, thf))
+            posed = pose_numpy(model, Mf, thf)
+            rec["frames"].append(f)
+            rec["M"].append(Mf)
+            rec["theta"].append(thf)
+            rec["centres"].append(posed.centres)
+            for k in diag:
+                diag[k].append(failed if k == "failed" else info[k])
+            if progress is not None:
+                progress(i + 1, len(frames))
+            if out is not None and (i + 1) % save_every == 0:
+                result().save(out)
+        res = result()
+        if out is not None:
+            res.save(out)
+        return res
+
+    def initial_pose(self, sequence, init, frame0):
+        """First-frame pose from ``init`` (see :meth:`track`)."""
+        from .model.ik import fit_joint_centres
+
+        model = self.model
+        if init is None:
+            gt = getattr(sequence, "ground_truth_joints", None)
+            if not gt:
+                raise TrackerError("no initial pose: pass init=(M, theta) or first-frame joint "
+                                   "centres, or use a sequence with ground_truth/joints.csv")
+            frames_gt, joints = gt if isinstance(gt, tuple) else (None, gt)
+            row = 0 if frames_gt is None else int(np.searchsorted(np.asarray(frames_gt), frame0))
+            init = {k: np.asarray(v)[row] for k, v in joints.items()}
+        if isinstance(init, dict):
+            names = [n for n in model.centre_names if n in init]
+            if len(names) < 4:
+                raise TrackerError(f"initial joint centres name only {names}; at least 4 of "
+                                   f"{model.centre_names} are needed")
+            targets = np.stack([np.asarray(init[n], np.float64) for n in names])[None]
+            if not np.all(np.isfinite(targets)):
+                raise TrackerError("the initial joint centres contain NaN")
+            ik = fit_joint_centres(model, names, targets)
+            return ik.M[0], ik.theta[0]
+        M, theta = init
+        self._upload_pose(M, theta)  # validates
+        return np.asarray(M, np.float64), np.asarray(theta, np.float64)
