@@ -91,3 +91,268 @@ def point_pose_normal_equations(
             wp.atomic_add(normal, i + 3, j, w * AtB[j, i])
             wp.atomic_add(normal, i + 3, j + 3, w * BtB[i, j])
     wp.atomic_add(cost, 0, w * wp.dot(f, f))
+
+
+# ---------------------------------------------------------------------------------------
+# Kinematic chains: constraint rows, normal equations, solve and pose update (3.1.3, 3.2)
+# ---------------------------------------------------------------------------------------
+# Every array carries a leading problem axis b (a sequence or a hypothesis). A
+# correspondence is (rim point X, image ray (n, m)); its residual is X x n - m (3.2) and
+# its three rows (rank 2) hold d(X x n)/d dof = (dX/d dof) x n for the root twist about
+# the pivot c (dX/d omega_k = e_k x (X - c), dX/d v_k = e_k) and for every joint on the
+# chain of the point's segments: dX/d theta_j = omega'_j x (X - q'_j), the joint's axis and
+# point moved to the current pose (4.21). The rim point is the barycentric blend of its
+# face's corners, each corner the skin-weighted blend of its segments' transforms, so a
+# column is the same blend of omega'_j x (T_s X_rest - q'_j) over the corners' segments whose
+# chain holds j (DESIGN section 3 step 4e) — exact for rigid and blended skinning alike.
+# Morph offsets move with the pose but are held fixed within one linear step.
+
+MAX_DOFS = wp.constant(64)
+
+
+@wp.kernel
+def chain_rows(
+    pair_rim: wp.array3d(dtype=wp.int32),  # (B, C, NP) rim index, -1 = none
+    pair_n: wp.array3d(dtype=wp.vec3),  # (B, C, NP) ray direction
+    pair_m: wp.array3d(dtype=wp.vec3),  # (B, C, NP) ray moment
+    pair_dist: wp.array3d(dtype=wp.float32),  # (B, C, NP) pixels
+    threshold: wp.array2d(dtype=wp.float32),  # (B, C) outlier threshold, pixels
+    cam_weight: wp.array2d(dtype=wp.float32),  # (B, C) 0 = camera skipped this frame
+    rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR) world
+    rim_uv: wp.array3d(dtype=wp.vec2),  # (B, C, NR) pixel of the rim point
+    face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) node buffer: front face, -1 = none
+    bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) node buffer: (b1, b2), b0 = 1 - b1 - b2
+    faces: wp.array(dtype=wp.vec3i),  # (F,)
+    face_open: wp.array(dtype=wp.int32),  # (F,) 1 = face on a cut of a partial model
+    rest_vertices: wp.array(dtype=wp.vec3),  # (V,) rest pose, model frame
+    segment_joint: wp.array(dtype=wp.int32),  # (S,) last joint moving the segment, -1 = root
+    R_post: wp.array2d(dtype=wp.mat33),  # (B, J) rotation after each joint (segment transforms)
+    t_post: wp.array2d(dtype=wp.vec3),  # (B, J) translation after each joint
+    skin_index: wp.array2d(dtype=wp.int32),  # (V, K) segment per skin slot (K = 1 rigid)
+    skin_weight: wp.array2d(dtype=wp.float32),  # (V, K)
+    chain: wp.array2d(dtype=wp.int32),  # (S, max_chain) joints root first, -1 padded
+    axis_w: wp.array2d(dtype=wp.vec3),  # (B, J) solver axes at the current pose, world
+    point_w: wp.array2d(dtype=wp.vec3),  # (B, J) joint points at the current pose, world
+    M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation
+    M_t: wp.array(dtype=wp.vec3),  # (B,) root translation
+    pivot_rest: wp.vec3,  # centre of the root rotation in the model frame (conditioning)
+    # outputs
+    A: wp.array3d(dtype=wp.float32),  # (B, 3 * C * NP, n_dofs) constraint rows
+    rhs: wp.array2d(dtype=wp.float32),  # (B, 3 * C * NP) -(X x n - m)
+    n_used: wp.array(dtype=wp.int32),  # (B,) correspondences used (accumulated)
+):
+    """Three constraint rows per correspondence. One thread per (problem, camera, pair)."""
+    b, c, p = wp.tid()
+    n_pairs = pair_rim.shape[2]
+    n_dofs = A.shape[2]
+    row = (c * n_pairs + p) * 3
+    for r in range(3):
+        rhs[b, row + r] = 0.0
+        for d in range(n_dofs):
+            A[b, row + r, d] = 0.0
+    j = pair_rim[b, c, p]
+    if j < 0:
+        return
+    if cam_weight[b, c] <= 0.0 or pair_dist[b, c, p] > threshold[b, c]:
+        return
+    uv = rim_uv[b, c, j]
+    py = int(uv[1] + 0.5)
+    px = int(uv[0] + 0.5)
+    f = face_id[b, c, py, px]
+    if f < 0:
+        return
+    if face_open[f] != 0:
+        return
+    w = cam_weight[b, c]
+    X = rim_point[b, c, j]
+    n = pair_n[b, c, p]
+    res = wp.cross(X, n) - pair_m[b, c, p]
+    for r in range(3):
+        rhs[b, row + r] = -w * res[r]
+    # root twist about the pivot
+    Xc = X - (M_R[b] @ pivot_rest + M_t[b])
+    for k in range(3):
+        e = wp.vec3(0.0)
+        e[k] = 1.0
+        colr = wp.cross(wp.cross(e, Xc), n)
+        colt = wp.cross(e, n)
+        for r in range(3):
+            A[b, row + r, k] = w * colr[r]
+            A[b, row + r, 3 + k] = w * colt[r]
+    b12 = bary[b, c, py, px]
+    bw = wp.vec3(1.0 - b12[0] - b12[1], b12[0], b12[1])
+    fv = faces[f]
+    for corner in range(3):
+        v = fv[corner]
+        for s in range(skin_index.shape[1]):
+            ws = skin_weight[v, s] * bw[corner] * w
+            if ws > 0.0:
+                seg = skin_index[v, s]
+                # the vertex as this segment carries it: the lever arm of its joints
+                sj = segment_joint[seg]
+                Xs = M_R[b] @ rest_vertices[v] + M_t[b]
+                if sj >= 0:
+                    Xs = R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
+                for k in range(chain.shape[1]):
+                    jj = chain[seg, k]
+                    if jj < 0:
+                        break
+                    col = wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
+                    for r in range(3):
+                        A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
+    wp.atomic_add(n_used, b, 1)
+
+
+@wp.kernel
+def normal_equations(
+    A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows
+    rhs: wp.array2d(dtype=wp.float32),  # (B, R)
+    chunk: int,  # rows per thread
+    # outputs
+    H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1): [A^T A | A^T rhs], upper triangle (accumulated)
+):
+    """A^T A and A^T rhs of all cameras together (3.1.3). One thread per (problem, row chunk,
+    i, j) with j >= i (j = n is the right-hand side); partial sums are added atomically."""
+    b, ch, i, j = wp.tid()
+    n = A.shape[2]
+    if j < i:
+        return
+    r0 = ch * chunk
+    r1 = wp.min(r0 + chunk, A.shape[1])
+    acc = float(0.0)
+    if j < n:
+        for r in range(r0, r1):
+            acc += A[b, r, i] * A[b, r, j]
+    else:
+        for r in range(r0, r1):
+            acc += A[b, r, i] * rhs[b, r]
+    if acc != 0.0:
+        wp.atomic_add(H, b, i, j, acc)
+
+
+@wp.kernel
+def solve_damped(
+    H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1) upper triangle + rhs column
+    n_used: wp.array(dtype=wp.int32),  # (B,)
+    theta: wp.array2d(dtype=wp.float32),  # (B, J) current joint angles
+    theta_prior: wp.array2d(dtype=wp.float32),  # (B, J) predicted joint angles
+    prior_weight: wp.array(dtype=wp.float32),  # (J,) temporal-smoothness weight per joint
+    damping: float,  # Levenberg-Marquardt factor on the diagonal
+    damping_abs: float,  # absolute diagonal floor (keeps unobserved joints constant)
+    max_step: float,  # largest angle / metre change per step
+    # outputs
+    L: wp.array3d(dtype=wp.float32),  # (B, n, n) scratch: Cholesky factor
+    delta: wp.array2d(dtype=wp.float32),  # (B, n) update [omega, v, dtheta]
+):
+    """Damped normal equations with the temporal prior, solved by Cholesky on the device.
+    One thread per problem. The data term is averaged over the correspondences so the
+    prior weights do not depend on how many cameras or pixels there are."""
+    b = wp.tid()
+    n = H.shape[1]
+    used = n_used[b]
+    scale = 1.0 / float(wp.max(used, 1))
+    # assemble H + damping into L (lower triangle), g into delta
+    for i in range(n):
+        for j in range(i + 1):
+            L[b, i, j] = H[b, j, i] * scale
+        hii = H[b, i, i] * scale
+        L[b, i, i] = hii * (1.0 + damping) + damping_abs
+        delta[b, i] = H[b, i, n] * scale
+    for jj in range(n - 6):
+        wgt = prior_weight[jj]
+        L[b, 6 + jj, 6 + jj] = L[b, 6 + jj, 6 + jj] + wgt
+        delta[b, 6 + jj] = delta[b, 6 + jj] + wgt * (theta_prior[b, jj] - theta[b, jj])
+    # Cholesky in place (lower)
+    for k in range(n):
+        s = L[b, k, k]
+        for q in range(k):
+            s -= L[b, k, q] * L[b, k, q]
+        s = wp.sqrt(wp.max(s, 1.0e-20))
+        L[b, k, k] = s
+        for i in range(k + 1, n):
+            v = L[b, i, k]
+            for q in range(k):
+                v -= L[b, i, q] * L[b, k, q]
+            L[b, i, k] = v / s
+    # forward substitution L y = g
+    for i in range(n):
+        v = delta[b, i]
+        for q in range(i):
+            v -= L[b, i, q] * delta[b, q]
+        delta[b, i] = v / L[b, i, i]
+    # back substitution L^T x = y
+    for ii in range(n):
+        i = n - 1 - ii
+        v = delta[b, i]
+        for q in range(i + 1, n):
+            v -= L[b, q, i] * delta[b, q]
+        delta[b, i] = v / L[b, i, i]
+    for i in range(n):
+        delta[b, i] = wp.clamp(delta[b, i], -max_step, max_step)
+
+
+@wp.func
+def _axis_rotation(a: wp.vec3, angle: float) -> wp.mat33:
+    return exp_so3(a * angle)
+
+
+@wp.kernel
+def update_pose(
+    delta: wp.array2d(dtype=wp.float32),  # (B, n)
+    pivot_rest: wp.vec3,  # centre of the root rotation in the model frame
+    joint_axis: wp.array(dtype=wp.vec3),  # (J,) rest axes
+    joint_group: wp.array(dtype=wp.int32),  # (J,) first joint of the 3-axis group, or self
+    joint_limits: wp.array2d(dtype=wp.float32),  # (J, 2) radians
+    # outputs (updated in place)
+    M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation
+    M_t: wp.array(dtype=wp.vec3),  # (B,) root translation
+    theta: wp.array2d(dtype=wp.float32),  # (B, J)
+    step_norm: wp.array(dtype=wp.float32),  # (B,) max |delta| of this update
+):
+    """Apply one linear step: root M <- exp(xi^) M about the pivot (3.9), revolute joints
+    theta + dtheta clamped to their limits, three-axis groups by a rotation increment about
+    their rest axes re-expressed as the group's three angles (no gimbal lock in the solve).
+    One thread per problem."""
+    b = wp.tid()
+    w = wp.vec3(delta[b, 0], delta[b, 1], delta[b, 2])
+    v = wp.vec3(delta[b, 3], delta[b, 4], delta[b, 5])
+    Rw = exp_so3(w)
+    c = M_R[b] @ pivot_rest + M_t[b]
+    M_R[b] = Rw @ M_R[b]
+    M_t[b] = Rw @ (M_t[b] - c) + c + v
+    mx = float(0.0)
+    for i in range(delta.shape[1]):
+        mx = wp.max(mx, wp.abs(delta[b, i]))
+    step_norm[b] = mx
+    J = theta.shape[1]
+    for j in range(J):
+        g = joint_group[j]
+        if g != j:
+            continue  # members 2 and 3 are handled with their group's first joint
+        is_group = int(0)
+        if j + 2 < J:
+            if joint_group[j + 1] == j and joint_group[j + 2] == j:
+                is_group = 1
+        if is_group == 0:
+            theta[b, j] = wp.clamp(
+                theta[b, j] + delta[b, 6 + j], joint_limits[j, 0], joint_limits[j, 1]
+            )
+            continue
+        a1 = joint_axis[j]
+        a2 = joint_axis[j + 1]
+        a3 = joint_axis[j + 2]
+        Rl = (
+            _axis_rotation(a1, theta[b, j])
+            @ _axis_rotation(a2, theta[b, j + 1])
+            @ _axis_rotation(a3, theta[b, j + 2])
+        )
+        inc = a1 * delta[b, 6 + j] + a2 * delta[b, 7 + j] + a3 * delta[b, 8 + j]
+        Rn = exp_so3(inc) @ Rl
+        Bm = wp.matrix_from_cols(a1, a2, a3)
+        Rp = wp.transpose(Bm) @ Rn @ Bm  # = Rx(t1) Ry(t2) Rz(t3)
+        t2 = wp.asin(wp.clamp(Rp[0, 2], -1.0, 1.0))
+        t1 = wp.atan2(-Rp[1, 2], Rp[2, 2])
+        t3 = wp.atan2(-Rp[0, 1], Rp[0, 0])
+        theta[b, j] = wp.clamp(t1, joint_limits[j, 0], joint_limits[j, 1])
+        theta[b, j + 1] = wp.clamp(t2, joint_limits[j + 1, 0], joint_limits[j + 1, 1])
+        theta[b, j + 2] = wp.clamp(t3, joint_limits[j + 2, 0], joint_limits[j + 2, 1])
