@@ -574,12 +574,20 @@ def centres_dict(model: BodyModel, posed: Posed) -> dict:
 # three-axis groups and the update step
 
 
+def _orthonormal(axes) -> np.ndarray:
+    """Nearest rotation matrix to B = [a1 a2 a3] (the float32 axes are orthonormal to ~1e-8)."""
+    U, _, Vt = np.linalg.svd(np.asarray(axes, np.float64).T)
+    return U @ Vt
+
+
 def group_rotation(axes, angles) -> np.ndarray:
-    """Local rotation R_a1(t1) R_a2(t2) R_a3(t3) of a group: axes (3, 3) rows, angles (..., 3)."""
+    """Local rotation R_a1(t1) R_a2(t2) R_a3(t3) = B Rx(t1) Ry(t2) Rz(t3) B^T of a group:
+    axes (3, 3) rows a1, a2, a3; angles (..., 3)."""
+    Bm = _orthonormal(axes)
     angles = np.asarray(angles, np.float64)
     R = np.broadcast_to(np.eye(3), angles.shape[:-1] + (3, 3))
     for k in range(3):
-        R = R @ exp_so3(np.asarray(axes[k], np.float64) * angles[..., k, None])
+        R = R @ exp_so3(Bm[:, k] * angles[..., k, None])
     return R
 
 
@@ -587,37 +595,37 @@ def _wrap_near(angle, ref):
     return angle + 2.0 * np.pi * np.round((ref - angle) / (2.0 * np.pi))
 
 
-def group_angles(axes, R, previous=None) -> np.ndarray:
+def group_angles(axes, R, previous=None, limits=None) -> np.ndarray:
     """The three angles of a group's local rotation ``R`` (inverse of :func:`group_rotation`).
 
-    With ``B = [a1 a2 a3]`` (right-handed), ``B^T R B = Rx(t1) Ry(t2) Rz(t3)``. Of the two
-    solutions (t2 and pi - t2) the one nearest ``previous`` (3,) is returned, each angle
-    shifted by 2 pi to lie nearest it; at gimbal lock (cos t2 = 0) t1 keeps its previous
-    value and t3 takes the remaining rotation."""
-    Bm = np.asarray(axes, np.float64).T
+    With ``B = [a1 a2 a3]`` (right-handed), ``B^T R B = Rx(t1) Ry(t2) Rz(t3)``. There are two
+    solutions (t2 and pi - t2, t1 + pi, t3 + pi); each angle is shifted by 2 pi to lie
+    nearest ``previous`` (3,), and the solution nearest ``previous`` is returned -- among
+    those inside ``limits`` (3, 2) when any is. At gimbal lock (cos t2 = 0) t1 keeps its
+    previous value and t3 takes the remaining rotation. Close to the lock the angles of
+    an exact decomposition can jump (only t1 +- t3 is well determined); the rotation
+    itself is represented exactly."""
+    Bm = _orthonormal(axes)
     Q = Bm.T @ np.asarray(R, np.float64) @ Bm
     prev = np.zeros(3) if previous is None else np.asarray(previous, np.float64)
     s2 = np.clip(Q[0, 2], -1.0, 1.0)
     c2 = np.hypot(Q[0, 0], Q[0, 1])
-    if c2 < 1e-9:
-        # gimbal lock: only t1 + t3 (s2 = 1) or t3 - t1 (s2 = -1) is determined
+    if c2 < 1e-12:
         t2 = np.copysign(np.pi / 2, s2)
         t1 = prev[0]
-        phi = np.arctan2(Q[1, 0], Q[1, 1])
-        t3 = phi - t1 if s2 > 0 else phi + t1
-        sol = np.array([t1, t2, t3])
-        return np.array([_wrap_near(sol[k], prev[k]) for k in range(3)])
-    t2a = np.arctan2(s2, c2)
-    t1a = np.arctan2(-Q[1, 2], Q[2, 2])
-    t3a = np.arctan2(-Q[0, 1], Q[0, 0])
-    cands = [np.array([t1a, t2a, t3a]), np.array([t1a + np.pi, np.pi - t2a, t3a + np.pi])]
-    best, best_d = None, np.inf
-    for c in cands:
-        c = np.array([_wrap_near(c[k], prev[k]) for k in range(3)])
-        d = np.sum((c - prev) ** 2)
-        if d < best_d:
-            best, best_d = c, d
-    return best
+        phi = np.arctan2(Q[1, 0], Q[1, 1])  # s2 = +1: t1 + t3, s2 = -1: t3 - t1
+        cands = [np.array([t1, t2, phi - t1 if s2 > 0 else phi + t1])]
+    else:
+        t2a = np.arctan2(s2, c2)
+        t1a = np.arctan2(-Q[1, 2], Q[2, 2])
+        t3a = np.arctan2(-Q[0, 1], Q[0, 0])
+        cands = [np.array([t1a, t2a, t3a]), np.array([t1a + np.pi, np.pi - t2a, t3a + np.pi])]
+    cands = [np.array([_wrap_near(c[k], prev[k]) for k in range(3)]) for c in cands]
+    if limits is not None:
+        lim = np.asarray(limits, np.float64)
+        inside = [c for c in cands if np.all(c >= lim[:, 0] - 1e-9) and np.all(c <= lim[:, 1] + 1e-9)]
+        cands = inside or cands
+    return min(cands, key=lambda c: float(np.sum((c - prev) ** 2)))
 
 
 def apply_update(model: BodyModel, M, theta, delta) -> tuple[np.ndarray, np.ndarray]:
@@ -639,9 +647,11 @@ def apply_update(model: BodyModel, M, theta, delta) -> tuple[np.ndarray, np.ndar
     dth = delta[6:]
     new = theta + dth
     for g in model.groups:
+        if not np.any(dth[g : g + 3]):
+            continue  # untouched groups keep their angles bit-exactly
         axes = model.joint_axis[g : g + 3].astype(np.float64)
         R_local = group_rotation(axes, theta[g : g + 3])
-        R_new = exp_so3(axes.T @ dth[g : g + 3]) @ R_local
-        new[g : g + 3] = group_angles(axes, R_new, previous=theta[g : g + 3])
+        R_new = exp_so3(_orthonormal(axes) @ dth[g : g + 3]) @ R_local
+        new[g : g + 3] = group_angles(axes, R_new, previous=theta[g : g + 3], limits=model.joint_limits[g : g + 3])
     lo, hi = model.joint_limits[:, 0].astype(np.float64), model.joint_limits[:, 1].astype(np.float64)
     return M_new, np.clip(new, lo, hi)
