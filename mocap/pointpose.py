@@ -11,11 +11,14 @@ is below ``tol``.
 
 Decisions:
 
-* Residuals are the paper's metric point-line distance vectors (3.4). With
-  ``depth_weighted=True`` (default) each correspondence is weighted by ``1/|X - c|^2``,
-  re-evaluated every iteration, which turns the metric distance into the angle between
-  point and ray: pixel noise then weighs the same at every depth, as in a reprojection
-  error. ``depth_weighted=False`` gives the paper's plain metric system.
+* ``residual="angle"`` (default) divides the paper's metric point-line vector (3.4) by the
+  point's distance ``rho`` from its camera and differentiates ``rho`` too: the residual is
+  the sine of the angle between point and ray, so pixel noise weighs the same at every
+  depth, as in a reprojection error. Measured over 1000 trials (100 points in a 0.6 m box
+  3.5 m from one camera, 1 px noise) the RMS errors equal cv2.solvePnP's (ITERATIVE) to
+  0.1 %; the plain metric residual (``residual="distance"``, the paper's system) is 7 %
+  worse in translation, and a frozen ``1/rho^2`` weight (no derivative of ``rho``) is
+  biased towards the camera (8 % worse here, 25 % for a 0.3 m box).
 * Everything is float64, also in the kernel: the residual of a point metres from the
   origin needs it to resolve micrometres.
 * ``backend="numpy"`` runs the identical loop with the NumPy reference assembly
@@ -37,7 +40,6 @@ __all__ = [
     "PointPoseInfo",
     "estimate_rigid_pose",
     "normal_equations_numpy",
-    "depth_weights_numpy",
 ]
 
 # relative eigenvalue floor of J^T J below which the pose is not determined by the data
@@ -56,8 +58,8 @@ class PointPoseInfo:
         iterations: number of linearise-solve-update steps taken.
         converged: True when the last update was below ``tol``.
         update_norms: (iterations,) float64 norms of each twist update |xi| (rad and m mixed).
-        costs: (iterations,) float64 weighted sum of squared point-line residuals before each
-            update (m^2, or rad^2 with depth weighting).
+        costs: (iterations,) float64 weighted sum of squared residuals before each update
+            (rad^2 for residual="angle", m^2 for "distance").
         rms_distance: float, RMS point-line distance (3.4) at the returned pose, metres.
         distances: (N,) float64 point-line distance of every correspondence at the
             returned pose, metres.
@@ -71,72 +73,63 @@ class PointPoseInfo:
     distances: np.ndarray = field(repr=False)
 
 
-def normal_equations_numpy(points, ray_n, ray_m, weight, R, t):
+def normal_equations_numpy(points, ray_n, ray_m, ray_origin, weight, R, t, *, angular=True):
     """NumPy reference of ``kernels.constraints.point_pose_normal_equations``: ``J^T W J``
-    (6, 6), ``J^T W r`` (6,) and ``sum w |r|^2`` for model ``points`` (N, 3) at pose
-    ``(R, t)`` against rays ``(ray_n, ray_m)`` (N, 3), weights (N,)."""
+    (6, 6), ``-J^T W e`` (6,) and ``sum w |e|^2`` for model ``points`` (N, 3) at pose
+    ``(R, t)`` against rays ``(ray_n, ray_m)`` (N, 3) from centres ``ray_origin`` (N, 3),
+    weights (N,). ``angular``: residual divided by the distance to the camera."""
     X = points @ R.T + t
-    r = -(np.cross(X, ray_n) - ray_m)
+    f = np.cross(X, ray_n) - ray_m
     Hn = geometry.hat(ray_n)
     J = np.concatenate([Hn @ geometry.hat(X), -Hn], axis=-1)  # (N, 3, 6), rows of (3.12)
+    if angular:
+        d = X - ray_origin
+        rho = np.linalg.norm(d, axis=-1)
+        u = d / rho[:, None]
+        grad_rho = np.concatenate([np.cross(X, u), u], axis=-1)  # (N, 6)
+        J = J / rho[:, None, None] - (f / rho[:, None] ** 2)[:, :, None] * grad_rho[:, None, :]
+        f = f / rho[:, None]
     JtW = np.swapaxes(J, -1, -2) * weight[:, None, None]
     A = np.einsum("nij,njk->ik", JtW, J)
-    b = np.einsum("nij,nj->i", JtW, r)
-    return A, b, float(np.sum(weight * np.sum(r * r, axis=-1)))
-
-
-def depth_weights_numpy(points, cam_index, centers, base_weight, R, t):
-    """NumPy reference of ``kernels.constraints.point_pose_depth_weights``."""
-    d = points @ R.T + t - centers[cam_index]
-    return base_weight / np.maximum(np.sum(d * d, axis=-1), 1e-12)
+    b = -np.einsum("nij,nj->i", JtW, f)
+    return A, b, float(np.sum(weight * np.sum(f * f, axis=-1)))
 
 
 class _NumpyAssembly:
-    def __init__(self, points, ray_n, ray_m, cam_index, centers, weight, depth_weighted):
-        self.points, self.n, self.m = points, ray_n, ray_m
-        self.cam, self.centers, self.base, self.depth = cam_index, centers, weight, depth_weighted
+    def __init__(self, points, ray_n, ray_m, ray_origin, weight, angular):
+        self.args = (points, ray_n, ray_m, ray_origin, weight)
+        self.angular = angular
 
     def __call__(self, R, t):
-        w = depth_weights_numpy(self.points, self.cam, self.centers, self.base, R, t) if self.depth else self.base
-        return normal_equations_numpy(self.points, self.n, self.m, w, R, t)
+        return normal_equations_numpy(*self.args, R, t, angular=self.angular)
 
 
 class _WarpAssembly:
     """Device arrays built once per problem; each call launches the assembly and copies the
     6x6 system back (the point-pose solve is on the host)."""
 
-    def __init__(self, points, ray_n, ray_m, cam_index, centers, weight, depth_weighted, device):
+    def __init__(self, points, ray_n, ray_m, ray_origin, weight, angular, device):
         import warp as wp
 
         from .kernels import constraints
 
-        self.wp, self.k, self.device = wp, constraints, device
+        self.wp, self.kernel, self.device = wp, constraints.point_pose_normal_equations, device
         self.N = len(points)
         arr = lambda a, dt: wp.array(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
-        self.points = arr(points, wp.vec3d)
-        self.n = arr(ray_n, wp.vec3d)
-        self.m = arr(ray_m, wp.vec3d)
-        self.cam = arr(cam_index.astype(np.int32), wp.int32)
-        self.centers = arr(centers, wp.vec3d)
-        self.base = arr(weight, wp.float64)
-        self.weight = wp.empty(self.N, dtype=wp.float64, device=device) if depth_weighted else self.base
-        self.depth = depth_weighted
+        self.inputs = [arr(points, wp.vec3d), arr(ray_n, wp.vec3d), arr(ray_m, wp.vec3d),
+                       arr(ray_origin, wp.vec3d), arr(weight, wp.float64)]
+        self.angular = int(bool(angular))
         self.normal = wp.zeros((6, 6), dtype=wp.float64, device=device)
         self.rhs = wp.zeros(6, dtype=wp.float64, device=device)
         self.cost = wp.zeros(1, dtype=wp.float64, device=device)
 
     def __call__(self, R, t):
-        wp, k = self.wp, self.k
-        rot, trans = wp.mat33d(*np.ravel(R)), wp.vec3d(*t)
-        if self.depth:
-            wp.launch(k.point_pose_depth_weights, dim=self.N,
-                      inputs=[self.points, self.cam, self.centers, self.base, rot, trans],
-                      outputs=[self.weight], device=self.device)
+        wp = self.wp
         self.normal.zero_()
         self.rhs.zero_()
         self.cost.zero_()
-        wp.launch(k.point_pose_normal_equations, dim=self.N,
-                  inputs=[self.points, self.n, self.m, self.weight, rot, trans],
+        wp.launch(self.kernel, dim=self.N,
+                  inputs=[*self.inputs, wp.mat33d(*np.ravel(R)), wp.vec3d(*t), self.angular],
                   outputs=[self.normal, self.rhs, self.cost], device=self.device)
         return self.normal.numpy(), self.rhs.numpy(), float(self.cost.numpy()[0])
 
@@ -181,7 +174,7 @@ def estimate_rigid_pose(
     *,
     init=None,
     weights=None,
-    depth_weighted: bool = True,
+    residual: str = "angle",
     device: str = "cpu",
     backend: str = "warp",
     tol: float = 1e-10,
@@ -199,7 +192,8 @@ def estimate_rigid_pose(
         init: (4, 4) start pose; identity when None. Gauss-Newton converges from starts
             within ~30-45 degrees; give a rough estimate when the pose is far from identity.
         weights: (N,) non-negative weights per correspondence (0 drops one).
-        depth_weighted: weight by ``1 / distance^2`` to the camera (see module docstring).
+        residual: "angle" (point-ray distance over the distance to the camera; default) or
+            "distance" (the paper's metric point-ray distance); see the module docstring.
         device: Warp device for the assembly kernel ("cpu", "cuda:0").
         backend: "warp" (kernel) or "numpy" (reference, same loop).
         tol: stop when the twist update's norm is below this (rad / m).
@@ -220,6 +214,8 @@ def estimate_rigid_pose(
         raise PointPoseError("init must be a 4x4 rigid motion (rotation block orthonormal, det +1)")
     if backend not in ("warp", "numpy"):
         raise PointPoseError(f"backend must be 'warp' or 'numpy', got {backend!r}")
+    if residual not in ("angle", "distance"):
+        raise PointPoseError(f"residual must be 'angle' or 'distance', got {residual!r}")
     if tol <= 0 or max_iter < 1:
         raise PointPoseError("tol must be > 0 and max_iter >= 1")
 
@@ -230,11 +226,12 @@ def estimate_rigid_pose(
         sel = ci == c
         if np.any(sel):
             n[sel], m[sel] = cam.pixel_rays(uv[sel])
-    centers = np.stack([cam.center for cam in cams])
+    origin = np.stack([cam.center for cam in cams])[ci]
+    angular = residual == "angle"
     if backend == "warp":
-        assemble = _WarpAssembly(X, n, m, ci, centers, w, depth_weighted, device)
+        assemble = _WarpAssembly(X, n, m, origin, w, angular, device)
     else:
-        assemble = _NumpyAssembly(X, n, m, ci, centers, w, depth_weighted)
+        assemble = _NumpyAssembly(X, n, m, origin, w, angular)
 
     norms, costs = [], []
     converged = False

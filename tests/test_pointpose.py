@@ -11,12 +11,7 @@ import warp as wp
 from mocap import geometry as g
 from mocap.camera import Camera
 from mocap.kernels import constraints
-from mocap.pointpose import (
-    PointPoseError,
-    depth_weights_numpy,
-    estimate_rigid_pose,
-    normal_equations_numpy,
-)
+from mocap.pointpose import PointPoseError, estimate_rigid_pose, normal_equations_numpy
 
 # the kernel and the reference both accumulate in float64; only the summation order differs
 ASSEMBLY_RTOL = 1e-12
@@ -67,58 +62,59 @@ def _errors(M, Mt):
     return float(np.linalg.norm(g.log_so3(E[:3, :3]))), float(np.linalg.norm(M[:3, 3] - Mt[:3, 3]))
 
 
-def test_kernel_matches_reference(rng, device):
+@pytest.mark.parametrize("angular", [True, False])
+def test_kernel_matches_reference(rng, device, angular):
     N = 257
     points = rng.normal(size=(N, 3))
-    n, m = g.plucker_from_points(rng.normal(size=(N, 3)) * 3.0, rng.normal(size=(N, 3)))
+    origin = rng.normal(size=(N, 3)) * 4.0
+    n, m = g.plucker_from_points(origin, rng.normal(size=(N, 3)))
     weight = rng.uniform(0.0, 2.0, N)
     weight[::7] = 0.0  # dropped correspondences
     M = g.exp_twist(rng.normal(size=6))
-    centers = rng.normal(size=(3, 3)) * 4.0
-    ci = rng.integers(0, 3, N)
 
-    A_ref, b_ref, c_ref = normal_equations_numpy(points, n, m, weight, M[:3, :3], M[:3, 3])
-    w_ref = depth_weights_numpy(points, ci, centers, weight, M[:3, :3], M[:3, 3])
+    A_ref, b_ref, c_ref = normal_equations_numpy(points, n, m, origin, weight, M[:3, :3], M[:3, 3], angular=angular)
 
     arr = lambda a, dt: wp.array(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
-    rot, trans = wp.mat33d(*M[:3, :3].ravel()), wp.vec3d(*M[:3, 3])
     normal = wp.zeros((6, 6), dtype=wp.float64, device=device)
     rhs = wp.zeros(6, dtype=wp.float64, device=device)
     cost = wp.zeros(1, dtype=wp.float64, device=device)
     wp.launch(constraints.point_pose_normal_equations, dim=N,
-              inputs=[arr(points, wp.vec3d), arr(n, wp.vec3d), arr(m, wp.vec3d), arr(weight, wp.float64), rot, trans],
+              inputs=[arr(points, wp.vec3d), arr(n, wp.vec3d), arr(m, wp.vec3d), arr(origin, wp.vec3d),
+                      arr(weight, wp.float64), wp.mat33d(*M[:3, :3].ravel()), wp.vec3d(*M[:3, 3]), int(angular)],
               outputs=[normal, rhs, cost], device=device)
-    depth_w = wp.empty(N, dtype=wp.float64, device=device)
-    wp.launch(constraints.point_pose_depth_weights, dim=N,
-              inputs=[arr(points, wp.vec3d), arr(ci.astype(np.int32), wp.int32), arr(centers, wp.vec3d),
-                      arr(weight, wp.float64), rot, trans],
-              outputs=[depth_w], device=device)
 
     scale = np.abs(A_ref).max()
     np.testing.assert_allclose(normal.numpy(), A_ref, rtol=0, atol=ASSEMBLY_RTOL * scale)
     np.testing.assert_allclose(rhs.numpy(), b_ref, rtol=0, atol=ASSEMBLY_RTOL * np.abs(b_ref).max())
     np.testing.assert_allclose(cost.numpy()[0], c_ref, rtol=ASSEMBLY_RTOL)
-    np.testing.assert_allclose(depth_w.numpy(), w_ref, rtol=ASSEMBLY_RTOL)
     # the normal matrix is symmetric by construction, not by a final mirror
     np.testing.assert_allclose(normal.numpy(), normal.numpy().T, rtol=0, atol=ASSEMBLY_RTOL * scale)
 
 
-def test_reference_rows_are_the_linearisation(rng):
-    """J xi equals the first-order change of X x n - m under M <- exp(xi^) M (3.12)."""
-    N = 5
+@pytest.mark.parametrize("angular", [True, False])
+def test_reference_jacobian_is_the_derivative(rng, angular):
+    """The assembled system is the Gauss-Newton system of the residual: A = J^T J and
+    b = -J^T e with J from central differences of e under M <- exp(xi^) M."""
+    N = 12
     points = rng.normal(size=(N, 3))
-    n, m = g.plucker_from_points(rng.normal(size=(N, 3)), rng.normal(size=(N, 3)))
+    origin = rng.normal(size=(N, 3)) * 4.0
+    n, m = g.plucker_from_points(origin, rng.normal(size=(N, 3)))
     M = g.exp_twist(rng.normal(size=6))
-    xi = rng.normal(size=6) * 1e-6
 
     def residual(Mx):
-        return np.cross(g.transform_points(Mx, points), n) - m
+        X = g.transform_points(Mx, points)
+        f = np.cross(X, n) - m
+        return (f / np.linalg.norm(X - origin, axis=1)[:, None] if angular else f).ravel()
 
-    delta = residual(g.exp_twist(xi) @ M) - residual(M)
-    X = g.transform_points(M, points)
-    Hn = g.hat(n)
-    J = np.concatenate([Hn @ g.hat(X), -Hn], axis=-1)
-    np.testing.assert_allclose(np.einsum("nij,j->ni", J, xi), delta, atol=1e-11)
+    h = 1e-6
+    J = np.stack([(residual(g.exp_twist(h * e) @ M) - residual(g.exp_twist(-h * e) @ M)) / (2 * h)
+                  for e in np.eye(6)], axis=1)
+    A, b, cost = normal_equations_numpy(points, n, m, origin, np.ones(N), M[:3, :3], M[:3, 3], angular=angular)
+    e = residual(M)
+    # central differences: truncation ~ h^2, round-off ~ eps / h ~ 1e-10 relative
+    np.testing.assert_allclose(A, J.T @ J, rtol=1e-6, atol=1e-8 * np.abs(A).max())
+    np.testing.assert_allclose(b, -J.T @ e, rtol=1e-6, atol=1e-8 * np.abs(b).max())
+    np.testing.assert_allclose(cost, e @ e, rtol=1e-12)
 
 
 @pytest.mark.parametrize("k", [1, 2, 4])
@@ -139,7 +135,7 @@ def test_noiseless_recovery(rng, device, k, backend):
 
 def test_plain_metric_system_also_recovers(rng):
     cams, Xm, uv, ci, Mt = _problem(rng, 2)
-    M = estimate_rigid_pose(cams, Xm, uv, ci, init=_start(rng, Mt), depth_weighted=False)
+    M = estimate_rigid_pose(cams, Xm, uv, ci, init=_start(rng, Mt), residual="distance")
     rot_err, trans_err = _errors(M, Mt)
     assert rot_err < ROT_TOL_RAD and trans_err < TRANS_TOL_M
 
@@ -207,6 +203,8 @@ def test_bad_input():
         estimate_rigid_pose(cams, np.where(X == X[0, 0], np.nan, X), uv, ci)
     with pytest.raises(PointPoseError, match="init"):
         estimate_rigid_pose(cams, X, uv, ci, init=np.diag([1.0, 1.0, -1.0, 1.0]))
+    with pytest.raises(PointPoseError, match="residual"):
+        estimate_rigid_pose(cams, X, uv, ci, residual="pixels")
     with pytest.raises(PointPoseError, match="backend"):
         estimate_rigid_pose(cams, X, uv, ci, backend="torch")
 
