@@ -62,9 +62,17 @@ def default_devices() -> list[str]:
     """``["cpu"]`` plus ``"cuda:0"`` when Warp sees a GPU."""
     import warp as wp
 
-    wp.config.quiet = True
+    _quiet(wp)
     wp.init()
     return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+def _quiet(wp) -> None:
+    """Silence Warp's start-up banner and module-load lines (they would interleave the table)."""
+    if hasattr(wp, "LOG_WARNING"):  # warp >= 1.10
+        wp.config.log_level = wp.LOG_WARNING
+    else:
+        wp.config.quiet = True
 
 
 def time_call(
@@ -118,7 +126,7 @@ def environment(devices: Iterable[str]) -> dict:
     try:
         import warp as wp
 
-        wp.config.quiet = True
+        _quiet(wp)
         for d in devices:
             names[d] = wp.get_device(d).name
     except Exception as exc:  # noqa: BLE001 - recorded so the file says why names are missing
@@ -144,9 +152,13 @@ def _fmt_ms(x) -> str:
     return f"{x:.4g}"
 
 
+_TABLE_KEYS = {"bench", "case", "impl", "device", "size", "median_ms", "min_ms", "repeats", "reference_ms", "note"}
+
+
 def print_table(rows: list[dict], file=sys.stdout) -> None:
-    """One aligned table: bench, case, impl, device, size, median ms, min ms, repeats, ref ms."""
-    head = ["bench", "case", "impl", "device", "size", "median ms", "min ms", "n", "ref ms"]
+    """One aligned table: bench, case, impl, device, size, median ms, min ms, repeats, ref ms,
+    and any further keys of a row (accuracy numbers, ...) in a last column."""
+    head = ["bench", "case", "impl", "device", "size", "median ms", "min ms", "n", "ref ms", "other"]
     body = [
         [
             str(r.get("bench", "")),
@@ -158,6 +170,7 @@ def print_table(rows: list[dict], file=sys.stdout) -> None:
             _fmt_ms(r.get("min_ms")),
             str(r.get("repeats", "")),
             _fmt_ms(r.get("reference_ms")),
+            " ".join(f"{k}={_fmt_ms(v) if isinstance(v, float) else v}" for k, v in r.items() if k not in _TABLE_KEYS),
         ]
         for r in rows
     ]
