@@ -76,8 +76,14 @@ def test_resolutions(name):
         assert np.all(np.bincount(m.vertex_segment, minlength=m.n_segments) > 0)
         assert np.allclose(m.skin_weight.sum(1), 1.0, atol=1e-5)
         assert np.all(m.skin_index[m.skin_weight == 0] == 0)
-    # the cut models have an open rim, the full body is closed
+    # the cut models have an open rim, the full body is closed (every edge in two faces)
     assert paper.face_open.any() == (name != "full_body")
+    for m in (paper, full):
+        F = m.faces.astype(np.int64)
+        e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+        counts = np.unique(e[:, 0] * m.n_vertices + e[:, 1], return_counts=True)[1]
+        assert np.all(counts <= 2)
+        assert np.all(counts == 2) == (name == "full_body")
 
 
 def test_axes_limits_and_groups(models):
