@@ -199,12 +199,12 @@ def _run_twins(device, w, v, theta, x, n, m):
 
 def test_warp_geometry_twins(rng, device):
     N = 64
-    # zero (pure translation), the series regime below 1e-4, and regular angles; the band
-    # 1e-4..0.3 is covered by test_warp_exp_twist_t_small_angles below
-    angles = np.concatenate([[0.0, 1e-7, 5e-5], rng.uniform(0.3, 3.0, N - 3)])
+    # zero (pure translation), the series regime below 1e-4, the band just above the series
+    # switch where float32 1 - cos cancels, and regular angles
+    angles = np.concatenate([[0.0, 1e-7, 5e-5, 2e-4, 1e-3, 1e-2, 0.1], rng.uniform(0.0, 3.0, N - 7)])
     w = _random_rotvecs(rng, N, 1.0, 1.0) * angles[:, None]
     v = rng.normal(size=(N, 3))
-    theta = np.concatenate([rng.uniform(-1.5, 1.5, 3), rng.choice([-1, 1], N - 3) * rng.uniform(1.0, 1.5, N - 3)])
+    theta = rng.uniform(-1.5, 1.5, N)
     x = rng.normal(size=(N, 3))
     n, m = g.plucker_from_points(rng.normal(size=(N, 3)), rng.normal(size=(N, 3)))
     hat_w, rot, tR, tt, plv = _run_twins(device, w, v, theta, x, n, m)
