@@ -4,16 +4,19 @@ A boundary pixel is a foreground pixel (mask != 0) with at least one background 
 pixels outside the image count as background, so every contour is closed.
 
 Boundary pixels are written into fixed-capacity buffers (cap per camera) in row-major order
-with a device-side count, in three launches and without a host round trip:
+with a device-side count, without a host round trip. The image is cut into runs of ``RUN``
+pixels of one row, so that every stage is parallel over (batch, camera, row, run):
 
-1. ``count_boundary_rows`` — one thread per (batch, camera, row): boundary pixels per row.
-2. ``scan_boundary_rows`` — one thread per (batch, camera): exclusive prefix sum over the rows,
-   the total, and a stride ``s = ceil(total / cap)`` (1 when everything fits). The kept pixels
-   are those whose row-major rank r has r % s == 0, at slot r / s: a uniform subsample of the
+1. ``count_boundary_runs`` — boundary pixels per run.
+2. An exclusive prefix sum over all runs of all cameras (``wp.utils.array_scan``, a device
+   scan that CUDA graphs can capture).
+3. ``finish_boundary_scan`` — one thread per (batch, camera): the camera's base offset, its
+   total, and a stride ``s = ceil(total / cap)`` (1 when everything fits). The kept pixels are
+   those whose row-major rank r has r % s == 0, at slot r / s: a uniform subsample of the
    contour instead of an arbitrary truncation; ``count = ceil(total / s) <= cap``.
-3. ``write_boundary`` (image silhouettes: pixel positions) or ``write_rim`` (model silhouette:
-   pixel positions, the 3D surface point, its node and segment) — one thread per
-   (batch, camera, row), walking its row from its prefix offset.
+4. ``write_boundary`` (image silhouettes: pixel positions) or ``write_rim`` (model silhouette:
+   pixel positions, the 3D surface point, its node and segment), walking each run from its
+   offset.
 
 Row-major order makes the result deterministic (the same on CPU, CUDA and the NumPy
 reference). Pixel positions are (u, v) = (col, row), the pixel centre in ``Camera``'s
@@ -26,6 +29,9 @@ its nodes are.
 """
 
 import warp as wp
+
+# pixels of one row handled by one thread
+RUN = wp.constant(32)
 
 
 @wp.func
@@ -48,57 +54,62 @@ def is_boundary(mask: wp.array4d(dtype=wp.uint8), batch: int, cam: int, row: int
 
 
 @wp.kernel
-def count_boundary_rows(
+def count_boundary_runs(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) foreground where != 0
     # outputs
-    row_count: wp.array3d(dtype=wp.int32),  # (B, C, H) boundary pixels per row
+    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) boundary pixels per run, R = ceil(W / RUN)
 ):
-    """One thread per (batch, camera, row)."""
-    batch, cam, row = wp.tid()
+    """One thread per (batch, camera, row, run)."""
+    batch, cam, row, run = wp.tid()
     n = int(0)
-    for col in range(mask.shape[3]):
+    col0 = run * RUN
+    for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
         if is_boundary(mask, batch, cam, row, col):
             n += 1
-    row_count[batch, cam, row] = n
+    run_count[batch, cam, row, run] = n
 
 
 @wp.kernel
-def scan_boundary_rows(
-    row_count: wp.array3d(dtype=wp.int32),  # (B, C, H)
+def finish_boundary_scan(
+    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
+    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R) exclusive scan over all runs, flattened
     capacity: int,  # slots per camera in the output buffer
     # outputs
-    row_offset: wp.array3d(dtype=wp.int32),  # (B, C, H) exclusive prefix sum of row_count
+    base: wp.array2d(dtype=wp.int32),  # (B, C) run_offset of the camera's first run
     total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels in the whole image
     stride: wp.array2d(dtype=wp.int32),  # (B, C) keep every stride-th pixel
     count: wp.array2d(dtype=wp.int32),  # (B, C) pixels written, <= capacity
 ):
-    """One thread per (batch, camera); a serial scan over the H rows."""
+    """One thread per (batch, camera)."""
     batch, cam = wp.tid()
-    acc = int(0)
-    for row in range(row_count.shape[2]):
-        row_offset[batch, cam, row] = acc
-        acc += row_count[batch, cam, row]
+    last_row = run_count.shape[2] - 1
+    last_run = run_count.shape[3] - 1
+    b0 = run_offset[batch, cam, 0, 0]
+    n = run_offset[batch, cam, last_row, last_run] + run_count[batch, cam, last_row, last_run] - b0
     s = int(1)
-    if acc > capacity:
-        s = (acc + capacity - 1) / capacity
-    total[batch, cam] = acc
+    if n > capacity:
+        s = (n + capacity - 1) / capacity
+    base[batch, cam] = b0
+    total[batch, cam] = n
     stride[batch, cam] = s
-    count[batch, cam] = (acc + s - 1) / s
+    count[batch, cam] = (n + s - 1) / s
 
 
 @wp.kernel
 def write_boundary(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W)
-    row_offset: wp.array3d(dtype=wp.int32),  # (B, C, H)
+    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
+    base: wp.array2d(dtype=wp.int32),  # (B, C)
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
     # outputs
     uv: wp.array3d(dtype=wp.vec2),  # (B, C, cap) pixel centres (u, v) = (col, row)
 ):
-    """One thread per (batch, camera, row)."""
-    batch, cam, row = wp.tid()
-    rank = row_offset[batch, cam, row]
+    """One thread per (batch, camera, row, run)."""
+    batch, cam, row, run = wp.tid()
+    rank = run_offset[batch, cam, row, run] - base[batch, cam]
     s = stride[batch, cam]
-    for col in range(mask.shape[3]):
+    col0 = run * RUN
+    for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
         if is_boundary(mask, batch, cam, row, col):
             if rank % s == 0:
                 uv[batch, cam, rank / s] = wp.vec2(float(col), float(row))
@@ -108,7 +119,8 @@ def write_boundary(
 @wp.kernel
 def write_rim(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) model silhouette (NodeBuffer.mask)
-    row_offset: wp.array3d(dtype=wp.int32),  # (B, C, H)
+    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
+    base: wp.array2d(dtype=wp.int32),  # (B, C)
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) from kernels.raster.resolve
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2)
@@ -122,11 +134,12 @@ def write_rim(
     node: wp.array3d(dtype=wp.int32),  # (B, C, cap) node (vertex) of each rim pixel
     segment: wp.array3d(dtype=wp.int32),  # (B, C, cap) segment of each rim point
 ):
-    """One thread per (batch, camera, row)."""
-    batch, cam, row = wp.tid()
-    rank = row_offset[batch, cam, row]
+    """One thread per (batch, camera, row, run)."""
+    batch, cam, row, run = wp.tid()
+    rank = run_offset[batch, cam, row, run] - base[batch, cam]
     s = stride[batch, cam]
-    for col in range(mask.shape[3]):
+    col0 = run * RUN
+    for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
         if is_boundary(mask, batch, cam, row, col):
             if rank % s == 0:
                 slot = rank / s

@@ -263,28 +263,33 @@ class NodeBuffer:
 
 
 class _BoundaryScan:
-    """Row counts, offsets, totals and strides shared by the two contour buffers."""
+    """Run counts, offsets, bases, totals and strides shared by the two contour buffers."""
 
-    def __init__(self, batch: int, n_cameras: int, height: int, capacity: int, device):
+    def __init__(self, batch: int, n_cameras: int, height: int, width: int, capacity: int, device):
         if int(capacity) < 1:
             raise RenderError(f"capacity must be >= 1, got {capacity}")
         self.capacity = int(capacity)
         dev = wp.get_device(device)
         self.device = dev
-        self._row_count = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev)
-        self._row_offset = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev)
+        runs = -(-int(width) // int(_contour_module().RUN))
+        self._run_count = wp.zeros((batch, n_cameras, height, runs), dtype=wp.int32, device=dev)
+        self._run_offset = wp.zeros((batch, n_cameras, height, runs), dtype=wp.int32, device=dev)
+        self._base = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._total = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._count = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
 
     def scan(self, mask4: wp.array):
         contour = _contour_module()
-        B, C, H, _ = mask4.shape
-        wp.launch(contour.count_boundary_rows, dim=(B, C, H), inputs=[mask4],
-                  outputs=[self._row_count], device=self.device)
-        wp.launch(contour.scan_boundary_rows, dim=(B, C), inputs=[self._row_count, self.capacity],
-                  outputs=[self._row_offset, self._total, self._stride, self._count],
-                  device=self.device)
+        wp.launch(contour.count_boundary_runs, dim=self._run_count.shape, inputs=[mask4],
+                  outputs=[self._run_count], device=self.device)
+        wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
+        wp.launch(contour.finish_boundary_scan, dim=self._base.shape,
+                  inputs=[self._run_count, self._run_offset, self.capacity],
+                  outputs=[self._base, self._total, self._stride, self._count], device=self.device)
+
+    def offsets(self) -> list:
+        return [self._run_offset, self._base, self._stride]
 
 
 class RimBuffer:
@@ -303,7 +308,7 @@ class RimBuffer:
         nb = node_buffer
         self.node_buffer = nb
         self.batch = nb.batch
-        self._scan = _BoundaryScan(nb.batch, nb.n_cameras, nb.height, capacity, nb.device)
+        self._scan = _BoundaryScan(nb.batch, nb.n_cameras, nb.height, nb.width, capacity, nb.device)
         self.capacity = self._scan.capacity
         shape = (nb.batch, nb.n_cameras, self.capacity)
         dev = nb.device
@@ -339,9 +344,8 @@ class RimBuffer:
         contour = _contour_module()
         bufs = nb.batched
         self._scan.scan(bufs["mask"])
-        B, C, H, _ = bufs["mask"].shape
-        wp.launch(contour.write_rim, dim=(B, C, H),
-                  inputs=[bufs["mask"], self._scan._row_offset, self._scan._stride, bufs["face_id"],
+        wp.launch(contour.write_rim, dim=self._scan._run_count.shape,
+                  inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"],
                           bufs["bary"], bufs["node_id"], nb.vertices4, nb.faces, vertex_segment],
                   outputs=[self._uv, self._points, self._node, self._segment], device=nb.device)
         return self
@@ -368,7 +372,7 @@ class ContourBuffer:
     def __init__(self, n_cameras: int, height: int, width: int, *, capacity: int, device="cpu"):
         self.shape = (int(n_cameras), int(height), int(width))
         self.device = wp.get_device(device)
-        self._scan = _BoundaryScan(1, self.shape[0], self.shape[1], capacity, self.device)
+        self._scan = _BoundaryScan(1, self.shape[0], self.shape[1], self.shape[2], capacity, self.device)
         self.capacity = self._scan.capacity
         self._uv = wp.zeros((1, self.shape[0], self.capacity), dtype=wp.vec2, device=self.device)
 
@@ -391,9 +395,8 @@ class ContourBuffer:
         mask4 = mask.reshape((1,) + self.shape)
         contour = _contour_module()
         self._scan.scan(mask4)
-        C, H, _ = self.shape
-        wp.launch(contour.write_boundary, dim=(1, C, H),
-                  inputs=[mask4, self._scan._row_offset, self._scan._stride],
+        wp.launch(contour.write_boundary, dim=self._scan._run_count.shape,
+                  inputs=[mask4, *self._scan.offsets()],
                   outputs=[self._uv], device=self.device)
         return self
 

@@ -20,7 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def contact_sheet(seq: Path, frames, *, tile_width: int = 328) -> np.ndarray:
+def contact_sheet(seq: Path, frames, *, tile_width: int = 250) -> np.ndarray:
     """BGR image: rows = cameras, columns = ``frames`` of the sequence folder ``seq``."""
     meta = json.loads((seq / "meta.json").read_text())
     rows = []
@@ -59,7 +59,7 @@ def main(argv=None) -> int:
                 shown[-1] = bad["frame"]
         sheet = contact_sheet(Path(tmp), sorted(shown))
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(args.out, sheet)
+    cv2.imwrite(args.out, sheet, [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]}) frames {sorted(shown)}")
     return 0
 
