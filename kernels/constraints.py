@@ -136,6 +136,8 @@ def chain_rows(
     M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation
     M_t: wp.array(dtype=wp.vec3),  # (B,) root translation
     pivot_rest: wp.vec3,  # centre of the root rotation in the model frame (conditioning)
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices (for the rim's surface normal)
+    tangent_weight: float,  # weight of the residual along the contour (1 = isotropic (3.2))
     # outputs
     A: wp.array3d(dtype=wp.float32),  # (B, 3 * C * NP, n_dofs) constraint rows
     rhs: wp.array2d(dtype=wp.float32),  # (B, 3 * C * NP) -(X x n - m)
@@ -166,7 +168,20 @@ def chain_rows(
     w = cam_weight[b, c]
     X = rim_point[b, c, j]
     n = pair_n[b, c, p]
-    res = wp.cross(X, n) - pair_m[b, c, p]
+    # Anisotropic weight W = I - (1 - a) N N^T: the offset of X from the ray appears in
+    # X x n - m rotated by 90 deg about n, so its component along the contour (tangential,
+    # where nearest-point pairs slide) lies along the rim's surface normal N (perpendicular
+    # to the ray). a < 1 gives point-to-plane-like rows that converge in fewer iterations.
+    fv = faces[f]
+    p0 = vertices[b, fv[0]]
+    N = wp.cross(vertices[b, fv[1]] - p0, vertices[b, fv[2]] - p0)
+    N = N - wp.dot(N, n) * n
+    ln = wp.length(N)
+    Wm = wp.identity(n=3, dtype=float)
+    if ln > 1.0e-12:
+        N = N / ln
+        Wm = Wm - (1.0 - tangent_weight) * wp.outer(N, N)
+    res = Wm @ (wp.cross(X, n) - pair_m[b, c, p])
     for r in range(3):
         rhs[b, row + r] = -w * res[r]
     # root twist about the pivot
@@ -174,14 +189,13 @@ def chain_rows(
     for k in range(3):
         e = wp.vec3(0.0)
         e[k] = 1.0
-        colr = wp.cross(wp.cross(e, Xc), n)
-        colt = wp.cross(e, n)
+        colr = Wm @ wp.cross(wp.cross(e, Xc), n)
+        colt = Wm @ wp.cross(e, n)
         for r in range(3):
             A[b, row + r, k] = w * colr[r]
             A[b, row + r, 3 + k] = w * colt[r]
     b12 = bary[b, c, py, px]
     bw = wp.vec3(1.0 - b12[0] - b12[1], b12[0], b12[1])
-    fv = faces[f]
     for corner in range(3):
         v = fv[corner]
         for s in range(skin_index.shape[1]):
@@ -197,7 +211,7 @@ def chain_rows(
                     jj = chain[seg, k]
                     if jj < 0:
                         break
-                    col = wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
+                    col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
                     for r in range(3):
                         A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
     wp.atomic_add(n_used, b, 1)

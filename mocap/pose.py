@@ -49,6 +49,9 @@ class SolverOptions:
         damping_abs: absolute diagonal term; joints without correspondences keep their value.
         max_step: largest change of any angle (rad) or translation (m) in one step.
         prior_weight: temporal-smoothness weight pulling joint angles to the prediction.
+        tangent_weight: weight of the residual component along the contour; the paper's
+            point-line constraint (3.2) is 1, smaller values let pairs slide along the
+            contour as point-to-plane ICP does, which converges in fewer iterations.
     """
 
     k_median: float = 3.0
@@ -58,6 +61,7 @@ class SolverOptions:
     damping_abs: float = 1e-7
     max_step: float = 0.25
     prior_weight: float = 1e-6
+    tangent_weight: float = 0.3
 
 
 class ChainSolver:
@@ -131,7 +135,7 @@ class ChainSolver:
                   outputs=[self.img_n, self.img_m], device=self.device)
 
     def step(self, cams, img_count, rim_point, rim_uv, rim_count, face_id, bary, cam_weight,
-             R_post, t_post, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t):
+             R_post, t_post, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t, vertices):
         """One linear step (launches only). Updates ``M_R``, ``M_t`` and ``theta`` in place."""
         B, C, NI, NR = self.shape
         o = self.options
@@ -152,7 +156,7 @@ class ChainSolver:
                   inputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold,
                           cam_weight, rim_point, rim_uv, face_id, bary, self.faces, self.face_open,
                           self.rest_vertices, self.segment_joint, R_post, t_post, self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t,
-                          wp.vec3(*pivot_rest)],
+                          wp.vec3(*pivot_rest), vertices, float(o.tangent_weight)],
                   outputs=[self.A, self.rhs, self.n_used], device=dev)
         wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                   inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
@@ -202,7 +206,8 @@ def match_pairs_numpy(img_n, img_m, img_count, rim_point, rim_count, R, t, focal
 
 def chain_rows_numpy(pair_rim, pair_n, pair_m, pair_dist, threshold, cam_weight, rim_point,
                      rim_face, rim_bary, faces, face_open, rest_vertices, T_segment, skin_index,
-                     skin_weight, chain, axis_w, point_w, pivot, n_dofs):
+                     skin_weight, chain, axis_w, point_w, pivot, n_dofs, vertices=None,
+                     tangent_weight=1.0):
     """Reference of ``constraints.chain_rows`` for one problem (arrays without the B axis).
     ``rim_face`` (C, NR) and ``rim_bary`` (C, NR, 3) are the node-buffer face and
     barycentrics at each rim pixel; ``T_segment`` (S, 4, 4) the segments' transforms."""
@@ -223,10 +228,18 @@ def chain_rows_numpy(pair_rim, pair_n, pair_m, pair_dist, threshold, cam_weight,
             row = (c * NP + p) * 3
             X = rim_point[c, j].astype(np.float64)
             n = pair_n[c, p].astype(np.float64)
-            r[row : row + 3] = -w * (np.cross(X, n) - pair_m[c, p])
+            Wm = np.eye(3)
+            if vertices is not None and tangent_weight != 1.0:
+                p0, p1, p2 = (np.asarray(vertices[k], np.float64) for k in faces[f])
+                N = np.cross(p1 - p0, p2 - p0)
+                N = N - (N @ n) * n
+                if np.linalg.norm(N) > 1e-12:
+                    N /= np.linalg.norm(N)
+                    Wm = Wm - (1.0 - tangent_weight) * np.outer(N, N)
+            r[row : row + 3] = -w * (Wm @ (np.cross(X, n) - pair_m[c, p]))
             for k in range(3):
-                A[row : row + 3, k] = w * np.cross(np.cross(eye[k], X - pivot), n)
-                A[row : row + 3, 3 + k] = w * np.cross(eye[k], n)
+                A[row : row + 3, k] = w * (Wm @ np.cross(np.cross(eye[k], X - pivot), n))
+                A[row : row + 3, 3 + k] = w * (Wm @ np.cross(eye[k], n))
             for corner in range(3):
                 v = faces[f, corner]
                 for s in range(skin_index.shape[1]):
@@ -238,7 +251,7 @@ def chain_rows_numpy(pair_rim, pair_n, pair_m, pair_dist, threshold, cam_weight,
                     for jj in chain[seg]:
                         if jj < 0:
                             break
-                        col = np.cross(np.cross(axis_w[jj], Xs - point_w[jj]), n)
+                        col = Wm @ np.cross(np.cross(axis_w[jj], Xs - point_w[jj]), n)
                         A[row : row + 3, 6 + jj] += ws * col
             used += 1
     return A, r, used

@@ -304,7 +304,7 @@ class Tracker:
             self.solver.step(self.dcams, self.img_count, rim._points, rim._uv, rim._scan._count,
                              self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
                              out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest, self.theta,
-                             self.theta_prior, self.M_R, self.M_t)
+                             self.theta_prior, self.M_R, self.M_t, out.vertices)
             if is_cpu and h == sched[-1] and it % 3 == 0:
                 if float(self.solver.step_norm.numpy()[0]) < cfg.tol:
                     break

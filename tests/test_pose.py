@@ -125,6 +125,12 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     model = dataclasses.replace(load_model("upper_torso"), morphs=[])
     M, theta, posed, faces, bary, n_dir, m = _setup(model, rng, n=50)
     X = _point(model, M, theta, faces, bary)
+    # rays graze the surface as at a rim: perpendicular to the face normal
+    P = posed.vertices[model.faces[faces]]
+    Nf = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    n_dir = np.cross(Nf, rng.normal(size=Nf.shape))
+    n_dir /= np.linalg.norm(n_dir, axis=1, keepdims=True)
+    m = np.cross(X + rng.normal(0, 0.01, X.shape), n_dir)
     n = len(faces)
     C, H, W = 1, 4, 64  # rim pixel p sits at (u, v) = (p, 1) of a tiny node buffer
     face_id = -np.ones((1, C, H, W), np.int32)
@@ -162,11 +168,13 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
         _wp(posed.points[None].astype(np.float32), wp.vec3, device),
         _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
         wp.vec3(*pivot.astype(np.float32)),
+        _wp(posed.vertices[None].astype(np.float32), wp.vec3, device), 0.3,
     ], outputs=[A, rhs, used], device=device)
     A_ref, r_ref, used_ref = chain_rows_numpy(
         np.arange(n)[None], n_dir[None], m[None], pair_dist[None], thr[0], np.ones(1), X[None],
         faces[None], bary[None], model.faces, model.face_open, model.rest_vertices, Tseg, idx, w,
-        model.chain, posed.solver_axes, posed.points, pivot_w, n_dofs)
+        model.chain, posed.solver_axes, posed.points, pivot_w, n_dofs, vertices=posed.vertices.astype(np.float32),
+        tangent_weight=0.3)
     assert int(used.numpy()[0]) == used_ref == int((pair_dist <= 7.0).sum())
     np.testing.assert_allclose(A.numpy()[0], A_ref, atol=_F32_ROWS)
     np.testing.assert_allclose(rhs.numpy()[0], r_ref, atol=_F32_ROWS)
