@@ -233,17 +233,29 @@ def jfa_finish(
 @wp.kernel
 def hist_accumulate(
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
-    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance, pixels
+    margin: float,  # weight ramps from 0 at the contour to 1 at this distance, pixels (0: all 1)
+    band: float,  # background pixels farther than this from the contour are left out, pixels (0: none)
     # outputs
-    hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) counts, zeroed by the caller
+    hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) weighted counts, zeroed by the caller
 ):
-    """E-step of the EM re-estimation: each pixel counts in the histogram of the region it
-    is currently assigned to (Phi > 0: region 0). One thread per (camera, pixel)."""
+    """E-step of the EM re-estimation: each pixel counts in the histogram of the region it is
+    currently assigned to (Phi > 0: region 0), weighted by its confidence min(|Phi| / margin, 1):
+    pixels next to the contour are the ones whose side is in doubt. With ``band`` > 0 the
+    background density is that of the surroundings of the contour (the pixels a moving contour
+    can reach), not of the whole image. One thread per (camera, pixel)."""
     cam, row, col = wp.tid()
+    p = phi[cam, row, col]
     region = 1
-    if phi[cam, row, col] > 0.0:
+    if p > 0.0:
         region = 0
-    wp.atomic_add(hist, cam, region, bin_index[cam, row, col], 1.0)
+    w = float(1.0)
+    if margin > 0.0:
+        w = wp.min(wp.abs(p) / margin, 1.0)
+    if region == 1 and band > 0.0 and p < -band:
+        w = 0.0
+    if w > 0.0:
+        wp.atomic_add(hist, cam, region, bin_index[cam, row, col], w)
 
 
 @wp.kernel
@@ -308,7 +320,7 @@ def evolve_step(
     nu: float,  # curvature weight of (4.19)
     eps: float,  # Heaviside width, pixels
     clip: float,  # bound on |log p1/p2|, nats
-    shape_lambda: float,  # weight of the shape term (0: off)
+    shape_lambda: float,  # weight of the shape term, nats per pixel of prior distance (0: off)
     # outputs
     phi_out: wp.array3d(dtype=wp.float32),  # (C, H, W)
 ):
@@ -316,16 +328,18 @@ def evolve_step(
     (camera, pixel).
 
     (4.20): dPhi/dt = H'(Phi) (log p1/p2 + nu div(grad Phi / |grad Phi|)).
-    Shape term: descent on lambda/2 sum (H(Phi) - H(Phi_prior))^2 adds
-    lambda (H(Phi_prior) - H(Phi)) inside the bracket, a pull of at most lambda nats toward
-    the prior silhouette."""
+    Shape term: the energy -sum s H(Phi) with s = clamp(lambda Phi_prior, -clip, clip) adds s
+    inside the bracket: a pull toward the prior silhouette that grows with the distance from
+    it, so a region of the person's colours touching the silhouette (clutter) is annexed only
+    up to the distance where the pull outweighs log p1/p2, while next to the prior contour
+    (where the true contour is) the pull is ~0."""
     cam, row, col = wp.tid()
     p = phi[cam, row, col]
     b = bin_index[cam, row, col]
     ratio = wp.clamp(log_p[cam, 0, b] - log_p[cam, 1, b], -clip, clip)
     force = ratio + nu * curvature(phi, cam, row, col, 1.0)
     if shape_lambda > 0.0:
-        force += shape_lambda * (heaviside(prior_phi[cam, row, col], eps) - heaviside(p, eps))
+        force += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
     phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
 
 
@@ -356,8 +370,7 @@ def energy_terms(
     grad_h = heaviside_prime(p, eps) * wp.sqrt(fx * fx + fy * fy)
     e = -(hp * ratio + lp2) + nu * grad_h
     if shape_lambda > 0.0:
-        dh = hp - heaviside(prior_phi[cam, row, col], eps)
-        e += 0.5 * shape_lambda * dh * dh
+        e -= wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip) * hp
     wp.atomic_add(energy, iteration, cam, e)
 
 

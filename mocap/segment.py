@@ -26,9 +26,15 @@ conversion keeps the binning a pure integer operation on the camera's bytes. Gre
 a 1-D histogram of ``bins`` levels (the paper's grey-value histograms).
 
 Additions to the paper:
-- a shape term ``lambda/2 sum (H(Phi) - H(Phi_prior))^2`` pulling toward the prior mask (by
-  default the initial mask), so clutter with the person's colours far from the prediction
-  is not annexed; its pull is at most ``shape_lambda`` nats per pixel;
+- a shape term ``-sum clamp(lambda Phi_prior, -clip, clip) H(Phi)`` pulling toward the prior
+  mask (by default the initial mask, i.e. the prediction): its pull grows by ``shape_lambda``
+  nats per pixel of distance from the prior contour, so clutter of the person's colours that
+  touches the silhouette is annexed only a few pixels deep, while at the prior contour, where
+  the true one is expected, it is ~0;
+- the histograms weigh each pixel by ``min(|Phi| / hist_margin, 1)`` (the pixels next to the
+  contour are those whose side is in doubt: a dilated initial mask otherwise puts its
+  background ring into p1), and p2 is estimated from the background within ``bg_band``
+  pixels of the contour (the surroundings that a moving contour competes with);
 - the log ratio is clipped to +-``clip`` nats so that one step moves the contour by at most
   ``dt * clip / (pi * eps)`` pixels;
 - a stopping rule: every ``check_every`` iterations, stop once at most ``tol`` times the
@@ -76,27 +82,34 @@ class SegmentConfig:
     hist_sigma: standard deviation of the Gaussian smoothing of the histograms, bins.
     reinit_every: re-initialise Phi to a signed distance every this many iterations.
     hist_every: re-estimate p1, p2 (EM) every this many iterations.
-    shape_lambda: weight of the shape term toward the prior mask (0: off), nats.
+    shape_lambda: weight of the shape term toward the prior mask (0: off), nats per pixel of
+        signed distance from the prior contour.
     tol: stop when at most tol * contour length pixels changed side over ``check_every``
         iterations in every camera (0: run all iterations).
     check_every: iterations between two checks of the stopping rule.
     clip: bound on |log p1/p2|, nats.
     floor: fraction of the uniform density mixed into p1, p2 (keeps log p finite).
+    hist_margin: a pixel's histogram weight ramps from 0 at the contour to 1 at this
+        distance, pixels (0: every pixel weighs 1).
+    bg_band: p2 is estimated from background pixels within this distance of the contour,
+        pixels (0: the whole background).
     """
 
     iterations: int = 100
-    nu: float = 0.5
+    nu: float = 1.5
     dt: float = 1.0
-    eps: float = 1.0
+    eps: float = 2.0
     bins: int = 16
     hist_sigma: float = 1.0
     reinit_every: int = 10
     hist_every: int = 10
-    shape_lambda: float = 0.1
+    shape_lambda: float = 0.05
     tol: float = 0.01
     check_every: int = 10
     clip: float = 4.0
     floor: float = 0.01
+    hist_margin: float = 8.0
+    bg_band: float = 50.0
 
     def __post_init__(self):
         ints = ("iterations", "reinit_every", "hist_every", "check_every")
@@ -107,7 +120,7 @@ class SegmentConfig:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0.0):
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number > 0")
-        for name in ("nu", "hist_sigma", "shape_lambda", "tol"):
+        for name in ("nu", "hist_sigma", "shape_lambda", "tol", "hist_margin", "bg_band"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0.0):
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number >= 0")
@@ -270,7 +283,9 @@ class SegmentState:
         nb = self.n_bins
         h_cur, h_other = self._hist
         h_cur.zero_()
-        wp.launch(K.hist_accumulate, dim=self.shape, inputs=[self.bin_index, self.phi], outputs=[h_cur],
+        cfg = self.config
+        wp.launch(K.hist_accumulate, dim=self.shape,
+                  inputs=[self.bin_index, self.phi, cfg.hist_margin, cfg.bg_band], outputs=[h_cur],
                   device=self.device)
         if self._taps is not None:
             radius = (self._taps.shape[0] - 1) // 2

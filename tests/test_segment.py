@@ -57,13 +57,16 @@ def ref_bins(image, bins):
     return im.astype(np.int32)
 
 
-def ref_log_density(bin_index, phi, bins, n_bins, sigma, floor, colour):
+def ref_log_density(bin_index, phi, bins, n_bins, sigma, floor, colour, margin, band):
     C = phi.shape[0]
     hist = np.zeros((C, 2, n_bins))
+    w = np.minimum(np.abs(phi.astype(np.float64)) / margin, 1.0) if margin > 0 else np.ones(phi.shape)
+    if band > 0:
+        w = np.where(phi < -band, 0.0, w)
     for c in range(C):
         inside = phi[c] > 0
-        hist[c, 0] = np.bincount(bin_index[c][inside], minlength=n_bins)
-        hist[c, 1] = np.bincount(bin_index[c][~inside], minlength=n_bins)
+        hist[c, 0] = np.bincount(bin_index[c][inside], weights=w[c][inside], minlength=n_bins)
+        hist[c, 1] = np.bincount(bin_index[c][~inside], weights=w[c][~inside], minlength=n_bins)
     if sigma > 0:
         shape = (C, 2, bins, bins, bins) if colour else (C, 2, bins)
         h = hist.reshape(shape)
@@ -86,7 +89,7 @@ def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam):
     ratio = np.clip(log_p[cam, 0, bin_index] - log_p[cam, 1, bin_index], -clip, clip)
     force = ratio + nu * ref_curvature(phi)
     if lam > 0:
-        force += lam * (ref_heaviside(prior_phi, eps) - ref_heaviside(phi64, eps))
+        force += np.clip(lam * prior_phi, -clip, clip)
     return phi64 + dt * ref_heaviside_prime(phi64, eps) * force
 
 
@@ -102,7 +105,7 @@ def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam):
     hp = ref_heaviside(phi64, eps)
     e = -(hp * ratio + lp2) + nu * ref_heaviside_prime(phi64, eps) * np.hypot(fx, fy)
     if lam > 0:
-        e += 0.5 * lam * (hp - ref_heaviside(prior_phi, eps)) ** 2
+        e -= np.clip(lam * prior_phi, -clip, clip) * hp
     return e.reshape(C, -1).sum(axis=1)
 
 
@@ -232,17 +235,18 @@ def test_evolve_step_matches_numpy(device, rng):
 @pytest.mark.parametrize("colour", [True, False])
 def test_histograms_match_numpy(device, rng, colour):
     C, H, W = 2, 20, 26
-    cfg = SegmentConfig(bins=8 if colour else 32, hist_sigma=1.3, floor=0.02)
+    cfg = SegmentConfig(bins=8 if colour else 32, hist_sigma=1.3, floor=0.02, hist_margin=1.5, bg_band=3.0)
     state = Segmenter(cfg, device=device).bind(C, H, W, channels=3 if colour else 1)
     shape = (C, H, W, 3) if colour else (C, H, W)
     image = rng.integers(0, 256, shape).astype(np.uint8)
-    phi = rng.normal(0, 2, (C, H, W)).astype(np.float32)
+    phi = rng.normal(0, 3, (C, H, W)).astype(np.float32)
     phi[1] = -1.0  # camera 1: empty foreground, so its p1 is the uniform density
     state.set_images(wp.array(image, dtype=wp.uint8, device=device))
     np.testing.assert_array_equal(state.bin_index.numpy(), ref_bins(image, cfg.bins))
     wp.copy(state.phi, wp.array(phi, device=device))
     state.update_histograms()
-    ref = ref_log_density(ref_bins(image, cfg.bins), phi, cfg.bins, state.n_bins, cfg.hist_sigma, cfg.floor, colour)
+    ref = ref_log_density(ref_bins(image, cfg.bins), phi, cfg.bins, state.n_bins, cfg.hist_sigma, cfg.floor, colour,
+                          cfg.hist_margin, cfg.bg_band)
     np.testing.assert_allclose(state.log_p.numpy(), ref, rtol=_HIST_RTOL, atol=_HIST_RTOL)
     np.testing.assert_allclose(state.log_p.numpy()[1, 0], -math.log(state.n_bins), rtol=_HIST_RTOL)
 
