@@ -50,6 +50,8 @@ __all__ = [
     "bvh_to_centres",
     "Retargeted",
     "retarget_bvh",
+    "scale_centres_to_model",
+    "STANDARD_CENTRES",
 ]
 
 STANDARD_CENTRES = (
@@ -77,7 +79,7 @@ def _sided(table: dict) -> dict:
 #: centre or guide name -> BVH joint (or ``<joint>_End``) name, per naming scheme
 SCHEMES = {
     "cmu_asf": _sided({
-        "pelvis": "Hips", "spine": "Chest", "neck": "lowerneck", "head": "Head", "head_top": "Head_End",
+        "pelvis": "Hips", "spine": "Chest", "neck": "Neck", "head": "Head", "head_top": "Head_End",
         "l_shoulder": "{L}Shoulder", "l_elbow": "{L}Elbow", "l_wrist": "{L}Wrist",
         "l_hand": "{Lc}Fingers", "l_thumb": "{Lc}Thumb_End",
         "l_hip": "{L}Hip", "l_knee": "{L}Knee", "l_ankle": "{L}Ankle",
@@ -201,7 +203,7 @@ def bvh_to_centres(motion, *, fps: float | None = None, frames=None, required=ST
         if not fps > 0:
             raise RetargetError(f"fps must be positive, got {fps}")
         duration = (len(src) - 1) * motion.frame_time
-        times = np.arange(0.0, duration + 0.5 / fps, 1.0 / fps)
+        times = np.arange(0.0, duration + 1e-9, 1.0 / fps)  # only times inside the clip
         src = src[np.clip(np.round(times / motion.frame_time).astype(np.int64), 0, len(src) - 1)]
         out_fps = float(fps)
     else:
@@ -238,4 +240,221 @@ def bvh_to_centres(motion, *, fps: float | None = None, frames=None, required=ST
         names=names, positions=P, fps=out_fps, frames=src.astype(np.int64), rest=R0, scheme=scheme,
         unit=unit, metres_per_unit=scale, up_axis=("+" if sign > 0 else "-") + "XYZ"[axis],
         to_world=to_world, floor_offset_m=floor, source=motion.source,
+    )
+
+
+# ---------------------------------------------------------------------- retargeting
+# limb chains rebuilt with the model's segment lengths: (parent, child) in order
+_CHAINS = (
+    ("spine", "neck"), ("neck", "head"), ("head", "head_top"), ("neck", "l_shoulder"), ("neck", "r_shoulder"),
+    ("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"), ("l_wrist", "l_hand"),
+    ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"), ("r_wrist", "r_hand"),
+    ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("l_ankle", "l_toe_end"),
+    ("r_hip", "r_knee"), ("r_knee", "r_ankle"), ("r_ankle", "r_toe_end"),
+)
+# centres on the model's pelvis segment, placed as one rigid body
+_PELVIS = ("pelvis", "spine", "l_hip", "r_hip")
+# guide points: model segment and how its rest point is read from the segment's vertices
+# (BVH hand ends lie on the forearm axis, so they say nothing about forearm twist and a
+# hand guide only drags the twist to a limit: left out)
+_GUIDES = {"head_top": ("head", "top"), "l_toe_end": ("l_foot", "front"), "r_toe_end": ("r_foot", "front")}
+_FRONT_DEPTH = 0.03  # m: the toe guide is the centroid of the foot's front 3 cm
+_GUIDE_WEIGHT = 0.2  # guides fix directions the centres leave open; landmarks differ more
+_STANDING_PERCENTILE = 10.0  # of the lowest ankle's height: the standing ankle height
+
+
+@dataclass
+class Retargeted:
+    """A BVH motion fitted by a body model."""
+
+    M: np.ndarray  # (F, 4, 4) float64, root motion per frame
+    theta: np.ndarray  # (F, J) float64, radians, joint angles per frame (within the model's limits)
+    centres: np.ndarray  # (F, Nm, 3) float64, metres, the model's centres (model.centre_names order)
+    names: list  # (Nm,) the model's centre names
+    fps: float  # frames per second
+    target_centres: np.ndarray  # (F, Nm, 3) float64, metres, the BVH's centres at the model's size
+    mean_distance_mm: np.ndarray  # (F,) float64, mm, mean over centres of |centres - target_centres|
+    guide_names: list  # (G,) guide points that were fitted
+    target_guides: np.ndarray  # (F, G, 3) float64, metres, their targets
+    source: MappedCentres  # the BVH centres in metres before scaling to the model
+    scale: float  # uniform trunk scale applied to the BVH (model size / BVH size)
+    residual_mm: np.ndarray  # (F,) float64, mm, weighted RMS residual of the fit (guides included)
+
+    def centre(self, name: str) -> np.ndarray:
+        """(F, 3) positions of one model centre."""
+        return self.centres[:, self.names.index(name)]
+
+
+def _guide_points(model) -> list:
+    from mocap.model.ik import Guide
+
+    out = []
+    for name, (segment, how) in _GUIDES.items():
+        if segment not in model.segment_names:
+            continue
+        s = model.segment_names.index(segment)
+        V = model.rest_vertices[model.vertex_segment == s].astype(np.float64)
+        if len(V) == 0:
+            continue
+        if how == "top":
+            p = V[np.argmax(V[:, 2])]
+        elif how == "front":  # the model faces -Y
+            p = V[V[:, 1] < V[:, 1].min() + _FRONT_DEPTH].mean(axis=0)
+        else:
+            p = V.mean(axis=0)
+        out.append(Guide(name, s, tuple(float(x) for x in p)))
+    return out
+
+
+def _unit(v):
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+
+
+def _min_rotation(a, b) -> np.ndarray:
+    """(..., 3, 3) the smallest rotation taking unit ``a`` (3,) to unit ``b`` (..., 3)."""
+    from mocap.geometry import exp_so3
+
+    axis = np.cross(a, b)
+    s = np.linalg.norm(axis, axis=-1, keepdims=True)
+    c = np.sum(a * b, axis=-1, keepdims=True)
+    return exp_so3(axis / np.maximum(s, 1e-12) * np.arctan2(s, c))
+
+
+def _pelvis_frame(l_hip, r_hip, up_hint):
+    """(..., 3, 3) columns: left (hip axis), forward-ish, up (orthogonalised hint)."""
+    ex = l_hip - r_hip
+    ex = ex / np.linalg.norm(ex, axis=-1, keepdims=True)
+    ez = up_hint - np.sum(up_hint * ex, axis=-1, keepdims=True) * ex
+    ez = ez / np.linalg.norm(ez, axis=-1, keepdims=True)
+    ey = np.cross(ez, ex)
+    return np.stack([ex, ey, ez], axis=-1)
+
+
+def _height_ref(points: dict) -> float:
+    """Hip-to-head height (or hip-to-ankle where there is no head) at a rest pose."""
+    mid = 0.5 * (points["l_hip"] + points["r_hip"])
+    if "head" in points:
+        return float(points["head"][2] - mid[2])
+    return float(mid[2] - 0.5 * (points["l_ankle"][2] + points["r_ankle"][2]))
+
+
+def scale_centres_to_model(model, src: MappedCentres) -> tuple[dict, float]:
+    """Targets {name: (F, 3)} for the model's centres and guides, and the trunk scale.
+
+    The BVH's mid-hip point is scaled uniformly by the ratio of hip-to-head heights at the
+    rest poses (so strides scale with the body). Pelvis, spine and hips are placed where the
+    model has them, turned by the rotation of the BVH's pelvis frame (its hip axis, and
+    its hips-to-spine direction as up) away from the BVH's rest pose, because BVH
+    skeletons put their root and lower spine at other landmarks and their hips at other
+    widths. Everything else -- neck from the spine, head and
+    shoulders from the neck, arms, legs and guides -- is rebuilt outward along the BVH's
+    own segment directions with the model's segment lengths, so joint angles survive the
+    change of proportions. Finally the motion is shifted vertically so the standing ankle
+    height matches the model's.
+    """
+    model_rest = {n: model.centre_rest[k].astype(np.float64) for k, n in enumerate(model.centre_names)}
+    for g in _guide_points(model):
+        model_rest[g.name] = np.asarray(g.rest)
+    have = {n: src.positions[:, k] for k, n in enumerate(src.names)}
+    src_rest = {n: src.rest[k] for k, n in enumerate(src.names)}
+    for need in ("l_hip", "r_hip"):
+        if need not in model_rest:
+            raise RetargetError(f"model {model.name!r} has no {need}; retargeting needs both hips")
+    if "head" in model_rest and "head" in src_rest:
+        s = _height_ref(model_rest) / _height_ref(src_rest)
+    elif all(k in model_rest and k in src_rest for k in ("l_ankle", "r_ankle")):
+        s = _height_ref({k: v for k, v in model_rest.items() if k != "head"}) / _height_ref(
+            {k: v for k, v in src_rest.items() if k != "head"})
+    else:
+        raise RetargetError(f"model {model.name!r}: need a head or both ankles to size the BVH skeleton")
+
+    # the pelvis segment (pelvis, spine, hips) as a rigid body: the BVH's mid-hip point
+    # (scaled) and the rotation of the BVH's pelvis frame away from its own rest pose
+    # (skeletons tilt their hips-to-spine line differently; both rests stand upright)
+    mid_src = 0.5 * (have["l_hip"] + have["r_hip"])
+    rest_mid = 0.5 * (src_rest["l_hip"] + src_rest["r_hip"])
+    if "spine" in have:
+        frame = _pelvis_frame(have["l_hip"], have["r_hip"], have["spine"] - mid_src)
+        frame0 = _pelvis_frame(src_rest["l_hip"], src_rest["r_hip"], src_rest["spine"] - rest_mid)
+    else:
+        up = np.array([0.0, 0.0, 1.0])
+        frame = _pelvis_frame(have["l_hip"], have["r_hip"], np.broadcast_to(up, mid_src.shape))
+        frame0 = _pelvis_frame(src_rest["l_hip"], src_rest["r_hip"], up)
+    R_pelvis = frame @ frame0.T
+    m_mid = 0.5 * (model_rest["l_hip"] + model_rest["r_hip"])
+    out = {}
+    for name in _PELVIS:
+        if name in model_rest:
+            out[name] = s * mid_src + np.einsum("fij,j->fi", R_pelvis, model_rest[name] - m_mid)
+    if "spine" not in out:
+        # the upper body hangs from the neck when the model has no spine centre
+        if "neck" in have and "neck" in model_rest:
+            out["neck"] = s * have["neck"]
+    for parent, child in _CHAINS:
+        if child in have and child in model_rest and parent in out and parent in have and child not in out:
+            d = _unit(have[child] - have[parent])
+            rest_vec = model_rest[child] - model_rest[parent]
+            if child in _GUIDES:
+                # guide landmarks differ (a BVH head end points straight up, the model's
+                # head top sits forward): carry the model's rest vector by the rotation
+                # that takes the BVH's rest direction to its current one
+                out[child] = out[parent] + _min_rotation(_unit(src_rest[child] - src_rest[parent]), d) @ rest_vec
+            else:
+                out[child] = out[parent] + d * np.linalg.norm(rest_vec)
+    if "l_ankle" in out and "r_ankle" in out and "l_ankle" in model_rest:
+        low = np.minimum(out["l_ankle"][:, 2], out["r_ankle"][:, 2])
+        dz = 0.5 * (model_rest["l_ankle"][2] + model_rest["r_ankle"][2]) - np.percentile(low, _STANDING_PERCENTILE)
+        for v in out.values():
+            v[:, 2] += dz
+    return out, s
+
+
+def retarget_bvh(model, path_or_motion, *, fps: float | None = 30.0, frames=None, max_iter: int = 30,
+                 prior: float | None = None, guides=()) -> Retargeted:
+    """Fit ``model`` to a BVH motion: per-frame root motion, joint angles and centres.
+
+    ``path_or_motion``: a BVH path, a :class:`BVHMotion` or a :class:`MappedCentres`.
+    ``fps``: output rate (nearest source frames; None keeps the file's rate). ``frames``:
+    source frames to use (slice or indices) before resampling. ``max_iter``: solver
+    iterations per frame; ``prior`` the pull toward the previous frame (m^2/rad^2, default
+    that of :func:`~mocap.model.ik.fit_joint_centres`). ``guides``: names from
+    ``GUIDE_NAMES`` to fit as well where model and file have them (weight 0.2).
+
+    No guide is fitted by default: on the shared CMU files the hand ends lie on the
+    forearm axis and the head end on the neck-head line, so they carry no forearm twist or
+    head yaw, and head-top and toe landmarks differ enough between skeletons that fitting
+    them drove neck rotation and ankle inversion to their limits. Axial rotations (forearm
+    twist, head yaw, hip rotation with a straight knee) and the ankles then stay at their
+    previous-frame values (the rest pose), as the tracker expects from joint centres alone.
+    """
+    from mocap.model.ik import fit_joint_centres
+
+    required = tuple(c for c in STANDARD_CENTRES if c in model.centre_names)
+    if isinstance(path_or_motion, MappedCentres):
+        src = path_or_motion
+        missing = [c for c in required if c not in src.names]
+        if missing:
+            raise RetargetError(f"{src.source}: the mapped centres lack {missing} that model {model.name!r} needs")
+    else:
+        src = bvh_to_centres(path_or_motion, fps=fps, frames=frames, required=required)
+    targets, s = scale_centres_to_model(model, src)
+    unknown = [g for g in guides if g not in GUIDE_NAMES]
+    if unknown:
+        raise RetargetError(f"unknown guide points {unknown}; choose from {GUIDE_NAMES}")
+    guides = [g for g in _guide_points(model) if g.name in targets and g.name in guides]
+    centre_names = [c for c in model.centre_names if c in targets]
+    names = centre_names + [g.name for g in guides]
+    T = np.stack([targets[n] for n in names], axis=1)
+    w = np.array([1.0] * len(centre_names) + [_GUIDE_WEIGHT] * len(guides))
+    kw = {} if prior is None else {"prior": prior}
+    fit = fit_joint_centres(model, names, T, weights=w, guides=guides, max_iter=max_iter, **kw)
+    idx = [model.centre_names.index(n) for n in centre_names]
+    target_c = np.full(fit.centres.shape, np.nan)
+    target_c[:, idx] = T[:, : len(centre_names)]
+    dist = np.linalg.norm(fit.centres[:, idx] - T[:, : len(centre_names)], axis=-1)
+    return Retargeted(
+        M=fit.M, theta=fit.theta, centres=fit.centres, names=list(model.centre_names), fps=src.fps,
+        target_centres=target_c, mean_distance_mm=1000.0 * dist.mean(axis=1),
+        guide_names=[g.name for g in guides], target_guides=T[:, len(centre_names):], source=src,
+        scale=s, residual_mm=fit.residual_mm,
     )
