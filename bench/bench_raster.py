@@ -80,7 +80,15 @@ def run(devices: list[str]) -> list[dict]:
             with wp.ScopedCapture(device=dev) as capture:
                 raster_rim()
             graph = capture.graph
+            # the replay must see new vertices: move the mesh, replay, compare with eager
+            wp.copy(verts, wp.array(V + np.float32(0.05), dtype=wp.vec3, device=dev))
+            wp.capture_launch(graph)
+            replayed = [r["points"].copy() for r in rim.to_numpy()]
+            raster_rim()
+            eager = [r["points"] for r in rim.to_numpy()]
+            same = all(a.shape == b.shape and np.array_equal(a, b) for a, b in zip(replayed, eager))
             rows.append({"case": "raster+rim", "impl": "warp graph", "device": dev, "size": size,
+                         "replay_equals_eager": bool(same),
                          **time_call(lambda: wp.capture_launch(graph), device=dev, max_seconds=cap_s)})
         batch = 8
         nb8 = NodeBuffer(cams, batch=batch, device=dev)
