@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mocap.geometry import exp_twist
-from mocap.io.bvh import read_bvh
+from mocap.io.bvh import read_bvh, write_bvh
 from mocap.model import apply_update, load_model, pose
 from mocap.model.ik import Guide, IKError, _Problem, _skeleton, fit_joint_centres, rigid_align
 from mocap.model.retarget import (
@@ -17,6 +17,7 @@ from mocap.model.retarget import (
     RetargetError,
     bvh_to_centres,
     map_joint_names,
+    poses_to_bvh,
     retarget_bvh,
 )
 
@@ -229,3 +230,23 @@ def test_bundled_file_retargets_partial_models(name):
 def test_retarget_bad_guides(full_body):
     with pytest.raises(RetargetError, match="unknown guide"):
         retarget_bvh(full_body, BUNDLED, frames=slice(0, 5), guides=("nose",))
+
+
+def test_poses_written_as_bvh_follow_the_model(full_body, tmp_path):
+    # one BVH joint per segment at its pivot: read back, the joints sit on the model's
+    # joint centres (no migration morph, which the BVH skeleton cannot represent)
+    plain = dataclasses.replace(full_body, morphs=[])
+    r = retarget_bvh(plain, BUNDLED, frames=slice(0, 40))
+    motion = poses_to_bvh(plain, r.M, r.theta, fps=r.fps, units="m", up="Z")
+    write_bvh(tmp_path / "out.bvh", motion, precision=None)
+    back = read_bvh(tmp_path / "out.bvh")
+    assert back.joint_names[0] == "pelvis" and back.n_frames == len(r.M)
+    P = back.world_positions()
+    centres = pose(plain, r.M, r.theta).centres
+    for segment, centre in (("l_forearm", "l_elbow"), ("r_upperarm", "r_shoulder"), ("l_shank", "l_knee"),
+                            ("r_foot", "r_ankle"), ("head", "neck")):
+        np.testing.assert_allclose(P[:, back.joint_names.index(segment)],
+                                   centres[:, plain.centre_names.index(centre)], atol=1e-9, err_msg=segment)
+    # the usual BVH frame: centimetres, Y up
+    cm = poses_to_bvh(plain, r.M, r.theta, fps=r.fps)
+    np.testing.assert_allclose(cm.world_positions()[..., 1], 100 * P[..., 2], atol=1e-6)

@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocap.io.bvh import BVHMotion, read_bvh
+from mocap.model.body import pose
 
 __all__ = [
     "RetargetError",
@@ -51,6 +52,7 @@ __all__ = [
     "Retargeted",
     "retarget_bvh",
     "scale_centres_to_model",
+    "poses_to_bvh",
     "STANDARD_CENTRES",
 ]
 
@@ -457,4 +459,81 @@ def retarget_bvh(model, path_or_motion, *, fps: float | None = 30.0, frames=None
         target_centres=target_c, mean_distance_mm=1000.0 * dist.mean(axis=1),
         guide_names=[g.name for g in guides], target_guides=T[:, len(centre_names):], source=src,
         scale=s, residual_mm=fit.residual_mm,
+    )
+
+
+# ---------------------------------------------------------------------- model poses -> BVH
+def _segment_tree(model):
+    """Parent segment of each segment (-1 for the root), from the chain table."""
+    chains = [tuple(int(j) for j in row if j >= 0) for row in model.chain]
+    parents = []
+    for s, c in enumerate(chains):
+        best, best_len = -1, -1
+        for p, cp in enumerate(chains):
+            if p != s and len(cp) < len(c) and c[: len(cp)] == cp and len(cp) > best_len:
+                best, best_len = p, len(cp)
+        parents.append(best)
+    return chains, parents
+
+
+def poses_to_bvh(model, M, theta, *, fps: float, units: str = "cm", up: str = "Y", order: str = "ZXY"):
+    """A :class:`~mocap.io.bvh.BVHMotion` of a model pose sequence, one BVH joint per segment.
+
+    ``M`` (F, 4, 4) and ``theta`` (F, J) as from a tracker or :func:`retarget_bvh`. Each
+    segment becomes a joint at its pivot (the rest point of its first own joint; the
+    pelvis centre for the root) with the segment's rotation relative to its parent, so
+    the BVH joints follow the model's joints exactly (a joint-migration morph that shifts a
+    pivot is not represented). ``units`` "cm" or "m"; ``up`` "Y" (the usual BVH frame:
+    world Z up becomes Y up) or "Z" (world frame as is). Write it with
+    :func:`mocap.io.bvh.write_bvh`.
+    """
+    from mocap.io.bvh import BVHMotion
+
+    M = np.asarray(M, np.float64)
+    theta = np.asarray(theta, np.float64)
+    if M.ndim != 3 or theta.ndim != 2 or M.shape[0] != theta.shape[0]:
+        raise RetargetError(f"M must be (F, 4, 4) and theta (F, J) with the same F; got {M.shape}, {theta.shape}")
+    if units not in ("cm", "m") or up not in ("Y", "Z"):
+        raise RetargetError(f"units must be 'cm' or 'm' and up 'Y' or 'Z'; got {units!r}, {up!r}")
+    chains, parents = _segment_tree(model)
+    roots = [s for s, p in enumerate(parents) if p < 0]
+    if len(roots) != 1:
+        raise RetargetError(f"model {model.name!r} has {len(roots)} root segments; a BVH needs one")
+    order_s = []
+
+    def visit(s):
+        order_s.append(s)
+        for c in range(len(parents)):
+            if parents[c] == s:
+                visit(c)
+
+    visit(roots[0])
+    new_index = {s: k for k, s in enumerate(order_s)}
+    pivots = np.zeros((len(parents), 3))
+    for s in range(len(parents)):
+        own = chains[s][len(chains[parents[s]]) if parents[s] >= 0 else 0:]
+        if parents[s] < 0 or not own:
+            pivots[s] = model.centre_rest[model.centre_names.index("pelvis")] if (
+                parents[s] < 0 and "pelvis" in model.centre_names) else 0.0
+            if parents[s] >= 0:
+                pivots[s] = pivots[parents[s]]
+        else:
+            pivots[s] = model.joint_point[own[0]]
+    scale = 100.0 if units == "cm" else 1.0
+    C = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]) if up == "Y" else np.eye(3)
+    posed = pose(model, M, theta)
+    T = posed.T_segment  # (F, S, 4, 4)
+    R_world = np.einsum("ij,fsjk,lk->fsil", C, T[..., :3, :3], C)
+    rot = np.empty_like(R_world)
+    for s in order_s:
+        p = parents[s]
+        rot[:, new_index[s]] = R_world[:, s] if p < 0 else np.swapaxes(R_world[:, p], -1, -2) @ R_world[:, s]
+    r0 = roots[0]
+    root_t = np.einsum("fij,j->fi", T[:, r0, :3, :3], pivots[r0]) + T[:, r0, :3, 3]
+    offsets = np.array([pivots[s] - (pivots[parents[s]] if parents[s] >= 0 else 0.0) for s in order_s])
+    offsets[0] = pivots[r0]
+    return BVHMotion.from_local_rotations(
+        [model.segment_names[s] for s in order_s], [-1] + [new_index[parents[s]] for s in order_s[1:]],
+        scale * offsets @ C.T, root_translation=scale * root_t @ C.T, rotations=rot,
+        frame_time=1.0 / fps, order=order,
     )
