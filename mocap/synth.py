@@ -10,7 +10,7 @@ OUT/
   images/<cam>/000000.png    # RGB: Lambert-shaded model over the background, variants applied
   masks/<cam>/000000.png     # 0 / 255: the model's rasterised silhouette (clean ground truth)
   ground_truth/joints.csv    # frame,joint,x,y,z — the model's named centres, metres, world
-  ground_truth/angles.csv    # frame,<angles> — from the centres, degrees (DESIGN section 6)
+  ground_truth/angles.csv    # frame,<angles> — mocap.evaluate.anatomical_angles of the centres
   ground_truth/pose.npz      # M (T, 4, 4), theta (T, J), centres (T, N, 3), model, names
   meta.json                  # fps, n_frames, model, bvh, seed, variants, corrupted frames
 ```
@@ -38,7 +38,6 @@ Decisions:
 
 from __future__ import annotations
 
-import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,10 +46,10 @@ import cv2
 import numpy as np
 
 from .camera import Camera
+from .evaluate import anatomical_angles, write_angles_csv, write_joints_csv
 from .render import NodeBuffer
 
-__all__ = ["SynthError", "SynthResult", "synthesize", "ring_cameras", "anatomical_angles_local",
-           "render_images", "SEGMENT_COLOURS"]
+__all__ = ["SynthError", "SynthResult", "synthesize", "ring_cameras", "render_images", "SEGMENT_COLOURS"]
 
 
 class SynthError(ValueError):
@@ -139,60 +138,6 @@ def _fit_focal(cams: list[Camera], points: np.ndarray, margin: float = 0.05) -> 
         w, h = cam.size
         best = min(best, (1 - 2 * margin) * (w / 2) / xn[0], (1 - 2 * margin) * (h / 2) / xn[1])
     return float(best)
-
-
-def anatomical_angles_local(centres: dict) -> dict:
-    """Angles (degrees) from joint centres (DESIGN section 6), each (T,) for centres (T, 3):
-    elbow and knee flexion (180 - the angle between the two segments) and shoulder elevation
-    (upper arm against the downward trunk axis neck -> pelvis). Missing centres: no column."""
-
-    def angle(a, b):
-        cos = np.einsum("ij,ij->i", a, b) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
-        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-
-    out = {}
-    for s in ("l", "r"):
-        c = centres
-        if all(k in c for k in (f"{s}_shoulder", f"{s}_elbow", f"{s}_wrist")):
-            up, fore = c[f"{s}_elbow"] - c[f"{s}_shoulder"], c[f"{s}_wrist"] - c[f"{s}_elbow"]
-            out[f"{s}_elbow_flexion"] = angle(up, fore)
-        if all(k in c for k in (f"{s}_hip", f"{s}_knee", f"{s}_ankle")):
-            thigh, shank = c[f"{s}_knee"] - c[f"{s}_hip"], c[f"{s}_ankle"] - c[f"{s}_knee"]
-            out[f"{s}_knee_flexion"] = angle(thigh, shank)
-        if all(k in c for k in (f"{s}_shoulder", f"{s}_elbow", "neck", "pelvis")):
-            out[f"{s}_shoulder_elevation"] = angle(c[f"{s}_elbow"] - c[f"{s}_shoulder"], c["pelvis"] - c["neck"])
-    return out
-
-
-def _angles(centres: dict) -> dict:
-    try:
-        from .evaluate import anatomical_angles
-    except ImportError:
-        return anatomical_angles_local(centres)
-    return anatomical_angles(centres)
-
-
-def _write_joints_csv(path: Path, names, centres: np.ndarray) -> None:
-    try:
-        from .evaluate import write_joints_csv
-    except ImportError:
-        with open(path, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(["frame", "joint", "x", "y", "z"])
-            for t in range(centres.shape[0]):
-                for j, name in enumerate(names):
-                    w.writerow([t, name] + [f"{v:.6f}" for v in centres[t, j]])
-        return
-    write_joints_csv(path, {n: centres[:, j] for j, n in enumerate(names)})
-
-
-def _write_angles_csv(path: Path, angles: dict, n_frames: int) -> None:
-    cols = list(angles)
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["frame"] + cols)
-        for t in range(n_frames):
-            w.writerow([t] + [f"{angles[c][t]:.4f}" for c in cols])
 
 
 def _background(kind, size, cam_index: int, seed: int) -> np.ndarray:
@@ -465,9 +410,9 @@ def synthesize(
             cv2.imwrite(str(out / "images" / cam.name / f"{t:06d}.png"), img8[..., ::-1])
             cv2.imwrite(str(out / "masks" / cam.name / f"{t:06d}.png"), mask8)
 
-    _write_joints_csv(out / "ground_truth" / "joints.csv", names, centres)
-    angles = _angles({n: centres[:, j] for j, n in enumerate(names)})
-    _write_angles_csv(out / "ground_truth" / "angles.csv", angles, T)
+    joints = {n: centres[:, j] for j, n in enumerate(names)}
+    write_joints_csv(out / "ground_truth" / "joints.csv", joints)
+    write_angles_csv(out / "ground_truth" / "angles.csv", anatomical_angles(joints))
     np.savez(out / "ground_truth" / "pose.npz", M=M_seq, theta=theta_seq, centres=centres,
              centre_names=np.array(names), joint_names=np.array(list(body.joint_names)),
              model=np.array(body.name), resolution=np.array(body.resolution),

@@ -14,7 +14,9 @@ import pytest
 from mocap.calibration import load_calibration
 from mocap.model import load_model, pose
 from mocap.render import NodeBuffer
-from mocap.synth import SynthError, anatomical_angles_local, synthesize
+from mocap.evaluate import anatomical_angles, read_angles_csv, read_joints_csv
+from mocap.sequence import open_sequence
+from mocap.synth import SynthError, synthesize
 
 BVH = Path(__file__).resolve().parents[1] / "mocap" / "data" / "cmu_14_14_jumping_jacks.bvh"
 SIZE = (160, 120)
@@ -84,15 +86,16 @@ def test_angles_match_joint_centres(seq):
     out, _ = seq
     gt = np.load(out / "ground_truth" / "pose.npz")
     names = [str(n) for n in gt["centre_names"]]
-    expected = anatomical_angles_local({n: gt["centres"][:, j] for j, n in enumerate(names)})
-    with open(out / "ground_truth" / "angles.csv") as fh:
-        rows = list(csv.DictReader(fh))
-    assert len(rows) == N_FRAMES
+    expected = anatomical_angles({n: gt["centres"][:, j] for j, n in enumerate(names)})
+    angles, frames = read_angles_csv(out / "ground_truth" / "angles.csv")
+    assert list(frames) == list(range(N_FRAMES))
+    assert {"l_elbow_flexion", "r_knee_flexion", "l_shoulder_elevation"} <= set(angles)
     for key, values in expected.items():
         # 4 decimals in the file
-        np.testing.assert_allclose([float(r[key]) for r in rows], values, atol=1e-4)
-    # jumping jacks: the arms go up, so shoulder elevation changes over the clip or is large
-    assert "l_elbow_flexion" in expected and "r_knee_flexion" in expected
+        np.testing.assert_allclose(angles[key], values, atol=1e-4)
+    joints, _ = read_joints_csv(out / "ground_truth" / "joints.csv")
+    for j, n in enumerate(names):
+        np.testing.assert_allclose(joints[n], gt["centres"][:, j], atol=1e-6)  # 6 decimals
 
 
 def test_reads_back_as_sequence(seq):
@@ -103,10 +106,16 @@ def test_reads_back_as_sequence(seq):
         np.testing.assert_allclose(a.K, b.K, rtol=1e-12)
         np.testing.assert_allclose(a.R, b.R, atol=1e-12)
         np.testing.assert_allclose(a.t, b.t, atol=1e-12)
-    sequence = pytest.importorskip("mocap.sequence")
-    s = sequence.open_sequence(out)
-    assert len(s) == N_FRAMES
-    assert list(s.camera_names) == [c.name for c in cams]
+    with open_sequence(out, use_masks=True) as s:
+        assert len(s) == N_FRAMES and s.fps == 30.0
+        assert s.camera_names == [c.name for c in cams]
+        images, masks = s.frame(2), s.masks(2)
+        assert images.shape == (4, SIZE[1], SIZE[0], 3)
+        for c, cam in enumerate(cams):
+            rgb = _read(out / "images" / cam.name / "000002.png")[..., ::-1]
+            assert np.array_equal(images[c], rgb)
+            assert np.array_equal(masks[c], _read(out / "masks" / cam.name / "000002.png"))
+        assert set(s.ground_truth_joints) >= {"pelvis", "l_wrist"}
 
 
 def test_corrupted_images_differ_masks_do_not(seq, tmp_path):
