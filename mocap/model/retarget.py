@@ -39,8 +39,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mocap.geometry import exp_so3
 from mocap.io.bvh import BVHMotion, read_bvh
 from mocap.model.body import pose
+from mocap.model.ik import Guide, fit_joint_centres
 
 __all__ = [
     "RetargetError",
@@ -288,8 +290,6 @@ class Retargeted:
 
 
 def _guide_points(model) -> list:
-    from mocap.model.ik import Guide
-
     out = []
     for name, (segment, how) in _GUIDES.items():
         if segment not in model.segment_names:
@@ -314,8 +314,6 @@ def _unit(v):
 
 def _min_rotation(a, b) -> np.ndarray:
     """(..., 3, 3) the smallest rotation taking unit ``a`` (3,) to unit ``b`` (..., 3)."""
-    from mocap.geometry import exp_so3
-
     axis = np.cross(a, b)
     s = np.linalg.norm(axis, axis=-1, keepdims=True)
     c = np.sum(a * b, axis=-1, keepdims=True)
@@ -429,8 +427,6 @@ def retarget_bvh(model, path_or_motion, *, fps: float | None = 30.0, frames=None
     twist, head yaw, hip rotation with a straight knee) and the ankles then stay at their
     previous-frame values (the rest pose), as the tracker expects from joint centres alone.
     """
-    from mocap.model.ik import fit_joint_centres
-
     required = tuple(c for c in STANDARD_CENTRES if c in model.centre_names)
     if isinstance(path_or_motion, MappedCentres):
         src = path_or_motion
@@ -487,8 +483,6 @@ def poses_to_bvh(model, M, theta, *, fps: float, units: str = "cm", up: str = "Y
     world Z up becomes Y up) or "Z" (world frame as is). Write it with
     :func:`mocap.io.bvh.write_bvh`.
     """
-    from mocap.io.bvh import BVHMotion
-
     M = np.asarray(M, np.float64)
     theta = np.asarray(theta, np.float64)
     if M.ndim != 3 or theta.ndim != 2 or M.shape[0] != theta.shape[0]:
