@@ -32,9 +32,25 @@ _EXPORTS = {
     "TrackerConfig": "mocap.tracker",
     "TrackResult": "mocap.tracker",
     "evaluate": "mocap.evaluate",
+    "EvaluationError": "mocap.evaluate",
+    "anatomical_angles": "mocap.evaluate",
+    "read_joints_csv": "mocap.evaluate",
+    "write_joints_csv": "mocap.evaluate",
+    "PointPoseError": "mocap.pointpose",
+    "Poser": "mocap.model",
+    "PoseError": "mocap.model",
+    "RimBuffer": "mocap.render",
+    "ContourBuffer": "mocap.render",
+    "synthesize": "mocap.synth",
+    "SegmentResult": "mocap.segment",
+    "SegmentError": "mocap.segment",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
+
+# ``evaluate`` is also the name of its module: bind the function now, or importing the
+# submodule anywhere would leave ``mocap.evaluate`` pointing at the module
+from .evaluate import evaluate  # noqa: E402
 
 
 def __getattr__(name: str):

@@ -112,7 +112,8 @@ class TrackResult:
         dof_names: joint DOF names (J).
         model_name: the body model.
         fps: frames per second of the sequence.
-        diagnostics: dict of per-frame arrays: iou (F, C), pairs (F, C), cameras_used (F, C),
+        diagnostics: dict of per-frame arrays: iou (F, C) silhouette agreement (IoU, or for
+            a partial model the share of the model silhouette inside the image's), pairs (F, C), cameras_used (F, C),
             iterations (F,), step (F,) last update size, sampled (F,) bool, failed (F,)
             bool, seconds (F,).
         camera_names: names of the C cameras.
@@ -153,15 +154,14 @@ class TrackResult:
     def save(self, out) -> Path:
         """Write the results folder of DESIGN section 5: joints.csv, angles.csv, pose.npz,
         summary.json."""
-        from .evaluate import write_joints_csv
+        from .evaluate import write_angles_csv, write_joints_csv
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        write_joints_csv(out / "joints.csv", self.frames, self.joints())
-        with open(out / "angles.csv", "w") as fh:
-            fh.write("frame," + ",".join(self.dof_names) + "\n")
-            for f, th in zip(self.frames, self.theta):
-                fh.write(f"{int(f)}," + ",".join(f"{np.degrees(a):.4f}" for a in th) + "\n")
+        write_joints_csv(out / "joints.csv", self.joints(), self.frames)
+        write_angles_csv(out / "angles.csv",
+                         {n: np.degrees(self.theta[:, j]) for j, n in enumerate(self.dof_names)},
+                         self.frames)
         np.savez_compressed(
             out / "pose.npz", frames=self.frames, M=self.M, theta=self.theta, centres=self.centres,
             centre_names=np.array(self.centre_names), dof_names=np.array(self.dof_names),
@@ -243,6 +243,7 @@ class Tracker:
         self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
         self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
+        self.partial = bool(np.any(np.asarray(model.face_open)))
         self._segmenter = None
         self._rng = np.random.default_rng(cfg.seed)
 
@@ -311,13 +312,19 @@ class Tracker:
         return it
 
     def _silhouette_iou(self, masks):
-        """(C,) IoU of the image masks and the model at the current device pose."""
+        """(C,) agreement of the image masks and the model at the current device pose: the
+        IoU for a whole-body model; for a partial model (cut below the pelvis or at the
+        waist, whose image silhouette also shows the parts it does not model) the fraction
+        of the model silhouette inside the image silhouette."""
         self._pose_and_render()
         model = self.nb.face_id.numpy() >= 0
         img = masks > 0
         inter = np.logical_and(model, img).sum(axis=(1, 2))
-        union = np.logical_or(model, img).sum(axis=(1, 2))
-        return np.where(union > 0, inter / np.maximum(union, 1), 0.0)
+        if self.partial:
+            denom = model.sum(axis=(1, 2))
+        else:
+            denom = np.logical_or(model, img).sum(axis=(1, 2))
+        return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
 
     def _segment(self, images):
         from .segment import Segmenter
@@ -509,9 +516,8 @@ class Tracker:
             if not gt:
                 raise TrackerError("no initial pose: pass init=(M, theta) or first-frame joint "
                                    "centres, or use a sequence with ground_truth/joints.csv")
-            frames_gt, joints = gt if isinstance(gt, tuple) else (None, gt)
-            row = 0 if frames_gt is None else int(np.searchsorted(np.asarray(frames_gt), frame0))
-            init = {k: np.asarray(v)[row] for k, v in joints.items()}
+            # ground truth is aligned to the sequence's (selected) frames
+            init = {k: np.asarray(v)[frame0] for k, v in gt.items()}
         if isinstance(init, dict):
             names = [n for n in model.centre_names if n in init]
             if len(names) < 4:

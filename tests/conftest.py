@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-wp.config.quiet = True
+wp.config.log_level = wp.LOG_WARNING  # no start-up banner or per-module load lines
 wp.init()
 
 _DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
