@@ -14,16 +14,18 @@ uniform floor (M-step). Phi is reset to a signed distance every ``reinit_every``
 jump flooding. All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
 cameras in each launch.
 
-Colour space and binning. A joint RGB histogram with ``bins = 16`` per channel (4096 bins per
-region): the joint histogram keeps the colour correlations that tell a shirt from a wall of
-the same brightness, which a product of per-channel marginals loses (a red shirt on a
-green-and-blue background has the same marginals as a grey one). 16 levels per channel
-(a bin is 16 grey levels wide) with sigma = 1 bin still gives a smooth density from the
-~10^4 foreground pixels of a 656x490 view; 32 bins (32768 bins per region) leaves the
-foreground histogram mostly empty before smoothing. RGB rather than a luminance-chroma space:
+Colour space and binning. A joint RGB histogram with ``bins = 32`` per channel (32768 bins
+per region), smoothed with sigma = 1 bin (8 grey levels): the joint histogram keeps the colour
+correlations that tell a shirt from a wall of the same brightness, which a product of
+per-channel marginals loses (a red shirt on a green-and-blue background has the same marginals
+as a grey one). Measured on the bench scenes (``bench/bench_segment.py``, 4 x 656 x 490), 32
+bins beat 16 on every scene (photo background, previous-frame init: mean IoU 0.995 vs 0.987,
+worst camera 0.980 vs 0.942), and 8 bins lose clearly: the ~10^4 foreground pixels fill the
+joint histogram sparsely, but the Gaussian smoothing bridges the gaps, while coarse bins merge
+the person's colours with similar background ones. RGB rather than a luminance-chroma space:
 with a joint histogram any colour transform only re-shapes the bins, and skipping the
-conversion keeps the binning a pure integer operation on the camera's bytes. Grey images use
-a 1-D histogram of ``bins`` levels (the paper's grey-value histograms).
+conversion keeps the binning a pure integer operation on the camera's bytes. Grey images use a
+1-D histogram of ``bins`` levels (the paper's grey-value histograms).
 
 Additions to the paper:
 - a shape term ``-sum clamp(lambda Phi_prior, -clip, clip) H(Phi)`` pulling toward the prior
@@ -95,11 +97,11 @@ class SegmentConfig:
         pixels (0: the whole background).
     """
 
-    iterations: int = 100
+    iterations: int = 150
     nu: float = 1.5
     dt: float = 1.0
     eps: float = 2.0
-    bins: int = 16
+    bins: int = 32
     hist_sigma: float = 1.0
     reinit_every: int = 10
     hist_every: int = 10

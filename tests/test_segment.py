@@ -351,8 +351,9 @@ def test_device_state_run_equals_segment(rng):
 
 def test_constant_image_gives_finite_smoothed_mask(rng):
     C, H, W = 1, 40, 50
-    img = np.full((C, H, W, 3), 128, np.uint8)
-    init = _blobs(rng, C, H, W)
+    img = np.full((C, H, W, 3), rng.integers(0, 256), np.uint8)
+    yy, xx = np.mgrid[:H, :W]
+    init = (np.hypot(yy - rng.uniform(18, 22), xx - rng.uniform(22, 28)) < 12)[None]
     res = Segmenter(SegmentConfig(iterations=30, tol=0.0)).segment(img, init, extended_output=True)
     assert np.all(np.isfinite(res.phi)) and np.all(np.isfinite(res.energy))
     # only curvature (and the shape pull) act: the contour stays where it was, to a pixel or two
