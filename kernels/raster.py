@@ -39,6 +39,8 @@ from .common import project
 
 # key of a pixel no triangle covers: every real key is smaller
 EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+# columns per thread of the resolve pass
+RUN = wp.constant(32)
 # below this image area (px^2) a triangle is degenerate and skipped
 MIN_AREA = wp.constant(1.0e-12)
 
@@ -156,33 +158,37 @@ def resolve(
     node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) nearest face vertex, -1 = background
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) 255 where a face is seen, else 0
 ):
-    """One thread per (hypothesis, camera, row, column)."""
-    hyp, cam, row, col = wp.tid()
-    key = keys[hyp, cam, row, col]
-    if key == EMPTY_KEY:
-        face_id[hyp, cam, row, col] = -1
-        bary[hyp, cam, row, col] = wp.vec2(0.0, 0.0)
-        depth[hyp, cam, row, col] = -1.0
-        node_id[hyp, cam, row, col] = -1
-        mask[hyp, cam, row, col] = wp.uint8(0)
-        return
-    face = int(key & wp.uint64(0xFFFFFFFF))
-    f = faces[face]
-    s = face_sample(uvz[hyp, cam, f[0]], uvz[hyp, cam, f[1]], uvz[hyp, cam, f[2]], float(col), float(row))
-    X0 = vertices[hyp, f[0]]
-    X1 = vertices[hyp, f[1]]
-    X2 = vertices[hyp, f[2]]
-    X = s[0] * X0 + s[1] * X1 + s[2] * X2
-    d0 = wp.length_sq(X - X0)
-    d1 = wp.length_sq(X - X1)
-    d2 = wp.length_sq(X - X2)
-    node = f[0]
-    if d1 < d0 and d1 <= d2:
-        node = f[1]
-    elif d2 < d0 and d2 < d1:
-        node = f[2]
-    face_id[hyp, cam, row, col] = face
-    bary[hyp, cam, row, col] = wp.vec2(s[1], s[2])
-    depth[hyp, cam, row, col] = s[3]
-    node_id[hyp, cam, row, col] = node
-    mask[hyp, cam, row, col] = wp.uint8(255)
+    """One thread per (hypothesis, camera, row, run of RUN columns): most pixels are
+    background, and a run per thread keeps the per-thread cost of the CPU backend small."""
+    hyp, cam, row, run = wp.tid()
+    c0 = run * RUN
+    c1 = wp.min(c0 + RUN, keys.shape[3])
+    for col in range(c0, c1):
+        key = keys[hyp, cam, row, col]
+        if key == EMPTY_KEY:
+            face_id[hyp, cam, row, col] = -1
+            bary[hyp, cam, row, col] = wp.vec2(0.0, 0.0)
+            depth[hyp, cam, row, col] = -1.0
+            node_id[hyp, cam, row, col] = -1
+            mask[hyp, cam, row, col] = wp.uint8(0)
+            continue
+        face = int(key & wp.uint64(0xFFFFFFFF))
+        f = faces[face]
+        s = face_sample(uvz[hyp, cam, f[0]], uvz[hyp, cam, f[1]], uvz[hyp, cam, f[2]], float(col), float(row))
+        X0 = vertices[hyp, f[0]]
+        X1 = vertices[hyp, f[1]]
+        X2 = vertices[hyp, f[2]]
+        X = s[0] * X0 + s[1] * X1 + s[2] * X2
+        d0 = wp.length_sq(X - X0)
+        d1 = wp.length_sq(X - X1)
+        d2 = wp.length_sq(X - X2)
+        node = f[0]
+        if d1 < d0 and d1 <= d2:
+            node = f[1]
+        elif d2 < d0 and d2 < d1:
+            node = f[2]
+        face_id[hyp, cam, row, col] = face
+        bary[hyp, cam, row, col] = wp.vec2(s[1], s[2])
+        depth[hyp, cam, row, col] = s[3]
+        node_id[hyp, cam, row, col] = node
+        mask[hyp, cam, row, col] = wp.uint8(255)
