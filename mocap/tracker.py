@@ -117,6 +117,7 @@ class TrackResult:
             iterations (F,), step (F,) last update size, sampled (F,) bool, failed (F,)
             bool, seconds (F,).
         camera_names: names of the C cameras.
+        model: the ``BodyModel`` tracked (not saved; needed for ``motion.bvh``).
     """
 
     frames: np.ndarray
@@ -129,6 +130,21 @@ class TrackResult:
     fps: float
     diagnostics: dict
     camera_names: list
+    model: object = None
+
+    @classmethod
+    def load(cls, out) -> "TrackResult":
+        """Read a results folder written by :meth:`save` (its pose.npz)."""
+        path = Path(out) / "pose.npz"
+        if not path.is_file():
+            raise TrackerError(f"{path} not found: pass a results folder written by 'mocap track'")
+        z = np.load(path, allow_pickle=False)
+        diag = {k[5:]: z[k] for k in z.files if k.startswith("diag_")}
+        return cls(frames=z["frames"], M=z["M"], theta=z["theta"], centres=z["centres"],
+                   centre_names=[str(x) for x in z["centre_names"]],
+                   dof_names=[str(x) for x in z["dof_names"]], model_name=str(z["model"]),
+                   fps=float(z["fps"]), diagnostics=diag,
+                   camera_names=[str(x) for x in z["camera_names"]])
 
     def joints(self) -> dict:
         """Joint centres as ``{name: (F, 3)}``."""
@@ -153,8 +169,10 @@ class TrackResult:
 
     def save(self, out) -> Path:
         """Write the results folder of DESIGN section 5: joints.csv, angles.csv, pose.npz,
-        summary.json."""
-        from .evaluate import write_angles_csv, write_joints_csv
+        summary.json, and the motion files markers.trc and angles.mot (OpenSim) and
+        motion.bvh (when the model is known)."""
+        from .evaluate import anatomical_angles, write_angles_csv, write_joints_csv
+        from .io.opensim import write_mot, write_trc
 
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -170,6 +188,16 @@ class TrackResult:
         )
         with open(out / "summary.json", "w") as fh:
             json.dump(self.summary(), fh, indent=2)
+        if len(self.frames):
+            write_trc(out / "markers.trc", self.joints(), self.fps, frames=self.frames)
+            cols = {n: np.degrees(self.theta[:, j]) for j, n in enumerate(self.dof_names)}
+            cols.update(anatomical_angles(self.joints()))
+            write_mot(out / "angles.mot", cols, self.fps, frames=self.frames)
+            if self.model is not None:
+                from .io.bvh import write_bvh
+                from .model.retarget import poses_to_bvh
+
+                write_bvh(out / "motion.bvh", poses_to_bvh(self.model, self.M, self.theta, fps=self.fps))
         return out
 
 
@@ -184,6 +212,30 @@ def _device_cameras(cams, device) -> dict:
         "focal": wp.array(np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], np.float32),
                           dtype=wp.float32, device=dev),
     }
+
+
+def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0):
+    """(C, H, W) uint8 foreground of ``frame``: pixels whose colour differs from the
+    per-pixel median over ``n_samples`` frames spread over the sequence by more than
+    ``threshold`` grey levels, cleaned by a morphological opening/closing and kept to the
+    largest connected blob per camera. A static-camera heuristic for real footage."""
+    idx = np.unique(np.linspace(0, sequence.n_frames - 1, min(n_samples, sequence.n_frames)).astype(int))
+    stack = np.stack([sequence.frame(int(i)) for i in idx]).astype(np.int16)  # (S, C, H, W, 3)
+    bg = np.median(stack, axis=0)
+    img = np.asarray(sequence.frame(frame), np.int16)
+    diff = np.abs(img - bg).max(axis=-1)
+    out = np.zeros(diff.shape, np.uint8)
+    k = np.ones((5, 5), np.uint8)
+    for c in range(diff.shape[0]):
+        m = (diff[c] > threshold).astype(np.uint8)
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=3)
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(m)
+        if n > 1:
+            big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+            m = (lab == big).astype(np.uint8)
+        out[c] = m * 255
+    return out
 
 
 def _resize_mask(mask, size):
@@ -460,7 +512,7 @@ class Tracker:
                 centre_names=names, dof_names=list(model.joint_names), model_name=model.name,
                 fps=float(getattr(sequence, "fps", 30.0) or 30.0),
                 diagnostics={k: np.array(v) for k, v in diag.items()},
-                camera_names=[c.name for c in self.full_cameras])
+                camera_names=[c.name for c in self.full_cameras], model=model)
 
         C = len(self.cameras)
         for i, f in enumerate(frames):
@@ -505,6 +557,56 @@ class Tracker:
         if out is not None:
             res.save(out)
         return res
+
+    def auto_initial_pose(self, sequence, frame: int = 0, *, n_headings: int = 16):
+        """A first-frame pose without any user input, for real footage.
+
+        The person's silhouettes in the first frame (given masks, else the difference of the
+        frame from the per-pixel median of frames spread over the sequence) give one centroid
+        ray per camera; their least-squares intersection places the model, standing in its
+        rest pose, on the floor (z = 0) below it. ``n_headings`` headings are scored by
+        silhouette agreement and the best one is returned; the first frame's ICP refines it.
+
+        Limits: the person must move over the sequence (or the background must be free of
+        them in most frames) for the median background; the floor must be the world plane
+        z = 0 as in lab calibrations; the start is the rest pose (arms lowered), so a
+        subject far from it (arms overhead) needs --init-joints instead.
+        """
+        masks = sequence.masks(frame) if getattr(sequence, "has_masks", False) else None
+        if masks is None:
+            masks = median_foreground(sequence, frame)
+        w, h = self.size
+        masks = np.stack([_resize_mask(m, (w, h)) for m in masks])
+        # centroid rays -> least-squares point (3.1.1: Plücker lines of the centroid pixels)
+        A = np.zeros((3, 3))
+        b = np.zeros(3)
+        for cam, m in zip(self.cameras, masks):
+            ys, xs = np.nonzero(m)
+            if len(xs) < 50:
+                continue
+            n, mm = cam.pixel_rays(np.array([[xs.mean(), ys.mean()]]))
+            P = np.eye(3) - np.outer(n[0], n[0])
+            A += P
+            b += P @ cam.center
+        if np.linalg.matrix_rank(A) < 3:
+            raise TrackerError("automatic start: fewer than two cameras see a silhouette in the "
+                               "first frame; pass --init-joints or --init-pose")
+        centre = np.linalg.solve(A, b)
+        model = self.model
+        rest_c = np.asarray(model.rest_vertices, np.float64).mean(axis=0)
+        theta = np.zeros(model.n_joints)
+        best = (-1.0, None)
+        for k in range(n_headings):
+            a = 2 * np.pi * k / n_headings
+            M = np.eye(4)
+            M[:3, :3] = geometry.exp_so3([0.0, 0.0, a])
+            Rc = M[:3, :3] @ rest_c
+            M[:3, 3] = [centre[0] - Rc[0], centre[1] - Rc[1], 0.0]
+            self._upload_pose(M, theta)
+            score = float(np.mean(self._silhouette_iou(masks)))
+            if score > best[0]:
+                best = (score, M)
+        return best[1], theta
 
     def initial_pose(self, sequence, init, frame0):
         """First-frame pose from ``init`` (see :meth:`track`)."""

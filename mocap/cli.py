@@ -1,0 +1,300 @@
+"""The ``mocap`` command.
+
+Exit codes: 0 success; 2 bad input (a file, option or sequence that cannot be used — the
+message says what to fix); 3 the run finished but some frames failed and were held (see
+summary.json); 1 an unexpected error.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Markerless silhouette-based multi-view motion capture (Rosenhahn et al.).")
+
+log = logging.getLogger("mocap")
+
+EXIT_BAD_INPUT = 2
+EXIT_FRAMES_FAILED = 3
+
+_BUNDLED_BVH = Path(__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
+
+
+def _setup_logging(out: Path | None, quiet: bool) -> None:
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_WARNING
+    log.setLevel(logging.INFO)
+    log.handlers.clear()
+    if not quiet:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(h)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        fh = logging.FileHandler(out / "mocap.log", mode="a")
+        fh.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+        log.addHandler(fh)
+
+
+def _fail(msg: str, code: int = EXIT_BAD_INPUT):
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def _parse_range(text: Optional[str]):
+    """'a:b' (b exclusive), 'a:' or 'n' -> a slice over the sequence's frames."""
+    if text is None:
+        return None
+    try:
+        if ":" in text:
+            a, b = text.split(":", 1)
+            return slice(int(a) if a else None, int(b) if b else None)
+        return slice(0, int(text))
+    except ValueError:
+        _fail(f"--frames must look like 'start:stop' or a count, got {text!r}")
+
+
+def _progress(quiet: bool, total: int, desc: str):
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, desc=desc, disable=quiet, unit="frame", file=sys.stderr)
+
+    def cb(i, n):
+        bar.n = i
+        bar.refresh()
+        if i >= n:
+            bar.close()
+
+    return cb
+
+
+def _load_init(init_joints, init_pose, init_from_truth, seq, model):
+    if sum(x is not None and x is not False for x in (init_joints, init_pose, init_from_truth or None)) > 1:
+        _fail("give only one of --init-joints, --init-pose, --init-from-truth")
+    if init_pose is not None:
+        try:
+            data = np.load(init_pose)
+            M = np.asarray(data["M"], float)
+            theta = np.asarray(data["theta"], float)
+        except (OSError, KeyError, ValueError) as exc:
+            _fail(f"--init-pose {init_pose}: cannot read M and theta from it ({exc}); pass a pose.npz "
+                  "written by 'mocap track' or an .npz with arrays M (4x4) and theta (J,)")
+        M = M[0] if M.ndim == 3 else M
+        theta = theta[0] if theta.ndim == 2 else theta
+        if not (np.all(np.isfinite(M)) and np.all(np.isfinite(theta))):
+            _fail(f"--init-pose {init_pose}: the pose contains NaN or inf; fix or regenerate the file")
+        if theta.shape != (model.n_joints,):
+            _fail(f"--init-pose {init_pose}: theta has {theta.shape} values, model {model.name!r} "
+                  f"needs {model.n_joints}")
+        return (M, theta)
+    if init_joints is not None:
+        from .evaluate import read_joints_csv
+
+        joints, frames = read_joints_csv(init_joints)
+        first = {k: v[0] for k, v in joints.items() if np.all(np.isfinite(v[0]))}
+        if not first:
+            _fail(f"--init-joints {init_joints}: no finite joint centre in its first frame")
+        return first
+    if init_from_truth:
+        if seq.ground_truth_joints is None:
+            _fail("--init-from-truth: the sequence has no ground_truth/joints.csv")
+        return None
+    return "auto"
+
+
+@app.command()
+def synth(
+    bvh: Path = typer.Argument(..., help="BVH motion file (retargeted onto the model)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Sequence folder to write."),
+    model: str = typer.Option("full_body", help="Body model that is rendered."),
+    resolution: str = typer.Option("full", help="Model resolution: 'full' or 'paper'."),
+    cameras: int = typer.Option(4, help="Number of cameras on the ring."),
+    radius: float = typer.Option(4.0, help="Ring radius, metres."),
+    width: int = typer.Option(656, help="Image width, pixels."),
+    height: int = typer.Option(490, help="Image height, pixels."),
+    fps: float = typer.Option(30.0, help="Frame rate of the sequence (the BVH is resampled)."),
+    frames: Optional[int] = typer.Option(None, help="Number of frames (default: the whole motion)."),
+    background: str = typer.Option("plain", help="'plain', 'noise' or an image file."),
+    noise: float = typer.Option(0.0, help="Gaussian pixel noise, grey levels."),
+    blur: float = typer.Option(0.0, help="Gaussian blur sigma, pixels."),
+    flicker: float = typer.Option(0.0, help="Brightness flicker, relative gain amplitude."),
+    corrupt: float = typer.Option(0.0, help="Fraction of corrupted images (paper Fig. 33)."),
+    seed: int = typer.Option(0, help="Random seed (the sequence is reproducible from it)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
+):
+    """Write a synthetic sequence with ground truth from a BVH motion."""
+    from .synth import synthesize
+
+    _setup_logging(out, quiet)
+    try:
+        res = synthesize(out, bvh=bvh, model=model, resolution=resolution, n_cameras=cameras,
+                         radius=radius, size=(width, height), fps=fps, frames=frames,
+                         background=background, noise=noise, blur=blur, flicker=flicker,
+                         corrupt_fraction=corrupt, seed=seed)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+    log.info(f"wrote {res.n_frames} frames x {len(res.cameras)} cameras to {res.path}")
+
+
+def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_joints,
+           init_pose, init_from_truth, iterations, skinning, quiet):
+    from . import open_sequence
+    from .model import load_model
+    from .tracker import Tracker, TrackerConfig
+
+    cams = [c.strip() for c in cameras.split(",")] if cameras else None
+    seq = open_sequence(seq_path, cameras=cams, frames=_parse_range(frames), use_masks=use_masks)
+    model = load_model(model_name, skinning=skinning)
+    init = _load_init(init_joints, init_pose, init_from_truth, seq, model)
+    tracker = Tracker(model, seq.cameras, config=TrackerConfig(iterations=iterations), device=device)
+    if isinstance(init, str):
+        init = tracker.auto_initial_pose(seq)
+    log.info(f"tracking {seq.n_frames} frames of {len(seq.cameras)} cameras with {model.name} "
+             f"({model.n_dofs} DOF) on {device}, {'given masks' if use_masks else 'segmentation'}")
+    t0 = time.perf_counter()
+    res = tracker.track(seq, init=init, out=out, progress=_progress(quiet, seq.n_frames, "track"))
+    dt = time.perf_counter() - t0
+    log.info(f"tracked {len(res.frames)} frames in {dt:.1f} s ({len(res.frames) / dt:.2f} frames/s); "
+             f"results in {out}")
+    return seq, model, res
+
+
+@app.command()
+def track(
+    seq: Path = typer.Argument(..., help="Sequence folder (calibration.toml, images/ or videos/, ...)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Results folder to write."),
+    model: str = typer.Option("upper_torso", help="'upper_torso', 'lower_body', 'full_body' or a model file."),
+    device: str = typer.Option("cpu", help="Warp device: 'cpu' or 'cuda:0'."),
+    frames: Optional[str] = typer.Option(None, help="Frame range 'start:stop' (stop exclusive) or a count."),
+    cameras: Optional[str] = typer.Option(None, help="Comma-separated camera subset (default: all)."),
+    use_masks: bool = typer.Option(False, "--use-masks", help="Use the sequence's masks/ instead of segmenting."),
+    init_joints: Optional[Path] = typer.Option(None, help="joints.csv whose first frame gives the start (IK)."),
+    init_pose: Optional[Path] = typer.Option(None, help="pose .npz (M, theta) of the first frame."),
+    init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start from ground_truth/joints.csv."),
+    iterations: int = typer.Option(30, help="ICP iterations per frame."),
+    skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
+):
+    """Track a sequence and write joints.csv, angles.csv, pose.npz, motion files and summary.json.
+
+    Without --init-* the start is found automatically (see Tracker.auto_initial_pose)."""
+    _setup_logging(out, quiet)
+    try:
+        _, _, res = _track(seq, out, model, device, frames, cameras, use_masks, init_joints,
+                           init_pose, init_from_truth, iterations, skinning, quiet)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+    if np.any(res.diagnostics["failed"]):
+        log.warning(f"{int(np.sum(res.diagnostics['failed']))} frames failed and were held; see summary.json")
+        raise typer.Exit(EXIT_FRAMES_FAILED)
+
+
+@app.command("eval")
+def eval_(
+    out: Path = typer.Argument(..., help="Results folder (or joints.csv) of 'mocap track'."),
+    truth: Path = typer.Option(..., "--truth", help="Sequence folder with ground_truth/, or a joints.csv."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the errors as JSON."),
+):
+    """Joint-centre errors (mm) and anatomical angle errors (degrees) against ground truth."""
+    from .evaluate import evaluate, format_errors
+
+    t = truth / "ground_truth" if (truth / "ground_truth").is_dir() else truth
+    try:
+        errors = evaluate(out, t)
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+    typer.echo(format_errors(errors))
+    if json_out is not None:
+        json_out.write_text(json.dumps(errors, indent=2, default=float))
+
+
+@app.command()
+def render(
+    out: Path = typer.Argument(..., help="Results folder of 'mocap track'."),
+    seq: Path = typer.Option(..., "--seq", help="The sequence that was tracked."),
+    frames: int = typer.Option(6, help="Frames in the contact sheet."),
+    video: bool = typer.Option(False, help="Also write an overlay video per camera (overlay_<cam>.mp4)."),
+):
+    """Overlay contact sheet (and videos) of the tracked model on the images, and angle plots."""
+    from . import open_sequence
+    from .model import load_model
+    from .tracker import TrackResult
+    from .viz import overlay_contact_sheet, overlay_images, plot_angles
+
+    _setup_logging(None, False)
+    try:
+        res = TrackResult.load(out)
+        s = open_sequence(seq, cameras=res.camera_names)
+        model = load_model(res.model_name)
+    except (ValueError, OSError, KeyError) as exc:
+        _fail(str(exc))
+    p = overlay_contact_sheet(s, res, model, out / "overlay.png", n_frames=frames)
+    q = plot_angles(res, out / "angles.png", truth_joints=s.ground_truth_joints)
+    log.info(f"wrote {p} and {q}")
+    if video:
+        import cv2
+
+        writers = {}
+        for i in range(len(res.frames)):
+            imgs = overlay_images(s, res, model, i)
+            for c, name in enumerate(s.camera_names):
+                if name not in writers:
+                    h, w = imgs[c].shape[:2]
+                    writers[name] = cv2.VideoWriter(str(out / f"overlay_{name}.mp4"),
+                                                    cv2.VideoWriter_fourcc(*"mp4v"), res.fps, (w, h))
+                writers[name].write(cv2.cvtColor(imgs[c], cv2.COLOR_RGB2BGR))
+        for w in writers.values():
+            w.release()
+        log.info(f"wrote {len(writers)} overlay videos to {out}")
+
+
+@app.command()
+def demo(
+    out: Path = typer.Option(Path("mocap-demo"), "--out", "-o", help="Folder for the sequence and results."),
+    frames: int = typer.Option(24, help="Frames to synthesise and track (30 fps)."),
+    model: str = typer.Option("upper_torso", help="Model to track with."),
+    device: str = typer.Option("cpu", help="Warp device: 'cpu' or 'cuda:0'."),
+    iterations: int = typer.Option(30, help="ICP iterations per frame."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Less output."),
+):
+    """Built-in default: synthesise a 4-camera sequence from the bundled MakeHuman body and a
+    bundled real CMU motion (jumping jacks), track it, print errors and speed, and write the
+    results with an overlay contact sheet and angle plots."""
+    from .evaluate import evaluate, format_errors
+    from .synth import synthesize
+    from .viz import overlay_contact_sheet, plot_angles
+
+    _setup_logging(out, quiet)
+    t0 = time.perf_counter()
+    seq_dir, res_dir = out / "sequence", out / "results"
+    log.info(f"synthesising {frames} frames of {_BUNDLED_BVH.name} into {seq_dir} ...")
+    synthesize(seq_dir, bvh=_BUNDLED_BVH, frames=frames, background="noise", seed=0)
+    seq, mdl, res = _track(seq_dir, res_dir, model, device, None, None, True, None, None, True,
+                           iterations, "blend", quiet)
+    errors = evaluate(res_dir, seq_dir / "ground_truth")
+    overlay_contact_sheet(seq, res, mdl, res_dir / "overlay.png")
+    plot_angles(res, res_dir / "angles.png", truth_joints=seq.ground_truth_joints)
+    secs = np.asarray(res.diagnostics["seconds"], float)
+    typer.echo(format_errors(errors))
+    typer.echo(f"speed: {len(secs) / secs.sum():.2f} frames/s tracking on {device} "
+               f"({1000 * np.median(secs):.0f} ms per frame of {len(seq.cameras)} cameras); "
+               f"whole demo {time.perf_counter() - t0:.0f} s")
+    typer.echo(f"results: {res_dir} (joints.csv, angles.csv, motion.bvh, markers.trc, angles.mot, "
+               f"overlay.png, angles.png)")
+
+
+def main():
+    app()
+
+
+if __name__ == "__main__":
+    main()
