@@ -69,6 +69,7 @@ class TrackerConfig:
         n_hypotheses: pose hypotheses per sampling step.
         max_image_size: images (and cameras) are scaled down so that their longer side
             is at most this many pixels (the contours need no more).
+        cuda_graph: on CUDA, capture one ICP iteration as a graph and replay it.
         seed: random seed of the sampling step.
     """
 
@@ -89,6 +90,7 @@ class TrackerConfig:
     sampling_iou: float = 0.6
     n_hypotheses: int = 24
     max_image_size: int = 700
+    cuda_graph: bool = True
     seed: int = 0
 
     def schedule(self) -> list:
@@ -297,6 +299,7 @@ class Tracker:
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
         self._segmenter = None
+        self._graph = None
         self._rng = np.random.default_rng(cfg.seed)
 
     # ----------------------------------------------------------------------------------
@@ -352,16 +355,40 @@ class Tracker:
             if li != current:
                 self._set_level(pts[li], cnt[li])
                 current = li
-            out = self._pose_and_render()
-            rim = self.rim
-            self.solver.step(self.dcams, self.img_count, rim._points, rim._uv, rim._scan._count,
-                             self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
-                             out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest, self.theta,
-                             self.theta_prior, self.M_R, self.M_t, out.vertices)
+            self.iterate()
             if is_cpu and h == sched[-1] and it % 3 == 0:
                 if float(self.solver.step_norm.numpy()[0]) < cfg.tol:
                     break
         return it
+
+    def _iteration(self):
+        """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
+        out = self._pose_and_render()
+        rim = self.rim
+        self.solver.step(self.dcams, self.img_count, rim._points, rim._uv, rim._scan._count,
+                         self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
+                         out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest,
+                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices)
+
+    def capture_iteration(self):
+        """Capture one ICP iteration as a CUDA graph (after one eager warm-up iteration, so
+        every buffer exists); later iterations replay it. Returns the graph, or None where
+        Warp cannot capture (CPU device)."""
+        if not self.device.is_cuda:
+            return None
+        if self._graph is None:
+            self._iteration()  # warm-up: allocations and module loads happen outside capture
+            with wp.ScopedCapture(device=self.device) as cap:
+                self._iteration()
+            self._graph = cap.graph
+        return self._graph
+
+    def iterate(self):
+        """Run one ICP iteration: a CUDA-graph replay on CUDA (when enabled), else eager."""
+        if self.device.is_cuda and self.config.cuda_graph:
+            wp.capture_launch(self.capture_iteration())
+        else:
+            self._iteration()
 
     def _silhouette_iou(self, masks):
         """(C,) agreement of the image masks and the model at the current device pose: the

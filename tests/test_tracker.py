@@ -1,0 +1,113 @@
+"""The tracking loop on a small synthetic sequence (given masks)."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import mocap
+from mocap.model import pose
+from mocap.tracker import Tracker, TrackerConfig, TrackerError, TrackResult
+
+BVH = mocap.__file__.replace("__init__.py", "data/cmu_14_14_jumping_jacks.bvh")
+# a tracked frame is lost when a joint centre is this far off (issue 6)
+LOST_MM = 100.0
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq")
+    mocap.synthesize(out, bvh=BVH, frames=4, size=(328, 245), resolution="paper", seed=3)
+    return out
+
+
+def _errors_mm(res, seq):
+    gt = seq.ground_truth_joints
+    return np.array([[1000 * np.linalg.norm(res.centres[i, j] - gt[n][f]) for j, n in enumerate(res.centre_names)]
+                     for i, f in enumerate(res.frames)])
+
+
+def test_tracks_synthetic_sequence_with_given_masks(seq_dir, tmp_path):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
+    res = tr.track(seq, out=tmp_path / "out")
+    err = _errors_mm(res, seq)
+    assert err.max() < LOST_MM
+    assert err.mean() < 12.0  # half-resolution images: contour pixels are ~4 mm at the subject
+    assert np.all(res.diagnostics["iou"] > 0.9)
+    # the results folder reads back and evaluates
+    for name in ("joints.csv", "angles.csv", "pose.npz", "summary.json", "markers.trc", "angles.mot", "motion.bvh"):
+        assert (tmp_path / "out" / name).is_file(), name
+    back = TrackResult.load(tmp_path / "out")
+    np.testing.assert_allclose(back.theta, res.theta)
+    e = mocap.evaluate(tmp_path / "out", seq_dir / "ground_truth")
+    assert e["overall_mm"]["mean"] == pytest.approx(err.mean(), rel=1e-3)
+
+
+def _success_rate(seq, model, lowpass, starts, rng):
+    cfg = TrackerConfig(iterations=25, lowpass=lowpass, sampling=False)
+    tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+    M0, th0 = tr.initial_pose(seq, None, 0)
+    masks = seq.masks(0)
+    truth = {n: v[0] for n, v in seq.ground_truth_joints.items()}
+    names = [n for n in model.centre_names if n in truth]
+    ok = 0
+    lim = model.joint_limits
+    for k in range(starts):
+        th = np.clip(th0 + np.radians(15.0) * rng.choice([-1.0, 1.0], model.n_joints), lim[:, 0], lim[:, 1])
+        M, theta, _ = tr.track_frame(M0, th, masks=masks)
+        c = pose(model, M, theta).centres
+        err = np.mean([np.linalg.norm(c[model.centre_names.index(n)] - truth[n]) for n in names])
+        ok += err < 0.03
+    return ok / starts
+
+
+def test_lowpass_schedule_is_not_worse(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    seed = np.random.SeedSequence().entropy
+    with_lp = _success_rate(seq, model, True, 4, np.random.default_rng(seed))
+    without = _success_rate(seq, model, False, 4, np.random.default_rng(seed))
+    assert with_lp >= without, (with_lp, without, seed)
+
+
+def test_corrupted_camera_is_skipped(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10, sampling=False), device="cpu")
+    M0, th0 = tr.initial_pose(seq, None, 0)
+    masks = seq.masks(0).copy()
+    masks[1] = np.roll(masks[1], 60, axis=1)  # a row-shifted, garbage silhouette
+    masks[1, :40, :] = 255
+    _, _, info = tr.track_frame(M0, th0, masks=masks)
+    assert info["cameras_used"].tolist() == [True, False, True, True]
+
+
+def test_bad_initial_pose_raises(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    tr = Tracker(model, seq.cameras, device="cpu")
+    theta = np.zeros(model.n_joints)
+    theta[3] = np.nan
+    with pytest.raises(TrackerError, match="NaN"):
+        tr.track(seq, init=(np.eye(4), theta))
+    with pytest.raises(TrackerError, match="joint centres"):
+        tr.track(seq, init={"pelvis": np.zeros(3)})
+
+
+def test_icp_iteration_captures_as_cuda_graph(seq_dir):
+    if not wp.is_cuda_available():
+        pytest.skip("CUDA graph capture needs a CUDA device")
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    results = []
+    for graph in (False, True):
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=12, cuda_graph=graph,
+                                                              sampling=False), device="cuda:0")
+        M0, th0 = tr.initial_pose(seq, None, 0)
+        M, theta, _ = tr.track_frame(M0, th0, masks=seq.masks(0))
+        results.append(theta)
+        if graph:
+            assert tr._graph is not None
+    # float32 atomics reduce in another order between runs: equal to a few 1e-4 rad
+    np.testing.assert_allclose(results[0], results[1], atol=2e-3)
