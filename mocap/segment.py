@@ -49,10 +49,14 @@ device path (:meth:`Segmenter.bind`) such a camera's Phi is the constant +-(H + 
 the curvature term acts: the initial mask is smoothed and slowly shrinks. Nothing produces
 NaN: every density has the uniform floor and the curvature is clamped to +-1/pixel.
 
-Where it fails on real footage (``docs/segmentation_real.png``, the pose2sim lab video):
-the cluttered lab has dark equipment and shadows of the same colours as the subject's
-clothing, so with only colour statistics and no shape term the contour leaks into the
-treadmill and dark background next to the legs and loses thin low-contrast parts (hands).
+Where it fails on real footage (``docs/segmentation_real.png``, first frames of the pose2sim
+lab videos, initialised hand-free from the difference to the median frame,
+``tools/segment_real.py``): the evolution keeps what a wrong initialisation put inside when
+those colours are then part of p1 and the shape term holds them, so the median-difference
+"ghosts" stay segmented (the cabinet door beside the subject in cam01, the railing and chair in
+cam03), and the black shorts are lost in cam01 where they were missing from the initial mask
+and match the black treadmill; the silhouettes are good where the initial mask was
+(cam02, cam04 and the body in cam03).
 """
 
 from __future__ import annotations
