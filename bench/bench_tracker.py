@@ -1,0 +1,159 @@
+"""End-to-end tracking: frames per second, per-stage times and accuracy (issue: tracker).
+
+Cases (4 cameras, 656x490, 30 fps, the bundled CMU jumping-jacks clip rendered with the
+full-resolution blended MakeHuman body):
+- given masks, ``upper_torso`` and ``full_body`` — fps, ms per frame, mean joint error and
+  elbow-flexion RMS against the ground truth;
+- segmentation from the images (noisy variant) — the same;
+- stages of one ICP iteration (pose + rasterise + rim, correspondences + rows + solve) and
+  the per-frame host work (contour tracing and Fourier low-pass);
+- low-pass matters: success rate over random starts perturbed by 15 deg per joint, with
+  the low-pass schedule and without it.
+Set MOCAP_BENCH_FRAMES / MOCAP_BENCH_STARTS to change the sizes.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from run import time_call
+
+FRAMES = int(os.environ.get("MOCAP_BENCH_FRAMES", "16"))
+STARTS = int(os.environ.get("MOCAP_BENCH_STARTS", "50"))
+_CACHE = Path(tempfile.gettempdir()) / "mocap-bench-seq"
+
+
+def _sequences():
+    import mocap
+
+    bvh = Path(mocap.__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
+    clean, noisy = _CACHE / f"clean{FRAMES}", _CACHE / f"noisy{FRAMES}"
+    if not (clean / "meta.json").is_file():
+        mocap.synthesize(clean, bvh=bvh, frames=FRAMES, background="noise", seed=0)
+    if not (noisy / "meta.json").is_file():
+        mocap.synthesize(noisy, bvh=bvh, frames=FRAMES, background="noise", noise=8.0, seed=1)
+    return clean, noisy
+
+
+def _accuracy(res, seq):
+    gt = seq.ground_truth_joints
+    err = np.array([[np.linalg.norm(res.centres[i, j] - gt[n][f]) for j, n in enumerate(res.centre_names)]
+                    for i, f in enumerate(res.frames)]) * 1000
+    from mocap.evaluate import anatomical_angles
+
+    a, b = anatomical_angles(res.joints()), anatomical_angles({k: v[res.frames] for k, v in gt.items()})
+    rms = {k: float(np.sqrt(np.mean((a[k] - b[k]) ** 2))) for k in a if "elbow" in k}
+    return {"mean_joint_mm": float(err.mean()), "max_joint_mm": float(err.max()),
+            "elbow_rms_deg": rms, "lost_frames": int((err.max(axis=1) > 100).sum())}
+
+
+def _track_case(devices, seq_dir, model_name, use_masks, rows, label, n_frames):
+    import mocap
+    from mocap.tracker import Tracker, TrackerConfig
+
+    for dev in devices:
+        frames = list(range(min(n_frames, FRAMES)))
+        seq = mocap.open_sequence(seq_dir, use_masks=use_masks)
+        model = mocap.load_model(model_name)
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(), device=dev)
+        tr.track(seq, frames=frames[:1])  # warm-up: module loads, graph capture
+        t0 = time.perf_counter()
+        res = tr.track(seq, frames=frames)
+        dt = time.perf_counter() - t0
+        secs = np.asarray(res.diagnostics["seconds"], float)
+        rows.append({
+            "case": f"track {label}", "impl": f"mocap {model_name}", "device": dev,
+            "size": {"cameras": len(seq.cameras), "width": 656, "height": 490, "frames": len(frames),
+                     "iterations": tr.config.iterations, "dofs": model.n_dofs},
+            "median_ms": float(np.median(secs) * 1000), "min_ms": float(secs.min() * 1000),
+            "repeats": len(frames), "fps": len(frames) / dt,
+            "camera_frames_per_s": len(frames) * len(seq.cameras) / dt, **_accuracy(res, seq),
+            "reference_ms": 500.0, "note": "paper: 2 frames/s, 21 DOF, 4 cameras (2005)",
+        })
+
+
+def _stage_rows(devices, seq_dir, rows):
+    import mocap
+    from mocap.lowpass import contour_levels
+    from mocap.tracker import Tracker, TrackerConfig
+
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    masks = seq.masks(0)
+    size = {"cameras": 4, "width": 656, "height": 490, "dofs": model.n_dofs}
+    for dev in devices:
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(), device=dev)
+        M, th = tr.initial_pose(seq, None, 0)
+        tr.track_frame(M, th, masks=masks)
+        out = tr.poser.pose_device(tr.M_R, tr.M_t, tr.theta)
+        rim = tr.rim
+        stages = {
+            "pose + rasterise + rim": tr._pose_and_render,
+            "pairs + rows + normal equations + solve + update": lambda: tr.solver.step(
+                tr.dcams, tr.img_count, rim._points, rim._uv, rim._scan._count, tr.nb.batched["face_id"],
+                tr.nb.batched["bary"], tr.cam_weight, out.R_post, out.t_post, out.solver_axes, out.points,
+                tr.pivot_rest, tr.theta, tr.theta_prior, tr.M_R, tr.M_t, out.vertices),
+            "one ICP iteration (graph replay on CUDA)": tr.iterate,
+        }
+        for name, fn in stages.items():
+            rows.append({"case": f"stage: {name}", "impl": "warp", "device": dev, "size": size,
+                         **time_call(fn, device=dev)})
+    sched = list(dict.fromkeys(TrackerConfig().schedule()))
+    rows.append({"case": "stage: contour tracing + Fourier low-pass (per frame, all levels)",
+                 "impl": "numpy+cv2", "device": "host", "size": {**size, "levels": len(sched)},
+                 **time_call(lambda: [contour_levels(m, 600, sched) for m in masks])})
+
+
+def _lowpass_rows(devices, seq_dir, rows):
+    import mocap
+    from mocap.model import pose
+    from mocap.tracker import Tracker, TrackerConfig
+
+    dev = devices[-1]  # the fastest device present
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    masks = seq.masks(0)
+    truth = {n: v[0] for n, v in seq.ground_truth_joints.items()}
+    names = [n for n in model.centre_names if n in truth]
+    lim = model.joint_limits
+    for lowpass in (True, False):
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(lowpass=lowpass, sampling=False), device=dev)
+        M0, th0 = tr.initial_pose(seq, None, 0)
+        rng = np.random.default_rng(123)
+        errs = []
+        t0 = time.perf_counter()
+        for _ in range(STARTS):
+            th = np.clip(th0 + np.radians(15.0) * rng.choice([-1.0, 1.0], model.n_joints), lim[:, 0], lim[:, 1])
+            M, theta, _ = tr.track_frame(M0, th, masks=masks)
+            c = pose(model, M, theta).centres
+            errs.append(np.mean([np.linalg.norm(c[model.centre_names.index(n)] - truth[n]) for n in names]))
+        dt = (time.perf_counter() - t0) / STARTS
+        errs = np.array(errs) * 1000
+        rows.append({"case": "low-pass: random starts, 15 deg per joint", "impl": "with schedule" if lowpass else "no low-pass",
+                     "device": dev, "size": {"starts": STARTS, "iterations": tr.config.iterations},
+                     "median_ms": dt * 1000, "min_ms": dt * 1000, "repeats": STARTS,
+                     "success_rate_30mm": float(np.mean(errs < 30)), "median_error_mm": float(np.median(errs))})
+
+
+def run(devices):
+    clean, noisy = _sequences()
+    rows = []
+    _stage_rows(devices, clean, rows)
+    _track_case(devices, clean, "upper_torso", True, rows, "given masks", FRAMES)
+    _track_case(devices, clean, "full_body", True, rows, "given masks", FRAMES)
+    # segmentation is slow on the CPU backend: fewer frames there
+    for dev in devices:
+        _track_case([dev], noisy, "full_body", False, rows, "segmentation (noisy)", FRAMES if dev != "cpu" else 3)
+    _lowpass_rows(devices, clean, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    from run import standalone
+
+    standalone("tracker", run)
