@@ -9,7 +9,9 @@ and a few degrees at every limb joint), over
   times a fine luminance texture),
 - ``photo``: a crop of the first frame of the pose2sim lab videos (one video per camera),
 
-each clean and ``+noise`` (Gaussian pixel noise, sigma 12 grey levels). Initialisations:
+each clean and ``+noise`` (Gaussian pixel noise, sigma 12 grey levels), and, when
+``mocap.synth`` is there, its sequences (the MakeHuman body under a CMU motion) over its
+``noise`` background and over the photo, with pixel noise 8 (``synth_frames`` frames). Initialisations:
 ``previous`` (the true mask of the previous frame, the tracking case) and ``dilated`` (the
 true mask dilated by 10 px).
 
@@ -227,7 +229,31 @@ def _cases(frames):
             yield name, f - 1, images[f], masks[f], {"previous": masks[f - 1], "dilated": dilate(masks[f])}
 
 
-def run(devices, frames: int = 8, peer_frames: int = 1, config=None):
+def synth_cases(frames: int, workdir: Path, device: str = "cpu"):
+    """Cases from ``mocap.synth`` sequences (the MakeHuman body under a real CMU motion, 4
+    cameras, 656 x 490, pixel noise 8): its ``noise`` background and a photo background (a
+    crop of the lab video of camera 2). Yields what :func:`_cases` yields."""
+    import mocap
+    from mocap.synth import synthesize
+
+    bvh = Path(mocap.__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"  # the clip bundled for the demo
+    photo = workdir / "photo_bg.png"
+    cv2.imwrite(str(photo), photo_background(1, H_IMG, W_IMG)[..., ::-1].astype(np.uint8))
+    for name, bg in (("synth noise+noise", "noise"), ("synth photo+noise", str(photo))):
+        d = workdir / name.replace(" ", "_").replace("+", "_")
+        synthesize(d, bvh=bvh, frames=frames + 1, seed=3, background=bg, noise=8.0, size=(W_IMG, H_IMG),
+                   device=device)
+        cams = sorted(p.name for p in (d / "images").iterdir())
+        imgs = np.stack([[cv2.imread(str(d / "images" / c / f"{i:06d}.png"))[..., ::-1] for c in cams]
+                         for i in range(frames + 1)])
+        masks = np.stack([[cv2.imread(str(d / "masks" / c / f"{i:06d}.png"), 0) > 0 for c in cams]
+                          for i in range(frames + 1)])
+        for f in range(1, frames + 1):
+            yield name, f - 1, np.ascontiguousarray(imgs[f]), masks[f], {"previous": masks[f - 1],
+                                                                         "dilated": dilate(masks[f])}
+
+
+def run(devices, frames: int = 8, peer_frames: int = 1, config=None, synth_frames: int = 5):
     import warp as wp
 
     from mocap.segment import SegmentConfig, Segmenter
@@ -238,7 +264,19 @@ def run(devices, frames: int = 8, peer_frames: int = 1, config=None):
     per = {}  # (impl, device, scene, init) -> list of (iou, ms per camera-frame, peer frame?)
     segs = {d: Segmenter(cfg, device=d) for d in devices}
     cpu_scene = SCENES[-1][0] + ("+noise" if SCENES[-1][1] else "")
-    for scene, f, images, truth, inits in _cases(frames):
+    import itertools
+    import tempfile
+
+    tmp = tempfile.TemporaryDirectory()
+    cases = _cases(frames)
+    try:
+        import mocap.synth  # noqa: F401  (written by another part of the project; optional here)
+
+        if synth_frames > 0:
+            cases = itertools.chain(cases, synth_cases(synth_frames, Path(tmp.name), device=devices[-1]))
+    except ImportError:
+        pass
+    for scene, f, images, truth, inits in cases:
         for init_name, init in inits.items():
             for d in devices:
                 if wp.get_device(d).is_cpu and (f >= peer_frames or scene != cpu_scene):
@@ -282,6 +320,7 @@ def run(devices, frames: int = 8, peer_frames: int = 1, config=None):
             row["reference_ms"] = 50.0
             row["reference_note"] = "paper: 200 ms image processing for 4 cameras (2005), i.e. 50 ms per camera-frame"
         rows.append(row)
+    tmp.cleanup()
     rows += _fixed_iteration_rows(devices, cfg)
     return rows
 
