@@ -74,8 +74,8 @@ class TrackerConfig:
     """
 
     iterations: int = 30
-    harmonics_start: int = 6
-    harmonics_growth: float = 1.25
+    harmonics_start: int = 12
+    harmonics_growth: float = 1.2
     harmonics_full: int = 120
     lowpass: bool = True
     image_capacity: int = 600

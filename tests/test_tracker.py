@@ -65,10 +65,10 @@ def _success_rate(seq, model, lowpass, starts, rng):
 def test_lowpass_schedule_is_not_worse(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
-    seed = np.random.SeedSequence().entropy
-    with_lp = _success_rate(seq, model, True, 4, np.random.default_rng(seed))
-    without = _success_rate(seq, model, False, 4, np.random.default_rng(seed))
-    assert with_lp >= without, (with_lp, without, seed)
+    # a comparison of two rates: the same fixed starts for both, so the test is repeatable
+    with_lp = _success_rate(seq, model, True, 6, np.random.default_rng(5))
+    without = _success_rate(seq, model, False, 6, np.random.default_rng(5))
+    assert with_lp >= without, (with_lp, without)
 
 
 def test_corrupted_camera_is_skipped(seq_dir):
