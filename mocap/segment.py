@@ -8,19 +8,24 @@ descends the energy (4.19)
 
 by explicit steps of (4.20), ``dPhi/dt = H'(Phi) (log p1/p2 + nu div(grad Phi/|grad Phi|))``.
 The region densities p1, p2 are re-estimated EM style every ``hist_every`` iterations: every
-pixel counts in the histogram of the side of the zero level it is on (hard E-step), the
+pixel counts in the histogram of the side of the zero level it is on (hard E-step, weighted
+by its distance from the contour, below), the
 histograms are smoothed with a Gaussian K_sigma (section 4.1) and normalised with a small
 uniform floor (M-step). Phi is reset to a signed distance every ``reinit_every`` iterations by
 jump flooding. All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
-cameras in each launch.
+cameras in each launch. :meth:`Segmenter.segment` is the NumPy-in, NumPy-out path;
+:meth:`Segmenter.bind` returns a :class:`SegmentState` of preallocated device arrays whose
+``set_images`` / ``init_from_mask`` / ``run(n)`` launch kernels only (no host reads), so a
+tracker can capture them in a CUDA graph.
 
 Colour space and binning. A joint RGB histogram with ``bins = 32`` per channel (32768 bins
 per region), smoothed with sigma = 1 bin (8 grey levels): the joint histogram keeps the colour
 correlations that tell a shirt from a wall of the same brightness, which a product of
 per-channel marginals loses (a red shirt on a green-and-blue background has the same marginals
 as a grey one). Measured on the bench scenes (``bench/bench_segment.py``, 4 x 656 x 490), 32
-bins beat 16 on every scene (photo background, previous-frame init: mean IoU 0.995 vs 0.987,
-worst camera 0.980 vs 0.942), and 8 bins lose clearly: the ~10^4 foreground pixels fill the
+bins beat 16 on 7 of the 8 scene/initialisation pairs and tie (0.945 vs 0.947) on the eighth
+(photo background, previous-frame init: mean IoU 0.995 vs 0.987, worst camera 0.980 vs 0.942,
+H100, 100 iterations), and 8 bins lose clearly: the ~10^4 foreground pixels fill the
 joint histogram sparsely, but the Gaussian smoothing bridges the gaps, while coarse bins merge
 the person's colours with similar background ones. RGB rather than a luminance-chroma space:
 with a joint histogram any colour transform only re-shapes the bins, and skipping the
