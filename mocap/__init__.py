@@ -44,6 +44,14 @@ _EXPORTS = {
     "synthesize": "mocap.synth",
     "SegmentResult": "mocap.segment",
     "SegmentError": "mocap.segment",
+    "SegmentState": "mocap.segment",
+    "read_bvh": "mocap.io.bvh",
+    "write_bvh": "mocap.io.bvh",
+    "BVHMotion": "mocap.io.bvh",
+    "BVHError": "mocap.io.bvh",
+    "retarget_bvh": "mocap.model.retarget",
+    "RetargetError": "mocap.model.retarget",
+    "fit_joint_centres": "mocap.model.ik",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]

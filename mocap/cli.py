@@ -261,7 +261,7 @@ def render(
 def demo(
     out: Path = typer.Option(Path("mocap-demo"), "--out", "-o", help="Folder for the sequence and results."),
     frames: int = typer.Option(24, help="Frames to synthesise and track (30 fps)."),
-    model: str = typer.Option("upper_torso", help="Model to track with."),
+    model: str = typer.Option("full_body", help="Model to track with."),
     device: str = typer.Option("cpu", help="Warp device: 'cpu' or 'cuda:0'."),
     iterations: int = typer.Option(30, help="ICP iterations per frame."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Less output."),
