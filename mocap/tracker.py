@@ -60,7 +60,9 @@ class TrackerConfig:
         tol: stop the ICP of a frame once every update is below this (rad / m); checked on
             the CPU device only, CUDA runs the fixed count (graph-capturable).
         segmentation_rounds: alternations of segmentation and ICP (Fig. 24) when no masks.
-        segment: a ``SegmentConfig`` for the level set (None: its defaults).
+        segment_iterations: level-set iterations per segmentation when ``segment`` is None.
+        segment: a ``SegmentConfig`` for the level set (None: its defaults with
+            ``segment_iterations``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
             silhouette less than this is skipped for the frame (corrupted frame).
         velocity_damping: constant-velocity prediction factor (0 = constant pose).
@@ -83,6 +85,7 @@ class TrackerConfig:
     solver: SolverOptions = field(default_factory=SolverOptions)
     tol: float = 2e-4
     segmentation_rounds: int = 2
+    segment_iterations: int = 40
     segment: object = None
     camera_min_iou: float = 0.35
     velocity_damping: float = 0.5
@@ -409,7 +412,14 @@ class Tracker:
         from .segment import Segmenter
 
         if self._segmenter is None:
-            self._segmenter = Segmenter(self.config.segment, device=self.device)
+            seg_cfg = self.config.segment
+            if seg_cfg is None:
+                from .segment import SegmentConfig
+
+                # initialised from the predicted pose the contour starts a few pixels from
+                # the silhouette: far fewer steps than a cold start need
+                seg_cfg = SegmentConfig(iterations=self.config.segment_iterations)
+            self._segmenter = Segmenter(seg_cfg, device=self.device)
         self._pose_and_render()
         init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
         res = self._segmenter.segment(images, init, prior_masks=init)
