@@ -552,44 +552,50 @@ class Tracker:
                 camera_names=[c.name for c in self.full_cameras], model=model)
 
         C = len(self.cameras)
-        for i, f in enumerate(frames):
-            # prediction: damped constant velocity (DESIGN section 3 step 1)
-            if len(hist) >= 2 and self.config.velocity_damping > 0:
-                (M1, t1), (M0, t0) = hist[-1], hist[-2]
-                a = self.config.velocity_damping
-                dM = geometry.exp_twist(a * geometry.log_twist(M1 @ geometry.invert(M0)))
-                M_pred, th_pred = dM @ M1, t1 + a * (t1 - t0)
-                lim = np.asarray(model.joint_limits, np.float64)
-                th_pred = np.clip(th_pred, lim[:, 0], lim[:, 1])
-            elif hist:
-                M_pred, th_pred = hist[-1]
-            else:
-                M_pred, th_pred = M, theta
-            failed = False
-            try:
-                if use_masks:
-                    Mf, thf, info = self.track_frame(M_pred, th_pred, masks=sequence.masks(f))
+        try:
+            for i, f in enumerate(frames):
+                # prediction: damped constant velocity (DESIGN section 3 step 1)
+                if len(hist) >= 2 and self.config.velocity_damping > 0:
+                    (M1, t1), (M0, t0) = hist[-1], hist[-2]
+                    a = self.config.velocity_damping
+                    dM = geometry.exp_twist(a * geometry.log_twist(M1 @ geometry.invert(M0)))
+                    M_pred, th_pred = dM @ M1, t1 + a * (t1 - t0)
+                    lim = np.asarray(model.joint_limits, np.float64)
+                    th_pred = np.clip(th_pred, lim[:, 0], lim[:, 1])
+                elif hist:
+                    M_pred, th_pred = hist[-1]
                 else:
-                    Mf, thf, info = self.track_frame(M_pred, th_pred, images=sequence.frame(f))
-            except (OSError, ValueError) as exc:
-                # one unreadable frame must not lose the run: hold the prediction
-                warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
-                Mf, thf, failed = M_pred, th_pred, True
-                info = {"iou": np.full(C, np.nan), "pairs": np.zeros(C, int),
-                        "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan,
-                        "sampled": False, "seconds": 0.0}
-            hist.append((Mf, thf))
-            posed = pose_numpy(model, Mf, thf)
-            rec["frames"].append(f)
-            rec["M"].append(Mf)
-            rec["theta"].append(thf)
-            rec["centres"].append(posed.centres)
-            for k in diag:
-                diag[k].append(failed if k == "failed" else info[k])
-            if progress is not None:
-                progress(i + 1, len(frames))
-            if out is not None and (i + 1) % save_every == 0:
+                    M_pred, th_pred = M, theta
+                failed = False
+                try:
+                    if use_masks:
+                        Mf, thf, info = self.track_frame(M_pred, th_pred, masks=sequence.masks(f))
+                    else:
+                        Mf, thf, info = self.track_frame(M_pred, th_pred, images=sequence.frame(f))
+                except (OSError, ValueError) as exc:
+                    # one unreadable frame must not lose the run: hold the prediction
+                    warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
+                    Mf, thf, failed = M_pred, th_pred, True
+                    info = {"iou": np.full(C, np.nan), "pairs": np.zeros(C, int),
+                            "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan,
+                            "sampled": False, "seconds": 0.0}
+                hist.append((Mf, thf))
+                posed = pose_numpy(model, Mf, thf)
+                rec["frames"].append(f)
+                rec["M"].append(Mf)
+                rec["theta"].append(thf)
+                rec["centres"].append(posed.centres)
+                for k in diag:
+                    diag[k].append(failed if k == "failed" else info[k])
+                if progress is not None:
+                    progress(i + 1, len(frames))
+                if out is not None and (i + 1) % save_every == 0:
+                    result().save(out)
+        except BaseException:
+            # interrupted or failed at frame k: the frames before k stay on disk
+            if out is not None and rec["frames"]:
                 result().save(out)
+            raise
         res = result()
         if out is not None:
             res.save(out)

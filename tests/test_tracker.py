@@ -111,3 +111,44 @@ def test_icp_iteration_captures_as_cuda_graph(seq_dir):
             assert tr._graph is not None
     # float32 atomics reduce in another order between runs: equal to a few 1e-4 rad
     np.testing.assert_allclose(results[0], results[1], atol=2e-3)
+
+
+def test_interrupted_run_keeps_finished_frames(seq_dir, tmp_path):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+
+    class Interrupted:
+        """The sequence, but the run is interrupted (Ctrl-C) when frame 2 is read."""
+
+        def __getattr__(self, name):
+            return getattr(seq, name)
+
+        def masks(self, k):
+            if k == 2:
+                raise KeyboardInterrupt
+            return seq.masks(k)
+
+    model = mocap.load_model("upper_torso")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=5, sampling=False), device="cpu")
+    with pytest.raises(KeyboardInterrupt):
+        tr.track(Interrupted(), out=tmp_path / "out")
+    assert TrackResult.load(tmp_path / "out").frames.tolist() == [0, 1]
+
+
+def test_unreadable_frame_is_held_and_the_run_goes_on(seq_dir, tmp_path):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+
+    class Truncated:
+        def __getattr__(self, name):
+            return getattr(seq, name)
+
+        def masks(self, k):
+            if k == 1:
+                raise OSError("cannot read masks/cam_02/000001.png")
+            return seq.masks(k)
+
+    model = mocap.load_model("upper_torso")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=5, sampling=False), device="cpu")
+    with pytest.warns(UserWarning, match="frame 1"):
+        res = tr.track(Truncated(), out=tmp_path / "out")
+    assert res.diagnostics["failed"].tolist() == [False, True, False, False]
+    assert res.summary()["frames_failed"] == [1]
