@@ -65,6 +65,8 @@ class TrackerConfig:
             ``segment_iterations``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
             silhouette less than this is skipped for the frame (corrupted frame).
+        camera_drop: ... and so is one whose agreement fell this much more than the other
+            cameras' did, against its own recent median.
         velocity_damping: constant-velocity prediction factor (0 = constant pose).
         sampling: enable the sampling step.
         sampling_iou: run it when the mean final silhouette IoU is below this.
@@ -88,6 +90,7 @@ class TrackerConfig:
     segment_iterations: int = 40
     segment: object = None
     camera_min_iou: float = 0.35
+    camera_drop: float = 0.08
     velocity_damping: float = 0.5
     sampling: bool = True
     sampling_iou: float = 0.6
@@ -119,6 +122,7 @@ class TrackResult:
         fps: frames per second of the sequence.
         diagnostics: dict of per-frame arrays: iou (F, C) silhouette agreement (IoU, or for
             a partial model the share of the model silhouette inside the image's), pairs (F, C), cameras_used (F, C),
+            prediction_iou (F, C) the same for the predicted pose (camera plausibility),
             iterations (F,), step (F,) last update size, sampled (F,) bool, failed (F,)
             bool, seconds (F,).
         camera_names: names of the C cameras.
@@ -302,6 +306,7 @@ class Tracker:
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
         self._segmenter = None
+        self._iou_history = []  # per-camera agreement with the prediction, recent good frames
         self._graph = None
         self._rng = np.random.default_rng(cfg.seed)
 
@@ -425,6 +430,22 @@ class Tracker:
         res = self._segmenter.segment(images, init, prior_masks=init)
         return res.masks
 
+    def _plausible_cameras(self, iou_pred):
+        """(C,) bool: cameras whose silhouette is plausible this frame. A camera is skipped
+        when its agreement with the prediction is below ``camera_min_iou``, or when it fell
+        by ``camera_drop`` more than the other cameras' agreement did, against its own
+        median over the last frames (motion lowers every camera's agreement alike; a
+        corrupted image (Fig. 33) lowers one)."""
+        cfg = self.config
+        used = iou_pred >= cfg.camera_min_iou
+        if len(self._iou_history) >= 3 and len(iou_pred) >= 3:
+            ref = np.median(np.asarray(self._iou_history), axis=0)
+            drop = ref - iou_pred
+            used &= (drop - np.median(drop)) <= cfg.camera_drop
+        if not np.any(used):
+            used[:] = True  # nothing plausible: trust every camera rather than none
+        return used
+
     def _prepare_images(self, images):
         if images is None:
             return None
@@ -480,9 +501,7 @@ class Tracker:
             rounds = max(1, cfg.segmentation_rounds)
         # camera plausibility against the prediction (paper Fig. 33)
         iou_pred = self._silhouette_iou(masks)
-        used = iou_pred >= cfg.camera_min_iou
-        if not np.any(used):
-            used[:] = True  # nothing plausible: trust every camera rather than none
+        used = self._plausible_cameras(iou_pred)
         self.cam_weight.assign(wp.array(used[None].astype(np.float32), dtype=wp.float32, device=self.device))
         iters = 0
         for r in range(rounds):
@@ -503,7 +522,10 @@ class Tracker:
                     M, theta, iou = M2, th2, iou2
                     info["sampled"] = True
             self._upload_pose(M, theta)
-        info.update(iou=iou, cameras_used=used, iterations=iters,
+        if np.all(used):
+            self._iou_history.append(iou_pred)
+            del self._iou_history[:-10]
+        info.update(iou=iou, prediction_iou=iou_pred, cameras_used=used, iterations=iters,
                     step=float(self.solver.step_norm.numpy()[0]),
                     pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0)
         return M, theta, info
@@ -537,8 +559,8 @@ class Tracker:
         model = self.model
         names = list(model.centre_names)
         rec = {k: [] for k in ("frames", "M", "theta", "centres")}
-        diag = {k: [] for k in ("iou", "pairs", "cameras_used", "iterations", "step", "sampled",
-                                "failed", "seconds")}
+        diag = {k: [] for k in ("iou", "prediction_iou", "pairs", "cameras_used", "iterations",
+                                "step", "sampled", "failed", "seconds")}
         hist = []
 
         def result():
@@ -576,7 +598,8 @@ class Tracker:
                     # one unreadable frame must not lose the run: hold the prediction
                     warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
                     Mf, thf, failed = M_pred, th_pred, True
-                    info = {"iou": np.full(C, np.nan), "pairs": np.zeros(C, int),
+                    info = {"iou": np.full(C, np.nan), "prediction_iou": np.full(C, np.nan),
+                            "pairs": np.zeros(C, int),
                             "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan,
                             "sampled": False, "seconds": 0.0}
                 hist.append((Mf, thf))
