@@ -73,6 +73,9 @@ class TrackerConfig:
         n_hypotheses: pose hypotheses per sampling step.
         max_image_size: images (and cameras) are scaled down so that their longer side
             is at most this many pixels (the contours need no more).
+        clip_to_model: for a partial model, drop the image contour of the parts it lacks
+            (see ``Tracker._clip_to_model``).
+        cut_margin: metres beyond the partial model's cut plane that image contour is kept.
         cuda_graph: on CUDA, capture one ICP iteration as a graph and replay it.
         seed: random seed of the sampling step.
     """
@@ -96,6 +99,8 @@ class TrackerConfig:
     sampling_iou: float = 0.6
     n_hypotheses: int = 24
     max_image_size: int = 700
+    clip_to_model: bool = True
+    cut_margin: float = 0.03
     cuda_graph: bool = True
     seed: int = 0
 
@@ -305,6 +310,12 @@ class Tracker:
         self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
+        # the cut plane of a partial model (model frame: z of its open rim) and the side kept
+        self.cut = None
+        if self.partial and self.config.clip_to_model:
+            rest = np.asarray(model.rest_vertices, np.float64)
+            z_cut = float(rest[np.unique(np.asarray(model.faces)[np.asarray(model.face_open, bool)]), 2].mean())
+            self.cut = (z_cut, 1.0 if rest[:, 2].mean() > z_cut else -1.0)
         self._segmenter = None
         self._iou_history = []  # per-camera agreement with the prediction, recent good frames
         self._graph = None
@@ -355,6 +366,8 @@ class Tracker:
         for c in range(C):
             p, k = contour_levels(masks[c], cfg.image_capacity, levels)
             pts[:, c], cnt[:, c] = p, k
+        if self.cut is not None:
+            self._clip_to_model(pts, cnt)
         current = None
         is_cpu = self.device.is_cpu
         it = 0
@@ -368,6 +381,31 @@ class Tracker:
                 if float(self.solver.step_norm.numpy()[0]) < cfg.tol:
                     break
         return it
+
+    def _clip_to_model(self, pts, cnt):
+        """Drop image-contour points of body parts a partial model does not have (the legs
+        below ``upper_torso``'s cut, the trunk above ``lower_body``'s): a point goes when its
+        ray passes the body's vertical axis (model frame, current pose) beyond the cut plane
+        by more than ``cut_margin``. Without this, a hanging hand merged with the thigh in
+        the image pulls the arm towards the leg's contour."""
+        z_cut, side = self.cut
+        M, _ = self._download_pose()
+        Rt = M[:3, :3].T
+        for c, cam in enumerate(self.cameras):
+            o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
+            for li in range(pts.shape[0]):
+                k = int(cnt[li, c])
+                if k == 0:
+                    continue
+                n, _ = cam.pixel_rays(pts[li, c, :k].astype(np.float64))
+                d = n @ Rt.T  # model-frame directions
+                dxy = np.maximum(np.sum(d[:, :2] ** 2, axis=1), 1e-12)
+                s = -(d[:, :2] @ o[:2]) / dxy
+                height = o[2] + s * d[:, 2]
+                keep = side * (height - z_cut) >= -self.config.cut_margin
+                kk = int(keep.sum())
+                pts[li, c, :kk] = pts[li, c, :k][keep]
+                cnt[li, c] = kk
 
     def _iteration(self):
         """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
