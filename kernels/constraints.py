@@ -254,6 +254,12 @@ def solve_damped(
     damping: float,  # Levenberg-Marquardt factor on the diagonal
     damping_abs: float,  # absolute diagonal floor (keeps unobserved joints constant)
     max_step: float,  # largest angle / metre change per step
+    M_R: wp.array(dtype=wp.mat33),  # (B,) current root rotation
+    M_t: wp.array(dtype=wp.vec3),  # (B,) current root translation
+    prior_R: wp.array(dtype=wp.mat33),  # (B,) predicted root rotation
+    prior_t: wp.array(dtype=wp.vec3),  # (B,) predicted root translation
+    pivot_rest: wp.vec3,  # centre of the root rotation, model frame
+    root_weight: wp.vec2,  # temporal prior weights of the root (rotation, translation)
     # outputs
     L: wp.array3d(dtype=wp.float32),  # (B, n, n) scratch: Cholesky factor
     delta: wp.array2d(dtype=wp.float32),  # (B, n) update [omega, v, dtheta]
@@ -276,6 +282,17 @@ def solve_damped(
         wgt = prior_weight[jj]
         L[b, 6 + jj, 6 + jj] = L[b, 6 + jj, 6 + jj] + wgt
         delta[b, 6 + jj] = delta[b, 6 + jj] + wgt * (theta_prior[b, jj] - theta[b, jj])
+    # root prior: the rotation to the predicted one (small-angle rotation vector) and the
+    # move of the pivot to its predicted place; it pins directions no camera constrains
+    # (depth along the optical axis of a single camera, paper Fig. 16)
+    Rd = prior_R[b] @ wp.transpose(M_R[b])
+    rv = 0.5 * wp.vec3(Rd[2, 1] - Rd[1, 2], Rd[0, 2] - Rd[2, 0], Rd[1, 0] - Rd[0, 1])
+    tv = (prior_R[b] @ pivot_rest + prior_t[b]) - (M_R[b] @ pivot_rest + M_t[b])
+    for k in range(3):
+        L[b, k, k] = L[b, k, k] + root_weight[0]
+        delta[b, k] = delta[b, k] + root_weight[0] * rv[k]
+        L[b, 3 + k, 3 + k] = L[b, 3 + k, 3 + k] + root_weight[1]
+        delta[b, 3 + k] = delta[b, 3 + k] + root_weight[1] * tv[k]
     # Cholesky in place (lower)
     for k in range(n):
         s = L[b, k, k]

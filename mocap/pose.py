@@ -49,6 +49,9 @@ class SolverOptions:
         damping_abs: absolute diagonal term; joints without correspondences keep their value.
         max_step: largest change of any angle (rad) or translation (m) in one step.
         prior_weight: temporal-smoothness weight pulling joint angles to the prediction.
+        root_prior_rotation, root_prior_translation: the same for the root's rotation
+            (per rad) and its pivot's position (per metre); they keep directions that no
+            camera constrains (one camera's depth) at the prediction.
         tangent_weight: weight of the residual component along the contour; the paper's
             point-line constraint (3.2) is 1, smaller values let pairs slide along the
             contour as point-to-plane ICP does, which converges in fewer iterations.
@@ -61,6 +64,8 @@ class SolverOptions:
     damping_abs: float = 1e-7
     max_step: float = 0.25
     prior_weight: float = 1e-6
+    root_prior_rotation: float = 1e-5
+    root_prior_translation: float = 1e-4
     tangent_weight: float = 0.3
 
 
@@ -135,7 +140,8 @@ class ChainSolver:
                   outputs=[self.img_n, self.img_m], device=self.device)
 
     def step(self, cams, img_count, rim_point, rim_uv, rim_count, face_id, bary, cam_weight,
-             R_post, t_post, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t, vertices):
+             R_post, t_post, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t, vertices,
+             prior_R, prior_t):
         """One linear step (launches only). Updates ``M_R``, ``M_t`` and ``theta`` in place."""
         B, C, NI, NR = self.shape
         o = self.options
@@ -162,7 +168,9 @@ class ChainSolver:
                   inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
         wp.launch(kc.solve_damped, dim=B,
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight,
-                          float(o.damping), float(o.damping_abs), float(o.max_step)],
+                          float(o.damping), float(o.damping_abs), float(o.max_step),
+                          M_R, M_t, prior_R, prior_t, wp.vec3(*pivot_rest),
+                          wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))],
                   outputs=[self.L, self.delta], device=dev)
         wp.launch(kc.update_pose, dim=B,
                   inputs=[self.delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
@@ -257,8 +265,11 @@ def chain_rows_numpy(pair_rim, pair_n, pair_m, pair_dist, threshold, cam_weight,
     return A, r, used
 
 
-def solve_damped_numpy(A, rhs, used, theta, theta_prior, prior_weight, damping, damping_abs, max_step):
-    """Reference of ``normal_equations`` + ``solve_damped`` for one problem."""
+def solve_damped_numpy(A, rhs, used, theta, theta_prior, prior_weight, damping, damping_abs, max_step,
+                       root_residual=None, root_weight=(0.0, 0.0)):
+    """Reference of ``normal_equations`` + ``solve_damped`` for one problem.
+    ``root_residual`` (6,): rotation vector to the predicted root rotation and the pivot's
+    move to its predicted place; ``root_weight`` (rotation, translation)."""
     n = A.shape[1]
     s = 1.0 / max(used, 1)
     H = (A.T @ A) * s
@@ -267,6 +278,10 @@ def solve_damped_numpy(A, rhs, used, theta, theta_prior, prior_weight, damping, 
     J = n - 6
     H[6 + np.arange(J), 6 + np.arange(J)] += prior_weight
     g[6:] += prior_weight * (np.asarray(theta_prior) - np.asarray(theta))
+    if root_residual is not None:
+        wr = np.repeat(np.asarray(root_weight, float), 3)
+        H[np.arange(6), np.arange(6)] += wr
+        g[:6] += wr * np.asarray(root_residual, float)
     return np.clip(np.linalg.solve(H, g), -max_step, max_step)
 
 

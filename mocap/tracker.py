@@ -68,7 +68,7 @@ class TrackerConfig:
         camera_drop: ... and so is one whose agreement fell this much more than the other
             cameras' did, against its own recent median.
         velocity_damping: constant-velocity prediction factor (0 = constant pose).
-        sampling: enable the sampling step.
+        sampling: enable the sampling step (with two cameras or more).
         sampling_iou: run it when the mean final silhouette IoU is below this.
         n_hypotheses: pose hypotheses per sampling step.
         max_image_size: images (and cameras) are scaled down so that their longer side
@@ -305,6 +305,8 @@ class Tracker:
         self.M_t = wp.zeros(1, dtype=wp.vec3, device=dev)
         self.theta = wp.zeros((1, J), dtype=wp.float32, device=dev)
         self.theta_prior = wp.zeros((1, J), dtype=wp.float32, device=dev)
+        self.M_R_prior = wp.zeros(1, dtype=wp.mat33, device=dev)
+        self.M_t_prior = wp.zeros(1, dtype=wp.vec3, device=dev)
         self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
         self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
         self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
@@ -414,7 +416,8 @@ class Tracker:
         self.solver.step(self.dcams, self.img_count, rim._points, rim._uv, rim._scan._count,
                          self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
                          out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest,
-                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices)
+                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,
+                         self.M_R_prior, self.M_t_prior)
 
     def capture_iteration(self):
         """Capture one ICP iteration as a CUDA graph (after one eager warm-up iteration, so
@@ -525,6 +528,8 @@ class Tracker:
         t0 = time.perf_counter()
         self._upload_pose(M_pred, theta_pred)
         self.theta_prior.assign(self.theta)
+        self.M_R_prior.assign(self.M_R)
+        self.M_t_prior.assign(self.M_t)
         C = len(self.cameras)
         w, h = self.size
         info = {"sampled": False}
@@ -549,7 +554,9 @@ class Tracker:
                 masks = self._segment(images)
         M, theta = self._download_pose()
         iou = self._silhouette_iou(masks)
-        if cfg.sampling and float(np.mean(iou[used])) < cfg.sampling_iou:
+        # one camera's silhouette cannot rank hypotheses that differ in depth (Fig. 16):
+        # there the sampling step only trades depth errors for others
+        if cfg.sampling and C >= 2 and float(np.mean(iou[used])) < cfg.sampling_iou:
             s, Ms, ths = self._sample(masks, M, theta, iou)
             if s > float(np.mean(iou)):
                 self._upload_pose(Ms, ths)

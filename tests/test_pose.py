@@ -194,10 +194,21 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     pw = np.full(model.n_joints, 1e-3, np.float32)
     L = wp.zeros((1, n_dofs, n_dofs), dtype=wp.float32, device=device)
     delta = wp.zeros((1, n_dofs), dtype=wp.float32, device=device)
+    # a predicted root 0.02 rad and 3 cm away, with a strong root prior
+    Mp = geometry.exp_twist([0.0, 0.02, 0.0, 0.03, 0.0, 0.0]) @ M
+    Mpf = Mp.astype(np.float32)
+    rw = (0.05, 0.2)
     wp.launch(kc.solve_damped, dim=1, inputs=[Hn, used, _wp(th32, wp.float32, device), _wp(prior, wp.float32, device),
-                                              _wp(pw, wp.float32, device), 0.01, 1e-6, 10.0],
+                                              _wp(pw, wp.float32, device), 0.01, 1e-6, 10.0,
+                                              _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
+                                              _wp(Mpf[None, :3, :3], wp.mat33, device), _wp(Mpf[None, :3, 3], wp.vec3, device),
+                                              wp.vec3(*pivot.astype(np.float32)), wp.vec2(*rw)],
               outputs=[L, delta], device=device)
-    ref = solve_damped_numpy(A_ref, r_ref, used_ref, theta, prior[0], pw, 0.01, 1e-6, 10.0)
+    Rd = Mp[:3, :3] @ M[:3, :3].T
+    root_res = np.concatenate([geometry.vee(0.5 * (Rd - Rd.T)) * 1.0,
+                               geometry.transform_points(Mp, pivot) - geometry.transform_points(M, pivot)])
+    ref = solve_damped_numpy(A_ref, r_ref, used_ref, theta, prior[0], pw, 0.01, 1e-6, 10.0,
+                             root_residual=root_res, root_weight=rw)
     np.testing.assert_allclose(delta.numpy()[0], ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
 
 
