@@ -7,11 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _paths import SHARED_DATA
+
 from mocap.geometry import exp_so3
 from mocap.io.bvh import BVHError, BVHMotion, euler_to_matrix, matrix_to_euler, read_bvh, write_bvh
 
 BUNDLED = Path(__file__).resolve().parents[1] / "mocap" / "data" / "cmu_14_14_jumping_jacks.bvh"
-SHARED = Path("/work/shared/data/bvh")
+SHARED = SHARED_DATA / "bvh"
 SHARED_FILES = sorted(SHARED.glob("*.bvh")) if SHARED.is_dir() else []
 
 # float64 products of a few 3x3 rotations: round-off only

@@ -8,11 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
+from _paths import SHARED_DATA
+
 from mocap import geometry
 from mocap.calibration import CalibrationError, load_calibration, natural_key, save_calibration
 from mocap.camera import Camera
 
-DEMO_TOML = Path("/work/shared/data/pose2sim-demo/calibration/Calib_qualisys.toml")
+DEMO_TOML = SHARED_DATA / "pose2sim-demo" / "calibration" / "Calib_qualisys.toml"
+needs_demo = pytest.mark.skipif(not DEMO_TOML.is_file(), reason="Pose2Sim demo calibration not present")
 
 # TOML and FileStorage store float64 in full precision ("%.17g" / repr); Rodrigues
 # conversion both ways costs a few ulps of the angle
@@ -55,6 +58,7 @@ def test_toml_round_trip(tmp_path, rng):
         _assert_same(by_name[b.name], b)
 
 
+@needs_demo
 def test_pose2sim_demo_loads_four_cameras():
     cams = load_calibration(DEMO_TOML)
     assert [c.name for c in cams] == ["cam_01", "cam_02", "cam_03", "cam_04"]
@@ -67,6 +71,7 @@ def test_pose2sim_demo_loads_four_cameras():
     assert cams[0].dist[4] == 0.0  # 4 values given, k3 padded
 
 
+@needs_demo
 def test_folder_and_five_distortion_values(tmp_path):
     text = DEMO_TOML.read_text().replace(
         "distortions = [ -0.000721609375, 0.002187234375, 9.5e-06, 1.078125e-05]",

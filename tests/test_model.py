@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _paths import SHARED_DATA
+
 from mocap.geometry import exp_so3, exp_twist, transform_points, transform_twist
 from mocap.model import (
     ModelError,
@@ -25,7 +27,7 @@ from mocap.model import (
     rbf_weights,
 )
 
-MAKEHUMAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "makehuman"
+MAKEHUMAN = SHARED_DATA / "makehuman"
 DEG = np.pi / 180.0
 EXACT = 1e-12  # float64 round-off of a few 4x4 products
 REST_TOL = 1e-6  # metres: float32 storage of positions ~1 m is ~6e-8

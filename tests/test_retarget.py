@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from _paths import SHARED_DATA
+
 from mocap.geometry import exp_twist
 from mocap.io.bvh import read_bvh, write_bvh
 from mocap.model import apply_update, load_model, pose
@@ -22,7 +24,7 @@ from mocap.model.retarget import (
 )
 
 BUNDLED = Path(__file__).resolve().parents[1] / "mocap" / "data" / "cmu_14_14_jumping_jacks.bvh"
-SHARED = Path("/work/shared/data/bvh")
+SHARED = SHARED_DATA / "bvh"
 SHARED_FILES = sorted(SHARED.glob("*.bvh")) if SHARED.is_dir() else []
 TEST_SECONDS = 1.5  # of each shared file, at 30 fps: enough motion, a few seconds of CPU
 

@@ -11,12 +11,14 @@ import cv2
 import numpy as np
 import pytest
 
+from _paths import SHARED_DATA
+
 from mocap.calibration import save_calibration
 from mocap.camera import Camera
 from mocap.evaluate import write_joints_csv
 from mocap.sequence import SequenceError, open_sequence
 
-DEMO = Path("/work/shared/data/pose2sim-demo")
+DEMO = SHARED_DATA / "pose2sim-demo"
 W, H = 64, 48
 
 
