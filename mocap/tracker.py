@@ -183,8 +183,8 @@ class TrackResult:
 
     def save(self, out) -> Path:
         """Write the results folder of DESIGN section 5: joints.csv, angles.csv, pose.npz,
-        summary.json, and the motion files markers.trc and angles.mot (OpenSim) and
-        motion.bvh (when the model is known)."""
+        summary.json, and the motion files markers.trc and angles.mot (OpenSim),
+        motion.json, and motion.bvh (when the model is known)."""
         from .evaluate import anatomical_angles, write_angles_csv, write_joints_csv
         from .io.opensim import write_mot, write_trc
 
@@ -207,6 +207,9 @@ class TrackResult:
             cols = {n: np.degrees(self.theta[:, j]) for j, n in enumerate(self.dof_names)}
             cols.update(anatomical_angles(self.joints()))
             write_mot(out / "angles.mot", cols, self.fps, frames=self.frames)
+            from .io.motion_json import write_motion_json
+
+            write_motion_json(out / "motion.json", self.joints(), self.fps, frames=self.frames, angles=cols)
             if self.model is not None:
                 from .io.bvh import write_bvh
                 from .model.retarget import poses_to_bvh

@@ -79,3 +79,19 @@ def test_trc_and_mot_round_trip(tmp_path, rng):
     assert deg and np.allclose(t, np.arange(7) / 30.0)
     for k in cols:
         np.testing.assert_allclose(back[k], cols[k], atol=1e-6)
+
+
+def test_motion_json_round_trip(tmp_path, rng):
+    from mocap.io.motion_json import MotionJSONError, read_motion_json, write_motion_json
+
+    joints = {"pelvis": rng.normal(size=(4, 3)), "head": rng.normal(size=(4, 3))}
+    joints["head"][1] = np.nan
+    angles = {"l_elbow_flexion": rng.uniform(0, 150, 4)}
+    write_motion_json(tmp_path / "m.json", joints, 50.0, frames=[3, 4, 5, 6], angles=angles)
+    j, a, frames, fps = read_motion_json(tmp_path / "m.json")
+    assert fps == 50.0 and frames.tolist() == [3, 4, 5, 6]
+    np.testing.assert_array_equal(j["head"], joints["head"])
+    np.testing.assert_array_equal(a["l_elbow_flexion"], angles["l_elbow_flexion"])
+    (tmp_path / "bad.json").write_text('{"format": "other"}')
+    with pytest.raises(MotionJSONError, match="format"):
+        read_motion_json(tmp_path / "bad.json")

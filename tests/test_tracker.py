@@ -36,7 +36,8 @@ def test_tracks_synthetic_sequence_with_given_masks(seq_dir, tmp_path):
     assert err.mean() < 12.0  # half-resolution images: contour pixels are ~4 mm at the subject
     assert np.all(res.diagnostics["iou"] > 0.9)
     # the results folder reads back and evaluates
-    for name in ("joints.csv", "angles.csv", "pose.npz", "summary.json", "markers.trc", "angles.mot", "motion.bvh"):
+    for name in ("joints.csv", "angles.csv", "pose.npz", "summary.json", "markers.trc", "angles.mot", "motion.bvh",
+                 "motion.json"):
         assert (tmp_path / "out" / name).is_file(), name
     back = TrackResult.load(tmp_path / "out")
     np.testing.assert_allclose(back.theta, res.theta)
