@@ -288,7 +288,7 @@ def demo(
     typer.echo(f"speed: {len(secs) / secs.sum():.2f} frames/s tracking on {device} "
                f"({1000 * np.median(secs):.0f} ms per frame of {len(seq.cameras)} cameras); "
                f"whole demo {time.perf_counter() - t0:.0f} s")
-    typer.echo(f"results: {res_dir} (joints.csv, angles.csv, motion.bvh, markers.trc, angles.mot, "
+    typer.echo(f"results: {res_dir} (joints.csv, angles.csv, motion.bvh, motion.json, markers.trc, angles.mot, "
                f"overlay.png, angles.png)")
 
 
