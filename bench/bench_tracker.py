@@ -95,7 +95,7 @@ def _stage_rows(devices, seq_dir, rows):
         stages = {
             "pose + rasterise + rim": tr._pose_and_render,
             "pairs + rows + normal equations + solve + update": lambda: tr.solver.step(
-                tr.dcams, tr.img_count, rim._points, rim._uv, rim._scan._count, tr.nb.batched["face_id"],
+                tr.dcams, tr.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"], tr.nb.batched["face_id"],
                 tr.nb.batched["bary"], tr.cam_weight, out.R_post, out.t_post, out.solver_axes, out.points,
                 tr.pivot_rest, tr.theta, tr.theta_prior, tr.M_R, tr.M_t, out.vertices,
                 tr.M_R_prior, tr.M_t_prior),

@@ -19,7 +19,7 @@ import numpy as np
 
 from . import geometry
 
-__all__ = ["Camera", "CameraError", "stack_cameras"]
+__all__ = ["Camera", "CameraError", "stack_cameras", "device_cameras"]
 
 
 class CameraError(ValueError):
@@ -203,4 +203,24 @@ def stack_cameras(cameras) -> dict[str, np.ndarray]:
         "t": np.stack([c.t for c in cams]).astype(np.float32),
         "center": np.stack([c.center for c in cams]).astype(np.float32),
         "size": np.array([c.size for c in cams], dtype=np.int32),
+    }
+
+
+def device_cameras(cameras, device) -> dict:
+    """The cameras as Warp arrays on ``device``, the argument layout of the kernels
+    (``kernels.common.project`` and ``pixel_ray_n``): ``K`` (C,) mat33, ``dist`` (C, 5)
+    float32, ``R`` (C,) mat33, ``t`` (C,) vec3, ``center`` (C,) vec3 (world, metres) and
+    ``focal`` (C,) float32 (mean of fx and fy, pixels)."""
+    import warp as wp
+
+    s = stack_cameras(cameras)
+    dev = wp.get_device(device)
+    focal = 0.5 * (s["K"][:, 0, 0] + s["K"][:, 1, 1])
+    return {
+        "K": wp.array(s["K"], dtype=wp.mat33, device=dev),
+        "dist": wp.array(s["dist"], dtype=wp.float32, device=dev),
+        "R": wp.array(s["R"], dtype=wp.mat33, device=dev),
+        "t": wp.array(s["t"], dtype=wp.vec3, device=dev),
+        "center": wp.array(s["center"], dtype=wp.vec3, device=dev),
+        "focal": wp.array(focal.astype(np.float32), dtype=wp.float32, device=dev),
     }

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from .camera import Camera, stack_cameras
+from .camera import Camera, device_cameras
 
 __all__ = [
     "RenderError",
@@ -133,12 +133,10 @@ class NodeBuffer:
         self.near = float(near)
         self.width, self.height = cams[0].size
         self.n_cameras = len(cams)
-        stacked = stack_cameras(cams)
         dev = self.device
-        self.K = wp.array(stacked["K"], dtype=wp.mat33, device=dev)
-        self.dist = wp.array(stacked["dist"], dtype=wp.float32, device=dev)
-        self.R = wp.array(stacked["R"], dtype=wp.mat33, device=dev)
-        self.t = wp.array(stacked["t"], dtype=wp.vec3, device=dev)
+        self.device_cameras = device_cameras(cams, dev)
+        self.K, self.dist = self.device_cameras["K"], self.device_cameras["dist"]
+        self.R, self.t = self.device_cameras["R"], self.device_cameras["t"]
         shape = (self.batch, self.n_cameras, self.height, self.width)
         self._keys = wp.zeros(shape, dtype=wp.uint64, device=dev)
         self._face_id = wp.zeros(shape, dtype=wp.int32, device=dev)
@@ -319,6 +317,13 @@ class RimBuffer:
 
     def _view(self, arr):
         return arr[0] if self.batch == 1 else arr
+
+    @property
+    def batched(self) -> dict[str, wp.array]:
+        """The buffers with their (B, C, cap) shape (counts (B, C)) whatever ``batch`` is,
+        for kernels: uv, points, node, segment, count, total."""
+        return {"uv": self._uv, "points": self._points, "node": self._node, "segment": self._segment,
+                "count": self._scan._count, "total": self._scan._total}
 
     uv = property(lambda self: self._view(self._uv))
     points = property(lambda self: self._view(self._points))

@@ -218,19 +218,6 @@ class TrackResult:
         return out
 
 
-def _device_cameras(cams, device) -> dict:
-    dev = wp.get_device(device)
-    return {
-        "K": wp.array(np.stack([c.K for c in cams]).astype(np.float32), dtype=wp.mat33, device=dev),
-        "dist": wp.array(np.stack([c.dist for c in cams]).astype(np.float32), dtype=wp.float32, device=dev),
-        "R": wp.array(np.stack([c.R for c in cams]).astype(np.float32), dtype=wp.mat33, device=dev),
-        "t": wp.array(np.stack([c.t for c in cams]).astype(np.float32), dtype=wp.vec3, device=dev),
-        "center": wp.array(np.stack([c.center for c in cams]).astype(np.float32), dtype=wp.vec3, device=dev),
-        "focal": wp.array(np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams], np.float32),
-                          dtype=wp.float32, device=dev),
-    }
-
-
 def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0):
     """(C, H, W) uint8 foreground of ``frame``: pixels whose colour differs from the
     per-pixel median over ``n_samples`` frames spread over the sequence by more than
@@ -295,9 +282,9 @@ class Tracker:
         C = len(cams)
         dev = self.device
         cfg = self.config
-        self.dcams = _device_cameras(self.cameras, dev)
         self.poser = Poser(model, device=dev)
         self.nb = NodeBuffer(self.cameras, batch=1, device=dev)
+        self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
         self.solver = ChainSolver(model, n_problems=1, n_cameras=C, image_capacity=cfg.image_capacity,
                                   rim_capacity=self.rim.capacity, device=dev, options=cfg.solver)
@@ -416,7 +403,7 @@ class Tracker:
         """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
         out = self._pose_and_render()
         rim = self.rim
-        self.solver.step(self.dcams, self.img_count, rim._points, rim._uv, rim._scan._count,
+        self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
                          self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
                          out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest,
                          self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,

@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 import warp as wp
 
-from mocap.camera import Camera
+from mocap.camera import Camera, device_cameras
 from mocap.kernels import correspond as kk
 from mocap.pose import match_pairs_numpy
-from mocap.tracker import _device_cameras
 
 # float32 distances of points a few metres away: ~1e-6 relative
 _DIST_TOL = 1e-4  # pixels
@@ -24,7 +23,7 @@ def _cams():
 def test_match_pairs_equals_reference(device, rng):
     cams = _cams()
     C, NI, NR = len(cams), 40, 60
-    dc = _device_cameras(cams, device)
+    dc = device_cameras(cams, device)
     # image points: projections of random points near the body plus noise
     X = rng.normal([0, 0, 1.0], 0.3, size=(C, NR, 3)).astype(np.float32)
     img = np.zeros((1, C, NI, 2), np.float32)
