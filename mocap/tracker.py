@@ -70,7 +70,8 @@ class TrackerConfig:
         velocity_damping: constant-velocity prediction factor (0 = constant pose).
         sampling: enable the sampling step (with two cameras or more).
         sampling_iou: run it when the mean final silhouette IoU is below this.
-        n_hypotheses: pose hypotheses per sampling step.
+        n_hypotheses: pose hypotheses per sampling step, rendered in one batch.
+        hypothesis_size: longer image side (pixels) at which hypotheses are scored.
         max_image_size: images (and cameras) are scaled down so that their longer side
             is at most this many pixels (the contours need no more).
         clip_to_model: for a partial model, drop the image contour of the parts it lacks
@@ -98,6 +99,7 @@ class TrackerConfig:
     sampling: bool = True
     sampling_iou: float = 0.6
     n_hypotheses: int = 24
+    hypothesis_size: int = 256
     max_image_size: int = 700
     clip_to_model: bool = True
     cut_margin: float = 0.03
@@ -311,6 +313,7 @@ class Tracker:
         self._segmenter = None
         self._iou_history = []  # per-camera agreement with the prediction, recent good frames
         self._graph = None
+        self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
         self._rng = np.random.default_rng(cfg.seed)
 
     # ----------------------------------------------------------------------------------
@@ -489,27 +492,64 @@ class Tracker:
             imgs = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in imgs])
         return imgs
 
-    def _sample(self, masks, M, theta, iou):
-        """Sampling step: perturbed hypotheses, scored by silhouette agreement; the best
-        replaces the pose when it beats the current one."""
+    def _hypothesis_buffers(self):
+        """Poser and node buffer for ``n_hypotheses`` poses at once, at a coarse image size
+        (longer side ``hypothesis_size``): scoring needs silhouettes, not detail."""
+        if self._hyp is None:
+            from .model import Poser
+            from .render import NodeBuffer
+
+            H = self.config.n_hypotheses
+            w, h = self.size
+            f = min(1.0, self.config.hypothesis_size / max(w, h))
+            cams = [c.scaled(f) for c in self.cameras] if f < 1.0 else self.cameras
+            self._hyp = (Poser(self.model, device=self.device, batch=H),
+                         NodeBuffer(cams, batch=H, device=self.device),
+                         wp.zeros((H, len(cams), 3), dtype=wp.int32, device=self.device))
+        return self._hyp
+
+    def score_hypotheses(self, masks, Ms, thetas, used=None) -> np.ndarray:
+        """Silhouette agreement (mean over the used cameras; IoU, or for a partial model the
+        share of its silhouette inside the image's) of ``n_hypotheses`` poses ``Ms``
+        (H, 4, 4), ``thetas`` (H, J), rendered in one batched launch per stage."""
+        poser, nb, counts = self._hypothesis_buffers()
+        w, h = nb.width, nb.height
+        small = np.stack([_resize_mask(m, (w, h)) for m in masks])[None]
+        out = poser.pose(Ms, thetas)
+        nb.rasterize(out.vertices, self.faces)
+        counts.zero_()
+        wp.launch(kk.silhouette_overlap, dim=(len(Ms), len(self.cameras), h),
+                  inputs=[wp.array(small, dtype=wp.uint8, device=self.device), nb.batched["face_id"]],
+                  outputs=[counts], device=self.device)
+        c = counts.numpy().astype(np.float64)
+        inter, union, area = c[..., 0], c[..., 1], c[..., 2]
+        denom = (union - area + inter) if self.partial else union
+        score = np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+        if used is not None:
+            score = score[:, np.asarray(used, bool)]
+        return score.mean(axis=1)
+
+    def _sample(self, masks, M, theta, used):
+        """Sampling step (DESIGN section 3 step 6): the current pose and ``n_hypotheses - 1``
+        perturbations of it (heading and position of the root, a random third of the joints)
+        scored together; returns (score of the current pose, best score, its M, theta)."""
         cfg = self.config
-        best = (float(np.mean(iou)), M, theta)
+        H = cfg.n_hypotheses
         J = self.model.n_joints
         lim = np.asarray(self.model.joint_limits, np.float64)
-        for _ in range(cfg.n_hypotheses):
-            dM = geometry.exp_twist(np.concatenate([
-                self._rng.normal(0, [0.0, 0.0, 0.15]), self._rng.normal(0, 0.03, 3)]))
-            c = np.asarray(self.pivot_rest)
-            pc = geometry.transform_points(M, c)
-            T = np.eye(4)
-            T[:3, 3] = pc
-            Mh = T @ dM @ geometry.invert(T) @ M
-            th = np.clip(theta + self._rng.normal(0, 0.25, J) * (self._rng.random(J) < 0.3), lim[:, 0], lim[:, 1])
-            self._upload_pose(Mh, th)
-            s = float(np.mean(self._silhouette_iou(masks)))
-            if s > best[0]:
-                best = (s, Mh, th)
-        return best
+        pc = geometry.transform_points(M, np.asarray(self.pivot_rest))
+        T = np.eye(4)
+        T[:3, 3] = pc
+        Ms, ths = [M], [theta]
+        for _ in range(H - 1):
+            dM = geometry.exp_twist(np.concatenate([self._rng.normal(0, [0.0, 0.0, 0.15]),
+                                                    self._rng.normal(0, 0.03, 3)]))
+            Ms.append(T @ dM @ geometry.invert(T) @ M)
+            ths.append(np.clip(theta + self._rng.normal(0, 0.25, J) * (self._rng.random(J) < 0.3),
+                               lim[:, 0], lim[:, 1]))
+        scores = self.score_hypotheses(masks, np.stack(Ms), np.stack(ths), used)
+        k = int(np.argmax(scores))
+        return float(scores[0]), float(scores[k]), Ms[k], ths[k]
 
     # ----------------------------------------------------------------------------------
     def track_frame(self, M_pred, theta_pred, *, images=None, masks=None):
@@ -547,13 +587,13 @@ class Tracker:
         # one camera's silhouette cannot rank hypotheses that differ in depth (Fig. 16):
         # there the sampling step only trades depth errors for others
         if cfg.sampling and C >= 2 and float(np.mean(iou[used])) < cfg.sampling_iou:
-            s, Ms, ths = self._sample(masks, M, theta, iou)
-            if s > float(np.mean(iou)):
+            s0, s, Ms, ths = self._sample(masks, M, theta, used)
+            if s > s0:
                 self._upload_pose(Ms, ths)
                 iters += self._icp(masks, cfg.iterations)
                 M2, th2 = self._download_pose()
                 iou2 = self._silhouette_iou(masks)
-                if np.mean(iou2) > np.mean(iou):
+                if np.mean(iou2[used]) > np.mean(iou[used]):
                     M, theta, iou = M2, th2, iou2
                     info["sampled"] = True
             self._upload_pose(M, theta)

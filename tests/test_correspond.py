@@ -91,3 +91,15 @@ def test_silhouette_overlap_counts(device, rng):
     a, m = img > 0, face >= 0
     ref = np.stack([(a & m).sum((2, 3)), (a | m).sum((2, 3)), a.sum((2, 3))], axis=-1)
     np.testing.assert_array_equal(counts.numpy(), ref)
+
+
+def test_silhouette_overlap_shared_image(device, rng):
+    img = (rng.random((1, 2, 12, 16)) > 0.5).astype(np.uint8)
+    face = np.where(rng.random((3, 2, 12, 16)) > 0.5, 1, -1).astype(np.int32)
+    counts = wp.zeros((3, 2, 3), dtype=wp.int32, device=device)
+    wp.launch(kk.silhouette_overlap, dim=(3, 2, 12),
+              inputs=[wp.array(img, dtype=wp.uint8, device=device), wp.array(face, dtype=wp.int32, device=device)],
+              outputs=[counts], device=device)
+    a, m = img > 0, face >= 0
+    np.testing.assert_array_equal(counts.numpy()[..., 0], (a & m).sum((2, 3)))
+    np.testing.assert_array_equal(counts.numpy()[..., 2], np.broadcast_to(a.sum((2, 3)), (3, 2)))

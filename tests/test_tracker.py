@@ -153,3 +153,19 @@ def test_unreadable_frame_is_held_and_the_run_goes_on(seq_dir, tmp_path):
         res = tr.track(Truncated(), out=tmp_path / "out")
     assert res.diagnostics["failed"].tolist() == [False, True, False, False]
     assert res.summary()["frames_failed"] == [1]
+
+
+def test_hypotheses_scored_in_one_batch_rank_the_true_pose_first(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(n_hypotheses=6), device="cpu")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    # the sequence is rendered from the full-resolution model: its pose fits the paper mesh
+    M, theta = gt["M"][0], gt["theta"][0]
+    Ms = np.stack([M] + [M @ np.diag([1.0, 1.0, 1.0, 1.0]) for _ in range(5)])
+    ths = np.stack([theta] + [theta + np.radians(20.0) * np.eye(model.n_joints)[k * 5] for k in range(5)])
+    for k in range(1, 6):
+        Ms[k][:3, 3] += [0.02 * k, -0.01 * k, 0.0]
+    scores = tr.score_hypotheses(seq.masks(0), Ms, ths)
+    assert scores.shape == (6,) and int(np.argmax(scores)) == 0
+    assert scores[0] > 0.9
