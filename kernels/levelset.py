@@ -179,16 +179,9 @@ def jfa_seed(
         seed[cam, row, col] = wp.vec2(NO_SEED, NO_SEED)
 
 
-@wp.kernel
-def jfa_pass(
-    seed_in: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest seed so far
-    step: int,  # jump length in pixels
-    # outputs
-    seed_out: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest seed after this pass
-):
-    """One jump-flooding pass: keep the nearest of the seeds held by the 3x3 pixels at
-    distance ``step``. One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
+@wp.func
+def jfa_pixel(seed_in: wp.array3d(dtype=wp.vec2), step: int, cam: int, row: int, col: int) -> wp.vec2:
+    """The nearest of the seeds held by pixel (row, col) and the 3x3 pixels ``step`` away."""
     h = seed_in.shape[1]
     w = seed_in.shape[2]
     here = wp.vec2(float(row), float(col))
@@ -207,7 +200,23 @@ def jfa_pass(
                     if d2 < best_d2:
                         best_d2 = d2
                         best = s
-    seed_out[cam, row, col] = best
+    return best
+
+
+@wp.kernel
+def jfa_pass(
+    seed_in: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest seed so far
+    step: int,  # jump length in pixels
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, where a thread costs more)
+    # outputs
+    seed_out: wp.array3d(dtype=wp.vec2),  # (C, H, W) nearest seed after this pass
+):
+    """One jump-flooding pass: keep the nearest of the seeds held by the 3x3 pixels at
+    distance ``step``. One thread per (camera, row, run of ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, seed_in.shape[2])):
+        seed_out[cam, row, col] = jfa_pixel(seed_in, step, cam, row, col)
 
 
 @wp.kernel
@@ -321,11 +330,12 @@ def evolve_step(
     eps: float,  # Heaviside width, pixels
     clip: float,  # bound on |log p1/p2|, nats
     shape_lambda: float,  # weight of the shape term, nats per pixel of prior distance (0: off)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, where a thread costs more)
     # outputs
     phi_out: wp.array3d(dtype=wp.float32),  # (C, H, W)
 ):
     """One explicit gradient-descent step of (4.20) plus the shape term. One thread per
-    (camera, pixel).
+    (camera, row, run of ``run`` columns).
 
     (4.20): dPhi/dt = H'(Phi) (log p1/p2 + nu div(grad Phi / |grad Phi|)).
     Shape term: the energy -sum s H(Phi) with s = clamp(lambda Phi_prior, -clip, clip) adds s
@@ -333,14 +343,16 @@ def evolve_step(
     it, so a region of the person's colours touching the silhouette (clutter) is annexed only
     up to the distance where the pull outweighs log p1/p2, while next to the prior contour
     (where the true contour is) the pull is ~0."""
-    cam, row, col = wp.tid()
-    p = phi[cam, row, col]
-    b = bin_index[cam, row, col]
-    ratio = wp.clamp(log_p[cam, 0, b] - log_p[cam, 1, b], -clip, clip)
-    force = ratio + nu * curvature(phi, cam, row, col, 1.0)
-    if shape_lambda > 0.0:
-        force += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
-    phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+        p = phi[cam, row, col]
+        b = bin_index[cam, row, col]
+        ratio = wp.clamp(log_p[cam, 0, b] - log_p[cam, 1, b], -clip, clip)
+        force = ratio + nu * curvature(phi, cam, row, col, 1.0)
+        if shape_lambda > 0.0:
+            force += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
+        phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
 
 
 @wp.kernel

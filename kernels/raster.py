@@ -39,8 +39,6 @@ from .common import project
 
 # key of a pixel no triangle covers: every real key is smaller
 EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
-# columns per thread of the resolve pass
-RUN = wp.constant(32)
 # below this image area (px^2) a triangle is degenerate and skipped
 MIN_AREA = wp.constant(1.0e-12)
 
@@ -151,6 +149,7 @@ def resolve(
     uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V)
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
     faces: wp.array(dtype=wp.vec3i),  # (F,)
+    run: int,  # columns per thread
     # outputs
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) front-most face, -1 = background
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2); (0, 0) on background
@@ -158,11 +157,12 @@ def resolve(
     node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) nearest face vertex, -1 = background
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) 255 where a face is seen, else 0
 ):
-    """One thread per (hypothesis, camera, row, run of RUN columns): most pixels are
-    background, and a run per thread keeps the per-thread cost of the CPU backend small."""
-    hyp, cam, row, run = wp.tid()
-    c0 = run * RUN
-    c1 = wp.min(c0 + RUN, keys.shape[3])
+    """One thread per (hypothesis, camera, row, run of ``run`` columns): 1 on CUDA; on the
+    CPU backend, where a thread costs tens of nanoseconds and most pixels are background,
+    a row segment per thread."""
+    hyp, cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    c1 = wp.min(c0 + run, keys.shape[3])
     for col in range(c0, c1):
         key = keys[hyp, cam, row, col]
         if key == EMPTY_KEY:

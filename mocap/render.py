@@ -236,8 +236,9 @@ class NodeBuffer:
         if faces.shape[0] > 0:
             wp.launch(raster.raster_faces, dim=(B, C, faces.shape[0]),
                       inputs=[self._uvz, faces, W, H, self.near], outputs=[self._keys], device=dev)
-        wp.launch(raster.resolve, dim=(B, C, H, (W + raster.RUN - 1) // raster.RUN),
-                  inputs=[self._keys, self._uvz, verts, faces],
+        run = 1 if dev.is_cuda else 32  # columns per thread (see kernels.raster.resolve)
+        wp.launch(raster.resolve, dim=(B, C, H, (W + run - 1) // run),
+                  inputs=[self._keys, self._uvz, verts, faces, run],
                   outputs=[self._face_id, self._bary, self._depth, self._node_id, self._mask],
                   device=dev)
         return self

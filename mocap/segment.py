@@ -200,6 +200,10 @@ class SegmentState:
         self.config = config
         self.device = wp.get_device(device)
         self.shape = (cameras, height, width)
+        # the two heaviest passes run a row segment per thread on the CPU backend, where a
+        # thread costs tens of nanoseconds; one pixel per thread on CUDA
+        self._run = 1 if self.device.is_cuda else 32
+        self._run_dim = (cameras, height, (width + self._run - 1) // self._run)
         self.channels = channels
         self.n_bins = config.bins**3 if channels == 3 else config.bins
         C, H, W = self.shape
@@ -277,8 +281,8 @@ class SegmentState:
         wp.launch(K.jfa_seed, dim=self.shape, inputs=[phi], outputs=[self._seed[0]], device=self.device)
         src = 0
         for step in self._jfa_steps:
-            wp.launch(K.jfa_pass, dim=self.shape, inputs=[self._seed[src], step], outputs=[self._seed[1 - src]],
-                      device=self.device)
+            wp.launch(K.jfa_pass, dim=self._run_dim, inputs=[self._seed[src], step, self._run],
+                      outputs=[self._seed[1 - src]], device=self.device)
             src = 1 - src
         # in place: each thread reads only its own pixel of phi
         wp.launch(K.jfa_finish, dim=self.shape, inputs=[phi, self._seed[src], float(H + W)], outputs=[phi],
@@ -314,9 +318,9 @@ class SegmentState:
         cfg = self.config
         wp.launch(
             K.evolve_step,
-            dim=self.shape,
+            dim=self._run_dim,
             inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
-                    cfg.shape_lambda],
+                    cfg.shape_lambda, self._run],
             outputs=[self._phi_tmp],
             device=self.device,
         )

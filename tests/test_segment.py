@@ -219,17 +219,19 @@ def test_evolve_step_matches_numpy(device, rng):
     bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
     log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
     dt, nu, eps, clip, lam = 0.8, 0.7, 1.5, 3.0, 0.4
-    out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
-    wp.launch(
-        K.evolve_step,
-        dim=(C, H, W),
-        inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                wp.array(prior, device=device), dt, nu, eps, clip, lam],
-        outputs=[out],
-        device=device,
-    )
     ref = ref_evolve_step(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), dt, nu, eps, clip, lam)
-    np.testing.assert_allclose(out.numpy(), ref, rtol=_STEP_RTOL, atol=_STEP_ATOL)
+    # one pixel per thread, and row segments per thread (8 does not divide W = 30)
+    for run in (1, 8):
+        out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
+        wp.launch(
+            K.evolve_step,
+            dim=(C, H, (W + run - 1) // run),
+            inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
+                    wp.array(prior, device=device), dt, nu, eps, clip, lam, run],
+            outputs=[out],
+            device=device,
+        )
+        np.testing.assert_allclose(out.numpy(), ref, rtol=_STEP_RTOL, atol=_STEP_ATOL)
 
 
 @pytest.mark.parametrize("colour", [True, False])
