@@ -59,8 +59,12 @@ class TrackerConfig:
         solver: options of the linear step (outlier threshold, damping, prior).
         tol: stop the ICP of a frame once every update is below this (rad / m); checked on
             the CPU device only, CUDA runs the fixed count (graph-capturable).
-        segmentation_rounds: alternations of segmentation and ICP (Fig. 24) when no masks.
+        segmentation_rounds: most alternations of segmentation and ICP (Fig. 24) when no masks.
+        segmentation_tol: ... stopped early once no camera's silhouette changes by more
+            than this share (1 - IoU of two consecutive segmentations).
         segment_iterations: level-set iterations per segmentation when ``segment`` is None.
+        segment_refine_lambda: shape-term weight of the later segmentation rounds, whose
+            prior (the fitted pose) is close: it keeps low-contrast parts.
         segment: a ``SegmentConfig`` for the level set (None: its defaults with
             ``segment_iterations``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
@@ -90,8 +94,10 @@ class TrackerConfig:
     rim_capacity: int = 1500
     solver: SolverOptions = field(default_factory=SolverOptions)
     tol: float = 2e-4
-    segmentation_rounds: int = 2
+    segmentation_rounds: int = 3
+    segmentation_tol: float = 0.002
     segment_iterations: int = 40
+    segment_refine_lambda: float = 0.3
     segment: object = None
     camera_min_iou: float = 0.35
     camera_drop: float = 0.08
@@ -447,21 +453,26 @@ class Tracker:
             denom = np.logical_or(model, img).sum(axis=(1, 2))
         return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
 
-    def _segment(self, images):
-        from .segment import Segmenter
+    def _segment(self, images, refine: bool = False):
+        """Image silhouettes by the level set, initialised from (and pulled towards) the
+        model projected at the current pose. ``refine``: a later round of the alternation
+        (Fig. 24), whose pose already fits, with the stronger ``segment_refine_lambda``
+        shape pull so that low-contrast parts (dark clothes on a dark floor) are kept."""
+        import dataclasses
+
+        from .segment import SegmentConfig, Segmenter
 
         if self._segmenter is None:
-            seg_cfg = self.config.segment
-            if seg_cfg is None:
-                from .segment import SegmentConfig
-
+            base = self.config.segment
+            if base is None:
                 # initialised from the predicted pose the contour starts a few pixels from
                 # the silhouette: far fewer steps than a cold start need
-                seg_cfg = SegmentConfig(iterations=self.config.segment_iterations)
-            self._segmenter = Segmenter(seg_cfg, device=self.device)
+                base = SegmentConfig(iterations=self.config.segment_iterations)
+            strong = dataclasses.replace(base, shape_lambda=max(base.shape_lambda, self.config.segment_refine_lambda))
+            self._segmenter = (Segmenter(base, device=self.device), Segmenter(strong, device=self.device))
         self._pose_and_render()
         init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
-        res = self._segmenter.segment(images, init, prior_masks=init)
+        res = self._segmenter[1 if refine else 0].segment(images, init, prior_masks=init)
         return res.masks
 
     def _plausible_cameras(self, iou_pred):
@@ -581,7 +592,14 @@ class Tracker:
             n_iter = cfg.iterations if r == 0 else max(5, cfg.iterations // 2)
             iters += self._icp(masks, n_iter)
             if r + 1 < rounds:
-                masks = self._segment(images)
+                # Fig. 24: re-segment from the new pose; stop alternating once the
+                # silhouettes no longer change
+                new = self._segment(images, refine=True)
+                a, b = new > 0, masks > 0
+                change = 1.0 - (a & b).sum(axis=(1, 2)) / np.maximum((a | b).sum(axis=(1, 2)), 1)
+                masks = new
+                if np.all(change < cfg.segmentation_tol):
+                    break
         M, theta = self._download_pose()
         iou = self._silhouette_iou(masks)
         # one camera's silhouette cannot rank hypotheses that differ in depth (Fig. 16):
