@@ -224,7 +224,9 @@ def render(
     frames: int = typer.Option(6, help="Frames in the contact sheet."),
     video: bool = typer.Option(False, help="Also write an overlay video per camera (overlay_<cam>.mp4)."),
 ):
-    """Overlay contact sheet (and videos) of the tracked model on the images, and angle plots."""
+    """Overlay contact sheet (and videos) of the tracked model (red) on the images with the
+    silhouettes it was fitted to (green: given masks, or the segmentation that 'mocap track'
+    saved), and angle plots."""
     from . import open_sequence
     from .model import load_model
     from .tracker import TrackResult
@@ -237,7 +239,8 @@ def render(
         model = load_model(res.model_name)
     except (ValueError, OSError, KeyError) as exc:
         _fail(str(exc))
-    p = overlay_contact_sheet(s, res, model, out / "overlay.png", n_frames=frames)
+    sil = out / "silhouettes" if (out / "silhouettes").is_dir() else None
+    p = overlay_contact_sheet(s, res, model, out / "overlay.png", n_frames=frames, silhouette_dir=sil)
     q = plot_angles(res, out / "angles.png", truth_joints=s.ground_truth_joints)
     log.info(f"wrote {p} and {q}")
     if video:
@@ -245,7 +248,7 @@ def render(
 
         writers = {}
         for i in range(len(res.frames)):
-            imgs = overlay_images(s, res, model, i)
+            imgs = overlay_images(s, res, model, i, silhouette_dir=sil)
             for c, name in enumerate(s.camera_names):
                 if name not in writers:
                     h, w = imgs[c].shape[:2]

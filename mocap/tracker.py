@@ -620,11 +620,12 @@ class Tracker:
             del self._iou_history[:-10]
         info.update(iou=iou, prediction_iou=iou_pred, cameras_used=used, iterations=iters,
                     step=float(self.solver.step_norm.numpy()[0]),
-                    pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0)
+                    pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0,
+                    silhouettes=masks)
         return M, theta, info
 
     def track(self, sequence, *, init=None, frames=None, use_masks=None, out=None,
-              progress=None, save_every: int = 25) -> TrackResult:
+              progress=None, save_every: int = 25, save_silhouettes: bool = True) -> TrackResult:
         """Track a sequence.
 
         Args:
@@ -637,6 +638,8 @@ class Tracker:
             out: a results folder; written every ``save_every`` frames and at the end, so an
                 interrupted run keeps the frames done.
             progress: a callable ``progress(i, n)`` or None.
+            save_silhouettes: with ``out`` and segmentation, also write the silhouettes
+                used to ``out/silhouettes/<cam>/<frame>.png`` (tracking resolution).
         """
         from .model import pose as pose_numpy
 
@@ -696,6 +699,12 @@ class Tracker:
                             "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan,
                             "sampled": False, "seconds": 0.0}
                 hist.append((Mf, thf))
+                if out is not None and not use_masks and save_silhouettes and "silhouettes" in info:
+                    # the segmented silhouettes, for overlays (mocap render) and checks
+                    for cam, m in zip(self.full_cameras, info["silhouettes"]):
+                        d = Path(out) / "silhouettes" / cam.name
+                        d.mkdir(parents=True, exist_ok=True)
+                        cv2.imwrite(str(d / f"{int(f):06d}.png"), m)
                 posed = pose_numpy(model, Mf, thf)
                 rec["frames"].append(f)
                 rec["M"].append(Mf)

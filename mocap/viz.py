@@ -19,9 +19,22 @@ def _outline(img, mask, colour, thickness=2):
     cv2.drawContours(img, cnts, -1, colour, thickness)
 
 
-def overlay_images(seq, result, model, frame_index: int, *, masks=None, device="cpu") -> np.ndarray:
+def _saved_silhouettes(folder, names, frame, size):
+    out = []
+    for name in names:
+        p = Path(folder) / name / f"{frame:06d}.png"
+        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) if p.is_file() else None
+        if m is None:
+            return None
+        out.append(cv2.resize(m, size, interpolation=cv2.INTER_NEAREST))
+    return np.stack(out)
+
+
+def overlay_images(seq, result, model, frame_index: int, *, masks=None, silhouette_dir=None,
+                   device="cpu") -> np.ndarray:
     """(C, H, W, 3) uint8 RGB: the images of one tracked frame with the model's silhouette
-    outline (red) and, when given, the image silhouette used (green)."""
+    outline (red) and the image silhouette used (green): ``masks``, else the sequence's
+    masks, else the segmented silhouettes saved in ``silhouette_dir`` by ``mocap track``."""
     from .model import pose
     from .render import NodeBuffer
 
@@ -33,6 +46,8 @@ def overlay_images(seq, result, model, frame_index: int, *, masks=None, device="
     sil = nb.face_id.numpy() >= 0
     if masks is None and getattr(seq, "has_masks", False):
         masks = seq.masks(f)
+    if masks is None and silhouette_dir is not None:
+        masks = _saved_silhouettes(silhouette_dir, seq.camera_names, f, (imgs.shape[2], imgs.shape[1]))
     for c in range(imgs.shape[0]):
         if masks is not None:
             _outline(imgs[c], masks[c], _MASK_COLOUR, 2)
@@ -40,11 +55,13 @@ def overlay_images(seq, result, model, frame_index: int, *, masks=None, device="
     return imgs
 
 
-def overlay_contact_sheet(seq, result, model, path, *, n_frames: int = 6, width: int = 1600, device="cpu") -> Path:
+def overlay_contact_sheet(seq, result, model, path, *, n_frames: int = 6, width: int = 1600,
+                          silhouette_dir=None, device="cpu") -> Path:
     """A grid (cameras x frames) of overlays at evenly spaced tracked frames, saved as PNG."""
     n = len(result.frames)
     picks = np.unique(np.linspace(0, n - 1, min(n_frames, n)).round().astype(int))
-    tiles = [overlay_images(seq, result, model, int(i), device=device) for i in picks]
+    tiles = [overlay_images(seq, result, model, int(i), silhouette_dir=silhouette_dir, device=device)
+             for i in picks]
     C = tiles[0].shape[0]
     H, W = tiles[0].shape[1:3]
     s = min(1.0, width / (W * len(picks)))

@@ -95,3 +95,20 @@ def test_motion_json_round_trip(tmp_path, rng):
     (tmp_path / "bad.json").write_text('{"format": "other"}')
     with pytest.raises(MotionJSONError, match="format"):
         read_motion_json(tmp_path / "bad.json")
+
+
+def test_track_with_segmentation_saves_silhouettes_for_render(tiny_seq, tmp_path):
+    out = tmp_path / "seg"
+    r = runner.invoke(app, ["track", str(tiny_seq), "--out", str(out), "--init-from-truth", "--frames", "0:2",
+                            "--model", "full_body", "--iterations", "8", "--quiet"])
+    assert r.exit_code == 0, r.output
+    sil = sorted((out / "silhouettes").glob("*/*.png"))
+    assert len(sil) == 2 * 4  # 2 frames x 4 cameras
+    import cv2
+
+    seg = cv2.imread(str(out / "silhouettes" / "cam_01" / "000000.png"), cv2.IMREAD_GRAYSCALE)
+    true = cv2.imread(str(tiny_seq / "masks" / "cam_01" / "000000.png"), cv2.IMREAD_GRAYSCALE)
+    inter, union = np.sum((seg > 0) & (true > 0)), np.sum((seg > 0) | (true > 0))
+    assert inter / union > 0.85  # the segmentation found the person
+    r = runner.invoke(app, ["render", str(out), "--seq", str(tiny_seq), "--frames", "1"])
+    assert r.exit_code == 0, r.output
