@@ -308,6 +308,9 @@ class Tracker:
         self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
         self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
         self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
+        w, h = self.size
+        self.img_mask = wp.zeros((1, C, h, w), dtype=wp.uint8, device=dev)  # image silhouettes
+        self.overlap = wp.zeros((1, C, 3), dtype=wp.int32, device=dev)  # silhouette_overlap counts
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
         # the cut plane of a partial model (model frame: z of its open rim) and the side kept
@@ -438,20 +441,27 @@ class Tracker:
         else:
             self._iteration()
 
-    def _silhouette_iou(self, masks):
-        """(C,) agreement of the image masks and the model at the current device pose: the
-        IoU for a whole-body model; for a partial model (cut below the pelvis or at the
-        waist, whose image silhouette also shows the parts it does not model) the fraction
-        of the model silhouette inside the image silhouette."""
-        self._pose_and_render()
-        model = self.nb.face_id.numpy() >= 0
-        img = masks > 0
-        inter = np.logical_and(model, img).sum(axis=(1, 2))
-        if self.partial:
-            denom = model.sum(axis=(1, 2))
-        else:
-            denom = np.logical_or(model, img).sum(axis=(1, 2))
+    def _agreement(self, counts: np.ndarray) -> np.ndarray:
+        """Silhouette agreement from ``silhouette_overlap`` counts (..., 3): the IoU for a
+        whole-body model; for a partial model (cut below the pelvis or at the waist, whose
+        image silhouette also shows the parts it does not model) the share of the model
+        silhouette inside the image silhouette."""
+        c = np.asarray(counts, np.float64)
+        inter, union, area = c[..., 0], c[..., 1], c[..., 2]
+        denom = (union - area + inter) if self.partial else union
         return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+
+    def _silhouette_iou(self, masks):
+        """(C,) agreement (:meth:`_agreement`) of the image masks (C, H, W) and the model at
+        the current device pose; counted on the device, only the counts are read back."""
+        self._pose_and_render()
+        self.img_mask.assign(wp.array(np.ascontiguousarray(masks[None], np.uint8), dtype=wp.uint8,
+                                      device=self.device))
+        self.overlap.zero_()
+        w, h = self.size
+        wp.launch(kk.silhouette_overlap, dim=(1, len(self.cameras), h),
+                  inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
+        return self._agreement(self.overlap.numpy()[0])
 
     def _segment(self, images, refine: bool = False):
         """Image silhouettes by the level set, initialised from (and pulled towards) the
@@ -532,10 +542,7 @@ class Tracker:
         wp.launch(kk.silhouette_overlap, dim=(len(Ms), len(self.cameras), h),
                   inputs=[wp.array(small, dtype=wp.uint8, device=self.device), nb.batched["face_id"]],
                   outputs=[counts], device=self.device)
-        c = counts.numpy().astype(np.float64)
-        inter, union, area = c[..., 0], c[..., 1], c[..., 2]
-        denom = (union - area + inter) if self.partial else union
-        score = np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+        score = self._agreement(counts.numpy())
         if used is not None:
             score = score[:, np.asarray(used, bool)]
         return score.mean(axis=1)
