@@ -639,7 +639,8 @@ class Tracker:
             sequence: a ``mocap.Sequence`` (``mocap.open_sequence``).
             init: the pose of the first frame: ``(M, theta)``, or a dict of first-frame joint
                 centres ``{name: (3,)}`` fitted by inverse kinematics; None uses the
-                sequence's ground-truth joints of its first frame when it has them.
+                sequence's ground-truth joints of its first frame when it has them, else
+                :meth:`auto_initial_pose`.
             frames: an iterable of frame indices (default: all).
             use_masks: use the sequence's masks instead of segmenting (default: when present).
             out: a results folder; written every ``save_every`` frames and at the end, so an
@@ -791,8 +792,7 @@ class Tracker:
         if init is None:
             gt = getattr(sequence, "ground_truth_joints", None)
             if not gt:
-                raise TrackerError("no initial pose: pass init=(M, theta) or first-frame joint "
-                                   "centres, or use a sequence with ground_truth/joints.csv")
+                return self.auto_initial_pose(sequence, frame0)
             # ground truth is aligned to the sequence's (selected) frames
             init = {k: np.asarray(v)[frame0] for k, v in gt.items()}
         if isinstance(init, dict):
