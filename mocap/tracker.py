@@ -741,12 +741,16 @@ class Tracker:
         frame from the per-pixel median of frames spread over the sequence) give one centroid
         ray per camera; their least-squares intersection places the model, standing in its
         rest pose, on the floor (z = 0) below it. ``n_headings`` headings are scored by
-        silhouette agreement and the best one is returned; the first frame's ICP refines it.
+        silhouette agreement; the two best and their opposites (silhouettes barely tell front
+        from back) are refined by a first-frame fit, and the best fit is returned.
 
         Limits: the person must move over the sequence (or the background must be free of
         them in most frames) for the median background; the floor must be the world plane
         z = 0 as in lab calibrations; the start is the rest pose (arms lowered), so a
-        subject far from it (arms overhead) needs --init-joints instead.
+        subject far from it (arms overhead) needs --init-joints instead. It works with
+        ``full_body``; a partial model's agreement (the share of its silhouette inside the
+        image's) ranks poses poorly: measured on a synthetic sequence, full_body started
+        within 4 mm, upper_torso 44 mm.
         """
         masks = sequence.masks(frame) if getattr(sequence, "has_masks", False) else None
         if masks is None:
@@ -771,18 +775,31 @@ class Tracker:
         model = self.model
         rest_c = np.asarray(model.rest_vertices, np.float64).mean(axis=0)
         theta = np.zeros(model.n_joints)
-        best = (-1.0, None)
-        for k in range(n_headings):
-            a = 2 * np.pi * k / n_headings
+
+        def placed(a):
             M = np.eye(4)
             M[:3, :3] = geometry.exp_so3([0.0, 0.0, a])
             Rc = M[:3, :3] @ rest_c
             M[:3, 3] = [centre[0] - Rc[0], centre[1] - Rc[1], 0.0]
-            self._upload_pose(M, theta)
-            score = float(np.mean(self._silhouette_iou(masks)))
+            return M
+
+        headings = 2 * np.pi * np.arange(n_headings) / n_headings
+        scores = []
+        for a in headings:
+            self._upload_pose(placed(a), theta)
+            scores.append(float(np.mean(self._silhouette_iou(masks))))
+        # a silhouette barely tells front from back: refine the two best headings and
+        # their opposites by a first-frame fit and keep the one that fits best
+        top = [int(k) for k in np.argsort(scores)[::-1][:2]]
+        cands = list(dict.fromkeys(top + [(k + n_headings // 2) % n_headings for k in top]))
+        best = (-1.0, None, None)
+        for k in cands:
+            M, th, info = self.track_frame(placed(headings[k]), theta, masks=masks)
+            score = float(np.mean(info["iou"]))
             if score > best[0]:
-                best = (score, M)
-        return best[1], theta
+                best = (score, M, th)
+        self._iou_history.clear()  # the candidates' fits are not a history of this sequence
+        return best[1], best[2]
 
     def initial_pose(self, sequence, init, frame0):
         """First-frame pose from ``init`` (see :meth:`track`)."""

@@ -169,3 +169,15 @@ def test_hypotheses_scored_in_one_batch_rank_the_true_pose_first(seq_dir):
     scores = tr.score_hypotheses(seq.masks(0), Ms, ths)
     assert scores.shape == (6,) and int(np.argmax(scores)) == 0
     assert scores[0] > 0.9
+
+
+def test_automatic_start_finds_the_subject_and_its_heading(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
+    M, theta = tr.auto_initial_pose(seq)
+    c = pose(model, M, theta).centres
+    gt = seq.ground_truth_joints
+    err = np.array([np.linalg.norm(c[j] - gt[n][0]) for j, n in enumerate(model.centre_names)]) * 1000
+    # front and back told apart: a left/right swap would put the shoulders 300 mm off
+    assert err.mean() < 30.0, err.round(0)
