@@ -222,7 +222,7 @@ def render(
     out: Path = typer.Argument(..., help="Results folder of 'mocap track'."),
     seq: Path = typer.Option(..., "--seq", help="The sequence that was tracked."),
     frames: int = typer.Option(6, help="Frames in the contact sheet."),
-    video: bool = typer.Option(False, help="Also write an overlay video per camera (overlay_<cam>.mp4)."),
+    video: bool = typer.Option(True, help="Write an overlay video per camera (overlay_<cam>.mp4); --no-video skips it."),
 ):
     """Overlay contact sheet (and videos) of the tracked model (red) on the images with the
     silhouettes it was fitted to (green: given masks, or the segmentation that 'mocap track'

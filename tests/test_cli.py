@@ -39,6 +39,11 @@ def test_synth_track_eval_render(tiny_seq, tmp_path):
     r = runner.invoke(app, ["render", str(out), "--seq", str(tiny_seq), "--frames", "2"])
     assert r.exit_code == 0, r.output
     assert (out / "overlay.png").is_file() and (out / "angles.png").is_file()
+    import cv2
+
+    cap = cv2.VideoCapture(str(out / "overlay_cam_01.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 3  # one overlay video frame per tracked frame
+    cap.release()
     # the BVH written by track reads back with our reader
     from mocap.io.bvh import read_bvh
 
@@ -110,5 +115,5 @@ def test_track_with_segmentation_saves_silhouettes_for_render(tiny_seq, tmp_path
     true = cv2.imread(str(tiny_seq / "masks" / "cam_01" / "000000.png"), cv2.IMREAD_GRAYSCALE)
     inter, union = np.sum((seg > 0) & (true > 0)), np.sum((seg > 0) | (true > 0))
     assert inter / union > 0.85  # the segmentation found the person
-    r = runner.invoke(app, ["render", str(out), "--seq", str(tiny_seq), "--frames", "1"])
+    r = runner.invoke(app, ["render", str(out), "--seq", str(tiny_seq), "--frames", "1", "--no-video"])
     assert r.exit_code == 0, r.output
