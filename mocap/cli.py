@@ -146,7 +146,7 @@ def synth(
 
 
 def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_joints,
-           init_pose, init_from_truth, iterations, skinning, quiet):
+           init_pose, init_from_truth, iterations, skinning, quiet, facing=None):
     from . import open_sequence
     from .model import load_model
     from .tracker import Tracker, TrackerConfig
@@ -157,7 +157,7 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     init = _load_init(init_joints, init_pose, init_from_truth, seq, model)
     tracker = Tracker(model, seq.cameras, config=TrackerConfig(iterations=iterations), device=device)
     if isinstance(init, str):
-        init = tracker.auto_initial_pose(seq)
+        init = tracker.auto_initial_pose(seq, facing=facing)
     log.info(f"tracking {seq.n_frames} frames of {len(seq.cameras)} cameras with {model.name} "
              f"({model.n_dofs} DOF) on {device}, {'given masks' if use_masks else 'segmentation'}")
     t0 = time.perf_counter()
@@ -182,6 +182,8 @@ def track(
     init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start from ground_truth/joints.csv."),
     iterations: int = typer.Option(30, help="ICP iterations per frame."),
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
+    facing: Optional[str] = typer.Option(None, help="Automatic start: a camera the subject faces in the "
+                                         "first frame (silhouettes barely tell front from back)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track a sequence and write joints.csv, angles.csv, pose.npz, motion files and summary.json.
@@ -190,7 +192,7 @@ def track(
     _setup_logging(out, quiet)
     try:
         _, _, res = _track(seq, out, model, device, frames, cameras, use_masks, init_joints,
-                           init_pose, init_from_truth, iterations, skinning, quiet)
+                           init_pose, init_from_truth, iterations, skinning, quiet, facing)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     if np.any(res.diagnostics["failed"]):

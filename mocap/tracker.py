@@ -734,7 +734,7 @@ class Tracker:
             res.save(out)
         return res
 
-    def auto_initial_pose(self, sequence, frame: int = 0, *, n_headings: int = 16):
+    def auto_initial_pose(self, sequence, frame: int = 0, *, n_headings: int = 16, facing: str | None = None):
         """A first-frame pose without any user input, for real footage.
 
         The person's silhouettes in the first frame (given masks, else the difference of the
@@ -742,7 +742,13 @@ class Tracker:
         ray per camera; their least-squares intersection places the model, standing in its
         rest pose, on the floor (z = 0) below it. ``n_headings`` headings are scored by
         silhouette agreement; the two best and their opposites (silhouettes barely tell front
-        from back) are refined by a first-frame fit, and the best fit is returned.
+        from back) are refined by a first-frame fit (to the masks, or with the level-set
+        segmentation), and the fit that agrees best with those silhouettes is returned.
+
+        ``facing``: the name of a camera the subject faces in that frame. Silhouettes alone
+        often cannot tell front from back (measured on the Pose2Sim footage: the fit facing
+        away agreed better with the median-background silhouettes); with it only headings
+        within 60 degrees of that camera are tried.
 
         Limits: the person must move over the sequence (or the background must be free of
         them in most frames) for the median background; the floor must be the world plane
@@ -752,9 +758,8 @@ class Tracker:
         image's) ranks poses poorly: measured on a synthetic sequence, full_body started
         within 4 mm, upper_torso 44 mm.
         """
-        masks = sequence.masks(frame) if getattr(sequence, "has_masks", False) else None
-        if masks is None:
-            masks = median_foreground(sequence, frame)
+        given = getattr(sequence, "has_masks", False)
+        masks = sequence.masks(frame) if given else median_foreground(sequence, frame)
         w, h = self.size
         masks = np.stack([_resize_mask(m, (w, h)) for m in masks])
         # centroid rays -> least-squares point (3.1.1: Plücker lines of the centroid pixels)
@@ -784,18 +789,40 @@ class Tracker:
             return M
 
         headings = 2 * np.pi * np.arange(n_headings) / n_headings
+        allowed = np.ones(n_headings, bool)
+        if facing is not None:
+            names = [c.name for c in self.cameras]
+            if facing not in names:
+                raise TrackerError(f"facing={facing!r} is not one of the cameras {names}")
+            to_cam = self.cameras[names.index(facing)].center[:2] - centre[:2]
+            # the model faces -Y at rest: heading a turns that to (sin a, -cos a)
+            fwd = np.stack([np.sin(headings), -np.cos(headings)], axis=1)
+            allowed = fwd @ (to_cam / np.linalg.norm(to_cam)) > np.cos(np.radians(60.0))
         scores = []
-        for a in headings:
+        for k, a in enumerate(headings):
+            if not allowed[k]:
+                scores.append(-1.0)
+                continue
             self._upload_pose(placed(a), theta)
             scores.append(float(np.mean(self._silhouette_iou(masks))))
         # a silhouette barely tells front from back: refine the two best headings and
         # their opposites by a first-frame fit and keep the one that fits best
         top = [int(k) for k in np.argsort(scores)[::-1][:2]]
-        cands = list(dict.fromkeys(top + [(k + n_headings // 2) % n_headings for k in top]))
+        opposite = [(k + n_headings // 2) % n_headings for k in top]
+        cands = list(dict.fromkeys(top + [k for k in opposite if allowed[k]]))
         best = (-1.0, None, None)
+        images = None if given else sequence.frame(frame)
         for k in cands:
-            M, th, info = self.track_frame(placed(headings[k]), theta, masks=masks)
-            score = float(np.mean(info["iou"]))
+            if given:
+                M, th, info = self.track_frame(placed(headings[k]), theta, masks=masks)
+                score = float(np.mean(info["iou"]))
+            else:
+                # fit with the segmentation, but judge the fit against the independent
+                # median-background silhouettes: the level set is pulled towards the model,
+                # so its own agreement would flatter a wrong candidate
+                M, th, _ = self.track_frame(placed(headings[k]), theta, images=images)
+                self._upload_pose(M, th)
+                score = float(np.mean(self._silhouette_iou(masks)))
             if score > best[0]:
                 best = (score, M, th)
         self._iou_history.clear()  # the candidates' fits are not a history of this sequence

@@ -181,3 +181,22 @@ def test_automatic_start_finds_the_subject_and_its_heading(seq_dir):
     err = np.array([np.linalg.norm(c[j] - gt[n][0]) for j, n in enumerate(model.centre_names)]) * 1000
     # front and back told apart: a left/right swap would put the shoulders 300 mm off
     assert err.mean() < 30.0, err.round(0)
+
+
+def test_automatic_start_honours_the_facing_camera(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    fwd = gt["M"][0][:3, :3] @ [0.0, -1.0, 0.0]  # the model faces -Y at rest
+    pelvis = seq.ground_truth_joints["pelvis"][0]
+    dots = [fwd[:2] @ (c.center - pelvis)[:2] / np.linalg.norm((c.center - pelvis)[:2]) for c in seq.cameras]
+    front, back = seq.cameras[int(np.argmax(dots))].name, seq.cameras[int(np.argmin(dots))].name
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
+    errs = {}
+    for name in (front, back):
+        M, theta = tr.auto_initial_pose(seq, facing=name)
+        c = pose(model, M, theta).centres
+        errs[name] = np.mean([np.linalg.norm(c[j] - seq.ground_truth_joints[n][0]) for j, n in enumerate(model.centre_names)])
+    assert errs[front] < 0.03 < errs[back], errs  # the wrong hint gives the mirrored fit
+    with pytest.raises(TrackerError, match="cameras"):
+        tr.auto_initial_pose(seq, facing="cam_99")
