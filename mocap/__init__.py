@@ -58,7 +58,7 @@ __all__ = sorted(_EXPORTS) + ["__version__"]
 
 # ``evaluate`` is also the name of its module: bind the function now, or importing the
 # submodule anywhere would leave ``mocap.evaluate`` pointing at the module
-from .evaluate import evaluate  # noqa: E402
+from .evaluate import evaluate  # noqa: E402, F401
 
 
 def __getattr__(name: str):

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -32,7 +32,6 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .camera import Camera
 from .kernels import correspond as kk
 from .lowpass import contour_levels, harmonic_schedule
 from .pose import ChainSolver, SolverOptions

@@ -1,7 +1,6 @@
 """Contour correspondences (kernels/correspond.py) against NumPy references."""
 
 import numpy as np
-import pytest
 import warp as wp
 
 from mocap.camera import Camera, device_cameras

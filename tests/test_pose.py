@@ -33,7 +33,6 @@ def _random_pose(model, rng, spread=0.5):
 def _setup(model, rng, n=60):
     M, theta = _random_pose(model, rng)
     posed = pose(model, M, theta)
-    F = len(model.faces)
     faces = rng.choice(np.flatnonzero(~model.face_open.astype(bool)), n, replace=False)
     bary = rng.dirichlet([2, 2, 2], n)
     n_dir = rng.normal(size=(n, 3))
