@@ -145,7 +145,9 @@ def test_warp_camera_twins(rng, device):
     cams = [_camera(rng, name=f"c{i}") for i in range(3)]
     N = 50
     X = np.concatenate([_points_in_view(rng, c, N) for c in cams])
-    uv = np.concatenate([rng.uniform([0, 0], c.size, size=(N, 2)) for c in cams])
+    # pixels that are images of points in view: a random pixel near a corner can lie outside
+    # the range of a strong random distortion, where no undistortion exists
+    uv = np.concatenate([c.project(_points_in_view(rng, c, N)) for c in cams])
     s = stack_cameras(cams)
     proj = wp.empty(len(X), dtype=wp.vec3, device=device)
     ray = wp.empty(len(X), dtype=wp.vec3, device=device)
