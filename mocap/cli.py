@@ -180,7 +180,7 @@ def track(
     init_joints: Optional[Path] = typer.Option(None, help="joints.csv whose first frame gives the start (IK)."),
     init_pose: Optional[Path] = typer.Option(None, help="pose .npz (M, theta) of the first frame."),
     init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start from ground_truth/joints.csv."),
-    iterations: int = typer.Option(30, help="ICP iterations per frame."),
+    iterations: int = typer.Option(40, help="ICP iterations per frame."),
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
     facing: Optional[str] = typer.Option(None, help="Automatic start: a camera the subject faces in the "
                                          "first frame (silhouettes barely tell front from back)."),
@@ -268,7 +268,7 @@ def demo(
     frames: int = typer.Option(24, help="Frames to synthesise and track (30 fps)."),
     model: str = typer.Option("full_body", help="Model to track with."),
     device: str = typer.Option("cpu", help="Warp device: 'cpu' or 'cuda:0'."),
-    iterations: int = typer.Option(30, help="ICP iterations per frame."),
+    iterations: int = typer.Option(40, help="ICP iterations per frame."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Less output."),
 ):
     """Built-in default: synthesise a 4-camera sequence from the bundled MakeHuman body and a

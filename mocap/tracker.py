@@ -84,7 +84,7 @@ class TrackerConfig:
         seed: random seed of the sampling step.
     """
 
-    iterations: int = 30
+    iterations: int = 40
     harmonics_start: int = 12
     harmonics_growth: float = 1.2
     harmonics_full: int = 120
