@@ -73,18 +73,20 @@ class ChainSolver:
     """Device buffers and launches of one ICP step for ``B`` problems and ``C`` cameras.
 
     Args:
-        model: the ``BodyModel`` being fitted.
+        poser: the ``mocap.model.Poser`` of the model being fitted; its device arrays (rest
+            vertices, skin weights, segment joints, joint axes and groups) are shared, so
+            the rows use exactly the skinning the poser poses with.
         n_problems: leading batch size B (sequences or hypotheses).
         n_cameras: C.
         image_capacity: NI, sampled image-contour points per camera.
         rim_capacity: NR, rim points per camera (the rim buffer's capacity).
-        device: Warp device.
     """
 
-    def __init__(self, model, *, n_problems: int, n_cameras: int, image_capacity: int,
-                 rim_capacity: int, device, options: SolverOptions | None = None):
+    def __init__(self, poser, *, n_problems: int, n_cameras: int, image_capacity: int,
+                 rim_capacity: int, options: SolverOptions | None = None):
+        model = poser.model
         self.model = model
-        self.device = wp.get_device(device)
+        self.device = poser.device
         self.options = options or SolverOptions()
         B, C, NI, NR = n_problems, n_cameras, image_capacity, rim_capacity
         self.shape = (B, C, NI, NR)
@@ -99,12 +101,11 @@ class ChainSolver:
         # model constants
         self.faces = wp.array(np.asarray(model.faces, np.int32), dtype=wp.vec3i, device=dev)
         self.face_open = wp.array(np.asarray(model.face_open, np.int32), dtype=wp.int32, device=dev)
-        self.rest_vertices = wp.array(np.asarray(model.rest_vertices, np.float32), dtype=wp.vec3, device=dev)
-        self.set_skinning(model)
-        self.segment_joint = wp.array(np.asarray(model.segment_joint, np.int32), dtype=wp.int32, device=dev)
+        self.rest_vertices = poser.rest
+        self.skin_index, self.skin_weight = poser.skin_index, poser.skin_weight
+        self.segment_joint = poser.segment_joint
         self.chain = wp.array(np.asarray(model.chain, np.int32), dtype=wp.int32, device=dev)
-        self.joint_axis = wp.array(np.asarray(model.joint_axis, np.float32), dtype=wp.vec3, device=dev)
-        self.joint_group = wp.array(np.asarray(model.joint_group, np.int32), dtype=wp.int32, device=dev)
+        self.joint_axis, self.joint_group = poser.joint_axis, poser.joint_group
         self.joint_limits = wp.array(np.asarray(model.joint_limits, np.float32), dtype=wp.float32, device=dev)
         self.prior_weight = wp.full(model.n_joints, self.options.prior_weight, dtype=wp.float32, device=dev)
         # per-step buffers
@@ -124,13 +125,6 @@ class ChainSolver:
         self.L = wp.zeros((B, n, n), dtype=wp.float32, device=dev)
         self.delta = wp.zeros((B, n), dtype=wp.float32, device=dev)
         self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
-
-    def set_skinning(self, model):
-        """(Re)load the skin weights (rigid or blended) the constraint rows use."""
-        dev = self.device
-        idx, w = model.effective_skin()
-        self.skin_index = wp.array(np.asarray(idx, np.int32), dtype=wp.int32, device=dev)
-        self.skin_weight = wp.array(np.asarray(w, np.float32), dtype=wp.float32, device=dev)
 
     def set_image_points(self, cams, img_pts, img_count):
         """Rays of the sampled image contours (B, C, NI) for the coming steps (3.1.1)."""

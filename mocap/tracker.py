@@ -293,10 +293,10 @@ class Tracker:
         self.nb = NodeBuffer(self.cameras, batch=1, device=dev)
         self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
-        self.solver = ChainSolver(model, n_problems=1, n_cameras=C, image_capacity=cfg.image_capacity,
-                                  rim_capacity=self.rim.capacity, device=dev, options=cfg.solver)
+        self.solver = ChainSolver(self.poser, n_problems=1, n_cameras=C, image_capacity=cfg.image_capacity,
+                                  rim_capacity=self.rim.capacity, options=cfg.solver)
         self.vertex_segment = wp.array(np.asarray(model.vertex_segment, np.int32), dtype=wp.int32, device=dev)
-        self.faces = wp.array(np.asarray(model.faces, np.int32), dtype=wp.vec3i, device=dev)
+        self.faces = self.solver.faces  # (F,) vec3i, shared with the constraint rows
         J = model.n_joints
         self.M_R = wp.zeros(1, dtype=wp.mat33, device=dev)
         self.M_t = wp.zeros(1, dtype=wp.vec3, device=dev)
