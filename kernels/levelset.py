@@ -330,6 +330,7 @@ def evolve_step(
     eps: float,  # Heaviside width, pixels
     clip: float,  # bound on |log p1/p2|, nats
     shape_lambda: float,  # weight of the shape term, nats per pixel of prior distance (0: off)
+    band: float,  # narrow band: pixels with |Phi| > band are copied unchanged (0: off)
     run: int,  # columns per thread (1 on CUDA; more on the CPU, where a thread costs more)
     # outputs
     phi_out: wp.array3d(dtype=wp.float32),  # (C, H, W)
@@ -342,11 +343,18 @@ def evolve_step(
     inside the bracket: a pull toward the prior silhouette that grows with the distance from
     it, so a region of the person's colours touching the silhouette (clutter) is annexed only
     up to the distance where the pull outweighs log p1/p2, while next to the prior contour
-    (where the true contour is) the pull is ~0."""
+    (where the true contour is) the pull is ~0.
+
+    Narrow band: a pixel farther than ``band`` from the zero level is copied (8 bytes of
+    traffic instead of ~24 and no stencil); ``SegmentState`` picks ``band`` so that no such
+    pixel could reach the zero level before the next re-initialisation."""
     cam, row, chunk = wp.tid()
     c0 = chunk * run
     for col in range(c0, wp.min(c0 + run, phi.shape[2])):
         p = phi[cam, row, col]
+        if band > 0.0 and wp.abs(p) > band:
+            phi_out[cam, row, col] = p
+            continue
         b = bin_index[cam, row, col]
         ratio = wp.clamp(log_p[cam, 0, b] - log_p[cam, 1, b], -clip, clip)
         force = ratio + nu * curvature(phi, cam, row, col, 1.0)

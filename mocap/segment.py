@@ -12,7 +12,8 @@ pixel counts in the histogram of the side of the zero level it is on (hard E-ste
 by its distance from the contour, below), the
 histograms are smoothed with a Gaussian K_sigma (section 4.1) and normalised with a small
 uniform floor (M-step). Phi is reset to a signed distance every ``reinit_every`` iterations by
-jump flooding. All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
+jump flooding (on the CPU device by OpenCV's distance transform, ``SegmentConfig.distance``),
+and only a narrow band around the zero level is evolved (``SegmentConfig.band``). All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
 cameras in each launch. :meth:`Segmenter.segment` is the NumPy-in, NumPy-out path;
 :meth:`Segmenter.bind` returns a :class:`SegmentState` of preallocated device arrays whose
 ``set_images`` / ``init_from_mask`` / ``run(n)`` launch kernels only (no host reads), so a
@@ -104,6 +105,14 @@ class SegmentConfig:
         distance, pixels (0: every pixel weighs 1).
     bg_band: p2 is estimated from background pixels within this distance of the contour,
         pixels (0: the whole background).
+    narrow_band: evolve only the pixels that could reach the zero level before the next
+        re-initialisation (:attr:`band`); the others keep their distance. Same masks,
+        a fraction of the work (the band is a few per cent of an image).
+    distance: how Phi is reset to a signed distance: "jfa" (jump flooding on the device,
+        graph-capturable), "edt" (CPU device only: the nearest contour pixel by SciPy's
+        exact Euclidean distance transform, then the distance to its sub-pixel zero
+        crossing; several times faster than jump flooding on the Warp CPU backend), or
+        "auto" (edt on the CPU, jfa on CUDA).
     """
 
     iterations: int = 150
@@ -121,6 +130,21 @@ class SegmentConfig:
     floor: float = 0.01
     hist_margin: float = 8.0
     bg_band: float = 50.0
+    narrow_band: bool = True
+    distance: str = "auto"
+
+    @property
+    def band(self) -> float:
+        """Half-width of the narrow band, pixels (0: off). Per step the zero level moves at
+        most dt * H'(0) * max|force| = dt (clip + nu + [clip of the shape term]) / (pi eps)
+        pixels (the curvature is clamped to 1/pixel); the band holds ``reinit_every`` such
+        steps plus 2 pixels for the curvature stencil. A pixel outside it changes by less
+        than dt * H'(band) * max|force| per step, far too little to change sign, and its
+        distance is recomputed at the next re-initialisation anyway."""
+        if not self.narrow_band:
+            return 0.0
+        fmax = self.clip + self.nu + (self.clip if self.shape_lambda > 0.0 else 0.0)
+        return float(self.reinit_every * self.dt * fmax / (math.pi * self.eps) + 2.0)
 
     def __post_init__(self):
         ints = ("iterations", "reinit_every", "hist_every", "check_every")
@@ -137,6 +161,8 @@ class SegmentConfig:
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number >= 0")
         if not 0.0 < self.floor < 1.0:
             raise SegmentError(f"SegmentConfig.floor = {self.floor}; it must lie in (0, 1)")
+        if self.distance not in ("auto", "jfa", "edt"):
+            raise SegmentError(f"SegmentConfig.distance = {self.distance!r}; use 'auto', 'jfa' or 'edt'")
         if not 2 <= int(self.bins) <= 256:
             raise SegmentError(f"SegmentConfig.bins = {self.bins}; use 2..64 for colour, 2..256 for grey")
         diffusion = self.dt * self.nu / (math.pi * self.eps)
@@ -200,6 +226,14 @@ class SegmentState:
         self.config = config
         self.device = wp.get_device(device)
         self.shape = (cameras, height, width)
+        method = config.distance
+        if method == "auto":
+            method = "edt" if self.device.is_cpu else "jfa"
+        if method == "edt" and not self.device.is_cpu:
+            raise SegmentError("SegmentConfig.distance = 'edt' needs the CPU device (it works on host "
+                               "memory); use 'jfa' or 'auto' on CUDA")
+        self.distance = method
+        self.band = config.band
         # the two heaviest passes run a row segment per thread on the CPU backend, where a
         # thread costs tens of nanoseconds; one pixel per thread on CUDA
         self._run = 1 if self.device.is_cuda else 32
@@ -231,6 +265,7 @@ class SegmentState:
         # separable blur: (bins along the axis, stride of that axis in the flat bin index)
         b = config.bins
         self._blur_axes = [(b, b * b), (b, b), (b, 1)] if channels == 3 else [(b, 1)]
+        self._grid = None  # pixel coordinates of the host distance transform, made on first use
         self._jfa_steps = []
         step = 1 << max(0, int(math.ceil(math.log2(max(H, W)))) - 1)
         while step >= 1:
@@ -279,6 +314,9 @@ class SegmentState:
     def _signed_distance(self, phi: wp.array):
         C, H, W = self.shape
         wp.launch(K.jfa_seed, dim=self.shape, inputs=[phi], outputs=[self._seed[0]], device=self.device)
+        if self.distance == "edt":
+            self._signed_distance_host(phi)
+            return
         src = 0
         for step in self._jfa_steps:
             wp.launch(K.jfa_pass, dim=self._run_dim, inputs=[self._seed[src], step, self._run],
@@ -287,6 +325,50 @@ class SegmentState:
         # in place: each thread reads only its own pixel of phi
         wp.launch(K.jfa_finish, dim=self.shape, inputs=[phi, self._seed[src], float(H + W)], outputs=[phi],
                   device=self.device)
+
+    def _signed_distance_host(self, phi: wp.array):
+        """The CPU variant of the jump flooding: the same sub-pixel seeds (``jfa_seed``); each
+        pixel takes the seed of its nearest seed pixel, found by SciPy's exact Euclidean
+        distance transform (``return_indices``), or near the contour the nearest of those of
+        its 3 x 3 neighbours, and Phi becomes the distance to that seed,
+        signed, capped at H + W. On the CPU device Warp arrays are host memory, so this
+        reads and writes them in place."""
+        import cv2
+        from scipy import ndimage
+
+        C, H, W = self.shape
+        cap = float(H + W)
+        seed = self._seed[0].numpy()  # views of the device (host) memory
+        p = phi.numpy()
+        if self._grid is None:
+            self._grid = np.mgrid[:H, :W].astype(np.float32)
+            self._box5 = np.ones((5, 5), np.uint8)
+        rows, cols = self._grid
+        for c in range(C):
+            valid = seed[c, :, :, 0] > -1.0e8
+            if not valid.any():
+                p[c] = np.where(p[c] > 0.0, cap, -cap)
+                continue
+            iy, ix = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
+            near = seed[c][iy, ix]
+            # next to the contour the nearest seed pixel need not hold the nearest sub-pixel
+            # crossing (a pixel is its own nearest seed pixel): also try the seeds of the 8
+            # neighbours there, as the unit pass of the jump flooding does
+            ry, rx = np.nonzero(cv2.dilate(valid.view(np.uint8), self._box5))
+            here = np.stack([ry, rx], axis=-1).astype(np.float32)
+            best = near[ry, rx]
+            bd = ((best - here) ** 2).sum(-1)
+            for dy in (-1, 0, 1):
+                for dx in (-1, 0, 1):
+                    if dy or dx:
+                        cand = near[np.clip(ry + dy, 0, H - 1), np.clip(rx + dx, 0, W - 1)]
+                        cd = ((cand - here) ** 2).sum(-1)
+                        better = cd < bd
+                        best[better] = cand[better]
+                        bd = np.where(better, cd, bd)
+            near[ry, rx] = best
+            d = np.minimum(np.hypot(near[..., 0] - rows, near[..., 1] - cols), cap)
+            p[c] = np.where(p[c] > 0.0, d, -d)
 
     def reinitialise(self):
         """Reset Phi to the signed distance of its zero level (jump flooding)."""
@@ -320,7 +402,7 @@ class SegmentState:
             K.evolve_step,
             dim=self._run_dim,
             inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
-                    cfg.shape_lambda, self._run],
+                    cfg.shape_lambda, self.band, self._run],
             outputs=[self._phi_tmp],
             device=self.device,
         )

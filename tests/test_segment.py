@@ -82,7 +82,7 @@ def ref_log_density(bin_index, phi, bins, n_bins, sigma, floor, colour, margin, 
     return np.log(p)
 
 
-def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam):
+def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, band=0.0):
     phi64 = phi.astype(np.float64)
     C = phi.shape[0]
     cam = np.arange(C)[:, None, None]
@@ -90,7 +90,8 @@ def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam):
     force = ratio + nu * ref_curvature(phi)
     if lam > 0:
         force += np.clip(lam * prior_phi, -clip, clip)
-    return phi64 + dt * ref_heaviside_prime(phi64, eps) * force
+    out = phi64 + dt * ref_heaviside_prime(phi64, eps) * force
+    return np.where((band > 0) & (np.abs(phi64) > band), phi64, out)
 
 
 def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam):
@@ -219,15 +220,19 @@ def test_evolve_step_matches_numpy(device, rng):
     bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
     log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
     dt, nu, eps, clip, lam = 0.8, 0.7, 1.5, 3.0, 0.4
-    ref = ref_evolve_step(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), dt, nu, eps, clip, lam)
-    # one pixel per thread, and row segments per thread (8 does not divide W = 30)
-    for run in (1, 8):
+    # one pixel per thread, and row segments per thread (8 does not divide W = 30); without
+    # and with a narrow band (1.5 px leaves most pixels of the random blobs outside it)
+    for run, band in ((1, 0.0), (8, 0.0), (1, 1.5), (8, 1.5)):
+        ref = ref_evolve_step(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), dt, nu, eps,
+                              clip, lam, band)
+        if band:
+            assert 0.2 < np.mean(np.abs(phi) > band) < 0.9
         out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
         wp.launch(
             K.evolve_step,
             dim=(C, H, (W + run - 1) // run),
             inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                    wp.array(prior, device=device), dt, nu, eps, clip, lam, run],
+                    wp.array(prior, device=device), dt, nu, eps, clip, lam, band, run],
             outputs=[out],
             device=device,
         )
@@ -278,10 +283,38 @@ def test_energy_matches_numpy(device, rng):
 def test_signed_distance_matches_jump_flooding_reference(device, rng):
     C, H, W = 2, 23, 31
     phi = (_sdf(_blobs(rng, C, H, W)) + rng.normal(0, 0.2, (C, H, W))).astype(np.float32)
-    state = Segmenter(device=device).bind(C, H, W)
+    state = Segmenter(SegmentConfig(distance="jfa"), device=device).bind(C, H, W)
     wp.copy(state.phi, wp.array(phi, device=device))
     state.reinitialise()
     np.testing.assert_allclose(state.phi.numpy(), ref_signed_distance(phi), atol=_SDF_ATOL)
+
+
+def test_host_signed_distance_is_close_to_exact():
+    """The CPU variant (the exactly nearest contour pixel, then its sub-pixel crossing): the
+    sign is the level set's, and the distance is within a tenth of a pixel of the exact
+    distance to the nearest sub-pixel crossing (brute force) on average, 0.6 px at worst."""
+    rng = np.random.default_rng(5)
+    C, H, W = 2, 40, 52
+    phi = (_sdf(_blobs(rng, C, H, W)) + rng.normal(0, 0.2, (C, H, W))).astype(np.float32)
+    state = Segmenter(SegmentConfig(distance="edt"), device="cpu").bind(C, H, W)
+    wp.copy(state.phi, wp.array(phi, device="cpu"))
+    state.reinitialise()
+    out = state.phi.numpy()
+    seeds = ref_seeds(phi)
+    rows, cols = np.mgrid[:H, :W]
+    for c in range(C):
+        s = seeds[c][seeds[c, ..., 0] > -1e8]
+        d = np.sqrt(((np.stack([rows, cols], -1)[:, :, None, :] - s[None, None]) ** 2).sum(-1)).min(-1)
+        assert np.all((out[c] > 0) == (phi[c] > 0))
+        err = np.abs(np.abs(out[c]) - d)
+        assert err.mean() < 0.1 and err.max() < 0.6, (err.mean(), err.max())
+
+
+def test_edt_distance_needs_the_cpu():
+    if not any(d.is_cuda for d in wp.get_devices()):
+        pytest.skip("needs a CUDA device to show the error")
+    with pytest.raises(SegmentError, match="CPU"):
+        Segmenter(SegmentConfig(distance="edt"), device="cuda:0").bind(1, 8, 8)
 
 
 def test_mask_init_is_a_signed_distance(device):
