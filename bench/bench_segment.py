@@ -322,6 +322,81 @@ def run(devices, frames: int = 8, peer_frames: int = 1, config=None, synth_frame
         rows.append(row)
     tmp.cleanup()
     rows += _fixed_iteration_rows(devices, cfg)
+    rows += _kernel_rows(devices, cfg)
+    return rows
+
+
+def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
+    """Bandwidth of the level-set step next to the device's copy bandwidth, in the same run.
+
+    - ``device copy``: ``wp.copy`` of a 256 MiB array (read + write counted);
+    - ``level-set step``: one ``evolve_step`` over 4 x 656 x 490, with and without the
+      narrow band. Bytes counted per pixel: inside the band 4 (Phi, its stencil neighbours
+      come from cache) + 4 (bin) + 8 (log p1, log p2) + 4 (prior) + 4 (write) = 24; outside
+      4 + 4 = 8. On CUDA the inputs rotate over enough copies to exceed ``rotate_mb`` MB, so
+      the L2 cache cannot hold them between launches;
+    - ``signed distance``: one re-initialisation by jump flooding and (CPU) by the host EDT.
+    """
+    import sys
+
+    import warp as wp
+
+    from mocap.kernels import levelset as K
+    from mocap.segment import SegmentConfig, Segmenter
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from run import time_call
+
+    images, masks = make_scene("photo", True, 2, seed=7)
+    C, H, W = CAMERAS, H_IMG, W_IMG
+    rows = []
+    for d in devices:
+        cuda = wp.get_device(d).is_cuda
+        n_copy = 64 * 2**20  # float32 elements: 256 MiB
+        a = wp.zeros(n_copy, dtype=wp.float32, device=d)
+        b = wp.zeros(n_copy, dtype=wp.float32, device=d)
+        t = time_call(lambda: wp.copy(b, a), device=d, repeats=20 if cuda else 3)
+        copy_gbs = 2 * 4 * n_copy / (t["median_ms"] * 1e-3) / 1e9
+        rows.append(dict(case="device copy 256 MiB", impl="wp.copy", device=d, size=dict(bytes=4 * n_copy),
+                         gb_per_s=copy_gbs, **t))
+        del a, b
+        state = Segmenter(cfg, device=d).bind(C, H, W)
+        state.set_images(wp.array(images[1], dtype=wp.uint8, device=d))
+        state.init_from_mask(wp.array(masks[0].astype(np.uint8), dtype=wp.uint8, device=d))
+        state.update_histograms()
+        phi = state.phi.numpy()
+        band = cfg.band
+        inside = float(np.mean(np.abs(phi) <= band)) if band > 0 else 1.0
+        per_set = 4 * C * H * W * 4  # phi, bin, prior, out (float32/int32)
+        n_sets = max(1, int(math.ceil(rotate_mb * 1e6 / per_set))) if cuda else 1
+        sets = []
+        for _ in range(n_sets):
+            sets.append((wp.clone(state.phi), wp.clone(state.bin_index), wp.clone(state.prior_phi),
+                         wp.zeros_like(state.phi)))
+        run_len = 1 if cuda else 32
+        for label, bnd, frac in (("full image", 0.0, 1.0), (f"narrow band {band:.0f} px", band, inside)):
+            k = [0]
+
+            def step(bnd=bnd):
+                p, bi, pr, out = sets[k[0] % n_sets]
+                k[0] += 1
+                wp.launch(K.evolve_step, dim=(C, H, (W + run_len - 1) // run_len),
+                          inputs=[p, bi, state.log_p, pr, cfg.dt, cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda,
+                                  bnd, run_len], outputs=[out], device=d)
+
+            t = time_call(step, device=d, repeats=50 if cuda else 10)
+            nbytes = C * H * W * (24 * frac + 8 * (1 - frac))
+            gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
+            rows.append(dict(case=f"level-set step ({label})", impl="warp evolve_step", device=d,
+                             size=dict(cameras=C, width=W, height=H, band_fraction=frac, rotating_sets=n_sets),
+                             bytes=nbytes, gb_per_s=gbs, fraction_of_copy=gbs / copy_gbs, **t))
+        del sets
+        for method in ("jfa", "edt") if not cuda else ("jfa",):
+            st = Segmenter(SegmentConfig(distance=method), device=d).bind(C, H, W)
+            st.init_from_mask(wp.array(masks[0].astype(np.uint8), dtype=wp.uint8, device=d))
+            t = time_call(st.reinitialise, device=d, repeats=20 if cuda else 5)
+            rows.append(dict(case="signed distance (re-initialisation)", impl=f"warp {method}" if method == "jfa"
+                             else "jfa seeds + scipy EDT", device=d, size=dict(cameras=C, width=W, height=H), **t))
     return rows
 
 
