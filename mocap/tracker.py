@@ -80,6 +80,8 @@ class TrackerConfig:
         clip_to_model: for a partial model, drop the image contour of the parts it lacks
             (see ``Tracker._clip_to_model``).
         cut_margin: metres beyond the partial model's cut plane that image contour is kept.
+        cut_keep_px: ... and beyond it, image contour within this many pixels of a modelled
+            part that is itself beyond the cut (a hanging hand) is kept too (0: off).
         cuda_graph: on CUDA, capture one ICP iteration as a graph and replay it.
         seed: random seed of the sampling step.
     """
@@ -108,6 +110,7 @@ class TrackerConfig:
     max_image_size: int = 700
     clip_to_model: bool = True
     cut_margin: float = 0.03
+    cut_keep_px: float = 4.0
     cuda_graph: bool = True
     seed: int = 0
 
@@ -389,13 +392,19 @@ class Tracker:
         """Drop image-contour points of body parts a partial model does not have (the legs
         below ``upper_torso``'s cut, the trunk above ``lower_body``'s): a point goes when its
         ray passes the body's vertical axis (model frame, current pose) beyond the cut plane
-        by more than ``cut_margin``. Without this, a hanging hand merged with the thigh in
-        the image pulls the arm towards the leg's contour."""
+        by more than ``cut_margin``, unless it lies within ``cut_keep_px`` pixels of the
+        projection of a modelled part that is itself beyond the cut (a hand hanging below
+        the waist). Without the first rule a hanging hand merged with the thigh in the
+        image pulls the arm towards the leg's contour; without the second the hand loses
+        its own contour and the elbow straightens (measured on jumping jacks, arms down:
+        elbow flexion 12-17 deg against 29.5 deg true)."""
         z_cut, side = self.cut
         M, _ = self._download_pose()
         Rt = M[:3, :3].T
+        near_part = self._beyond_cut_masks(M)
         for c, cam in enumerate(self.cameras):
             o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
+            w, h = self.size
             for li in range(pts.shape[0]):
                 k = int(cnt[li, c])
                 if k == 0:
@@ -406,9 +415,34 @@ class Tracker:
                 s = -(d[:, :2] @ o[:2]) / dxy
                 height = o[2] + s * d[:, 2]
                 keep = side * (height - z_cut) >= -self.config.cut_margin
+                if near_part is not None:
+                    q = np.rint(pts[li, c, :k]).astype(int)
+                    qx, qy = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
+                    keep |= near_part[c, qy, qx]
                 kk = int(keep.sum())
                 pts[li, c, :kk] = pts[li, c, :k][keep]
                 cnt[li, c] = kk
+
+    def _beyond_cut_masks(self, M):
+        """(C, H, W) bool: pixels within ``cut_keep_px`` of the silhouette of the model's
+        faces that lie beyond its cut plane at the current pose, or None when there are
+        none (or the rule is off)."""
+        r = int(round(self.config.cut_keep_px))
+        if r <= 0:
+            return None
+        z_cut, side = self.cut
+        out = self._pose_and_render()
+        V = out.vertices.numpy()[0].astype(np.float64)
+        z = (V - M[:3, 3]) @ M[:3, :3][:, 2]  # model-frame height of the posed vertices
+        faces = np.asarray(self.model.faces)
+        beyond = side * (z[faces].mean(axis=1) - z_cut) < -self.config.cut_margin
+        if not beyond.any():
+            return None
+        fid = self.nb.face_id.numpy()
+        lut = np.concatenate([beyond, [False]])
+        part = lut[np.where(fid >= 0, fid, len(beyond))].astype(np.uint8)
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return np.stack([cv2.dilate(p, k) > 0 for p in part])
 
     def _iteration(self):
         """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""

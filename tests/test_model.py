@@ -54,7 +54,7 @@ def random_pose(model, rng, margin=0.05):
 
 
 def test_dof_counts_and_names(models):
-    assert models["upper_torso"].n_dofs == 21
+    assert models["upper_torso"].n_dofs == 26
     assert models["lower_body"].n_dofs == 18
     assert models["full_body"].n_dofs == 38
     for m in models.values():
@@ -62,7 +62,8 @@ def test_dof_counts_and_names(models):
         assert m.dof_names[6:] == m.joint_names and len(set(m.joint_names)) == m.n_joints
     ut = models["upper_torso"]
     arm = ["clav_elev", "clav_prot", "shoulder_flex", "shoulder_abd", "shoulder_rot", "elbow_flex", "forearm_sup"]
-    assert ut.joint_names == ["spine_flex"] + [f"l_{a}" for a in arm] + [f"r_{a}" for a in arm]
+    trunk = ["spine_flex", "spine_lat", "spine_rot", "neck_flex", "neck_lat", "neck_rot"]
+    assert ut.joint_names == trunk + [f"l_{a}" for a in arm] + [f"r_{a}" for a in arm]
 
 
 @pytest.mark.parametrize("name", ["upper_torso", "lower_body", "full_body"])
@@ -101,7 +102,7 @@ def test_axes_limits_and_groups(models):
             if n.endswith(("elbow_flex", "knee_flex")):
                 anat = m.joint_limits[j] + m.joint_rest_angle[j]
                 assert np.allclose(anat, [0.0, 150 * DEG], atol=1e-5)
-    assert len(models["upper_torso"].groups) == 2
+    assert len(models["upper_torso"].groups) == 4  # spine, neck, two shoulders
     assert len(models["lower_body"].groups) == 2
     assert len(models["full_body"].groups) == 6
 
@@ -415,7 +416,7 @@ def test_nan_pose_raises(models):
     m = models["upper_torso"]
     M = np.eye(4)
     theta = np.zeros(m.n_joints)
-    theta[3] = np.nan
+    theta[m.joint_names.index("l_shoulder_flex")] = np.nan
     with pytest.raises(PoseError, match="l_shoulder_flex"):
         pose(m, M, theta)
     M_bad = np.eye(4)
@@ -424,5 +425,5 @@ def test_nan_pose_raises(models):
         pose(m, M_bad, np.zeros(m.n_joints))
     with pytest.raises(PoseError):
         apply_update(m, M, np.zeros(m.n_joints), np.full(m.n_dofs, np.nan))
-    with pytest.raises(PoseError, match="15 joint angles"):
+    with pytest.raises(PoseError, match=f"{m.n_joints} joint angles"):
         pose(m, M, np.zeros(4))

@@ -13,9 +13,13 @@ plantarflexed) and the limits are on theta.
 
 Built-in models (DOF = 6 root + joints, root twist order (omega, v) of (3.8)):
 
-* ``upper_torso`` (21): spine_flex; per side l_/r_: clav_elev, clav_prot,
-  shoulder_flex, shoulder_abd, shoulder_rot (group), elbow_flex, forearm_sup.
-  Segments pelvis, torso (with neck and head), l/r_clavicle, upperarm, forearm, hand.
+* ``upper_torso`` (26): spine_flex, spine_lat, spine_rot (group, at the lumbar joint),
+  neck_flex, neck_lat, neck_rot (group, moves the head); per side l_/r_: clav_elev,
+  clav_prot, shoulder_flex, shoulder_abd, shoulder_rot (group), elbow_flex, forearm_sup.
+  Segments pelvis, torso, head, l/r_clavicle, upperarm, forearm, hand. The paper's upper
+  torso has 21 DOF (one spine joint, the head fixed to the chest); with it the chest's
+  bend and twist and the head's turn on real motions went into the root and the arms
+  (jumping jacks, arms hanging: elbow RMS 12.7 deg against 0.3-0.8 deg with these 26).
 * ``lower_body`` (18): per side hip_flex, hip_abd, hip_rot (group), knee_flex,
   ankle_dorsi, ankle_inv. Segments pelvis, l/r_thigh, shank, foot.
 * ``full_body`` (38): spine_flex, spine_lat, spine_rot (group, at the lumbar joint),
