@@ -72,7 +72,9 @@ class TrackerConfig:
             cameras' did, against its own recent median.
         velocity_damping: constant-velocity prediction factor (0 = constant pose).
         sampling: enable the sampling step (with two cameras or more).
-        sampling_iou: run it when the mean final silhouette IoU is below this.
+        sampling_iou: run it when the mean final silhouette IoU is below this,
+        sampling_drop: ... or more than this below its median over the recent frames (a
+            limb lost in fast motion costs a few per cent of the IoU).
         n_hypotheses: pose hypotheses per sampling step, rendered in one batch.
         hypothesis_size: longer image side (pixels) at which hypotheses are scored.
         max_image_size: images (and cameras) are scaled down so that their longer side
@@ -105,6 +107,7 @@ class TrackerConfig:
     velocity_damping: float = 0.5
     sampling: bool = True
     sampling_iou: float = 0.6
+    sampling_drop: float = 0.02
     n_hypotheses: int = 24
     hypothesis_size: int = 256
     max_image_size: int = 700
@@ -323,6 +326,8 @@ class Tracker:
             self.cut = (z_cut, 1.0 if rest[:, 2].mean() > z_cut else -1.0)
         self._segmenter = None
         self._iou_history = []  # per-camera agreement with the prediction, recent good frames
+        self._final_history = []  # mean final agreement of recent good frames
+        self._theta_prev = None  # joint angles of the last tracked frame (sampling step)
         self._graph = None
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
         self._rng = np.random.default_rng(cfg.seed)
@@ -580,27 +585,110 @@ class Tracker:
             score = score[:, np.asarray(used, bool)]
         return score.mean(axis=1)
 
-    def _sample(self, masks, M, theta, used):
-        """Sampling step (DESIGN section 3 step 6): the current pose and ``n_hypotheses - 1``
-        perturbations of it (heading and position of the root, a random third of the joints)
-        scored together; returns (score of the current pose, best score, its M, theta)."""
+    def _limbs(self):
+        """Joint index lists of the model's limbs: a limb starts at a root joint or at a
+        child of a joint with several children (the arms at the spine, the legs at the
+        pelvis, the neck) and holds that joint's chain down to the next branching."""
+        parent = [int(p) for p in self.model.joint_parent]
+        J = len(parent)
+        kids = [sum(1 for q in parent if q == j) for j in range(J)]
+        head = [j if (parent[j] < 0 or kids[parent[j]] > 1) else -1 for j in range(J)]
+        for j in range(J):  # parents precede children
+            if head[j] < 0:
+                head[j] = head[parent[j]]
+        return [[j for j in range(J) if head[j] == h] for h in dict.fromkeys(head)]
+
+    def _limb_disagreement(self, masks, used):
+        """(L,) pixels of each limb (:meth:`_limbs`) of the model at the current pose that
+        fall outside the image silhouettes of the used cameras: where a limb the ICP lost
+        shows itself."""
+        limbs = self._limbs()
+        self._pose_and_render()
+        fid = self.nb.face_id.numpy()
+        seg_of_face = np.asarray(self.model.vertex_segment)[np.asarray(self.model.faces)[:, 0]]
+        joint_of_seg = np.asarray(self.model.segment_joint)
+        limb_of_joint = np.full(self.model.n_joints, -1)
+        for li, limb in enumerate(limbs):
+            limb_of_joint[limb] = li
+        out = np.zeros(len(limbs))
+        for c in np.nonzero(np.asarray(used, bool))[0]:
+            f = fid[c][(fid[c] >= 0) & (masks[c] == 0)]
+            j = joint_of_seg[seg_of_face[f]]
+            li = limb_of_joint[j[j >= 0]]
+            out += np.bincount(li[li >= 0], minlength=len(limbs))
+        return out
+
+    def _sample(self, masks, M, theta, used, theta_pred=None, theta_prev=None, rounds: int = 4):
+        """Sampling step (DESIGN section 3 step 6). Returns (score of the current pose, best
+        score, its M, theta).
+
+        A fast limb the ICP lost sits outside the silhouettes while the rest fits, so the
+        hypotheses search the limb with the most model pixels outside the image silhouettes
+        (and the next one): first that limb at the predicted angles ``theta_pred``, at the
+        previous frame's ``theta_prev``, at rest and mirrored from the other side's limb;
+        then a pattern search, each of the limb's joints moved by +-step on
+        its own, over ``rounds`` batches of ``n_hypotheses`` poses, each centred on the best
+        pose so far, the step halving from 0.6 rad; the rest of each batch moves the root's
+        heading and position and a random third of the joints a little. Every batch is one
+        batched rasterisation scored by silhouette agreement."""
         cfg = self.config
         H = cfg.n_hypotheses
         J = self.model.n_joints
         lim = np.asarray(self.model.joint_limits, np.float64)
+        limbs = self._limbs()
+        names = list(self.model.joint_names)
+        order = [int(li) for li in np.argsort(self._limb_disagreement(masks, used))[::-1][:2]]
+        moves = [(j, sgn) for li in order for j in limbs[li] for sgn in (1.0, -1.0)][:max(0, H - 4)]
+        # first batch: each suspect limb also at the predicted angles, at the previous
+        # frame's, at rest, and mirrored from the other side's limb (symmetric motions)
+        starts = []
+        for li in order:
+            limb = limbs[li]
+            for src in [p for p in (theta_pred, theta_prev) if p is not None] + [np.zeros(J)]:
+                th = theta.copy()
+                th[limb] = np.asarray(src)[limb]
+                starts.append(th)
+            mirror = [names.index(("r_" if n.startswith("l_") else "l_") + n[2:])
+                      if n[:2] in ("l_", "r_") and (("r_" if n.startswith("l_") else "l_") + n[2:]) in names else -1
+                      for n in (names[j] for j in limb)]
+            if all(m >= 0 for m in mirror):
+                th = theta.copy()
+                th[limb] = theta[mirror]
+                starts.append(th)
         pc = geometry.transform_points(M, np.asarray(self.pivot_rest))
         T = np.eye(4)
         T[:3, 3] = pc
-        Ms, ths = [M], [theta]
-        for _ in range(H - 1):
-            dM = geometry.exp_twist(np.concatenate([self._rng.normal(0, [0.0, 0.0, 0.15]),
-                                                    self._rng.normal(0, 0.03, 3)]))
-            Ms.append(T @ dM @ geometry.invert(T) @ M)
-            ths.append(np.clip(theta + self._rng.normal(0, 0.25, J) * (self._rng.random(J) < 0.3),
-                               lim[:, 0], lim[:, 1]))
-        scores = self.score_hypotheses(masks, np.stack(Ms), np.stack(ths), used)
-        k = int(np.argmax(scores))
-        return float(scores[0]), float(scores[k]), Ms[k], ths[k]
+        s0 = None
+        best = (None, M, theta)
+        step = 0.6
+        for r in range(rounds):
+            Mc, thc = best[1], best[2]
+            Ms, ths = [Mc], [thc]
+            if r == 0:
+                for th in starts[:H - 1]:
+                    Ms.append(Mc)
+                    ths.append(np.clip(th, lim[:, 0], lim[:, 1]))
+            for j, sgn in moves[:max(0, H - len(Ms) - 2)]:
+                th = thc.copy()
+                th[j] += sgn * step
+                Ms.append(Mc)
+                ths.append(np.clip(th, lim[:, 0], lim[:, 1]))
+            while len(Ms) < H:
+                dM = geometry.exp_twist(np.concatenate([self._rng.normal(0, [0.0, 0.0, 0.15]),
+                                                        self._rng.normal(0, 0.03, 3)]))
+                Ms.append(T @ dM @ geometry.invert(T) @ Mc)
+                ths.append(np.clip(thc + self._rng.normal(0, 0.25, J) * (self._rng.random(J) < 0.3),
+                                   lim[:, 0], lim[:, 1]))
+            scores = self.score_hypotheses(masks, np.stack(Ms), np.stack(ths), used)
+            if s0 is None:
+                s0 = float(scores[0])
+                best = (s0, M, theta)
+            k = int(np.argmax(scores))
+            if scores[k] > best[0]:
+                best = (float(scores[k]), Ms[k], ths[k])
+            else:
+                step *= 0.5
+        return s0, best[0], best[1], best[2]
 
     # ----------------------------------------------------------------------------------
     def track_frame(self, M_pred, theta_pred, *, images=None, masks=None):
@@ -642,10 +730,13 @@ class Tracker:
                     break
         M, theta = self._download_pose()
         iou = self._silhouette_iou(masks)
+        mean_iou = float(np.mean(iou[used]))
+        recent = float(np.median(self._final_history)) if len(self._final_history) >= 3 else -np.inf
         # one camera's silhouette cannot rank hypotheses that differ in depth (Fig. 16):
         # there the sampling step only trades depth errors for others
-        if cfg.sampling and C >= 2 and float(np.mean(iou[used])) < cfg.sampling_iou:
-            s0, s, Ms, ths = self._sample(masks, M, theta, used)
+        if cfg.sampling and C >= 2 and (mean_iou < cfg.sampling_iou or mean_iou < recent - cfg.sampling_drop):
+            s0, s, Ms, ths = self._sample(masks, M, theta, used, theta_pred=theta_pred,
+                                          theta_prev=self._theta_prev)
             if s > s0:
                 self._upload_pose(Ms, ths)
                 iters += self._icp(masks, cfg.iterations)
@@ -658,10 +749,13 @@ class Tracker:
         if np.all(used):
             self._iou_history.append(iou_pred)
             del self._iou_history[:-10]
+            self._final_history.append(float(np.mean(iou)))
+            del self._final_history[:-10]
         info.update(iou=iou, prediction_iou=iou_pred, cameras_used=used, iterations=iters,
                     step=float(self.solver.step_norm.numpy()[0]),
                     pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0,
                     silhouettes=masks)
+        self._theta_prev = np.asarray(theta, np.float64).copy()
         return M, theta, info
 
     def track(self, sequence, *, init=None, frames=None, use_masks=None, out=None,
@@ -859,6 +953,8 @@ class Tracker:
             if score > best[0]:
                 best = (score, M, th)
         self._iou_history.clear()  # the candidates' fits are not a history of this sequence
+        self._final_history.clear()
+        self._theta_prev = None
         return best[1], best[2]
 
     def initial_pose(self, sequence, init, frame0):

@@ -200,3 +200,40 @@ def test_automatic_start_honours_the_facing_camera(seq_dir):
     assert errs[front] < 0.03 < errs[back], errs  # the wrong hint gives the mirrored fit
     with pytest.raises(TrackerError, match="cameras"):
         tr.auto_initial_pose(seq, facing="cam_99")
+
+
+def test_limbs_split_the_model_at_its_branchings(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    for name in ("upper_torso", "full_body"):
+        model = mocap.load_model(name)
+        tr = Tracker(model, seq.cameras, device="cpu")
+        limbs = [[model.joint_names[j] for j in limb] for limb in tr._limbs()]
+        assert sorted(j for limb in limbs for j in limb) == sorted(model.joint_names)
+        arms = [limb for limb in limbs if limb[0].endswith("clav_elev")]
+        assert [len(a) for a in arms] == [7, 7] and all(a[-1].endswith("forearm_sup") for a in arms)
+        assert ["neck_flex", "neck_lat", "neck_rot"] in limbs
+
+
+def test_sampling_step_recovers_a_lost_arm(seq_dir):
+    """Frame 1 predicted with the left arm swung 60 deg away (a velocity overshoot): ICP
+    alone folds the arm into a wrong fit; the sampling step's limb hypotheses (the arm at
+    the previous frame's angles, at rest, mirrored, then a pattern search) find it."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    M, theta = gt["M"][1], gt["theta"][1].copy()
+    lim = model.joint_limits
+    for n, d in (("l_shoulder_abd", 60.0), ("l_shoulder_flex", 40.0)):
+        j = model.joint_names.index(n)
+        theta[j] = np.clip(theta[j] + np.radians(d), lim[j, 0], lim[j, 1])
+    wrist = model.centre_names.index("l_wrist")
+    truth = seq.ground_truth_joints["l_wrist"][1]
+    errs = {}
+    for sampling in (False, True):
+        cfg = TrackerConfig(sampling=sampling, sampling_iou=0.95, iterations=20)
+        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+        tr.track_frame(gt["M"][0], gt["theta"][0], masks=seq.masks(0))
+        Mf, thf, info = tr.track_frame(M, theta, masks=seq.masks(1))
+        errs[sampling] = 1000 * np.linalg.norm(pose(model, Mf, thf).centres[wrist] - truth)
+    assert errs[False] > 50.0, errs  # the case is hard for the ICP alone
+    assert errs[True] < 15.0, errs
