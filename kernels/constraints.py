@@ -245,6 +245,32 @@ def normal_equations(
 
 
 @wp.kernel
+def normal_equations_sparse(
+    A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows
+    rhs: wp.array2d(dtype=wp.float32),  # (B, R)
+    # outputs
+    H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1): [A^T A | A^T rhs], upper triangle (accumulated)
+):
+    """The same sums as :func:`normal_equations`, one thread per problem walking its rows
+    and skipping zero entries: a correspondence's row is non-zero only for the root and the
+    joints of its chain (about half the columns), and the rows of rejected or absent pairs
+    are all zero. For the CPU backend, where threads run one after another and the dense kernel's
+    per-(i, j) loops over all rows cost ~4x more; CUDA keeps the parallel kernel."""
+    b = wp.tid()
+    n = A.shape[2]
+    for r in range(A.shape[1]):
+        rr = rhs[b, r]
+        for i in range(n):
+            ai = A[b, r, i]
+            if ai != 0.0:
+                H[b, i, n] = H[b, i, n] + ai * rr
+                for j in range(i, n):
+                    aj = A[b, r, j]
+                    if aj != 0.0:
+                        H[b, i, j] = H[b, i, j] + ai * aj
+
+
+@wp.kernel
 def solve_damped(
     H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1) upper triangle + rhs column
     n_used: wp.array(dtype=wp.int32),  # (B,)

@@ -158,8 +158,12 @@ class ChainSolver:
                           self.rest_vertices, self.segment_joint, R_post, t_post, self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t,
                           wp.vec3(*pivot_rest), vertices, float(o.tangent_weight)],
                   outputs=[self.A, self.rhs, self.n_used], device=dev)
-        wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
-                  inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
+        if dev.is_cpu:
+            # threads run one after another on the CPU: walk the rows once, skipping zeros
+            wp.launch(kc.normal_equations_sparse, dim=B, inputs=[self.A, self.rhs], outputs=[self.H], device=dev)
+        else:
+            wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
+                      inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
         wp.launch(kc.solve_damped, dim=B,
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight,
                           float(o.damping), float(o.damping_abs), float(o.max_step),

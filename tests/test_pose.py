@@ -188,6 +188,11 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     iu = np.triu_indices(n_dofs)
     np.testing.assert_allclose(Hd[:, :n_dofs][iu], Href[iu], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(Hd[:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
+    # the row-walking variant of the CPU backend gives the same sums
+    Hs = wp.zeros((1, n_dofs, n_dofs + 1), dtype=wp.float32, device=device)
+    wp.launch(kc.normal_equations_sparse, dim=1, inputs=[A, rhs], outputs=[Hs], device=device)
+    np.testing.assert_allclose(Hs.numpy()[0][:, :n_dofs][iu], Href[iu], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(Hs.numpy()[0][:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
     th32 = theta.astype(np.float32)[None]
     prior = (th32 + 0.01).astype(np.float32)
     pw = np.full(model.n_joints, 1e-3, np.float32)
