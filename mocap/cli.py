@@ -172,7 +172,8 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
 def track(
     seq: Path = typer.Argument(..., help="Sequence folder (calibration.toml, images/ or videos/, ...)."),
     out: Path = typer.Option(..., "--out", "-o", help="Results folder to write."),
-    model: str = typer.Option("upper_torso", help="'upper_torso', 'lower_body', 'full_body' or a model file."),
+    model: str = typer.Option("full_body", help="'full_body' (the default: the whole person in view), "
+                              "'upper_torso', 'lower_body' or a model file."),
     device: str = typer.Option("cpu", help="Warp device: 'cpu' or 'cuda:0'."),
     frames: Optional[str] = typer.Option(None, help="Frame range 'start:stop' (stop exclusive) or a count."),
     cameras: Optional[str] = typer.Option(None, help="Comma-separated camera subset (default: all)."),
