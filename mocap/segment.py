@@ -331,8 +331,10 @@ class SegmentState:
         pixel takes the seed of its nearest seed pixel, found by SciPy's exact Euclidean
         distance transform (``return_indices``), or near the contour the nearest of those of
         its 3 x 3 neighbours, and Phi becomes the distance to that seed,
-        signed, capped at H + W. On the CPU device Warp arrays are host memory, so this
-        reads and writes them in place."""
+        signed, capped at H + W. Only the box of the contour grown by the distance up to
+        which Phi is used unsaturated (2 bg_band, clip / shape_lambda, 2 band, >= 64 px) is
+        computed; beyond it Phi = +-(H + W). On the CPU device Warp arrays are host memory,
+        so this reads and writes them in place."""
         import cv2
         from scipy import ndimage
 
@@ -344,31 +346,46 @@ class SegmentState:
             self._grid = np.mgrid[:H, :W].astype(np.float32)
             self._box5 = np.ones((5, 5), np.uint8)
         rows, cols = self._grid
+        cfg = self.config
+        # beyond this distance from the contour every use of Phi is saturated: H'(Phi) ~ 0,
+        # histogram weight 1, outside bg_band, shape pull clamped at clip
+        reach = max(64.0, 2.0 * cfg.bg_band, cfg.clip / cfg.shape_lambda if cfg.shape_lambda > 0 else 0.0,
+                    2.0 * self.band)
+        R = int(math.ceil(reach))
         for c in range(C):
-            valid = seed[c, :, :, 0] > -1.0e8
-            if not valid.any():
+            valid_full = seed[c, :, :, 0] > -1.0e8
+            if not valid_full.any():
                 p[c] = np.where(p[c] > 0.0, cap, -cap)
                 continue
+            # work in the box of the contour grown by R; outside it Phi = +-cap
+            ys, xs = np.nonzero(valid_full)
+            y0, y1 = max(int(ys.min()) - R, 0), min(int(ys.max()) + R + 1, H)
+            x0, x1 = max(int(xs.min()) - R, 0), min(int(xs.max()) + R + 1, W)
+            valid = valid_full[y0:y1, x0:x1]
+            sc = seed[c, y0:y1, x0:x1]
+            h, w = valid.shape
             iy, ix = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-            near = seed[c][iy, ix]
+            near = sc[iy, ix]
             # next to the contour the nearest seed pixel need not hold the nearest sub-pixel
             # crossing (a pixel is its own nearest seed pixel): also try the seeds of the 8
             # neighbours there, as the unit pass of the jump flooding does
             ry, rx = np.nonzero(cv2.dilate(valid.view(np.uint8), self._box5))
-            here = np.stack([ry, rx], axis=-1).astype(np.float32)
+            here = np.stack([ry + y0, rx + x0], axis=-1).astype(np.float32)
             best = near[ry, rx]
             bd = ((best - here) ** 2).sum(-1)
             for dy in (-1, 0, 1):
                 for dx in (-1, 0, 1):
                     if dy or dx:
-                        cand = near[np.clip(ry + dy, 0, H - 1), np.clip(rx + dx, 0, W - 1)]
+                        cand = near[np.clip(ry + dy, 0, h - 1), np.clip(rx + dx, 0, w - 1)]
                         cd = ((cand - here) ** 2).sum(-1)
                         better = cd < bd
                         best[better] = cand[better]
                         bd = np.where(better, cd, bd)
             near[ry, rx] = best
-            d = np.minimum(np.hypot(near[..., 0] - rows, near[..., 1] - cols), cap)
-            p[c] = np.where(p[c] > 0.0, d, -d)
+            d = np.minimum(np.hypot(near[..., 0] - rows[y0:y1, x0:x1], near[..., 1] - cols[y0:y1, x0:x1]), cap)
+            inside = p[c] > 0.0
+            p[c] = np.where(inside, cap, -cap)
+            p[c, y0:y1, x0:x1] = np.where(inside[y0:y1, x0:x1], d, -d)
 
     def reinitialise(self):
         """Reset Phi to the signed distance of its zero level (jump flooding)."""
