@@ -110,14 +110,14 @@ def _stage_rows(devices, seq_dir, rows):
                  **time_call(lambda: [contour_levels(m, 600, sched) for m in masks])})
 
 
-def _lowpass_rows(devices, seq_dir, rows):
+def _lowpass_rows(devices, seq_dir, rows, model_name="upper_torso"):
     import mocap
     from mocap.model import pose
     from mocap.tracker import Tracker, TrackerConfig
 
     dev = devices[-1]  # the fastest device present
     seq = mocap.open_sequence(seq_dir, use_masks=True)
-    model = mocap.load_model("upper_torso")
+    model = mocap.load_model(model_name)
     masks = seq.masks(0)
     truth = {n: v[0] for n, v in seq.ground_truth_joints.items()}
     names = [n for n in model.centre_names if n in truth]
@@ -135,7 +135,7 @@ def _lowpass_rows(devices, seq_dir, rows):
             errs.append(np.mean([np.linalg.norm(c[model.centre_names.index(n)] - truth[n]) for n in names]))
         dt = (time.perf_counter() - t0) / STARTS
         errs = np.array(errs) * 1000
-        rows.append({"case": "low-pass: random starts, 15 deg per joint", "impl": "with schedule" if lowpass else "no low-pass",
+        rows.append({"case": f"low-pass: random starts, 15 deg per joint ({model_name})", "impl": "with schedule" if lowpass else "no low-pass",
                      "device": dev, "size": {"starts": STARTS, "iterations": tr.config.iterations},
                      "median_ms": dt * 1000, "min_ms": dt * 1000, "repeats": STARTS,
                      "success_rate_30mm": float(np.mean(errs < 30)), "median_error_mm": float(np.median(errs))})

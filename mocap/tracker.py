@@ -81,7 +81,12 @@ class TrackerConfig:
             is at most this many pixels (the contours need no more).
         clip_to_model: for a partial model, drop the image contour of the parts it lacks
             (see ``Tracker._clip_to_model``).
-        cut_margin: metres beyond the partial model's cut plane that image contour is kept.
+        cut_margin: metres beyond the partial model's cut plane that image contour is kept
+            (negative: contour up to that far inside the cut goes too). Measured at -0.1
+            over five CMU motions with upper_torso: mean joint error 29.1 -> 24.6 mm and
+            elbow RMS 45.2 -> 34.9 deg (sums over the motions), lower_body walking 9.2 ->
+            8.0 mm; but the low-pass schedule then lost its edge from random starts (16 %
+            against 20 % without it, 50 starts), so the default stays 0.03.
         cut_keep_px: ... and beyond it, image contour within this many pixels of a modelled
             part that is itself beyond the cut (a hanging hand) is kept too (0: off).
         cuda_graph: on CUDA, capture one ICP iteration as a graph and replay it.
