@@ -347,7 +347,9 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from run import time_call
 
-    images, masks = make_scene("photo", True, 2, seed=7)
+    # the photo scene needs the lab videos; the texture scene stands in without them
+    scene = "photo" if (VIDEOS / "cam01.mp4").is_file() else "texture"
+    images, masks = make_scene(scene, True, 2, seed=7)
     C, H, W = CAMERAS, H_IMG, W_IMG
     rows = []
     for d in devices:
@@ -388,7 +390,8 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
             nbytes = C * H * W * (24 * frac + 8 * (1 - frac))
             gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
             rows.append(dict(case=f"level-set step ({label})", impl="warp evolve_step", device=d,
-                             size=dict(cameras=C, width=W, height=H, band_fraction=frac, rotating_sets=n_sets),
+                             size=dict(cameras=C, width=W, height=H, band_fraction=frac, rotating_sets=n_sets,
+                                       scene=scene),
                              bytes=nbytes, gb_per_s=gbs, fraction_of_copy=gbs / copy_gbs, **t))
         del sets
         for method in ("jfa", "edt") if not cuda else ("jfa",):
