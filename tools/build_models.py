@@ -200,27 +200,33 @@ def model_specs(J):
     leg_seg_joint = lambda p: {f"{p}_thigh": f"{p}_hip_rot", f"{p}_shank": f"{p}_knee_flex",  # noqa: E731
                                f"{p}_foot": f"{p}_ankle_inv"}
 
+    def trunk_and_arms():
+        """Pelvis, torso on a 3-DOF lumbar joint, head on a 3-DOF neck, both 7-DOF arms:
+        (segments, joint table, segment joints, centres) shared by upper_torso and full_body."""
+        seg = {"pelvis": ["root", "spine05", "spine04", "pelvis.L", "pelvis.R"],
+               "torso": ["spine03", "spine02", "spine01"], "head": ["neck01", "neck02", "neck03", "head"]}
+        jt = JointTable()
+        jt.add_group(["spine_flex", "spine_lat", "spine_rot"], None, (X, Y, Z), cpos["spine"],
+                     [(-30, 70), (-35, 35), (-45, 45)])
+        jt.add_group(["neck_flex", "neck_lat", "neck_rot"], "spine_rot", (X, Y, Z), cpos["neck"],
+                     [(-60, 70), (-45, 45), (-80, 80)])
+        sj = {"pelvis": None, "torso": "spine_rot", "head": "neck_rot"}
+        cen = [("pelvis", "pelvis", None), ("spine", "pelvis", "spine_flex"), ("neck", "torso", "neck_flex"),
+               ("head", "head", None)]
+        for p, S, sx in SIDES:
+            seg.update(arm_segments(p, S))
+            add_arm(jt, J, p, S, sx, "spine_rot")
+            sj.update(arm_seg_joint(p))
+            cen += arm_centres(p)
+        return seg, jt, sj, cen
+
     # upper_torso: the paper's arms (2 x 7) on a 3-DOF lumbar joint and a 3-DOF neck, 26 DOF.
     # The paper's 21-DOF torso has one spine joint and the head fixed to the chest; on real
     # motions the chest's lateral bend and twist and the head's turn then go into the root
     # and the shoulders: measured on CMU 14_14 jumping jacks with given masks (frames 0-13,
     # arms hanging), elbow flexion RMS 12.7 deg and mean joint error 10.7 mm with 21 DOF,
     # 0.3-0.8 deg and 2.4 mm with these 26.
-    seg = {"pelvis": ["root", "spine05", "spine04", "pelvis.L", "pelvis.R"],
-           "torso": ["spine03", "spine02", "spine01"], "head": ["neck01", "neck02", "neck03", "head"]}
-    jt = JointTable()
-    jt.add_group(["spine_flex", "spine_lat", "spine_rot"], None, (X, Y, Z), cpos["spine"],
-                 [(-30, 70), (-35, 35), (-45, 45)])
-    jt.add_group(["neck_flex", "neck_lat", "neck_rot"], "spine_rot", (X, Y, Z), cpos["neck"],
-                 [(-60, 70), (-45, 45), (-80, 80)])
-    sj = {"pelvis": None, "torso": "spine_rot", "head": "neck_rot"}
-    cen = [("pelvis", "pelvis", None), ("spine", "pelvis", "spine_flex"), ("neck", "torso", "neck_flex"),
-           ("head", "head", None)]
-    for p, S, sx in SIDES:
-        seg.update(arm_segments(p, S))
-        add_arm(jt, J, p, S, sx, "spine_rot")
-        sj.update(arm_seg_joint(p))
-        cen += arm_centres(p)
+    seg, jt, sj, cen = trunk_and_arms()
     cen += [("l_hip", "pelvis", None), ("r_hip", "pelvis", None)]
     specs["upper_torso"] = (seg, jt, sj, cen)
 
@@ -237,21 +243,7 @@ def model_specs(J):
     specs["lower_body"] = (seg, jt, sj, cen)
 
     # full_body: spine 3, neck/head 3, arms 2 x 7, legs 2 x 6 -> 6 + 32 = 38 DOF
-    seg = {"pelvis": ["root", "spine05", "spine04", "pelvis.L", "pelvis.R"],
-           "torso": ["spine03", "spine02", "spine01"], "head": ["neck01", "neck02", "neck03", "head"]}
-    jt = JointTable()
-    jt.add_group(["spine_flex", "spine_lat", "spine_rot"], None, (X, Y, Z), cpos["spine"],
-                 [(-30, 70), (-35, 35), (-45, 45)])
-    jt.add_group(["neck_flex", "neck_lat", "neck_rot"], "spine_rot", (X, Y, Z), cpos["neck"],
-                 [(-60, 70), (-45, 45), (-80, 80)])
-    sj = {"pelvis": None, "torso": "spine_rot", "head": "neck_rot"}
-    cen = [("pelvis", "pelvis", None), ("spine", "pelvis", "spine_flex"), ("neck", "torso", "neck_flex"),
-           ("head", "head", None)]
-    for p, S, sx in SIDES:
-        seg.update(arm_segments(p, S))
-        add_arm(jt, J, p, S, sx, "spine_rot")
-        sj.update(arm_seg_joint(p))
-        cen += arm_centres(p)
+    seg, jt, sj, cen = trunk_and_arms()
     for p, S, sx in SIDES:
         seg.update(leg_segments(p, S))
         add_leg(jt, J, p, S, sx, None)
