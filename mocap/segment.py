@@ -12,8 +12,9 @@ pixel counts in the histogram of the side of the zero level it is on (hard E-ste
 by its distance from the contour, below), the
 histograms are smoothed with a Gaussian K_sigma (section 4.1) and normalised with a small
 uniform floor (M-step). Phi is reset to a signed distance every ``reinit_every`` iterations by
-jump flooding (on the CPU device by OpenCV's distance transform, ``SegmentConfig.distance``),
-and only a narrow band around the zero level is evolved (``SegmentConfig.band``). All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
+jump flooding (on the CPU device by SciPy's exact distance transform,
+``SegmentConfig.distance``), and only a narrow band around the zero level is evolved
+(``SegmentConfig.band``). All kernels are in :mod:`mocap.kernels.levelset`; everything is batched over
 cameras in each launch. :meth:`Segmenter.segment` is the NumPy-in, NumPy-out path;
 :meth:`Segmenter.bind` returns a :class:`SegmentState` of preallocated device arrays whose
 ``set_images`` / ``init_from_mask`` / ``run(n)`` launch kernels only (no host reads), so a
@@ -388,7 +389,7 @@ class SegmentState:
             p[c, y0:y1, x0:x1] = np.where(inside[y0:y1, x0:x1], d, -d)
 
     def reinitialise(self):
-        """Reset Phi to the signed distance of its zero level (jump flooding)."""
+        """Reset Phi to the signed distance of its zero level (``SegmentConfig.distance``)."""
         self._signed_distance(self.phi)
 
     def update_histograms(self):

@@ -333,6 +333,7 @@ class Tracker:
         self._iou_history = []  # per-camera agreement with the prediction, recent good frames
         self._final_history = []  # mean final agreement of recent good frames
         self._theta_prev = None  # joint angles of the last tracked frame (sampling step)
+        self._limb_tables = None  # limbs, limb per face, left/right twin per joint (_limbs)
         self._graph = None
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
         self._rng = np.random.default_rng(cfg.seed)
@@ -412,9 +413,9 @@ class Tracker:
         M, _ = self._download_pose()
         Rt = M[:3, :3].T
         near_part = self._beyond_cut_masks(M)
+        w, h = self.size
         for c, cam in enumerate(self.cameras):
             o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
-            w, h = self.size
             for li in range(pts.shape[0]):
                 k = int(cnt[li, c])
                 if k == 0:
@@ -593,33 +594,41 @@ class Tracker:
     def _limbs(self):
         """Joint index lists of the model's limbs: a limb starts at a root joint or at a
         child of a joint with several children (the arms at the spine, the legs at the
-        pelvis, the neck) and holds that joint's chain down to the next branching."""
-        parent = [int(p) for p in self.model.joint_parent]
-        J = len(parent)
-        kids = [sum(1 for q in parent if q == j) for j in range(J)]
-        head = [j if (parent[j] < 0 or kids[parent[j]] > 1) else -1 for j in range(J)]
-        for j in range(J):  # parents precede children
-            if head[j] < 0:
-                head[j] = head[parent[j]]
-        return [[j for j in range(J) if head[j] == h] for h in dict.fromkeys(head)]
+        pelvis, the neck) and holds that joint's chain down to the next branching. Also
+        returns, per face, its limb (-1 for the root's segment), and per joint its
+        left/right twin (or -1). Derived once from the model."""
+        if self._limb_tables is None:
+            model = self.model
+            parent = [int(p) for p in model.joint_parent]
+            J = len(parent)
+            kids = np.bincount([p for p in parent if p >= 0], minlength=J)
+            head = [j if (parent[j] < 0 or kids[parent[j]] > 1) else -1 for j in range(J)]
+            for j in range(J):  # parents precede children
+                if head[j] < 0:
+                    head[j] = head[parent[j]]
+            limbs = [[j for j in range(J) if head[j] == h] for h in dict.fromkeys(head)]
+            limb_of_joint = np.full(J + 1, -1)  # index J: the root's segment (joint -1)
+            for li, limb in enumerate(limbs):
+                limb_of_joint[limb] = li
+            seg_joint = np.asarray(model.segment_joint)[np.asarray(model.vertex_segment)[np.asarray(model.faces)[:, 0]]]
+            limb_of_face = limb_of_joint[np.where(seg_joint >= 0, seg_joint, J)]
+            names = list(model.joint_names)
+            twin = {"l_": "r_", "r_": "l_"}
+            mirror = np.array([names.index(twin[n[:2]] + n[2:]) if n[:2] in twin and twin[n[:2]] + n[2:] in names
+                               else -1 for n in names])
+            self._limb_tables = (limbs, limb_of_face, mirror)
+        return self._limb_tables
 
     def _limb_disagreement(self, masks, used):
         """(L,) pixels of each limb (:meth:`_limbs`) of the model at the current pose that
         fall outside the image silhouettes of the used cameras: where a limb the ICP lost
         shows itself."""
-        limbs = self._limbs()
+        limbs, limb_of_face, _ = self._limbs()
         self._pose_and_render()
         fid = self.nb.face_id.numpy()
-        seg_of_face = np.asarray(self.model.vertex_segment)[np.asarray(self.model.faces)[:, 0]]
-        joint_of_seg = np.asarray(self.model.segment_joint)
-        limb_of_joint = np.full(self.model.n_joints, -1)
-        for li, limb in enumerate(limbs):
-            limb_of_joint[limb] = li
         out = np.zeros(len(limbs))
         for c in np.nonzero(np.asarray(used, bool))[0]:
-            f = fid[c][(fid[c] >= 0) & (masks[c] == 0)]
-            j = joint_of_seg[seg_of_face[f]]
-            li = limb_of_joint[j[j >= 0]]
+            li = limb_of_face[fid[c][(fid[c] >= 0) & (masks[c] == 0)]]
             out += np.bincount(li[li >= 0], minlength=len(limbs))
         return out
 
@@ -640,8 +649,7 @@ class Tracker:
         H = cfg.n_hypotheses
         J = self.model.n_joints
         lim = np.asarray(self.model.joint_limits, np.float64)
-        limbs = self._limbs()
-        names = list(self.model.joint_names)
+        limbs, _, mirror = self._limbs()
         order = [int(li) for li in np.argsort(self._limb_disagreement(masks, used))[::-1][:2]]
         moves = [(j, sgn) for li in order for j in limbs[li] for sgn in (1.0, -1.0)][:max(0, H - 4)]
         # first batch: each suspect limb also at the predicted angles, at the previous
@@ -653,12 +661,9 @@ class Tracker:
                 th = theta.copy()
                 th[limb] = np.asarray(src)[limb]
                 starts.append(th)
-            mirror = [names.index(("r_" if n.startswith("l_") else "l_") + n[2:])
-                      if n[:2] in ("l_", "r_") and (("r_" if n.startswith("l_") else "l_") + n[2:]) in names else -1
-                      for n in (names[j] for j in limb)]
-            if all(m >= 0 for m in mirror):
+            if np.all(mirror[limb] >= 0):
                 th = theta.copy()
-                th[limb] = theta[mirror]
+                th[limb] = theta[mirror[limb]]
                 starts.append(th)
         pc = geometry.transform_points(M, np.asarray(self.pivot_rest))
         T = np.eye(4)

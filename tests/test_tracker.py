@@ -207,7 +207,7 @@ def test_limbs_split_the_model_at_its_branchings(seq_dir):
     for name in ("upper_torso", "full_body"):
         model = mocap.load_model(name)
         tr = Tracker(model, seq.cameras, device="cpu")
-        limbs = [[model.joint_names[j] for j in limb] for limb in tr._limbs()]
+        limbs = [[model.joint_names[j] for j in limb] for limb in tr._limbs()[0]]
         assert sorted(j for limb in limbs for j in limb) == sorted(model.joint_names)
         arms = [limb for limb in limbs if limb[0].endswith("clav_elev")]
         assert [len(a) for a in arms] == [7, 7] and all(a[-1].endswith("forearm_sup") for a in arms)
