@@ -43,6 +43,17 @@ class TrackerError(ValueError):
     """Inputs the tracker cannot work with (cameras, image sizes, initial pose)."""
 
 
+@dataclass
+class FrameHistory:
+    """What a tracker remembers of a sequence's recent frames: the per-camera agreement
+    with the prediction (camera check), the mean final agreement (sampling trigger), and
+    the last frame's joint angles (a sampling-step hypothesis)."""
+
+    prediction_iou: list = field(default_factory=list)
+    final_iou: list = field(default_factory=list)
+    theta_prev: np.ndarray | None = None
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrackerConfig:
     """Tracker options (keyword-only).
@@ -165,6 +176,17 @@ class TrackResult:
     model: object = None
 
     @classmethod
+    def from_records(cls, model, rec: dict, diag: dict, *, fps, camera_names) -> "TrackResult":
+        """Build from per-frame lists: ``rec`` {frames, M, theta, centres}, ``diag`` {name: [...]}."""
+        return cls(
+            frames=np.array(rec["frames"], int), M=np.array(rec["M"]).reshape(-1, 4, 4),
+            theta=np.array(rec["theta"]).reshape(-1, model.n_joints),
+            centres=np.array(rec["centres"]).reshape(-1, len(model.centre_names), 3),
+            centre_names=list(model.centre_names), dof_names=list(model.joint_names), model_name=model.name,
+            fps=float(fps or 30.0), diagnostics={k: np.array(v) for k, v in diag.items()},
+            camera_names=list(camera_names), model=model)
+
+    @classmethod
     def load(cls, out) -> "TrackResult":
         """Read a results folder written by :meth:`save` (its pose.npz)."""
         path = Path(out) / "pose.npz"
@@ -234,6 +256,26 @@ class TrackResult:
 
                 write_bvh(out / "motion.bvh", poses_to_bvh(self.model, self.M, self.theta, fps=self.fps))
         return out
+
+
+def predict_pose(model, hist, velocity_damping: float):
+    """The prediction of the next frame from the tracked ones ``hist`` [(M, theta), ...]:
+    damped constant velocity (DESIGN section 3 step 1), joint angles clamped to the limits."""
+    if len(hist) >= 2 and velocity_damping > 0:
+        (M1, t1), (M0, t0) = hist[-1], hist[-2]
+        a = velocity_damping
+        dM = geometry.exp_twist(a * geometry.log_twist(M1 @ geometry.invert(M0)))
+        lim = np.asarray(model.joint_limits, np.float64)
+        return dM @ M1, np.clip(t1 + a * (t1 - t0), lim[:, 0], lim[:, 1])
+    return hist[-1]
+
+
+def failed_frame_info(n_cameras: int) -> dict:
+    """Diagnostics of a frame that could not be read (its predicted pose is held)."""
+    C = n_cameras
+    return {"iou": np.full(C, np.nan), "prediction_iou": np.full(C, np.nan), "pairs": np.zeros(C, int),
+            "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan, "sampled": False,
+            "seconds": 0.0}
 
 
 def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0):
@@ -330,9 +372,7 @@ class Tracker:
             z_cut = float(rest[np.unique(np.asarray(model.faces)[np.asarray(model.face_open, bool)]), 2].mean())
             self.cut = (z_cut, 1.0 if rest[:, 2].mean() > z_cut else -1.0)
         self._segmenter = None
-        self._iou_history = []  # per-camera agreement with the prediction, recent good frames
-        self._final_history = []  # mean final agreement of recent good frames
-        self._theta_prev = None  # joint angles of the last tracked frame (sampling step)
+        self.history = FrameHistory()  # what the camera check and the sampling step remember
         self._limb_tables = None  # limbs, limb per face, left/right twin per joint (_limbs)
         self._graph = None
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
@@ -374,15 +414,7 @@ class Tracker:
     def _icp(self, masks, n_iter):
         """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run."""
         cfg = self.config
-        sched = cfg.schedule()[-n_iter:] if n_iter < cfg.iterations else cfg.schedule()
-        levels = list(dict.fromkeys(sched))
-        C = len(self.cameras)
-        L = len(levels)
-        pts = np.zeros((L, C, cfg.image_capacity, 2), np.float32)
-        cnt = np.zeros((L, C), np.int32)
-        for c in range(C):
-            p, k = contour_levels(masks[c], cfg.image_capacity, levels)
-            pts[:, c], cnt[:, c] = p, k
+        sched, levels, pts, cnt = self._contour_levels(masks, n_iter)
         if self.cut is not None:
             self._clip_to_model(pts, cnt)
         current = None
@@ -399,7 +431,21 @@ class Tracker:
                     break
         return it
 
-    def _clip_to_model(self, pts, cnt):
+    def _contour_levels(self, masks, n_iter):
+        """The low-pass schedule of ``n_iter`` ICP iterations, its distinct cut-offs, and the
+        image contours (C, H, W masks) sampled at each: (sched, levels, pts (L, C, NI, 2),
+        counts (L, C))."""
+        cfg = self.config
+        sched = cfg.schedule()[-n_iter:] if n_iter < cfg.iterations else cfg.schedule()
+        levels = list(dict.fromkeys(sched))
+        C = len(self.cameras)
+        pts = np.zeros((len(levels), C, cfg.image_capacity, 2), np.float32)
+        cnt = np.zeros((len(levels), C), np.int32)
+        for c in range(C):
+            pts[:, c], cnt[:, c] = contour_levels(masks[c], cfg.image_capacity, levels)
+        return sched, levels, pts, cnt
+
+    def _clip_to_model(self, pts, cnt, M=None, render=None):
         """Drop image-contour points of body parts a partial model does not have (the legs
         below ``upper_torso``'s cut, the trunk above ``lower_body``'s): a point goes when its
         ray passes the body's vertical axis (model frame, current pose) beyond the cut plane
@@ -408,11 +454,16 @@ class Tracker:
         the waist). Without the first rule a hanging hand merged with the thigh in the
         image pulls the arm towards the leg's contour; without the second the hand loses
         its own contour and the elbow straightens (measured on jumping jacks, arms down:
-        elbow flexion 12-17 deg against 29.5 deg true)."""
+        elbow flexion 12-17 deg against 29.5 deg true).
+
+        ``M`` is the root motion of the pose the contours are clipped for (default: the
+        device pose) and ``render()`` returns that pose's vertices (V, 3) and face ids
+        (C, H, W) (default: rendered here); the batch tracker passes its own."""
         z_cut, side = self.cut
-        M, _ = self._download_pose()
+        if M is None:
+            M, _ = self._download_pose()
         Rt = M[:3, :3].T
-        near_part = self._beyond_cut_masks(M)
+        near_part = self._beyond_cut_masks(M, render or self._render_numpy)
         w, h = self.size
         for c, cam in enumerate(self.cameras):
             o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
@@ -434,7 +485,11 @@ class Tracker:
                 pts[li, c, :kk] = pts[li, c, :k][keep]
                 cnt[li, c] = kk
 
-    def _beyond_cut_masks(self, M):
+    def _render_numpy(self):
+        out = self._pose_and_render()
+        return out.vertices.numpy()[0].astype(np.float64), self.nb.face_id.numpy()
+
+    def _beyond_cut_masks(self, M, render):
         """(C, H, W) bool: pixels within ``cut_keep_px`` of the silhouette of the model's
         faces that lie beyond its cut plane at the current pose, or None when there are
         none (or the rule is off)."""
@@ -442,14 +497,12 @@ class Tracker:
         if r <= 0:
             return None
         z_cut, side = self.cut
-        out = self._pose_and_render()
-        V = out.vertices.numpy()[0].astype(np.float64)
+        V, fid = render()
         z = (V - M[:3, 3]) @ M[:3, :3][:, 2]  # model-frame height of the posed vertices
         faces = np.asarray(self.model.faces)
         beyond = side * (z[faces].mean(axis=1) - z_cut) < -self.config.cut_margin
         if not beyond.any():
             return None
-        fid = self.nb.face_id.numpy()
         lut = np.concatenate([beyond, [False]])
         part = lut[np.where(fid >= 0, fid, len(beyond))].astype(np.uint8)
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
@@ -512,6 +565,14 @@ class Tracker:
         model projected at the current pose. ``refine``: a later round of the alternation
         (Fig. 24), whose pose already fits, with the stronger ``segment_refine_lambda``
         shape pull so that low-contrast parts (dark clothes on a dark floor) are kept."""
+        self._pose_and_render()
+        init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
+        res = self.segmenters()[1 if refine else 0].segment(images, init, prior_masks=init)
+        return res.masks
+
+    def segmenters(self):
+        """The level-set segmenters of the first round and of the later (``refine``) rounds,
+        made on first use."""
         import dataclasses
 
         from .segment import SegmentConfig, Segmenter
@@ -524,10 +585,7 @@ class Tracker:
                 base = SegmentConfig(iterations=self.config.segment_iterations)
             strong = dataclasses.replace(base, shape_lambda=max(base.shape_lambda, self.config.segment_refine_lambda))
             self._segmenter = (Segmenter(base, device=self.device), Segmenter(strong, device=self.device))
-        self._pose_and_render()
-        init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
-        res = self._segmenter[1 if refine else 0].segment(images, init, prior_masks=init)
-        return res.masks
+        return self._segmenter
 
     def _plausible_cameras(self, iou_pred):
         """(C,) bool: cameras whose silhouette is plausible this frame. A camera is skipped
@@ -537,8 +595,9 @@ class Tracker:
         corrupted image (Fig. 33) lowers one)."""
         cfg = self.config
         used = iou_pred >= cfg.camera_min_iou
-        if len(self._iou_history) >= 3 and len(iou_pred) >= 3:
-            ref = np.median(np.asarray(self._iou_history), axis=0)
+        hist = self.history.prediction_iou
+        if len(hist) >= 3 and len(iou_pred) >= 3:
+            ref = np.median(np.asarray(hist), axis=0)
             drop = ref - iou_pred
             used &= (drop - np.median(drop)) <= cfg.camera_drop
         if not np.any(used):
@@ -740,13 +799,26 @@ class Tracker:
                     break
         M, theta = self._download_pose()
         iou = self._silhouette_iou(masks)
-        mean_iou = float(np.mean(iou[used]))
-        recent = float(np.median(self._final_history)) if len(self._final_history) >= 3 else -np.inf
-        # one camera's silhouette cannot rank hypotheses that differ in depth (Fig. 16):
-        # there the sampling step only trades depth errors for others
-        if cfg.sampling and C >= 2 and (mean_iou < cfg.sampling_iou or mean_iou < recent - cfg.sampling_drop):
+        M, theta, iou, sampled, extra = self._sampling_step(masks, M, theta, iou, used, theta_pred)
+        info["sampled"] = sampled
+        iters += extra
+        self._remember(iou_pred, iou, used, theta)
+        info.update(iou=iou, prediction_iou=iou_pred, cameras_used=used, iterations=iters,
+                    step=float(self.solver.step_norm.numpy()[0]),
+                    pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0,
+                    silhouettes=masks)
+        return M, theta, info
+
+    def _sampling_step(self, masks, M, theta, iou, used, theta_pred):
+        """The sampling step of a frame whose ICP result (``M``, ``theta``, agreement ``iou``
+        per camera) looks lost: below ``sampling_iou``, or ``sampling_drop`` below the
+        recent frames' median. Leaves the device pose at the returned one. Returns
+        (M, theta, iou, sampled, extra ICP iterations)."""
+        cfg = self.config
+        iters, sampled = 0, False
+        if self._wants_sampling(iou, used):
             s0, s, Ms, ths = self._sample(masks, M, theta, used, theta_pred=theta_pred,
-                                          theta_prev=self._theta_prev)
+                                          theta_prev=self.history.theta_prev)
             if s > s0:
                 self._upload_pose(Ms, ths)
                 iters += self._icp(masks, cfg.iterations)
@@ -754,19 +826,31 @@ class Tracker:
                 iou2 = self._silhouette_iou(masks)
                 if np.mean(iou2[used]) > np.mean(iou[used]):
                     M, theta, iou = M2, th2, iou2
-                    info["sampled"] = True
+                    sampled = True
             self._upload_pose(M, theta)
+        return M, theta, iou, sampled, iters
+
+    def _wants_sampling(self, iou, used) -> bool:
+        """Whether a frame's final agreement ``iou`` (C,) calls for the sampling step."""
+        cfg = self.config
+        mean_iou = float(np.mean(iou[used]))
+        final = self.history.final_iou
+        recent = float(np.median(final)) if len(final) >= 3 else -np.inf
+        # one camera's silhouette cannot rank hypotheses that differ in depth (Fig. 16):
+        # there the sampling step only trades depth errors for others
+        return bool(cfg.sampling and len(self.cameras) >= 2
+                    and (mean_iou < cfg.sampling_iou or mean_iou < recent - cfg.sampling_drop))
+
+    def _remember(self, iou_pred, iou, used, theta):
+        """Record a tracked frame in :attr:`history` (frames with every camera plausible
+        only feed the camera check and the sampling trigger)."""
+        h = self.history
         if np.all(used):
-            self._iou_history.append(iou_pred)
-            del self._iou_history[:-10]
-            self._final_history.append(float(np.mean(iou)))
-            del self._final_history[:-10]
-        info.update(iou=iou, prediction_iou=iou_pred, cameras_used=used, iterations=iters,
-                    step=float(self.solver.step_norm.numpy()[0]),
-                    pairs=self.solver.n_pairs.numpy()[0].copy(), seconds=time.perf_counter() - t0,
-                    silhouettes=masks)
-        self._theta_prev = np.asarray(theta, np.float64).copy()
-        return M, theta, info
+            h.prediction_iou.append(np.asarray(iou_pred))
+            del h.prediction_iou[:-10]
+            h.final_iou.append(float(np.mean(iou)))
+            del h.final_iou[:-10]
+        h.theta_prev = np.asarray(theta, np.float64).copy()
 
     def track(self, sequence, *, init=None, frames=None, use_masks=None, out=None,
               progress=None, save_every: int = 25, save_silhouettes: bool = True) -> TrackResult:
@@ -805,30 +889,13 @@ class Tracker:
         hist = []
 
         def result():
-            return TrackResult(
-                frames=np.array(rec["frames"], int), M=np.array(rec["M"]).reshape(-1, 4, 4),
-                theta=np.array(rec["theta"]).reshape(-1, model.n_joints),
-                centres=np.array(rec["centres"]).reshape(-1, len(names), 3),
-                centre_names=names, dof_names=list(model.joint_names), model_name=model.name,
-                fps=float(getattr(sequence, "fps", 30.0) or 30.0),
-                diagnostics={k: np.array(v) for k, v in diag.items()},
-                camera_names=[c.name for c in self.full_cameras], model=model)
+            return TrackResult.from_records(model, rec, diag, fps=getattr(sequence, "fps", 30.0),
+                                            camera_names=[c.name for c in self.full_cameras])
 
         C = len(self.cameras)
         try:
             for i, f in enumerate(frames):
-                # prediction: damped constant velocity (DESIGN section 3 step 1)
-                if len(hist) >= 2 and self.config.velocity_damping > 0:
-                    (M1, t1), (M0, t0) = hist[-1], hist[-2]
-                    a = self.config.velocity_damping
-                    dM = geometry.exp_twist(a * geometry.log_twist(M1 @ geometry.invert(M0)))
-                    M_pred, th_pred = dM @ M1, t1 + a * (t1 - t0)
-                    lim = np.asarray(model.joint_limits, np.float64)
-                    th_pred = np.clip(th_pred, lim[:, 0], lim[:, 1])
-                elif hist:
-                    M_pred, th_pred = hist[-1]
-                else:
-                    M_pred, th_pred = M, theta
+                M_pred, th_pred = predict_pose(model, hist, self.config.velocity_damping) if hist else (M, theta)
                 failed = False
                 try:
                     if use_masks:
@@ -839,10 +906,7 @@ class Tracker:
                     # one unreadable frame must not lose the run: hold the prediction
                     warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
                     Mf, thf, failed = M_pred, th_pred, True
-                    info = {"iou": np.full(C, np.nan), "prediction_iou": np.full(C, np.nan),
-                            "pairs": np.zeros(C, int),
-                            "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan,
-                            "sampled": False, "seconds": 0.0}
+                    info = failed_frame_info(C)
                 hist.append((Mf, thf))
                 if out is not None and not use_masks and save_silhouettes and "silhouettes" in info:
                     # the segmented silhouettes, for overlays (mocap render) and checks
@@ -962,9 +1026,7 @@ class Tracker:
                 score = float(np.mean(self._silhouette_iou(masks)))
             if score > best[0]:
                 best = (score, M, th)
-        self._iou_history.clear()  # the candidates' fits are not a history of this sequence
-        self._final_history.clear()
-        self._theta_prev = None
+        self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
 
     def initial_pose(self, sequence, init, frame0):
