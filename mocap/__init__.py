@@ -29,6 +29,7 @@ _EXPORTS = {
     "Segmenter": "mocap.segment",
     "SegmentConfig": "mocap.segment",
     "Tracker": "mocap.tracker",
+    "BatchTracker": "mocap.batch",
     "TrackerConfig": "mocap.tracker",
     "TrackResult": "mocap.tracker",
     "evaluate": "mocap.evaluate",

@@ -1,0 +1,451 @@
+"""Batched tracking: several sequences of one camera rig advance together.
+
+:class:`BatchTracker` runs the loop of :class:`~mocap.tracker.Tracker` (DESIGN section 3)
+for ``slots`` sequences at once. Every device stage of a frame — posing, rasterisation,
+rim extraction, correspondences, constraint rows, normal equations, solves, silhouette
+agreement and the level-set segmentation — is one launch for all slots (the kernels take
+a leading problem axis; the segmentation treats slots x cameras as cameras). On CUDA one
+ICP iteration of all slots is captured once as a graph and replayed.
+
+A queue feeds the slots: when a sequence ends, the next one starts in its slot, so a
+headless run over many recorded sessions of different lengths keeps every slot busy.
+
+What stays per sequence, on the host: reading the masks or images, the Fourier low-pass
+contours (3.15), the camera plausibility check, and the rare sampling step, which runs
+for the one sequence that needs it through a single-sequence :class:`Tracker` (the same
+code as unbatched tracking). The results equal unbatched tracking but for one thing: on
+the CPU device the ICP of a frame stops early once every slot's update is below ``tol``
+(unbatched: once its own is), so a slot may run a few more iterations of a converged fit.
+With segmentation, the alternation of segmentation and ICP (Fig. 24) likewise stops when
+every slot's silhouettes are stable.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from .kernels import correspond as kk
+from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _resize_mask,
+                      failed_frame_info, predict_pose)
+
+__all__ = ["BatchTracker"]
+
+_DIAG_KEYS = ("iou", "prediction_iou", "pairs", "cameras_used", "iterations", "step", "sampled",
+              "failed", "seconds")
+
+
+@dataclass
+class _Slot:
+    """One sequence in progress."""
+
+    index: int  # position in the input list
+    sequence: object
+    frames: list
+    use_masks: bool
+    out: object = None
+    pos: int = 0  # next frame to track (index into frames)
+    poses: list = field(default_factory=list)  # tracked (M, theta), for the prediction
+    history: FrameHistory = field(default_factory=FrameHistory)
+    rec: dict = field(default_factory=lambda: {k: [] for k in ("frames", "M", "theta", "centres")})
+    diag: dict = field(default_factory=lambda: {k: [] for k in _DIAG_KEYS})
+    start: tuple = None  # the first frame's pose
+    rng: object = None  # the sampling step's random numbers, as a single tracker's
+
+    @property
+    def done(self) -> bool:
+        return self.pos >= len(self.frames)
+
+
+class BatchTracker:
+    """Tracks several sequences seen by the same cameras, ``slots`` at a time.
+
+    Args:
+        model: a ``BodyModel`` (``mocap.load_model``).
+        cameras: the calibrated cameras every sequence was recorded with.
+        slots: sequences advanced together (the batch size of every launch).
+        config: a ``TrackerConfig`` (the same for every sequence).
+        device: Warp device, e.g. "cpu" or "cuda:0".
+
+    Example::
+
+        bt = mocap.BatchTracker(mocap.load_model("full_body"), seqs[0].cameras, slots=16, device="cuda:0")
+        results = bt.track(seqs, outs=[f"results/{i}" for i in range(len(seqs))])
+    """
+
+    def __init__(self, model, cameras, *, slots: int = 16, config: TrackerConfig | None = None, device="cpu"):
+        from .model import Poser
+        from .pose import ChainSolver
+        from .render import NodeBuffer, RimBuffer
+
+        if int(slots) < 1:
+            raise TrackerError(f"slots must be >= 1, got {slots}")
+        # the single-sequence tracker: checks the cameras, holds the model's cut plane,
+        # fits first poses and runs the sampling step of one sequence
+        self.one = Tracker(model, cameras, config=config, device=device)
+        one = self.one
+        self.config, self.model, self.device = one.config, model, one.device
+        self.cameras, self.size = one.cameras, one.size
+        cfg, dev = self.config, self.device
+        B, C, J = int(slots), len(self.cameras), model.n_joints
+        self.slots = B
+        self.poser = Poser(model, device=dev, batch=B)
+        self.nb = NodeBuffer(self.cameras, batch=B, device=dev)
+        self.dcams = self.nb.device_cameras
+        self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
+        self.solver = ChainSolver(self.poser, n_problems=B, n_cameras=C, image_capacity=cfg.image_capacity,
+                                  rim_capacity=self.rim.capacity, options=cfg.solver)
+        self.faces, self.vertex_segment = one.faces, one.vertex_segment
+        z = lambda *shape, dtype=wp.float32: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
+        self.M_R, self.M_t, self.theta = z(B, dtype=wp.mat33), z(B, dtype=wp.vec3), z(B, J)
+        self.M_R_prior, self.M_t_prior, self.theta_prior = z(B, dtype=wp.mat33), z(B, dtype=wp.vec3), z(B, J)
+        self.cam_weight = z(B, C)
+        self.img_pts = z(B, C, cfg.image_capacity, dtype=wp.vec2)
+        self.img_count = z(B, C, dtype=wp.int32)
+        w, h = self.size
+        self.img_mask = z(B, C, h, w, dtype=wp.uint8)
+        self.overlap = z(B, C, 3, dtype=wp.int32)
+        self._graph = None
+
+    # ----------------------------------------------------------------------------------
+    def _upload(self, Ms, thetas):
+        Ms = np.asarray(Ms, np.float64)
+        self.M_R.assign(wp.array(Ms[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=self.device))
+        self.M_t.assign(wp.array(Ms[:, :3, 3].astype(np.float32), dtype=wp.vec3, device=self.device))
+        self.theta.assign(wp.array(np.asarray(thetas, np.float32), dtype=wp.float32, device=self.device))
+
+    def _download(self):
+        R = self.M_R.numpy().astype(np.float64)
+        u, _, vt = np.linalg.svd(R)  # re-orthonormalise the float32 rotations
+        M = np.tile(np.eye(4), (self.slots, 1, 1))
+        M[:, :3, :3] = u @ vt
+        M[:, :3, 3] = self.M_t.numpy()
+        return M, self.theta.numpy().astype(np.float64)
+
+    def _pose_and_render(self):
+        out = self.poser.pose_device(self.M_R, self.M_t, self.theta)
+        self.nb.rasterize(out.vertices, self.faces)
+        self.rim.extract(self.vertex_segment)
+        return out
+
+    def _agreement(self, masks):
+        """(B, C) silhouette agreement of the image masks (B, C, H, W) with the device poses."""
+        self._pose_and_render()
+        self.img_mask.assign(wp.array(np.ascontiguousarray(masks, np.uint8), dtype=wp.uint8, device=self.device))
+        self.overlap.zero_()
+        wp.launch(kk.silhouette_overlap, dim=(self.slots, len(self.cameras), self.size[1]),
+                  inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
+        return self.one._agreement(self.overlap.numpy())
+
+    def _iteration(self):
+        out = self._pose_and_render()
+        rim = self.rim
+        self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
+                         self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
+                         out.R_post, out.t_post, out.solver_axes, out.points, self.one.pivot_rest,
+                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,
+                         self.M_R_prior, self.M_t_prior)
+
+    def iterate(self):
+        """One ICP iteration of every slot: a CUDA-graph replay on CUDA (when enabled)."""
+        if self.device.is_cuda and self.config.cuda_graph:
+            if self._graph is None:
+                self._iteration()  # warm-up outside the capture
+                with wp.ScopedCapture(device=self.device) as cap:
+                    self._iteration()
+                self._graph = cap.graph
+            wp.capture_launch(self._graph)
+        else:
+            self._iteration()
+
+    def _icp(self, masks, n_iter, active):
+        """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
+        one, cfg = self.one, self.config
+        B, C = self.slots, len(self.cameras)
+        per = [one._contour_levels(masks[b] if active[b] else np.zeros_like(masks[b]), n_iter) for b in range(B)]
+        sched, levels = per[0][0], per[0][1]
+        pts = np.stack([p[2] for p in per], axis=1)  # (L, B, C, NI, 2)
+        cnt = np.stack([p[3] for p in per], axis=1)  # (L, B, C)
+        if one.cut is not None:
+            M_now, _ = self._download()
+            cache = {}
+
+            def render(b):
+                if not cache:  # one batched render and read-back serves every slot
+                    out = self._pose_and_render()
+                    cache["V"] = out.vertices.numpy().astype(np.float64)
+                    cache["fid"] = self.nb.batched["face_id"].numpy()
+                return cache["V"][b], cache["fid"][b]
+
+            for b in range(B):
+                if active[b]:
+                    one._clip_to_model(pts[:, b], cnt[:, b], M=M_now[b], render=lambda b=b: render(b))
+        current, it = None, 0
+        for it, hmax in enumerate(sched, start=1):
+            li = levels.index(hmax)
+            if li != current:
+                self.img_pts.assign(wp.array(pts[li], dtype=wp.vec2, device=self.device))
+                self.img_count.assign(wp.array(cnt[li], dtype=wp.int32, device=self.device))
+                self.solver.set_image_points(self.dcams, self.img_pts, self.img_count)
+                current = li
+            self.iterate()
+            if self.device.is_cpu and hmax == sched[-1] and it % 3 == 0:
+                if float(self.solver.step_norm.numpy()[active].max()) < cfg.tol:
+                    break
+        return it
+
+    def _segment(self, images, live, refine=False):
+        """Level-set silhouettes (B, C, H, W) of every slot's cameras in one call (slots x
+        cameras as cameras), initialised from the device poses. Returns (masks, failed):
+        where the batched call fails (a slot whose model is out of every view has an empty
+        initial mask) each live slot is segmented alone and those that fail are marked."""
+        from .segment import SegmentError
+
+        self._pose_and_render()
+        B, C = self.slots, len(self.cameras)
+        init = (self.nb.batched["face_id"].numpy() >= 0).astype(np.uint8) * 255
+        seg = self.one.segmenters()[1 if refine else 0]
+        failed = np.zeros(B, bool)
+        try:
+            flat = init.reshape(B * C, *init.shape[2:])
+            res = seg.segment(images.reshape(B * C, *images.shape[2:]), flat, prior_masks=flat)
+            return res.masks.reshape(init.shape), failed
+        except SegmentError:
+            masks = np.zeros_like(init)
+            for b in np.flatnonzero(live):
+                try:
+                    masks[b] = seg.segment(images[b], init[b], prior_masks=init[b]).masks
+                except SegmentError as exc:
+                    warnings.warn(f"slot {b}: {exc}; holding the predicted pose")
+                    failed[b] = True
+            return masks, failed
+
+    # ----------------------------------------------------------------------------------
+    def _read(self, slot, f):
+        """Masks (C, H, W) or images (C, H, W[, 3]) of one slot's frame at tracking size."""
+        import cv2
+
+        w, h = self.size
+        if slot.use_masks:
+            return np.stack([_resize_mask(m, (w, h)) for m in np.asarray(slot.sequence.masks(f))])
+        imgs = np.asarray(slot.sequence.frame(f))
+        if imgs.shape[0] != len(self.cameras):
+            raise TrackerError(f"got images of {imgs.shape[0]} cameras, the tracker has {len(self.cameras)}")
+        if imgs.shape[1:3] != (h, w):
+            imgs = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in imgs])
+        return imgs
+
+    def _frame(self, slots):
+        """Track the next frame of every slot in use (``slots``: list of _Slot or None).
+        Slots without a sequence, or whose frame could not be read, shadow a live slot
+        (its pose and silhouettes) with zero camera weight, so every launch keeps its shape."""
+        one, cfg, model = self.one, self.config, self.model
+        B, C = self.slots, len(self.cameras)
+        w, h = self.size
+        t0 = time.perf_counter()
+        preds = [None] * B
+        data = [None] * B
+        failed = np.zeros(B, bool)
+        active = np.array([s is not None for s in slots])
+        for b, s in enumerate(slots):
+            if s is None:
+                continue
+            preds[b] = predict_pose(model, s.poses, cfg.velocity_damping) if s.poses else s.start
+            try:
+                data[b] = self._read(s, s.frames[s.pos])
+            except (OSError, ValueError) as exc:
+                # one unreadable frame must not lose the run: hold the prediction
+                warnings.warn(f"sequence {s.index}, frame {s.frames[s.pos]}: {exc}; holding the predicted pose")
+                failed[b] = True
+        live = active & ~failed
+        segmenting = any(s is not None and not s.use_masks for s in slots)
+        M = theta = iou = iou_pred = used = masks = None
+        iters = 0
+        if live.any():
+            src = np.where(live, np.arange(B), int(np.flatnonzero(live)[0]))  # shadows
+            shape = data[src[0]].shape
+            for b in np.flatnonzero(live):
+                if data[b].shape != shape:
+                    raise TrackerError(f"sequence {slots[b].index}: frames of shape {data[b].shape}, the other "
+                                       f"slots' are {shape}; batch sequences of one image format")
+            Mp = np.stack([preds[k][0] for k in src])
+            thp = np.stack([preds[k][1] for k in src])
+            self._upload(Mp, thp)
+            self.theta_prior.assign(self.theta)
+            self.M_R_prior.assign(self.M_R)
+            self.M_t_prior.assign(self.M_t)
+            stack = np.stack([data[k] for k in src])
+            if segmenting:
+                images = stack
+                masks, bad = self._segment(images, live)
+                failed |= bad
+                live &= ~bad
+            else:
+                masks = stack
+            iou_pred = self._agreement(masks)
+            used = np.zeros((B, C), bool)
+            for b in np.flatnonzero(live):
+                one.history = slots[b].history
+                used[b] = one._plausible_cameras(iou_pred[b])
+            self.cam_weight.assign(wp.array(used.astype(np.float32), dtype=wp.float32, device=self.device))
+            rounds = max(1, cfg.segmentation_rounds) if segmenting else 1
+            for r in range(rounds):
+                if live.any():
+                    iters += self._icp(masks, cfg.iterations if r == 0 else max(5, cfg.iterations // 2), live)
+                if r + 1 < rounds and live.any():
+                    # Fig. 24: re-segment from the new poses until no silhouette changes
+                    new, bad = self._segment(images, live, refine=True)
+                    ok = live & ~bad
+                    a, c = new[ok] > 0, masks[ok] > 0
+                    change = 1.0 - (a & c).sum(axis=(2, 3)) / np.maximum((a | c).sum(axis=(2, 3)), 1)
+                    masks[ok] = new[ok]
+                    if np.all(change < cfg.segmentation_tol):
+                        break
+            M, theta = self._download()
+            iou = self._agreement(masks)
+            centres = self.poser.out.centres.numpy().astype(np.float64)  # posed by the agreement's render
+            steps = self.solver.step_norm.numpy()
+            pairs = self.solver.n_pairs.numpy()
+        seconds = (time.perf_counter() - t0) / max(1, int(active.sum()))
+        from .model import pose as pose_numpy
+
+        for b, s in enumerate(slots):
+            if s is None:
+                continue
+            f = s.frames[s.pos]
+            if failed[b]:
+                Mf, thf = preds[b]
+                info = failed_frame_info(C)
+                cf = pose_numpy(model, Mf, thf).centres
+            else:
+                Mf, thf, sampled, extra = M[b], theta[b], False, 0
+                cf = centres[b]
+                one.history, one._rng = s.history, s.rng
+                if one._wants_sampling(iou[b], used[b]):
+                    # the sampling step of this sequence alone, by the single-sequence code
+                    f32 = lambda x, dt: wp.array(np.asarray(x, np.float32)[None], dtype=dt, device=self.device)  # noqa: E731
+                    one._upload_pose(Mf, thf)
+                    one.theta_prior.assign(f32(thp[b], wp.float32))
+                    one.M_R_prior.assign(f32(Mp[b][:3, :3], wp.mat33))
+                    one.M_t_prior.assign(f32(Mp[b][:3, 3], wp.vec3))
+                    one.cam_weight.assign(f32(used[b], wp.float32))
+                    Mf, thf, iou[b], sampled, extra = one._sampling_step(masks[b], Mf, thf, iou[b], used[b], thp[b])
+                    if sampled:
+                        cf = pose_numpy(model, Mf, thf).centres
+                one._remember(iou_pred[b], iou[b], used[b], thf)
+                info = {"iou": iou[b].copy(), "prediction_iou": iou_pred[b].copy(), "pairs": pairs[b].copy(),
+                        "cameras_used": used[b].copy(), "iterations": iters + extra, "step": float(steps[b]),
+                        "sampled": sampled, "seconds": seconds}
+            s.poses.append((Mf, thf))
+            del s.poses[:-2]
+            s.rec["frames"].append(f)
+            s.rec["M"].append(Mf)
+            s.rec["theta"].append(thf)
+            s.rec["centres"].append(cf)
+            for k in _DIAG_KEYS:
+                s.diag[k].append(bool(failed[b]) if k == "failed" else info[k])
+            s.pos += 1
+
+    def _result(self, slot) -> TrackResult:
+        return TrackResult.from_records(self.model, slot.rec, slot.diag, fps=getattr(slot.sequence, "fps", 30.0),
+                                        camera_names=[c.name for c in self.one.full_cameras])
+
+    def _check_cameras(self, i, seq):
+        cams = list(seq.cameras)
+        mine = self.one.full_cameras
+        if len(cams) != len(mine):
+            raise TrackerError(f"sequence {i} has {len(cams)} cameras, the batch tracker {len(mine)}: "
+                               "batch only sequences of one camera rig (one calibration)")
+        for a, c in zip(mine, cams):
+            same = (a.size == c.size and np.allclose(a.K, c.K, rtol=1e-6, atol=1e-6)
+                    and np.allclose(a.R, c.R, atol=1e-6) and np.allclose(a.t, c.t, atol=1e-6)
+                    and np.allclose(a.dist, c.dist, atol=1e-8))
+            if not same:
+                raise TrackerError(f"sequence {i}: camera {c.name!r} differs from the batch tracker's "
+                                   f"{a.name!r}; batch only sequences of one calibration (make one "
+                                   "BatchTracker per camera rig)")
+
+    def track(self, sequences, *, inits=None, frames=None, use_masks=None, outs=None, progress=None,
+              save_every: int = 25) -> list[TrackResult]:
+        """Track ``sequences`` (``mocap.Sequence``), ``slots`` at a time; returns one
+        ``TrackResult`` per sequence, in order.
+
+        Args:
+            inits: per sequence, what :meth:`Tracker.track` takes as ``init`` (None: its
+                ground-truth first frame, else the automatic initial pose).
+            frames: per sequence, its frame indices (default: all frames).
+            use_masks: use the sequences' masks (default: where present); else segment.
+            outs: per sequence, a results folder (or None); each is written every
+                ``save_every`` frames of its sequence and when it ends, so an interrupted
+                batch keeps what was done.
+            progress: a callable ``progress(frames_done, frames_total)`` or None.
+        """
+        seqs = list(sequences)
+        n = len(seqs)
+        if n == 0:
+            raise TrackerError("no sequences to track")
+
+        def per(arg, name):
+            if arg is None:
+                return [None] * n
+            arg = list(arg)
+            if len(arg) != n:
+                raise TrackerError(f"{name} has {len(arg)} entries for {n} sequences")
+            return arg
+
+        inits, frame_lists, outs = per(inits, "inits"), per(frames, "frames"), per(outs, "outs")
+        pending = []
+        for i, seq in enumerate(seqs):
+            self._check_cameras(i, seq)
+            fl = list(range(seq.n_frames)) if frame_lists[i] is None else list(frame_lists[i])
+            if not fl:
+                raise TrackerError(f"sequence {i}: no frames to track")
+            has = getattr(seq, "has_masks", False)
+            um = has if use_masks is None else bool(use_masks)
+            if um and not has:
+                raise TrackerError(f"sequence {i}: use_masks=True but it has no masks/ folder")
+            pending.append(_Slot(index=i, sequence=seq, frames=fl, use_masks=um, out=outs[i],
+                                 rng=np.random.default_rng(self.config.seed)))
+        if len({s.use_masks for s in pending}) > 1:
+            raise TrackerError("some sequences have masks and some not: batch them separately, or pass "
+                               "use_masks=False to segment them all")
+        total = sum(len(s.frames) for s in pending)
+        queue = list(reversed(pending))
+        slots = [None] * self.slots
+        results = [None] * n
+        done_frames = 0
+
+        def refill():
+            for b in range(self.slots):
+                if slots[b] is None and queue:
+                    s = queue.pop()
+                    s.start = self.one.initial_pose(s.sequence, inits[s.index], s.frames[0])
+                    slots[b] = s
+
+        try:
+            refill()
+            while any(s is not None for s in slots):
+                self._frame(slots)
+                for b, s in enumerate(slots):
+                    if s is None:
+                        continue
+                    done_frames += 1
+                    if s.out is not None and (s.done or s.pos % save_every == 0):
+                        self._result(s).save(s.out)
+                    if s.done:
+                        results[s.index] = self._result(s)
+                        slots[b] = None
+                if progress is not None:
+                    progress(done_frames, total)
+                refill()
+        except BaseException:
+            for s in slots:  # the frames done stay on disk
+                if s is not None and s.out is not None and s.rec["frames"]:
+                    self._result(s).save(s.out)
+            raise
+        return results

@@ -1,0 +1,126 @@
+"""Batched tracking (several sequences in one launch per stage) against one-by-one tracking."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import mocap
+from mocap.batch import BatchTracker
+from mocap.tracker import Tracker, TrackerConfig, TrackerError, TrackResult
+
+BVH = mocap.__file__.replace("__init__.py", "data/cmu_14_14_jumping_jacks.bvh")
+CFG = TrackerConfig(iterations=12)
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bseq")
+    mocap.synthesize(out, bvh=BVH, frames=6, size=(328, 245), resolution="paper", seed=5)
+    return out
+
+
+# three "sessions" of one rig: windows of the sequence, of different lengths, each started
+# from its own first frame's ground truth
+WINDOWS = [[0, 1, 2], [2, 3, 4, 5], [1, 2]]
+
+
+def _close(a: TrackResult, b: TrackResult):
+    assert a.frames.tolist() == b.frames.tolist()
+    # issue 8: the fast path keeps the errors within 1 mm / 0.1 deg
+    assert np.abs(a.centres - b.centres).max() < 1e-3
+    assert np.degrees(np.abs(a.theta - b.theta).max()) < 0.1
+
+
+def test_batch_equals_tracking_one_by_one(seq_dir, device, tmp_path):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")  # a partial model: the per-slot contour clipping runs too
+    cfg = dataclasses.replace(CFG, sampling=False) if device != "cpu" else CFG
+    one = [Tracker(model, seq.cameras, config=cfg, device=device).track(seq, frames=w) for w in WINDOWS]
+    outs = [tmp_path / f"s{i}" for i in range(len(WINDOWS))]
+    # two slots for three sequences: the third starts in the slot the first frees
+    bt = BatchTracker(model, seq.cameras, slots=2, config=cfg, device=device)
+    seen = []
+    res = bt.track([seq] * 3, frames=WINDOWS, outs=outs, progress=lambda i, n: seen.append((i, n)))
+    assert len(res) == 3
+    for a, b in zip(one, res):
+        _close(a, b)
+        assert not b.diagnostics["failed"].any()
+    assert seen[-1] == (9, 9)
+    for o, w in zip(outs, WINDOWS):
+        assert TrackResult.load(o).frames.tolist() == w
+
+
+def test_unreadable_frame_is_held_in_its_slot_only(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+
+    class Broken:
+        """The same sequence with one unreadable mask file."""
+
+        def __getattr__(self, name):
+            return getattr(seq, name)
+
+        def masks(self, f):
+            if f == 3:
+                raise OSError("masks/cam_01/000003.png: cannot read")
+            return seq.masks(f)
+
+    model = mocap.load_model("full_body")
+    bt = BatchTracker(model, seq.cameras, slots=2, config=CFG)
+    with pytest.warns(UserWarning, match="frame 3"):
+        res = bt.track([Broken(), seq], frames=[[2, 3, 4], [2, 3, 4]])
+    assert res[0].diagnostics["failed"].tolist() == [False, True, False]
+    assert not res[1].diagnostics["failed"].any()
+    # the held frame keeps the prediction; the next frame tracks again
+    gt = seq.ground_truth_joints
+    i = res[0].centre_names.index("l_wrist")
+    assert 1000 * np.linalg.norm(res[0].centres[2, i] - gt["l_wrist"][4]) < 30.0
+
+
+def test_interrupted_batch_keeps_finished_frames(seq_dir, tmp_path):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    bt = BatchTracker(mocap.load_model("full_body"), seq.cameras, slots=2, config=CFG)
+
+    def stop(i, n):
+        if i >= 4:
+            raise KeyboardInterrupt
+
+    outs = [tmp_path / "a", tmp_path / "b"]
+    with pytest.raises(KeyboardInterrupt):
+        bt.track([seq, seq], frames=[[0, 1, 2, 3], [0, 1, 2, 3]], outs=outs, progress=stop)
+    for o in outs:
+        assert TrackResult.load(o).frames.tolist() == [0, 1]
+
+
+def test_batch_checks_its_inputs(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    bt = BatchTracker(model, seq.cameras, slots=2, config=CFG)
+    moved = [dataclasses.replace(c) for c in seq.cameras]
+    moved[1] = dataclasses.replace(moved[1], t=moved[1].t + np.array([0.1, 0.0, 0.0]))
+
+    class OtherRig:
+        def __getattr__(self, name):
+            return getattr(seq, name)
+
+        cameras = moved
+
+    with pytest.raises(TrackerError, match="one calibration"):
+        bt.track([seq, OtherRig()])
+    with pytest.raises(TrackerError, match="2 entries for 1 sequences"):
+        bt.track([seq], frames=[[0], [1]])
+    with pytest.raises(TrackerError, match="no sequences"):
+        bt.track([])
+    with pytest.raises(TrackerError, match="slots"):
+        BatchTracker(model, seq.cameras, slots=0)
+
+
+def test_batched_segmentation_equals_one_by_one(seq_dir):
+    seq = mocap.open_sequence(seq_dir, use_masks=False)
+    model = mocap.load_model("full_body")
+    cfg = dataclasses.replace(CFG, segment_iterations=20, segmentation_rounds=2)
+    windows = [[0, 1], [3, 4]]
+    one = [Tracker(model, seq.cameras, config=cfg).track(seq, frames=w, use_masks=False) for w in windows]
+    res = BatchTracker(model, seq.cameras, slots=2, config=cfg).track([seq, seq], frames=windows, use_masks=False)
+    for a, b in zip(one, res):
+        _close(a, b)
