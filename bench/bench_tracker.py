@@ -77,6 +77,45 @@ def _track_case(devices, seq_dir, model_name, use_masks, rows, label, n_frames):
         })
 
 
+def _batch_case(devices, seq_dir, model_name, rows, slots=16):
+    """Batched tracking of ``slots`` sequences of one rig (windows of the clean sequence,
+    each from its own first frame) in one launch per stage. The CPU runs a token case
+    (2 slots, 2 frames): its threads run one after another, so batching gains nothing there."""
+    import mocap
+    from mocap.batch import BatchTracker
+    from mocap.tracker import TrackerConfig
+
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model(model_name)
+    for dev in devices:
+        import warp as wp
+
+        B = slots if wp.get_device(dev).is_cuda else 2
+        n = max(2, FRAMES // 2) if wp.get_device(dev).is_cuda else 2
+        windows = [list(range(i % (FRAMES - n + 1), i % (FRAMES - n + 1) + n)) for i in range(B)]
+        bt = BatchTracker(model, seq.cameras, slots=B, config=TrackerConfig(), device=dev)
+        bt.track([seq] * B, frames=[w[:1] for w in windows])  # warm-up: module loads, graph capture
+        t0 = time.perf_counter()
+        res = bt.track([seq] * B, frames=windows)
+        dt = time.perf_counter() - t0
+        acc = [_accuracy(r, seq) for r in res]
+        total = B * n
+        rows.append({
+            "case": f"track batched x{B}, given masks", "impl": f"mocap {model_name} BatchTracker", "device": dev,
+            "size": {"sequences": B, "cameras": len(seq.cameras), "width": 656, "height": 490, "frames_each": n,
+                     "iterations": bt.config.iterations, "dofs": model.n_dofs},
+            "median_ms": dt * 1000 / n, "min_ms": dt * 1000 / n, "repeats": 1,
+            "note": "ms per batch step (one frame of every sequence)",
+            "fps": total / dt, "camera_frames_per_s": total * len(seq.cameras) / dt,
+            "mean_joint_mm": float(np.mean([a["mean_joint_mm"] for a in acc])),
+            "max_joint_mm": float(np.max([a["max_joint_mm"] for a in acc])),
+            "lost_frames": int(sum(a["lost_frames"] for a in acc)),
+        })
+        rows.append({"case": f"stage: one ICP iteration of {B} sequences (graph replay on CUDA)", "impl": "warp",
+                     "device": dev, "size": {"sequences": B, "cameras": len(seq.cameras), "dofs": model.n_dofs},
+                     **time_call(bt.iterate, device=dev)})
+
+
 def _stage_rows(devices, seq_dir, rows):
     import mocap
     from mocap.lowpass import contour_levels
@@ -147,6 +186,7 @@ def run(devices):
     _stage_rows(devices, clean, rows)
     _track_case(devices, clean, "upper_torso", True, rows, "given masks", FRAMES)
     _track_case(devices, clean, "full_body", True, rows, "given masks", FRAMES)
+    _batch_case(devices, clean, "upper_torso", rows)
     # segmentation is slow on the CPU backend: fewer frames there
     for dev in devices:
         _track_case([dev], noisy, "full_body", False, rows, "segmentation (noisy)", FRAMES if dev != "cpu" else 3)
