@@ -377,7 +377,8 @@ class BatchTracker:
 
         Args:
             inits: per sequence, what :meth:`Tracker.track` takes as ``init`` (None: its
-                ground-truth first frame, else the automatic initial pose).
+                ground-truth first frame, else the automatic initial pose), or ``"auto"``
+                for :meth:`Tracker.auto_initial_pose` whatever the sequence holds.
             frames: per sequence, its frame indices (default: all frames).
             use_masks: use the sequences' masks (default: where present); else segment.
             outs: per sequence, a results folder (or None); each is written every
@@ -424,7 +425,11 @@ class BatchTracker:
             for b in range(self.slots):
                 if slots[b] is None and queue:
                     s = queue.pop()
-                    s.start = self.one.initial_pose(s.sequence, inits[s.index], s.frames[0])
+                    init = inits[s.index]
+                    if isinstance(init, str) and init == "auto":
+                        s.start = self.one.auto_initial_pose(s.sequence, s.frames[0])
+                    else:
+                        s.start = self.one.initial_pose(s.sequence, init, s.frames[0])
                     slots[b] = s
 
         try:

@@ -201,6 +201,63 @@ def track(
         raise typer.Exit(EXIT_FRAMES_FAILED)
 
 
+@app.command()
+def batch(
+    seqs: list[Path] = typer.Argument(..., help="Sequence folders recorded with one camera rig (one calibration)."),
+    out_root: Path = typer.Option(..., "--out-root", "-o", help="Folder that receives one results folder per sequence."),
+    slots: int = typer.Option(16, help="Sequences tracked together (the batch size of every launch)."),
+    model: str = typer.Option("full_body", help="'full_body', 'upper_torso', 'lower_body' or a model file."),
+    device: str = typer.Option("cpu", help="Warp device: 'cpu' or 'cuda:0' (batching pays off on a GPU)."),
+    use_masks: bool = typer.Option(False, "--use-masks", help="Use the sequences' masks/ instead of segmenting."),
+    init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start each from its ground_truth/joints.csv."),
+    iterations: int = typer.Option(40, help="ICP iterations per frame."),
+    skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
+):
+    """Track many sequences of one rig headless, SLOTS at a time (mocap.BatchTracker).
+
+    Each sequence's results go to OUT_ROOT/<its folder name>/ (the layout of 'mocap track'),
+    written as it goes; starts are found automatically unless --init-from-truth."""
+    from . import open_sequence
+    from .batch import BatchTracker
+    from .model import load_model
+    from .tracker import TrackerConfig
+
+    _setup_logging(out_root, quiet)
+    try:
+        opened = [open_sequence(p, use_masks=use_masks) for p in seqs]
+        mdl = load_model(model, skinning=skinning)
+        names, outs = set(), []
+        for p in seqs:
+            name = Path(p).resolve().name
+            k, base = 1, name
+            while name in names:
+                k, name = k + 1, f"{base}-{k + 1}"
+            names.add(name)
+            outs.append(out_root / name)
+        if init_from_truth:
+            missing = [str(p) for p, s in zip(seqs, opened) if s.ground_truth_joints is None]
+            if missing:
+                _fail(f"--init-from-truth: no ground_truth/joints.csv in {', '.join(missing)}")
+        inits = None if init_from_truth else ["auto"] * len(opened)
+        bt = BatchTracker(mdl, opened[0].cameras, slots=min(slots, len(opened)),
+                          config=TrackerConfig(iterations=iterations), device=device)
+        total = sum(s.n_frames for s in opened)
+        log.info(f"tracking {len(opened)} sequences ({total} frames) with {mdl.name} on {device}, "
+                 f"{bt.slots} at a time, {'given masks' if use_masks else 'segmentation'}")
+        t0 = time.perf_counter()
+        results = bt.track(opened, inits=inits, use_masks=use_masks, outs=outs,
+                           progress=_progress(quiet, total, "batch"))
+        dt = time.perf_counter() - t0
+    except (ValueError, OSError) as exc:
+        _fail(str(exc))
+    log.info(f"tracked {total} frames in {dt:.1f} s ({total / dt:.2f} frames/s); results in {out_root}")
+    failed = {str(o): int(np.sum(r.diagnostics["failed"])) for o, r in zip(outs, results) if np.any(r.diagnostics["failed"])}
+    if failed:
+        log.warning(f"frames failed and were held: {failed}; see each summary.json")
+        raise typer.Exit(EXIT_FRAMES_FAILED)
+
+
 @app.command("eval")
 def eval_(
     out: Path = typer.Argument(..., help="Results folder (or joints.csv) of 'mocap track'."),

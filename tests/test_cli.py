@@ -50,6 +50,20 @@ def test_synth_track_eval_render(tiny_seq, tmp_path):
     assert read_bvh(out / "motion.bvh").motion.shape[0] == 3
 
 
+def test_batch_tracks_sequences_of_one_rig(tiny_seq, tmp_path):
+    root = tmp_path / "batch"
+    r = runner.invoke(app, ["batch", str(tiny_seq), str(tiny_seq), "--out-root", str(root), "--use-masks",
+                            "--init-from-truth", "--slots", "2", "--iterations", "12", "--quiet"])
+    assert r.exit_code == 0, r.output
+    for name in ("seq", "seq-2"):
+        summary = json.loads((root / name / "summary.json").read_text())
+        assert summary["frames"] == 3 and summary["frames_failed"] == []
+    a, b = (mocap.TrackResult.load(root / n) for n in ("seq", "seq-2"))
+    np.testing.assert_allclose(a.centres, b.centres, atol=1e-6)  # the same sequence twice tracks the same
+    r = runner.invoke(app, ["batch", str(tiny_seq), str(tmp_path / "nope"), "--out-root", str(root)])
+    assert r.exit_code == EXIT_BAD_INPUT and "nope" in r.output
+
+
 def test_track_bad_inputs_exit_with_a_message(tiny_seq, tmp_path):
     r = runner.invoke(app, ["track", str(tmp_path), "--out", str(tmp_path / "o")])
     assert r.exit_code == EXIT_BAD_INPUT and "calibration" in r.output.lower()
