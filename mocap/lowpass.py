@@ -56,6 +56,26 @@ def fourier_lowpass(points, n_harmonics: int | None, n_out: int | None = None) -
     return resample_closed(out, n_out)
 
 
+def _levels_of_contour(points, n_out: int, harmonics) -> list:
+    """``fourier_lowpass(points, h, n_out)`` for every ``h`` of ``harmonics`` (None: only
+    resampled), sharing the resampling and the forward transform between the levels."""
+    p = np.asarray(points, np.float64)
+    out = [None] * len(harmonics)
+    spectra = {}  # samples m -> (fft coefficients, frequencies)
+    for i, h in enumerate(harmonics):
+        if h is None:
+            out[i] = resample_closed(p, n_out)
+            continue
+        m = max(len(p), 2 * h + 1, n_out)
+        if m not in spectra:
+            z = resample_closed(p, m)
+            spectra[m] = (np.fft.fft(z[:, 0] + 1j * z[:, 1]), np.abs(np.fft.fftfreq(m, d=1.0 / m)))
+        c, k = spectra[m]
+        zs = np.fft.ifft(np.where(k > h, 0.0, c))
+        out[i] = resample_closed(np.stack([zs.real, zs.imag], axis=1), n_out)
+    return out
+
+
 def trace_contours(mask, min_length: float = 12.0) -> list[np.ndarray]:
     """Closed boundaries (outer and holes) of a binary mask as ordered pixel centres
     (OpenCV convention, u = column, v = row); boundaries shorter than ``min_length``
@@ -110,15 +130,11 @@ def contour_levels(mask, capacity: int, harmonics) -> tuple[np.ndarray, np.ndarr
         share[order[i % len(order)]] += 1
         i += 1
     longest = lengths.max()
-    for li, h in enumerate(harmonics):
-        chunks = []
-        for cnt, n_pts, length in zip(contours, share, lengths):
-            if h is None:
-                chunks.append(resample_closed(cnt, n_pts))
-            else:
-                hh = max(1, int(round(h * length / longest)))
-                chunks.append(fourier_lowpass(cnt, hh, n_pts))
-        allp = np.concatenate(chunks, axis=0)[:capacity]
+    per_contour = [_levels_of_contour(cnt, int(n_pts), [None if h is None else max(1, int(round(h * length / longest)))
+                                                        for h in harmonics])
+                   for cnt, n_pts, length in zip(contours, share, lengths)]
+    for li in range(L):
+        allp = np.concatenate([levels[li] for levels in per_contour], axis=0)[:capacity]
         pts[li, : len(allp)] = allp
         counts[li] = len(allp)
     return pts, counts

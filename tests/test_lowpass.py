@@ -54,3 +54,27 @@ def test_contour_levels_of_mask_with_hole():
     assert 0.15 < on_hole.mean() < 0.3
     # unfiltered points lie on boundary pixels
     assert np.all(mask[np.round(p[:, 1]).astype(int), np.round(p[:, 0]).astype(int)] > 0)
+
+
+def test_contour_levels_equal_one_lowpass_per_level():
+    """The shared-transform path gives what band-limiting each level alone gives."""
+    import cv2
+
+    from mocap.lowpass import contour_levels, fourier_lowpass, resample_closed, trace_contours
+
+    mask = np.zeros((120, 160), np.uint8)
+    cv2.ellipse(mask, (80, 60), (50, 30), 20, 0, 360, 255, -1)
+    cv2.rectangle(mask, (20, 10), (45, 100), 255, -1)
+    cv2.circle(mask, (90, 60), 8, 0, -1)  # a hole: two boundaries share the capacity
+    levels = [4, 9, 30, None]
+    pts, cnt = contour_levels(mask, 300, levels)
+    contours = trace_contours(mask)
+    lengths = np.array([cv2.arcLength(c.astype(np.float32).reshape(-1, 1, 2), True) for c in contours])
+    assert len(contours) == 2 and np.all(cnt == 300)
+    share = np.floor(300 * lengths / lengths.sum()).astype(int)
+    share[np.argmax(lengths)] += 300 - share.sum()  # the rounding remainder goes to the longest
+    n_first = int(share[0])
+    for li, h in enumerate(levels):
+        ref = (resample_closed(contours[0], n_first) if h is None else
+               fourier_lowpass(contours[0], max(1, int(round(h * lengths[0] / lengths.max()))), n_first))
+        np.testing.assert_allclose(pts[li, :n_first], ref, atol=1e-4)
