@@ -4,8 +4,8 @@
 for ``slots`` sequences at once. Every device stage of a frame — posing, rasterisation,
 rim extraction, correspondences, constraint rows, normal equations, solves, silhouette
 agreement and the level-set segmentation — is one launch for all slots (the kernels take
-a leading problem axis; the segmentation treats slots x cameras as cameras). On CUDA one
-ICP iteration of all slots is captured once as a graph and replayed.
+a leading problem axis; the segmentation treats slots x cameras as cameras). On CUDA the
+ICP iterations of a frame's schedule, for all slots, are one graph replay.
 
 A queue feeds the slots: when a sequence ends, the next one starts in its slot, so a
 headless run over many recorded sessions of different lengths keeps every slot busy.
@@ -31,7 +31,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import correspond as kk
-from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _resize_mask,
+from .tracker import (FrameHistory, ScheduleGraph, Tracker, TrackerConfig, TrackerError, TrackResult, _resize_mask,
                       failed_frame_info, predict_pose)
 
 __all__ = ["BatchTracker"]
@@ -111,6 +111,7 @@ class BatchTracker:
         self.img_mask = z(B, C, h, w, dtype=wp.uint8)
         self.overlap = z(B, C, 3, dtype=wp.int32)
         self._graph = None
+        self._schedule = None  # the frame's ICP of all slots as one CUDA graph
 
     # ----------------------------------------------------------------------------------
     def _upload(self, Ms, thetas):
@@ -185,6 +186,11 @@ class BatchTracker:
             for b in range(B):
                 if active[b]:
                     one._clip_to_model(pts[:, b], cnt[:, b], M=M_now[b], render=lambda b=b: render(b))
+        if self.device.is_cuda and cfg.cuda_graph:
+            if self._schedule is None:
+                self._schedule = ScheduleGraph(self, len(dict.fromkeys(cfg.schedule())))
+            self._schedule.run(sched, levels, pts, cnt)
+            return len(sched)
         current, it = None, 0
         for it, hmax in enumerate(sched, start=1):
             li = levels.index(hmax)

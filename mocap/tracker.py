@@ -100,7 +100,8 @@ class TrackerConfig:
             against 20 % without it, 50 starts), so the default stays 0.03.
         cut_keep_px: ... and beyond it, image contour within this many pixels of a modelled
             part that is itself beyond the cut (a hanging hand) is kept too (0: off).
-        cuda_graph: on CUDA, capture one ICP iteration as a graph and replay it.
+        cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
+            (``ScheduleGraph``) and replay it per frame.
         seed: random seed of the sampling step.
     """
 
@@ -309,6 +310,67 @@ def _resize_mask(mask, size):
     return (cv2.resize((mask > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) >= 0.5).astype(np.uint8) * 255
 
 
+class ScheduleGraph:
+    """The ICP iterations of a frame's whole low-pass schedule as one CUDA graph.
+
+    Before the frame, the image contours of every level ((L, B, C, NI) points and (L, B, C)
+    counts) are uploaded in one copy; the graph copies a level into the solver's image
+    buffers where the schedule moves to it, computes its rays (3.1.1) and runs the ICP
+    iterations, so a frame's ICP is one graph launch and needs no host synchronisation.
+    One graph per distinct schedule (the first round's and the shorter later rounds').
+
+    ``owner`` (a ``Tracker`` or ``BatchTracker``) provides ``img_pts``, ``img_count``,
+    ``solver``, ``dcams``, ``device`` and ``_iteration()``.
+    """
+
+    def __init__(self, owner, n_levels: int):
+        self.owner = owner
+        B, C = owner.img_count.shape
+        NI = owner.img_pts.shape[2]
+        dev = owner.device
+        self.pts = wp.zeros((n_levels, B, C, NI), dtype=wp.vec2, device=dev)
+        self.count = wp.zeros((n_levels, B, C), dtype=wp.int32, device=dev)
+        self._host_pts = np.zeros((n_levels, B, C, NI, 2), np.float32)
+        self._host_count = np.zeros((n_levels, B, C), np.int32)
+        self.graphs = {}
+
+    def upload(self, pts, cnt):
+        L = pts.shape[0]
+        self._host_pts[:L], self._host_count[:L] = pts, cnt
+        self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=self.owner.device))
+        self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=self.owner.device))
+
+    def ops(self, sched, levels):
+        """The launches of the schedule (what the graph holds; run eagerly on the CPU in tests)."""
+        o = self.owner
+        current = None
+        for h in sched:
+            li = levels.index(h)
+            if li != current:
+                wp.copy(o.img_pts, self.pts[li])
+                wp.copy(o.img_count, self.count[li])
+                o.solver.set_image_points(o.dcams, o.img_pts, o.img_count)
+                current = li
+            o._iteration()
+
+    def run(self, sched, levels, pts, cnt):
+        """Upload the levels and launch the schedule's graph (captured on first use)."""
+        self.upload(pts, cnt)
+        key = tuple(sched)
+        g = self.graphs.get(key)
+        if g is None:
+            # warm-up (module loads, buffers) outside the capture; the pose is put back
+            o = self.owner
+            saved = [wp.clone(a) for a in (o.M_R, o.M_t, o.theta)]
+            o._iteration()
+            for a, b in zip((o.M_R, o.M_t, o.theta), saved):
+                wp.copy(a, b)
+            with wp.ScopedCapture(device=self.owner.device) as cap:
+                self.ops(sched, levels)
+            g = self.graphs[key] = cap.graph
+        wp.capture_launch(g)
+
+
 class Tracker:
     """Silhouette-based tracker of one body model seen by calibrated cameras.
 
@@ -375,6 +437,7 @@ class Tracker:
         self.history = FrameHistory()  # what the camera check and the sampling step remember
         self._limb_tables = None  # limbs, limb per face, left/right twin per joint (_limbs)
         self._graph = None
+        self._schedule = None  # the frame's ICP as one CUDA graph (schedule_graph)
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
         self._rng = np.random.default_rng(cfg.seed)
 
@@ -417,6 +480,9 @@ class Tracker:
         sched, levels, pts, cnt = self._contour_levels(masks, n_iter)
         if self.cut is not None:
             self._clip_to_model(pts, cnt)
+        if self.device.is_cuda and cfg.cuda_graph:
+            self.schedule_graph().run(sched, levels, pts[:, None], cnt[:, None])
+            return len(sched)
         current = None
         is_cpu = self.device.is_cpu
         it = 0
@@ -430,6 +496,12 @@ class Tracker:
                 if float(self.solver.step_norm.numpy()[0]) < cfg.tol:
                     break
         return it
+
+    def schedule_graph(self) -> ScheduleGraph:
+        """The frame's ICP as one CUDA graph (:class:`ScheduleGraph`), made on first use."""
+        if self._schedule is None:
+            self._schedule = ScheduleGraph(self, len(dict.fromkeys(self.config.schedule())))
+        return self._schedule
 
     def _contour_levels(self, masks, n_iter):
         """The low-pass schedule of ``n_iter`` ICP iterations, its distinct cut-offs, and the

@@ -109,9 +109,38 @@ def test_icp_iteration_captures_as_cuda_graph(seq_dir):
         M, theta, _ = tr.track_frame(M0, th0, masks=seq.masks(0))
         results.append(theta)
         if graph:
-            assert tr._graph is not None
+            assert tr._schedule is not None and tr._schedule.graphs
+            assert tr.capture_iteration() is not None  # one iteration alone captures too
     # float32 atomics reduce in another order between runs: equal to a few 1e-4 rad
     np.testing.assert_allclose(results[0], results[1], atol=2e-3)
+
+
+def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
+    """What the frame's CUDA graph holds (level copies, rays, iterations), run eagerly, equals
+    the host loop over the schedule."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    cfg = TrackerConfig(iterations=12, tol=0.0, sampling=False, cuda_graph=False)
+    masks = seq.masks(1)
+    out = []
+    for path in ("loop", "ops"):
+        tr = Tracker(model, seq.cameras, config=cfg, device=device)
+        M0, th0 = tr.initial_pose(seq, None, 0)
+        tr._upload_pose(M0, th0)
+        tr.theta_prior.assign(tr.theta)
+        tr.M_R_prior.assign(tr.M_R)
+        tr.M_t_prior.assign(tr.M_t)
+        if path == "loop":
+            assert tr._icp(masks, cfg.iterations) == cfg.iterations
+        else:
+            sched, levels, pts, cnt = tr._contour_levels(masks, cfg.iterations)
+            tr._clip_to_model(pts, cnt)
+            g = tr.schedule_graph()
+            g.upload(pts[:, None], cnt[:, None])
+            g.ops(sched, levels)
+        out.append(tr._download_pose())
+    np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-4)
+    np.testing.assert_allclose(out[0][1], out[1][1], atol=2e-3)  # CUDA: atomics reduce in any order
 
 
 def test_interrupted_run_keeps_finished_frames(seq_dir, tmp_path):
