@@ -435,7 +435,8 @@ class BatchTracker:
                     if isinstance(init, str) and init == "auto":
                         s.start = self.one.auto_initial_pose(s.sequence, s.frames[0])
                     else:
-                        s.start = self.one.initial_pose(s.sequence, init, s.frames[0])
+                        # one model serves every slot: the template's build (no fit_scale)
+                        s.start = self.one.initial_pose(s.sequence, init, s.frames[0], fit_scale=False)
                     slots[b] = s
 
         try:

@@ -100,6 +100,11 @@ class TrackerConfig:
             against 20 % without it, 50 starts), so the default stays 0.03.
         cut_keep_px: ... and beyond it, image contour within this many pixels of a modelled
             part that is itself beyond the cut (a hanging hand) is kept too (0: off).
+        fit_scale: starting from joint centres (ground truth, ``--init-joints``, another
+            system's output), also fit the subject's uniform body scale to the bone lengths
+            between them and track the model scaled by it, so subjects taller or shorter
+            than the template keep their joint centres (``TrackResult.body_scale``).
+        scale_tolerance: ... scales within this of 1 keep the template.
         cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
             (``ScheduleGraph``) and replay it per frame.
         seed: random seed of the sampling step.
@@ -132,6 +137,8 @@ class TrackerConfig:
     cut_margin: float = 0.03
     cut_keep_px: float = 4.0
     cuda_graph: bool = True
+    fit_scale: bool = True
+    scale_tolerance: float = 0.01
     seed: int = 0
 
     def schedule(self) -> list:
@@ -162,6 +169,7 @@ class TrackResult:
             bool, seconds (F,).
         camera_names: names of the C cameras.
         model: the ``BodyModel`` tracked (not saved; needed for ``motion.bvh``).
+        body_scale: the uniform scale of the template fitted to the subject (``fit_scale``).
     """
 
     frames: np.ndarray
@@ -175,9 +183,10 @@ class TrackResult:
     diagnostics: dict
     camera_names: list
     model: object = None
+    body_scale: float = 1.0
 
     @classmethod
-    def from_records(cls, model, rec: dict, diag: dict, *, fps, camera_names) -> "TrackResult":
+    def from_records(cls, model, rec: dict, diag: dict, *, fps, camera_names, body_scale: float = 1.0) -> "TrackResult":
         """Build from per-frame lists: ``rec`` {frames, M, theta, centres}, ``diag`` {name: [...]}."""
         return cls(
             frames=np.array(rec["frames"], int), M=np.array(rec["M"]).reshape(-1, 4, 4),
@@ -185,7 +194,7 @@ class TrackResult:
             centres=np.array(rec["centres"]).reshape(-1, len(model.centre_names), 3),
             centre_names=list(model.centre_names), dof_names=list(model.joint_names), model_name=model.name,
             fps=float(fps or 30.0), diagnostics={k: np.array(v) for k, v in diag.items()},
-            camera_names=list(camera_names), model=model)
+            camera_names=list(camera_names), model=model, body_scale=float(body_scale))
 
     @classmethod
     def load(cls, out) -> "TrackResult":
@@ -199,7 +208,8 @@ class TrackResult:
                    centre_names=[str(x) for x in z["centre_names"]],
                    dof_names=[str(x) for x in z["dof_names"]], model_name=str(z["model"]),
                    fps=float(z["fps"]), diagnostics=diag,
-                   camera_names=[str(x) for x in z["camera_names"]])
+                   camera_names=[str(x) for x in z["camera_names"]],
+                   body_scale=float(z["body_scale"]) if "body_scale" in z.files else 1.0)
 
     def joints(self) -> dict:
         """Joint centres as ``{name: (F, 3)}``."""
@@ -210,6 +220,7 @@ class TrackResult:
         secs = np.asarray(d.get("seconds", []), float)
         return {
             "model": self.model_name,
+            "body_scale": float(self.body_scale),
             "frames": int(len(self.frames)),
             "fps_sequence": float(self.fps),
             "tracking_fps": float(len(secs) / secs.sum()) if secs.size and secs.sum() > 0 else None,
@@ -239,6 +250,7 @@ class TrackResult:
             out / "pose.npz", frames=self.frames, M=self.M, theta=self.theta, centres=self.centres,
             centre_names=np.array(self.centre_names), dof_names=np.array(self.dof_names),
             model=self.model_name, fps=self.fps, camera_names=np.array(self.camera_names),
+            body_scale=self.body_scale,
             **{f"diag_{k}": np.asarray(v) for k, v in self.diagnostics.items()},
         )
         with open(out / "summary.json", "w") as fh:
@@ -382,7 +394,6 @@ class Tracker:
     """
 
     def __init__(self, model, cameras, *, config: TrackerConfig | None = None, device="cpu"):
-        from .model import Poser
         from .render import NodeBuffer, RimBuffer
 
         cams = list(cameras)
@@ -404,10 +415,30 @@ class Tracker:
         C = len(cams)
         dev = self.device
         cfg = self.config
-        self.poser = Poser(model, device=dev)
         self.nb = NodeBuffer(self.cameras, batch=1, device=dev)
         self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
+        self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
+        self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
+        self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
+        w, h = self.size
+        self.img_mask = wp.zeros((1, C, h, w), dtype=wp.uint8, device=dev)  # image silhouettes
+        self.overlap = wp.zeros((1, C, 3), dtype=wp.int32, device=dev)  # silhouette_overlap counts
+        self._segmenter = None
+        self.history = FrameHistory()  # what the camera check and the sampling step remember
+        self._rng = np.random.default_rng(cfg.seed)
+        self.template = model  # the model as given (fit_scale scales copies of it)
+        self.set_model(model)
+
+    def set_model(self, model, body_scale: float = 1.0):
+        """Track ``model`` from now on (rebuilds its device buffers; the cameras stay).
+        ``body_scale`` records how it was scaled from the template (``fit_scale``)."""
+        from .model import Poser
+
+        dev, cfg, C = self.device, self.config, len(self.cameras)
+        self.model = model
+        self.body_scale = float(body_scale)
+        self.poser = Poser(model, device=dev)
         self.solver = ChainSolver(self.poser, n_problems=1, n_cameras=C, image_capacity=cfg.image_capacity,
                                   rim_capacity=self.rim.capacity, options=cfg.solver)
         self.vertex_segment = wp.array(np.asarray(model.vertex_segment, np.int32), dtype=wp.int32, device=dev)
@@ -419,12 +450,6 @@ class Tracker:
         self.theta_prior = wp.zeros((1, J), dtype=wp.float32, device=dev)
         self.M_R_prior = wp.zeros(1, dtype=wp.mat33, device=dev)
         self.M_t_prior = wp.zeros(1, dtype=wp.vec3, device=dev)
-        self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
-        self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
-        self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
-        w, h = self.size
-        self.img_mask = wp.zeros((1, C, h, w), dtype=wp.uint8, device=dev)  # image silhouettes
-        self.overlap = wp.zeros((1, C, 3), dtype=wp.int32, device=dev)  # silhouette_overlap counts
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
         # the cut plane of a partial model (model frame: z of its open rim) and the side kept
@@ -433,13 +458,10 @@ class Tracker:
             rest = np.asarray(model.rest_vertices, np.float64)
             z_cut = float(rest[np.unique(np.asarray(model.faces)[np.asarray(model.face_open, bool)]), 2].mean())
             self.cut = (z_cut, 1.0 if rest[:, 2].mean() > z_cut else -1.0)
-        self._segmenter = None
-        self.history = FrameHistory()  # what the camera check and the sampling step remember
         self._limb_tables = None  # limbs, limb per face, left/right twin per joint (_limbs)
         self._graph = None
         self._schedule = None  # the frame's ICP as one CUDA graph (schedule_graph)
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
-        self._rng = np.random.default_rng(cfg.seed)
 
     # ----------------------------------------------------------------------------------
     def _upload_pose(self, M, theta):
@@ -962,7 +984,8 @@ class Tracker:
 
         def result():
             return TrackResult.from_records(model, rec, diag, fps=getattr(sequence, "fps", 30.0),
-                                            camera_names=[c.name for c in self.full_cameras])
+                                            camera_names=[c.name for c in self.full_cameras],
+                                            body_scale=self.body_scale)
 
         C = len(self.cameras)
         try:
@@ -1101,8 +1124,10 @@ class Tracker:
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
 
-    def initial_pose(self, sequence, init, frame0):
-        """First-frame pose from ``init`` (see :meth:`track`)."""
+    def initial_pose(self, sequence, init, frame0, *, fit_scale: bool | None = None):
+        """First-frame pose from ``init`` (see :meth:`track`). From joint centres with
+        ``fit_scale`` (default: the config's), the subject's body scale is fitted too and
+        the tracker switches to the scaled model (:meth:`set_model`)."""
         from .model.ik import fit_joint_centres
 
         model = self.model
@@ -1120,7 +1145,16 @@ class Tracker:
             targets = np.stack([np.asarray(init[n], np.float64) for n in names])[None]
             if not np.all(np.isfinite(targets)):
                 raise TrackerError("the initial joint centres contain NaN")
-            ik = fit_joint_centres(model, names, targets)
+            fit = self.config.fit_scale if fit_scale is None else fit_scale
+            if fit:
+                # scaled from the template, whatever an earlier sequence made of the model
+                ik = fit_joint_centres(self.template, names, targets, scale=True)
+                if abs(ik.scale - 1.0) > self.config.scale_tolerance:
+                    self.set_model(ik.model, ik.scale)
+                    return ik.M[0], ik.theta[0]
+                if self.model is not self.template:
+                    self.set_model(self.template)
+            ik = fit_joint_centres(self.model, names, targets)
             return ik.M[0], ik.theta[0]
         M, theta = init
         self._upload_pose(M, theta)  # validates

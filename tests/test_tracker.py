@@ -266,3 +266,35 @@ def test_sampling_step_recovers_a_lost_arm(seq_dir):
         errs[sampling] = 1000 * np.linalg.norm(pose(model, Mf, thf).centres[wrist] - truth)
     assert errs[False] > 50.0, errs  # the case is hard for the ICP alone
     assert errs[True] < 15.0, errs
+
+
+def test_subject_of_another_build_is_tracked_at_its_scale(tmp_path):
+    """A subject 10 % smaller than the template: the start from joint centres fits the body
+    scale, and the scaled model keeps the joint centres that the template misses."""
+    from mocap.model.ik import scale_model
+
+    small = scale_model(mocap.load_model("full_body", resolution="paper"), 0.9)
+    mocap.synthesize(tmp_path / "s", bvh=BVH, model=small, frames=2, size=(328, 245), resolution="paper", seed=4)
+    seq = mocap.open_sequence(tmp_path / "s", use_masks=True)
+    model = mocap.load_model("full_body")
+    errs = {}
+    for fit in (True, False):
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15, fit_scale=fit), device="cpu")
+        res = tr.track(seq, out=tmp_path / f"out{fit}")
+        errs[fit] = _errors_mm(res, seq).mean()
+        if fit:
+            assert res.body_scale == pytest.approx(0.9, abs=0.01)
+            assert TrackResult.load(tmp_path / "outTrue").body_scale == pytest.approx(res.body_scale)
+            assert tr.template is model and tr.model is not model
+            # a later sequence of a template-sized subject goes back to the template
+            tr.initial_pose(mocap.open_sequence(seq_dir_template(tmp_path), use_masks=True), None, 0)
+            assert tr.model is model and tr.body_scale == 1.0
+    assert errs[True] < 12.0
+    assert errs[False] > 2 * errs[True]
+
+
+def seq_dir_template(tmp_path):
+    out = tmp_path / "t"
+    if not (out / "meta.json").is_file():
+        mocap.synthesize(out, bvh=BVH, frames=1, size=(328, 245), resolution="paper", seed=4)
+    return out
