@@ -1073,14 +1073,14 @@ class Tracker:
             raise TrackerError("automatic start: fewer than two cameras see a silhouette in the "
                                "first frame; pass --init-joints or --init-pose")
         centre = np.linalg.solve(A, b)
-        model = self.model
-        rest_c = np.asarray(model.rest_vertices, np.float64).mean(axis=0)
-        theta = np.zeros(model.n_joints)
+        if self.config.fit_scale and self.model is not self.template:
+            self.set_model(self.template)
+        theta = np.zeros(self.model.n_joints)
 
         def placed(a):
             M = np.eye(4)
             M[:3, :3] = geometry.exp_so3([0.0, 0.0, a])
-            Rc = M[:3, :3] @ rest_c
+            Rc = M[:3, :3] @ np.asarray(self.model.rest_vertices, np.float64).mean(axis=0)
             M[:3, 3] = [centre[0] - Rc[0], centre[1] - Rc[1], 0.0]
             return M
 
@@ -1101,9 +1101,16 @@ class Tracker:
                 continue
             self._upload_pose(placed(a), theta)
             scores.append(float(np.mean(self._silhouette_iou(masks))))
+        top = [int(k) for k in np.argsort(scores)[::-1][:2]]
+        if self.config.fit_scale:
+            # the subject's build: the uniform scale whose rest-pose silhouettes agree best
+            s0 = self._silhouette_scale(masks, placed(headings[top[0]]), theta)
+            if abs(s0 - 1.0) > self.config.scale_tolerance:
+                from .model.ik import scale_model
+
+                self.set_model(scale_model(self.template, s0), s0)
         # a silhouette barely tells front from back: refine the two best headings and
         # their opposites by a first-frame fit and keep the one that fits best
-        top = [int(k) for k in np.argsort(scores)[::-1][:2]]
         opposite = [(k + n_headings // 2) % n_headings for k in top]
         cands = list(dict.fromkeys(top + [k for k in opposite if allowed[k]]))
         best = (-1.0, None, None)
@@ -1121,8 +1128,46 @@ class Tracker:
                 score = float(np.mean(self._silhouette_iou(masks)))
             if score > best[0]:
                 best = (score, M, th)
+        if self.config.fit_scale and given:
+            best = self._refine_scale(masks, best)
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
+
+    def _silhouette_scale(self, masks, M, theta, scales=np.arange(0.80, 1.2001, 0.02)) -> float:
+        """The uniform body scale (of the template) whose silhouettes, posed at ``M``,
+        ``theta``, agree best with ``masks``: scaling the model about its origin (between
+        the feet) is a similarity about ``M``'s translation, V_s = t + s (V - t)."""
+        from .model import pose as pose_numpy
+
+        V = pose_numpy(self.template, M, theta).vertices
+        t = M[:3, 3]
+        self.img_mask.assign(wp.array(np.ascontiguousarray(masks[None], np.uint8), dtype=wp.uint8, device=self.device))
+        w, h = self.size
+        best = (-1.0, 1.0)
+        for s in scales:
+            self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.faces)
+            self.overlap.zero_()
+            wp.launch(kk.silhouette_overlap, dim=(1, len(self.cameras), h),
+                      inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
+            score = float(np.mean(self._agreement(self.overlap.numpy()[0])))
+            if score > best[0]:
+                best = (score, float(s))
+        return best[1]
+
+    def _refine_scale(self, masks, best, step: float = 0.02):
+        """Refine the fitted body scale by first-frame fits one ``step`` either side of it
+        (given masks: their agreement judges); returns the best (score, M, theta)."""
+        from .model.ik import scale_model
+
+        s_best, model_best = self.body_scale, self.model
+        for s in (s_best - step, s_best + step):
+            self.set_model(scale_model(self.template, s), s)
+            M, th, info = self.track_frame(best[1], best[2], masks=masks)
+            score = float(np.mean(info["iou"]))
+            if score > best[0]:
+                best, s_best, model_best = (score, M, th), s, self.model
+        self.set_model(model_best, s_best)
+        return best
 
     def initial_pose(self, sequence, init, frame0, *, fit_scale: bool | None = None):
         """First-frame pose from ``init`` (see :meth:`track`). From joint centres with

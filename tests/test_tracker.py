@@ -291,6 +291,10 @@ def test_subject_of_another_build_is_tracked_at_its_scale(tmp_path):
             assert tr.model is model and tr.body_scale == 1.0
     assert errs[True] < 12.0
     assert errs[False] > 2 * errs[True]
+    # without joint centres the automatic start finds the build from the silhouettes
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15), device="cpu")
+    tr.auto_initial_pose(seq)
+    assert tr.body_scale == pytest.approx(0.9, abs=0.03)
 
 
 def seq_dir_template(tmp_path):
