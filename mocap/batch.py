@@ -71,6 +71,9 @@ class BatchTracker:
         slots: sequences advanced together (the batch size of every launch).
         config: a ``TrackerConfig`` (the same for every sequence).
         device: Warp device, e.g. "cpu" or "cuda:0".
+        host_threads: threads for the per-sequence host work (reading frames, contour
+            low-pass, clipping); default: one per slot up to the CPU count. OpenCV and
+            NumPy release the interpreter lock for most of it.
 
     Example::
 
@@ -78,7 +81,8 @@ class BatchTracker:
         results = bt.track(seqs, outs=[f"results/{i}" for i in range(len(seqs))])
     """
 
-    def __init__(self, model, cameras, *, slots: int = 16, config: TrackerConfig | None = None, device="cpu"):
+    def __init__(self, model, cameras, *, slots: int = 16, config: TrackerConfig | None = None, device="cpu",
+                 host_threads: int | None = None):
         from .model import Poser
         from .pose import ChainSolver
         from .render import NodeBuffer, RimBuffer
@@ -112,6 +116,15 @@ class BatchTracker:
         self.overlap = z(B, C, 3, dtype=wp.int32)
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
+        import os
+        from concurrent.futures import ThreadPoolExecutor
+
+        n = host_threads or min(B, os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(max_workers=max(1, int(n)), thread_name_prefix="mocap-batch")
+
+    def _map(self, fn, items):
+        """``[fn(x) for x in items]`` on the host threads (exceptions re-raised here)."""
+        return list(self._pool.map(fn, items))
 
     # ----------------------------------------------------------------------------------
     def _upload(self, Ms, thetas):
@@ -168,24 +181,24 @@ class BatchTracker:
         """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
         one, cfg = self.one, self.config
         B, C = self.slots, len(self.cameras)
-        per = [one._contour_levels(masks[b] if active[b] else np.zeros_like(masks[b]), n_iter) for b in range(B)]
+        per = self._map(lambda b: one._contour_levels(masks[b] if active[b] else np.zeros_like(masks[b]), n_iter),
+                        range(B))
         sched, levels = per[0][0], per[0][1]
         pts = np.stack([p[2] for p in per], axis=1)  # (L, B, C, NI, 2)
         cnt = np.stack([p[3] for p in per], axis=1)  # (L, B, C)
         if one.cut is not None:
             M_now, _ = self._download()
             cache = {}
+            if one.config.cut_keep_px > 0:  # one batched render and read-back serves every slot
+                out = self._pose_and_render()
+                cache["V"] = out.vertices.numpy().astype(np.float64)
+                cache["fid"] = self.nb.batched["face_id"].numpy()
 
-            def render(b):
-                if not cache:  # one batched render and read-back serves every slot
-                    out = self._pose_and_render()
-                    cache["V"] = out.vertices.numpy().astype(np.float64)
-                    cache["fid"] = self.nb.batched["face_id"].numpy()
-                return cache["V"][b], cache["fid"][b]
+            def clip(b):
+                one._clip_to_model(pts[:, b], cnt[:, b], M=M_now[b],
+                                   render=lambda: (cache["V"][b], cache["fid"][b]))
 
-            for b in range(B):
-                if active[b]:
-                    one._clip_to_model(pts[:, b], cnt[:, b], M=M_now[b], render=lambda b=b: render(b))
+            self._map(clip, [b for b in range(B) if active[b]])
         if self.device.is_cuda and cfg.cuda_graph:
             if self._schedule is None:
                 self._schedule = ScheduleGraph(self, len(dict.fromkeys(cfg.schedule())))
@@ -258,13 +271,22 @@ class BatchTracker:
         data = [None] * B
         failed = np.zeros(B, bool)
         active = np.array([s is not None for s in slots])
-        for b, s in enumerate(slots):
+        def read(b):
+            s = slots[b]
+            if s is None:
+                return None, None
+            try:
+                return self._read(s, s.frames[s.pos]), None
+            except (OSError, ValueError) as exc:
+                return None, exc
+
+        for b, (d, exc) in zip(range(B), self._map(read, range(B))):
+            s = slots[b]
             if s is None:
                 continue
             preds[b] = predict_pose(model, s.poses, cfg.velocity_damping) if s.poses else s.start
-            try:
-                data[b] = self._read(s, s.frames[s.pos])
-            except (OSError, ValueError) as exc:
+            data[b] = d
+            if exc is not None:
                 # one unreadable frame must not lose the run: hold the prediction
                 warnings.warn(f"sequence {s.index}, frame {s.frames[s.pos]}: {exc}; holding the predicted pose")
                 failed[b] = True

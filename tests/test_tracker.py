@@ -123,7 +123,7 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
     cfg = TrackerConfig(iterations=12, tol=0.0, sampling=False, cuda_graph=False)
     masks = seq.masks(1)
     out = []
-    for path in ("loop", "ops"):
+    for path in ("loop", "ops", "loop"):
         tr = Tracker(model, seq.cameras, config=cfg, device=device)
         M0, th0 = tr.initial_pose(seq, None, 0)
         tr._upload_pose(M0, th0)
@@ -138,9 +138,14 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
             g = tr.schedule_graph()
             g.upload(pts[:, None], cnt[:, None])
             g.ops(sched, levels)
-        out.append(tr._download_pose())
-    np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-4)
-    np.testing.assert_allclose(out[0][1], out[1][1], atol=2e-3)  # CUDA: atomics reduce in any order
+        out.append(pose(model, *tr._download_pose()).centres)
+    if device == "cpu":
+        np.testing.assert_allclose(out[0], out[1], atol=1e-6)
+    else:
+        # CUDA's float32 atomics sum in any order: two runs of the loop differ already
+        # (0.28 mm measured on an H100, full size); the graph's launches may differ as much
+        spread = np.abs(out[0] - out[2]).max()
+        assert np.abs(out[0] - out[1]).max() <= 3 * spread + 1e-3
 
 
 def test_interrupted_run_keeps_finished_frames(seq_dir, tmp_path):
