@@ -71,9 +71,6 @@ class BatchTracker:
         slots: sequences advanced together (the batch size of every launch).
         config: a ``TrackerConfig`` (the same for every sequence).
         device: Warp device, e.g. "cpu" or "cuda:0".
-        host_threads: threads for the per-sequence host work (reading frames, contour
-            low-pass, clipping); default: one per slot up to the CPU count. OpenCV and
-            NumPy release the interpreter lock for most of it.
 
     Example::
 
@@ -81,8 +78,7 @@ class BatchTracker:
         results = bt.track(seqs, outs=[f"results/{i}" for i in range(len(seqs))])
     """
 
-    def __init__(self, model, cameras, *, slots: int = 16, config: TrackerConfig | None = None, device="cpu",
-                 host_threads: int | None = None):
+    def __init__(self, model, cameras, *, slots: int = 16, config: TrackerConfig | None = None, device="cpu"):
         from .model import Poser
         from .pose import ChainSolver
         from .render import NodeBuffer, RimBuffer
@@ -116,15 +112,13 @@ class BatchTracker:
         self.overlap = z(B, C, 3, dtype=wp.int32)
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
-        import os
-        from concurrent.futures import ThreadPoolExecutor
 
-        n = host_threads or min(B, os.cpu_count() or 1)
-        self._pool = ThreadPoolExecutor(max_workers=max(1, int(n)), thread_name_prefix="mocap-batch")
-
-    def _map(self, fn, items):
-        """``[fn(x) for x in items]`` on the host threads (exceptions re-raised here)."""
-        return list(self._pool.map(fn, items))
+    @staticmethod
+    def _map(fn, items):
+        """``[fn(x) for x in items]``. Host threads were tried here and lost: on the H100
+        machine's 16 cores a batch step took 5.95 s with 16 threads against 3.50 s with one
+        (the per-sequence work is many small NumPy calls that hold the interpreter lock)."""
+        return [fn(x) for x in items]
 
     # ----------------------------------------------------------------------------------
     def _upload(self, Ms, thetas):

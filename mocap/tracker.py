@@ -559,24 +559,30 @@ class Tracker:
         Rt = M[:3, :3].T
         near_part = self._beyond_cut_masks(M, render or self._render_numpy)
         w, h = self.size
+        L, _, NI = pts.shape[:3]
+        slot = np.arange(NI)[None, :] < cnt[:, :, None]  # (L, C, NI) filled entries
         for c, cam in enumerate(self.cameras):
+            valid = slot[:, c]
+            if not valid.any():
+                continue
+            # every level's points of this camera in one call (rays, then the rule)
+            p = pts[:, c][valid].astype(np.float64)
             o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
-            for li in range(pts.shape[0]):
-                k = int(cnt[li, c])
-                if k == 0:
-                    continue
-                n, _ = cam.pixel_rays(pts[li, c, :k].astype(np.float64))
-                d = n @ Rt.T  # model-frame directions
-                dxy = np.maximum(np.sum(d[:, :2] ** 2, axis=1), 1e-12)
-                s = -(d[:, :2] @ o[:2]) / dxy
-                height = o[2] + s * d[:, 2]
-                keep = side * (height - z_cut) >= -self.config.cut_margin
-                if near_part is not None:
-                    q = np.rint(pts[li, c, :k]).astype(int)
-                    qx, qy = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
-                    keep |= near_part[c, qy, qx]
-                kk = int(keep.sum())
-                pts[li, c, :kk] = pts[li, c, :k][keep]
+            n, _ = cam.pixel_rays(p)
+            d = n @ Rt.T  # model-frame directions
+            dxy = np.maximum(np.sum(d[:, :2] ** 2, axis=1), 1e-12)
+            s = -(d[:, :2] @ o[:2]) / dxy
+            height = o[2] + s * d[:, 2]
+            keep = side * (height - z_cut) >= -self.config.cut_margin
+            if near_part is not None:
+                q = np.rint(p).astype(int)
+                qx, qy = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
+                keep |= near_part[c, qy, qx]
+            full = np.zeros((L, NI), bool)
+            full[valid] = keep
+            for li in range(L):
+                kk = int(full[li].sum())
+                pts[li, c, :kk] = pts[li, c][full[li]]
                 cnt[li, c] = kk
 
     def _render_numpy(self):
