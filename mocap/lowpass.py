@@ -56,23 +56,43 @@ def fourier_lowpass(points, n_harmonics: int | None, n_out: int | None = None) -
     return resample_closed(out, n_out)
 
 
+def _resample_closed_rows(z, n: int) -> list:
+    """:func:`resample_closed` of each row of ``z`` ((G, m) complex: G closed polylines of m
+    points each), the arc lengths computed for all rows at once."""
+    closed = np.concatenate([z, z[:, :1]], axis=1)
+    seg = np.abs(np.diff(closed, axis=1))
+    s = np.concatenate([np.zeros((len(z), 1)), np.cumsum(seg, axis=1)], axis=1)
+    out = []
+    for row, arc in zip(closed, s):
+        total = arc[-1]
+        if total <= 0:
+            out.append(np.repeat([[row[0].real, row[0].imag]], n, axis=0))
+            continue
+        q = np.linspace(0.0, total, n, endpoint=False)
+        out.append(np.stack([np.interp(q, arc, row.real), np.interp(q, arc, row.imag)], axis=1))
+    return out
+
+
 def _levels_of_contour(points, n_out: int, harmonics) -> list:
     """``fourier_lowpass(points, h, n_out)`` for every ``h`` of ``harmonics`` (None: only
-    resampled), sharing the resampling and the forward transform between the levels."""
+    resampled), sharing the resampling and the forward transform between the levels and
+    running the inverse transforms and resamplings of the levels together."""
     p = np.asarray(points, np.float64)
     out = [None] * len(harmonics)
-    spectra = {}  # samples m -> (fft coefficients, frequencies)
+    groups = {}  # samples m -> level indices (levels whose m agree share one spectrum)
     for i, h in enumerate(harmonics):
         if h is None:
             out[i] = resample_closed(p, n_out)
-            continue
-        m = max(len(p), 2 * h + 1, n_out)
-        if m not in spectra:
-            z = resample_closed(p, m)
-            spectra[m] = (np.fft.fft(z[:, 0] + 1j * z[:, 1]), np.abs(np.fft.fftfreq(m, d=1.0 / m)))
-        c, k = spectra[m]
-        zs = np.fft.ifft(np.where(k > h, 0.0, c))
-        out[i] = resample_closed(np.stack([zs.real, zs.imag], axis=1), n_out)
+        else:
+            groups.setdefault(max(len(p), 2 * h + 1, n_out), []).append(i)
+    for m, idx in groups.items():
+        z = resample_closed(p, m)
+        c = np.fft.fft(z[:, 0] + 1j * z[:, 1])
+        k = np.abs(np.fft.fftfreq(m, d=1.0 / m))
+        hs = np.array([harmonics[i] for i in idx], float)
+        zs = np.fft.ifft(np.where(k[None, :] > hs[:, None], 0.0, c[None, :]), axis=1)
+        for i, q in zip(idx, _resample_closed_rows(zs, n_out)):
+            out[i] = q
     return out
 
 
