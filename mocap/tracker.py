@@ -899,8 +899,10 @@ class Tracker:
                     break
         M, theta = self._download_pose()
         iou = self._silhouette_iou(masks)
+        centres = self.poser.out.centres.numpy()[0].astype(np.float64)  # posed by that render
         M, theta, iou, sampled, extra = self._sampling_step(masks, M, theta, iou, used, theta_pred)
         info["sampled"] = sampled
+        info["centres"] = None if sampled else centres
         iters += extra
         self._remember(iou_pred, iou, used, theta)
         info.update(iou=iou, prediction_iou=iou_pred, cameras_used=used, iterations=iters,
@@ -1015,11 +1017,13 @@ class Tracker:
                         d = Path(out) / "silhouettes" / cam.name
                         d.mkdir(parents=True, exist_ok=True)
                         cv2.imwrite(str(d / f"{int(f):06d}.png"), m)
-                posed = pose_numpy(model, Mf, thf)
+                centres = info.get("centres")
+                if centres is None:
+                    centres = pose_numpy(model, Mf, thf).centres
                 rec["frames"].append(f)
                 rec["M"].append(Mf)
                 rec["theta"].append(thf)
-                rec["centres"].append(posed.centres)
+                rec["centres"].append(centres)
                 for k in diag:
                     diag[k].append(failed if k == "failed" else info[k])
                 if progress is not None:

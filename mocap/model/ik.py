@@ -36,7 +36,11 @@ __all__ = ["IKError", "IKResult", "Guide", "fit_joint_centres", "scale_model", "
 _DEFAULT_PRIOR = 1e-6  # m^2 per rad^2: one radian away from the previous frame costs as 1 mm
 _TORSO = ("pelvis", "spine", "neck", "l_hip", "r_hip", "l_shoulder", "r_shoulder")
 # centre pairs joined by one rigid bone in every built-in model
-_BONES = (("l_shoulder", "l_elbow"), ("l_elbow", "l_wrist"), ("r_shoulder", "r_elbow"), ("r_elbow", "r_wrist"),
+# pairs of centres whose distance no pose changes (the scale fit). Not the shoulder-elbow
+# pairs: the shoulder centre rides on the clavicle, off the upper arm's pivot, so their
+# distance follows the arm (jumping jacks, arms lowered: 7 % shorter than at rest, which
+# biased the fitted scale of a template-size subject to 0.973 for upper_torso)
+_BONES = (("l_elbow", "l_wrist"), ("r_elbow", "r_wrist"),
           ("l_hip", "l_knee"), ("l_knee", "l_ankle"), ("r_hip", "r_knee"), ("r_knee", "r_ankle"),
           ("l_hip", "r_hip"), ("pelvis", "spine"), ("neck", "head"))
 
