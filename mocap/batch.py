@@ -87,7 +87,11 @@ class BatchTracker:
             raise TrackerError(f"slots must be >= 1, got {slots}")
         # the single-sequence tracker: checks the cameras, holds the model's cut plane,
         # fits first poses and runs the sampling step of one sequence
-        self.one = Tracker(model, cameras, config=config, device=device)
+        # (one model serves every slot: the template's size, no per-sequence scale fit)
+        import dataclasses
+
+        self.one = Tracker(model, cameras, config=dataclasses.replace(config or TrackerConfig(), fit_scale=False),
+                           device=device)
         one = self.one
         self.config, self.model, self.device = one.config, model, one.device
         self.cameras, self.size = one.cameras, one.size

@@ -163,6 +163,21 @@ def test_scale_fit(full_body, rng):
     assert fit.residual_mm[0] < 5.0
 
 
+def test_scale_fit_ignores_one_centre_defined_differently(full_body, rng):
+    """Another system's hip centres 30 % wider apart than the model's leave the scale alone;
+    centres in millimetres (a scale of 1000) warn and keep the model's size."""
+    M, th = _random_pose(full_body, rng, spread=0.2)
+    target = 0.93 * pose(full_body, np.eye(4), th).centres @ M[:3, :3].T + M[:3, 3]
+    names = list(full_body.centre_names)
+    li, ri = names.index("l_hip"), names.index("r_hip")
+    mid = 0.5 * (target[li] + target[ri])
+    target[li], target[ri] = mid + 1.3 * (target[li] - mid), mid + 1.3 * (target[ri] - mid)
+    assert fit_joint_centres(full_body, names, target[None], scale=True).scale == pytest.approx(0.93, rel=0.01)
+    with pytest.warns(UserWarning, match="implausible"):
+        assert fit_joint_centres(full_body, names, 1000 * target[None], scale=True, max_iter=1,
+                                 first_max_iter=1).scale == 1.0
+
+
 def test_rigid_align(rng):
     X = rng.normal(size=(10, 3))
     M = exp_twist(rng.normal(size=6))

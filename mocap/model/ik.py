@@ -259,7 +259,7 @@ def _initial_pose(model, problem, names, target, w):
 
 
 def _fit_scale(model, names, target) -> float:
-    """Uniform scale: least-squares ratio of target to model segment lengths (pairs of
+    """Uniform scale: the median ratio of target to model segment lengths (pairs of
     centres on one bone, which no pose changes)."""
     pos = {n: target[i] for i, n in enumerate(names) if np.all(np.isfinite(target[i]))}
     rest = {n: model.centre_rest[k].astype(np.float64) for k, n in enumerate(model.centre_names)}
@@ -271,7 +271,17 @@ def _fit_scale(model, names, target) -> float:
     if not dt:
         raise IKError(f"scale=True needs both ends of at least one bone among the targets: {_BONES}")
     dt, dm = np.array(dt), np.array(dm)
-    return float(dt @ dm / (dm @ dm))
+    # the median ratio: joint centres from another system (markers, a video keypoint
+    # detector) place some centres differently from this model, and one such pair must
+    # not set the scale of the whole body
+    s = float(np.median(dt / dm))
+    if not 0.7 <= s <= 1.4:
+        import warnings
+
+        warnings.warn(f"fitted body scale {s:.2f} is implausible (bone ratios {np.round(dt / dm, 2).tolist()}); "
+                      "keeping the model's size: check the joint centres' units (metres) and names")
+        return 1.0
+    return s
 
 
 def _solve_frame(model, problem, target, w, M, th, prior, max_iter, tol, rtol):
