@@ -74,7 +74,12 @@ class TrackerConfig:
             than this share (1 - IoU of two consecutive segmentations).
         segment_iterations: level-set iterations per segmentation when ``segment`` is None.
         segment_refine_lambda: shape-term weight of the later segmentation rounds, whose
-            prior (the fitted pose) is close: it keeps low-contrast parts.
+            prior (the fitted pose) is close: it keeps low-contrast parts. Measured (level
+            set from the images, jumping jacks, 2026-12-15), 0.3 -> 1.0: noise background and
+            pixel noise, upper_torso 4.9 -> 3.9 mm (elbow RMS 1.16 / 0.70 -> 0.86 / 0.58
+            deg), full_body 3.3 -> 3.1 mm (2.67 / 0.86 -> 1.63 / 0.82 deg); a lab photo
+            background, full_body 12.1 -> 9.8 mm (8.2 / 10.0 -> 6.8 / 7.7 deg), upper_torso
+            7.0 -> 5.9 mm (0.31 / 6.51 -> 0.45 / 4.93 deg); 3.0 no better.
         segment: a ``SegmentConfig`` for the level set (None: its defaults with
             ``segment_iterations``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
@@ -122,7 +127,7 @@ class TrackerConfig:
     segmentation_rounds: int = 3
     segmentation_tol: float = 0.002
     segment_iterations: int = 40
-    segment_refine_lambda: float = 0.3
+    segment_refine_lambda: float = 1.0
     segment: object = None
     camera_min_iou: float = 0.35
     camera_drop: float = 0.08
