@@ -1143,10 +1143,43 @@ class Tracker:
                 score = float(np.mean(self._silhouette_iou(masks)))
             if score > best[0]:
                 best = (score, M, th)
+        best = self._try_arm_presets(masks, best, images)
         if self.config.fit_scale and given:
             best = self._refine_scale(masks, best)
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
+
+    # arm starts tried besides the rest pose (both shoulders abducted by this many rad): the
+    # first fit from arms lowered can fold an arm that is held out (walking, 6 cameras:
+    # the right arm folded, 140 deg of elbow error), and the sampling step's hypotheses do
+    # not reach a pose that far (its limb search from the folded arm found another fold)
+    ARM_PRESETS = (0.8, 1.6)
+
+    def _try_arm_presets(self, masks, best, images=None):
+        """First-frame fits from ``best`` with both arms abducted (:attr:`ARM_PRESETS`); the
+        fit that agrees best with ``masks`` wins. Returns the best (score, M, theta)."""
+        names = list(self.model.joint_names)
+        arm = [names.index(n) for n in ("l_shoulder_abd", "r_shoulder_abd") if n in names]
+        if not arm:
+            return best
+        lim = np.asarray(self.model.joint_limits, np.float64)
+        limbs, _, _ = self._limbs()
+        arm_joints = [j for limb in limbs if set(arm) & set(limb) for j in limb]
+        cand = best
+        for a in self.ARM_PRESETS:
+            th0 = np.asarray(best[2], np.float64).copy()
+            th0[arm_joints] = np.clip(0.0, lim[arm_joints, 0], lim[arm_joints, 1])  # the arms straight
+            th0[arm] = np.clip(a, lim[arm, 0], lim[arm, 1])
+            if images is None:
+                M, th, info = self.track_frame(best[1], th0, masks=masks)
+                score = float(np.mean(info["iou"]))
+            else:
+                M, th, _ = self.track_frame(best[1], th0, images=images)
+                self._upload_pose(M, th)
+                score = float(np.mean(self._silhouette_iou(masks)))
+            if score > cand[0]:
+                cand = (score, M, th)
+        return cand
 
     def _silhouette_scale(self, masks, M, theta, scales=np.arange(0.80, 1.2001, 0.02)) -> float:
         """The uniform body scale (of the template) whose silhouettes, posed at ``M``,
