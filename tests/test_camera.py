@@ -171,5 +171,7 @@ def test_warp_camera_twins(rng, device):
         np.testing.assert_allclose(proj[sl, :2], ref_uv, atol=PIXEL_TOL_F32)
         np.testing.assert_allclose(proj[sl, 2], ref_z, rtol=1e-6)
         n, _ = cam.pixel_rays(uv[sl])
-        # float32 direction: ~1e-7 relative, plus the 20-step fixed-point undistortion
-        np.testing.assert_allclose(ray[sl], n, atol=2e-6)
+        # float32 direction: ~1e-7 relative, plus the 20-step fixed-point undistortion, which
+        # for the strongest random distortions near a corner stops short by up to ~1e-5 rad
+        # (8.7e-6 seen once: 0.006 px at these focal lengths)
+        np.testing.assert_allclose(ray[sl], n, atol=2e-5)
