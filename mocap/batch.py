@@ -25,13 +25,11 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import warp as wp
 
-from .kernels import correspond as kk
-from .tracker import (FrameHistory, ScheduleGraph, Tracker, TrackerConfig, TrackerError, TrackResult, _resize_mask,
+from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState, _resize_mask,
                       failed_frame_info, predict_pose)
 
 __all__ = ["BatchTracker"]
@@ -62,7 +60,7 @@ class _Slot:
         return self.pos >= len(self.frames)
 
 
-class BatchTracker:
+class BatchTracker(_IcpState):
     """Tracks several sequences seen by the same cameras, ``slots`` at a time.
 
     Args:
@@ -105,6 +103,7 @@ class BatchTracker:
         self.solver = ChainSolver(self.poser, n_problems=B, n_cameras=C, image_capacity=cfg.image_capacity,
                                   rim_capacity=self.rim.capacity, options=cfg.solver)
         self.faces, self.vertex_segment = one.faces, one.vertex_segment
+        self.partial, self.pivot_rest = one.partial, one.pivot_rest
         z = lambda *shape, dtype=wp.float32: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
         self.M_R, self.M_t, self.theta = z(B, dtype=wp.mat33), z(B, dtype=wp.vec3), z(B, J)
         self.M_R_prior, self.M_t_prior, self.theta_prior = z(B, dtype=wp.mat33), z(B, dtype=wp.vec3), z(B, J)
@@ -117,104 +116,25 @@ class BatchTracker:
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
 
-    @staticmethod
-    def _map(fn, items):
-        """``[fn(x) for x in items]``. Host threads were tried here and lost: on the H100
-        machine's 16 cores a batch step took 5.95 s with 16 threads against 3.50 s with one
-        (the per-sequence work is many small NumPy calls that hold the interpreter lock)."""
-        return [fn(x) for x in items]
-
-    # ----------------------------------------------------------------------------------
-    def _upload(self, Ms, thetas):
-        Ms = np.asarray(Ms, np.float64)
-        self.M_R.assign(wp.array(Ms[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=self.device))
-        self.M_t.assign(wp.array(Ms[:, :3, 3].astype(np.float32), dtype=wp.vec3, device=self.device))
-        self.theta.assign(wp.array(np.asarray(thetas, np.float32), dtype=wp.float32, device=self.device))
-
-    def _download(self):
-        R = self.M_R.numpy().astype(np.float64)
-        u, _, vt = np.linalg.svd(R)  # re-orthonormalise the float32 rotations
-        M = np.tile(np.eye(4), (self.slots, 1, 1))
-        M[:, :3, :3] = u @ vt
-        M[:, :3, 3] = self.M_t.numpy()
-        return M, self.theta.numpy().astype(np.float64)
-
-    def _pose_and_render(self):
-        out = self.poser.pose_device(self.M_R, self.M_t, self.theta)
-        self.nb.rasterize(out.vertices, self.faces)
-        self.rim.extract(self.vertex_segment)
-        return out
-
-    def _agreement(self, masks):
-        """(B, C) silhouette agreement of the image masks (B, C, H, W) with the device poses."""
-        self._pose_and_render()
-        self.img_mask.assign(wp.array(np.ascontiguousarray(masks, np.uint8), dtype=wp.uint8, device=self.device))
-        self.overlap.zero_()
-        wp.launch(kk.silhouette_overlap, dim=(self.slots, len(self.cameras), self.size[1]),
-                  inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
-        return self.one._agreement(self.overlap.numpy())
-
-    def _iteration(self):
-        out = self._pose_and_render()
-        rim = self.rim
-        self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
-                         self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
-                         out.R_post, out.t_post, out.solver_axes, out.points, self.one.pivot_rest,
-                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,
-                         self.M_R_prior, self.M_t_prior)
-
-    def iterate(self):
-        """One ICP iteration of every slot: a CUDA-graph replay on CUDA (when enabled)."""
-        if self.device.is_cuda and self.config.cuda_graph:
-            if self._graph is None:
-                self._iteration()  # warm-up outside the capture
-                with wp.ScopedCapture(device=self.device) as cap:
-                    self._iteration()
-                self._graph = cap.graph
-            wp.capture_launch(self._graph)
-        else:
-            self._iteration()
-
     def _icp(self, masks, n_iter, active):
         """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
-        one, cfg = self.one, self.config
-        B, C = self.slots, len(self.cameras)
-        per = self._map(lambda b: one._contour_levels(masks[b] if active[b] else np.zeros_like(masks[b]), n_iter),
-                        range(B))
+        one, B = self.one, self.slots
+        per = [one._contour_levels(masks[b] if active[b] else np.zeros_like(masks[b]), n_iter) for b in range(B)]
         sched, levels = per[0][0], per[0][1]
         pts = np.stack([p[2] for p in per], axis=1)  # (L, B, C, NI, 2)
         cnt = np.stack([p[3] for p in per], axis=1)  # (L, B, C)
         if one.cut is not None:
-            M_now, _ = self._download()
+            M_now, _ = self._download_poses()
             cache = {}
             if one.config.cut_keep_px > 0:  # one batched render and read-back serves every slot
                 out = self._pose_and_render()
                 cache["V"] = out.vertices.numpy().astype(np.float64)
                 cache["fid"] = self.nb.batched["face_id"].numpy()
 
-            def clip(b):
+            for b in np.flatnonzero(active):
                 one._clip_to_model(pts[:, b], cnt[:, b], M=M_now[b],
-                                   render=lambda: (cache["V"][b], cache["fid"][b]))
-
-            self._map(clip, [b for b in range(B) if active[b]])
-        if self.device.is_cuda and cfg.cuda_graph:
-            if self._schedule is None:
-                self._schedule = ScheduleGraph(self, len(dict.fromkeys(cfg.schedule())))
-            self._schedule.run(sched, levels, pts, cnt)
-            return len(sched)
-        current, it = None, 0
-        for it, hmax in enumerate(sched, start=1):
-            li = levels.index(hmax)
-            if li != current:
-                self.img_pts.assign(wp.array(pts[li], dtype=wp.vec2, device=self.device))
-                self.img_count.assign(wp.array(cnt[li], dtype=wp.int32, device=self.device))
-                self.solver.set_image_points(self.dcams, self.img_pts, self.img_count)
-                current = li
-            self.iterate()
-            if self.device.is_cpu and hmax == sched[-1] and it % 3 == 0:
-                if float(self.solver.step_norm.numpy()[active].max()) < cfg.tol:
-                    break
-        return it
+                                   render=lambda b=b: (cache["V"][b], cache["fid"][b]))
+        return self._run_schedule(sched, levels, pts, cnt, active)
 
     def _segment(self, images, live, refine=False):
         """Level-set silhouettes (B, C, H, W) of every slot's cameras in one call (slots x
@@ -245,17 +165,9 @@ class BatchTracker:
     # ----------------------------------------------------------------------------------
     def _read(self, slot, f):
         """Masks (C, H, W) or images (C, H, W[, 3]) of one slot's frame at tracking size."""
-        import cv2
-
-        w, h = self.size
         if slot.use_masks:
-            return np.stack([_resize_mask(m, (w, h)) for m in np.asarray(slot.sequence.masks(f))])
-        imgs = np.asarray(slot.sequence.frame(f))
-        if imgs.shape[0] != len(self.cameras):
-            raise TrackerError(f"got images of {imgs.shape[0]} cameras, the tracker has {len(self.cameras)}")
-        if imgs.shape[1:3] != (h, w):
-            imgs = np.stack([cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in imgs])
-        return imgs
+            return np.stack([_resize_mask(m, self.size) for m in np.asarray(slot.sequence.masks(f))])
+        return self.one._prepare_images(slot.sequence.frame(f))
 
     def _frame(self, slots):
         """Track the next frame of every slot in use (``slots``: list of _Slot or None).
@@ -263,28 +175,18 @@ class BatchTracker:
         (its pose and silhouettes) with zero camera weight, so every launch keeps its shape."""
         one, cfg, model = self.one, self.config, self.model
         B, C = self.slots, len(self.cameras)
-        w, h = self.size
         t0 = time.perf_counter()
         preds = [None] * B
         data = [None] * B
         failed = np.zeros(B, bool)
         active = np.array([s is not None for s in slots])
-        def read(b):
-            s = slots[b]
-            if s is None:
-                return None, None
-            try:
-                return self._read(s, s.frames[s.pos]), None
-            except (OSError, ValueError) as exc:
-                return None, exc
-
-        for b, (d, exc) in zip(range(B), self._map(read, range(B))):
-            s = slots[b]
+        for b, s in enumerate(slots):
             if s is None:
                 continue
             preds[b] = predict_pose(model, s.poses, cfg.velocity_damping) if s.poses else s.start
-            data[b] = d
-            if exc is not None:
+            try:
+                data[b] = self._read(s, s.frames[s.pos])
+            except (OSError, ValueError) as exc:
                 # one unreadable frame must not lose the run: hold the prediction
                 warnings.warn(f"sequence {s.index}, frame {s.frames[s.pos]}: {exc}; holding the predicted pose")
                 failed[b] = True
@@ -301,10 +203,8 @@ class BatchTracker:
                                        f"slots' are {shape}; batch sequences of one image format")
             Mp = np.stack([preds[k][0] for k in src])
             thp = np.stack([preds[k][1] for k in src])
-            self._upload(Mp, thp)
-            self.theta_prior.assign(self.theta)
-            self.M_R_prior.assign(self.M_R)
-            self.M_t_prior.assign(self.M_t)
+            self._upload_poses(Mp, thp)
+            self._set_prediction()
             stack = np.stack([data[k] for k in src])
             if segmenting:
                 images = stack
@@ -313,7 +213,8 @@ class BatchTracker:
                 live &= ~bad
             else:
                 masks = stack
-            iou_pred = self._agreement(masks)
+            self._pose_and_render()
+            iou_pred = self._rendered_agreement(masks)
             used = np.zeros((B, C), bool)
             for b in np.flatnonzero(live):
                 one.history = slots[b].history
@@ -332,8 +233,9 @@ class BatchTracker:
                     masks[ok] = new[ok]
                     if np.all(change < cfg.segmentation_tol):
                         break
-            M, theta = self._download()
-            iou = self._agreement(masks)
+            M, theta = self._download_poses()
+            self._pose_and_render()
+            iou = self._rendered_agreement(masks)
             centres = self.poser.out.centres.numpy().astype(np.float64)  # posed by the agreement's render
             steps = self.solver.step_norm.numpy()
             pairs = self.solver.n_pairs.numpy()
@@ -354,12 +256,11 @@ class BatchTracker:
                 one.history, one._rng = s.history, s.rng
                 if one._wants_sampling(iou[b], used[b]):
                     # the sampling step of this sequence alone, by the single-sequence code
-                    f32 = lambda x, dt: wp.array(np.asarray(x, np.float32)[None], dtype=dt, device=self.device)  # noqa: E731
+                    one._upload_pose(Mp[b], thp[b])
+                    one._set_prediction()
                     one._upload_pose(Mf, thf)
-                    one.theta_prior.assign(f32(thp[b], wp.float32))
-                    one.M_R_prior.assign(f32(Mp[b][:3, :3], wp.mat33))
-                    one.M_t_prior.assign(f32(Mp[b][:3, 3], wp.vec3))
-                    one.cam_weight.assign(f32(used[b], wp.float32))
+                    one.cam_weight.assign(wp.array(used[b][None].astype(np.float32), dtype=wp.float32,
+                                                   device=self.device))
                     Mf, thf, iou[b], sampled, extra = one._sampling_step(masks[b], Mf, thf, iou[b], used[b], thp[b])
                     if sampled:
                         cf = pose_numpy(model, Mf, thf).centres
@@ -455,8 +356,7 @@ class BatchTracker:
                     if isinstance(init, str) and init == "auto":
                         s.start = self.one.auto_initial_pose(s.sequence, s.frames[0])
                     else:
-                        # one model serves every slot: the template's build (no fit_scale)
-                        s.start = self.one.initial_pose(s.sequence, init, s.frames[0], fit_scale=False)
+                        s.start = self.one.initial_pose(s.sequence, init, s.frames[0])
                     slots[b] = s
 
         try:

@@ -357,11 +357,12 @@ class ScheduleGraph:
         self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=self.owner.device))
         self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=self.owner.device))
 
-    def ops(self, sched, levels):
-        """The launches of the schedule (what the graph holds; run eagerly on the CPU in tests)."""
+    def ops(self, sched, levels, stop=None) -> int:
+        """The launches of the schedule (what the graph holds). Eager runs may pass
+        ``stop(iteration, cut_off)``, asked after each iteration; returns iterations run."""
         o = self.owner
-        current = None
-        for h in sched:
+        current, it = None, 0
+        for it, h in enumerate(sched, start=1):
             li = levels.index(h)
             if li != current:
                 wp.copy(o.img_pts, self.pts[li])
@@ -369,6 +370,9 @@ class ScheduleGraph:
                 o.solver.set_image_points(o.dcams, o.img_pts, o.img_count)
                 current = li
             o._iteration()
+            if stop is not None and stop(it, h):
+                break
+        return it
 
     def run(self, sched, levels, pts, cnt):
         """Upload the levels and launch the schedule's graph (captured on first use)."""
@@ -388,7 +392,117 @@ class ScheduleGraph:
         wp.capture_launch(g)
 
 
-class Tracker:
+class _IcpState:
+    """The device state of the silhouette ICP for ``B`` problems and what runs on it, shared
+    by :class:`Tracker` (B = 1) and :class:`~mocap.batch.BatchTracker`. Subclasses set
+    ``config``, ``device``, ``cameras``, ``size``, ``partial``, ``pivot_rest`` and the
+    buffers: ``poser``, ``nb``, ``rim``, ``solver``, ``dcams``, ``faces``,
+    ``vertex_segment``, the poses ``M_R``, ``M_t``, ``theta`` and their priors,
+    ``cam_weight``, ``img_pts``, ``img_count``, ``img_mask``, ``overlap``, and ``_graph``,
+    ``_schedule`` (None)."""
+
+    def _upload_poses(self, Ms, thetas):
+        """Device poses from (B, 4, 4) root motions and (B, J) joint angles."""
+        Ms = np.asarray(Ms, np.float64)
+        self.M_R.assign(wp.array(Ms[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=self.device))
+        self.M_t.assign(wp.array(Ms[:, :3, 3].astype(np.float32), dtype=wp.vec3, device=self.device))
+        self.theta.assign(wp.array(np.asarray(thetas, np.float32), dtype=wp.float32, device=self.device))
+
+    def _download_poses(self):
+        """(B, 4, 4) root motions (float32 rotations re-orthonormalised) and (B, J) angles."""
+        u, _, vt = np.linalg.svd(self.M_R.numpy().astype(np.float64))
+        M = np.tile(np.eye(4), (self.M_R.shape[0], 1, 1))
+        M[:, :3, :3] = u @ vt
+        M[:, :3, 3] = self.M_t.numpy()
+        return M, self.theta.numpy().astype(np.float64)
+
+    def _set_prediction(self):
+        """The device poses become the priors of the frame (temporal prior, root prior)."""
+        self.theta_prior.assign(self.theta)
+        self.M_R_prior.assign(self.M_R)
+        self.M_t_prior.assign(self.M_t)
+
+    def _pose_and_render(self):
+        out = self.poser.pose_device(self.M_R, self.M_t, self.theta)
+        self.nb.rasterize(out.vertices, self.faces)
+        self.rim.extract(self.vertex_segment)
+        return out
+
+    def _rendered_agreement(self, masks) -> np.ndarray:
+        """(B, C) agreement (:meth:`_agreement`) of the image masks (B, C, H, W) with what
+        the node buffer holds; counted on the device, only the counts are read back."""
+        self.img_mask.assign(wp.array(np.ascontiguousarray(masks, np.uint8), dtype=wp.uint8, device=self.device))
+        self.overlap.zero_()
+        wp.launch(kk.silhouette_overlap, dim=(masks.shape[0], len(self.cameras), self.size[1]),
+                  inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
+        return self._agreement(self.overlap.numpy())
+
+    def _agreement(self, counts: np.ndarray) -> np.ndarray:
+        """Silhouette agreement from ``silhouette_overlap`` counts (..., 3): the IoU for a
+        whole-body model; for a partial model (cut below the pelvis or at the waist, whose
+        image silhouette also shows the parts it does not model) the share of the model
+        silhouette inside the image silhouette."""
+        c = np.asarray(counts, np.float64)
+        inter, union, area = c[..., 0], c[..., 1], c[..., 2]
+        denom = (union - area + inter) if self.partial else union
+        return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+
+    def _iteration(self):
+        """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
+        out = self._pose_and_render()
+        rim = self.rim
+        self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
+                         self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
+                         out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest,
+                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,
+                         self.M_R_prior, self.M_t_prior)
+
+    def capture_iteration(self):
+        """Capture one ICP iteration as a CUDA graph (after one eager warm-up iteration, so
+        every buffer exists); later iterations replay it. Returns the graph, or None where
+        Warp cannot capture (CPU device)."""
+        if not self.device.is_cuda:
+            return None
+        if self._graph is None:
+            self._iteration()  # warm-up: allocations and module loads happen outside capture
+            with wp.ScopedCapture(device=self.device) as cap:
+                self._iteration()
+            self._graph = cap.graph
+        return self._graph
+
+    def iterate(self):
+        """Run one ICP iteration: a CUDA-graph replay on CUDA (when enabled), else eager."""
+        if self.device.is_cuda and self.config.cuda_graph:
+            wp.capture_launch(self.capture_iteration())
+        else:
+            self._iteration()
+
+    def schedule_graph(self) -> ScheduleGraph:
+        """The frame's ICP as one CUDA graph (:class:`ScheduleGraph`), made on first use."""
+        if self._schedule is None:
+            self._schedule = ScheduleGraph(self, len(dict.fromkeys(self.config.schedule())))
+        return self._schedule
+
+    def _run_schedule(self, sched, levels, pts, cnt, active) -> int:
+        """The ICP iterations of ``sched`` against the level contours ``pts`` (L, B, C, NI, 2),
+        ``cnt`` (L, B, C): one graph launch on CUDA; elsewhere the same launches eagerly, on
+        the CPU stopped once every ``active`` problem's update is below ``tol`` (checked
+        every third iteration at the last cut-off). Returns the iterations run."""
+        g = self.schedule_graph()
+        if self.device.is_cuda and self.config.cuda_graph:
+            g.run(sched, levels, pts, cnt)
+            return len(sched)
+        g.upload(pts, cnt)
+        last, tol = sched[-1], self.config.tol
+
+        def converged(it, h):
+            return (self.device.is_cpu and h == last and it % 3 == 0
+                    and float(self.solver.step_norm.numpy()[active].max()) < tol)
+
+        return g.ops(sched, levels, converged)
+
+
+class Tracker(_IcpState):
     """Silhouette-based tracker of one body model seen by calibrated cameras.
 
     Args:
@@ -477,29 +591,11 @@ class Tracker:
         if theta.shape != (self.model.n_joints,) or not np.all(np.isfinite(theta)):
             raise TrackerError(f"theta must be {self.model.n_joints} finite joint angles, got shape "
                                f"{theta.shape}; check the initial pose for NaN")
-        self.M_R.assign(wp.array(M[None, :3, :3].astype(np.float32), dtype=wp.mat33, device=self.device))
-        self.M_t.assign(wp.array(M[None, :3, 3].astype(np.float32), dtype=wp.vec3, device=self.device))
-        self.theta.assign(wp.array(theta[None].astype(np.float32), dtype=wp.float32, device=self.device))
+        self._upload_poses(M[None], theta[None])
 
     def _download_pose(self):
-        R = self.M_R.numpy()[0].astype(np.float64)
-        # re-orthonormalise the float32 rotation
-        u, _, vt = np.linalg.svd(R)
-        M = np.eye(4)
-        M[:3, :3] = u @ vt
-        M[:3, 3] = self.M_t.numpy()[0]
-        return M, self.theta.numpy()[0].astype(np.float64)
-
-    def _pose_and_render(self):
-        out = self.poser.pose_device(self.M_R, self.M_t, self.theta)
-        self.nb.rasterize(out.vertices, self.faces)
-        self.rim.extract(self.vertex_segment)
-        return out
-
-    def _set_level(self, pts, counts):
-        self.img_pts.assign(wp.array(pts[None].astype(np.float32), dtype=wp.vec2, device=self.device))
-        self.img_count.assign(wp.array(counts[None].astype(np.int32), dtype=wp.int32, device=self.device))
-        self.solver.set_image_points(self.dcams, self.img_pts, self.img_count)
+        M, theta = self._download_poses()
+        return M[0], theta[0]
 
     def _icp(self, masks, n_iter):
         """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run."""
@@ -507,28 +603,7 @@ class Tracker:
         sched, levels, pts, cnt = self._contour_levels(masks, n_iter)
         if self.cut is not None:
             self._clip_to_model(pts, cnt)
-        if self.device.is_cuda and cfg.cuda_graph:
-            self.schedule_graph().run(sched, levels, pts[:, None], cnt[:, None])
-            return len(sched)
-        current = None
-        is_cpu = self.device.is_cpu
-        it = 0
-        for it, h in enumerate(sched, start=1):
-            li = levels.index(h)
-            if li != current:
-                self._set_level(pts[li], cnt[li])
-                current = li
-            self.iterate()
-            if is_cpu and h == sched[-1] and it % 3 == 0:
-                if float(self.solver.step_norm.numpy()[0]) < cfg.tol:
-                    break
-        return it
-
-    def schedule_graph(self) -> ScheduleGraph:
-        """The frame's ICP as one CUDA graph (:class:`ScheduleGraph`), made on first use."""
-        if self._schedule is None:
-            self._schedule = ScheduleGraph(self, len(dict.fromkeys(self.config.schedule())))
-        return self._schedule
+        return self._run_schedule(sched, levels, pts[:, None], cnt[:, None], [0])
 
     def _contour_levels(self, masks, n_iter):
         """The low-pass schedule of ``n_iter`` ICP iterations, its distinct cut-offs, and the
@@ -613,57 +688,11 @@ class Tracker:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return np.stack([cv2.dilate(p, k) > 0 for p in part])
 
-    def _iteration(self):
-        """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
-        out = self._pose_and_render()
-        rim = self.rim
-        self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
-                         self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
-                         out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest,
-                         self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,
-                         self.M_R_prior, self.M_t_prior)
-
-    def capture_iteration(self):
-        """Capture one ICP iteration as a CUDA graph (after one eager warm-up iteration, so
-        every buffer exists); later iterations replay it. Returns the graph, or None where
-        Warp cannot capture (CPU device)."""
-        if not self.device.is_cuda:
-            return None
-        if self._graph is None:
-            self._iteration()  # warm-up: allocations and module loads happen outside capture
-            with wp.ScopedCapture(device=self.device) as cap:
-                self._iteration()
-            self._graph = cap.graph
-        return self._graph
-
-    def iterate(self):
-        """Run one ICP iteration: a CUDA-graph replay on CUDA (when enabled), else eager."""
-        if self.device.is_cuda and self.config.cuda_graph:
-            wp.capture_launch(self.capture_iteration())
-        else:
-            self._iteration()
-
-    def _agreement(self, counts: np.ndarray) -> np.ndarray:
-        """Silhouette agreement from ``silhouette_overlap`` counts (..., 3): the IoU for a
-        whole-body model; for a partial model (cut below the pelvis or at the waist, whose
-        image silhouette also shows the parts it does not model) the share of the model
-        silhouette inside the image silhouette."""
-        c = np.asarray(counts, np.float64)
-        inter, union, area = c[..., 0], c[..., 1], c[..., 2]
-        denom = (union - area + inter) if self.partial else union
-        return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
-
     def _silhouette_iou(self, masks):
         """(C,) agreement (:meth:`_agreement`) of the image masks (C, H, W) and the model at
         the current device pose; counted on the device, only the counts are read back."""
         self._pose_and_render()
-        self.img_mask.assign(wp.array(np.ascontiguousarray(masks[None], np.uint8), dtype=wp.uint8,
-                                      device=self.device))
-        self.overlap.zero_()
-        w, h = self.size
-        wp.launch(kk.silhouette_overlap, dim=(1, len(self.cameras), h),
-                  inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
-        return self._agreement(self.overlap.numpy()[0])
+        return self._rendered_agreement(masks[None])[0]
 
     def _segment(self, images, refine: bool = False):
         """Image silhouettes by the level set, initialised from (and pulled towards) the
@@ -870,9 +899,7 @@ class Tracker:
         cfg = self.config
         t0 = time.perf_counter()
         self._upload_pose(M_pred, theta_pred)
-        self.theta_prior.assign(self.theta)
-        self.M_R_prior.assign(self.M_R)
-        self.M_t_prior.assign(self.M_t)
+        self._set_prediction()
         C = len(self.cameras)
         w, h = self.size
         info = {"sampled": False}
@@ -989,7 +1016,6 @@ class Tracker:
             raise TrackerError("use_masks=True but the sequence has no masks/ folder")
         M, theta = self.initial_pose(sequence, init, frames[0])
         model = self.model
-        names = list(model.centre_names)
         rec = {k: [] for k in ("frames", "M", "theta", "centres")}
         diag = {k: [] for k in ("iou", "prediction_iou", "pairs", "cameras_used", "iterations",
                                 "step", "sampled", "failed", "seconds")}
@@ -1189,15 +1215,10 @@ class Tracker:
 
         V = pose_numpy(self.template, M, theta).vertices
         t = M[:3, 3]
-        self.img_mask.assign(wp.array(np.ascontiguousarray(masks[None], np.uint8), dtype=wp.uint8, device=self.device))
-        w, h = self.size
         best = (-1.0, 1.0)
         for s in scales:
             self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.faces)
-            self.overlap.zero_()
-            wp.launch(kk.silhouette_overlap, dim=(1, len(self.cameras), h),
-                      inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
-            score = float(np.mean(self._agreement(self.overlap.numpy()[0])))
+            score = float(np.mean(self._rendered_agreement(masks[None])[0]))
             if score > best[0]:
                 best = (score, float(s))
         return best[1]
@@ -1217,10 +1238,10 @@ class Tracker:
         self.set_model(model_best, s_best)
         return best
 
-    def initial_pose(self, sequence, init, frame0, *, fit_scale: bool | None = None):
-        """First-frame pose from ``init`` (see :meth:`track`). From joint centres with
-        ``fit_scale`` (default: the config's), the subject's body scale is fitted too and
-        the tracker switches to the scaled model (:meth:`set_model`)."""
+    def initial_pose(self, sequence, init, frame0):
+        """First-frame pose from ``init`` (see :meth:`track`). From joint centres with the
+        config's ``fit_scale``, the subject's body scale is fitted too and the tracker
+        switches to the scaled model (:meth:`set_model`)."""
         from .model.ik import fit_joint_centres
 
         model = self.model
@@ -1238,8 +1259,7 @@ class Tracker:
             targets = np.stack([np.asarray(init[n], np.float64) for n in names])[None]
             if not np.all(np.isfinite(targets)):
                 raise TrackerError("the initial joint centres contain NaN")
-            fit = self.config.fit_scale if fit_scale is None else fit_scale
-            if fit:
+            if self.config.fit_scale:
                 # scaled from the template, whatever an earlier sequence made of the model
                 ik = fit_joint_centres(self.template, names, targets, scale=True)
                 if abs(ik.scale - 1.0) > self.config.scale_tolerance:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import mocap
+from _sequences import UnreadableMasks
 from mocap.batch import BatchTracker
 from mocap.tracker import Tracker, TrackerConfig, TrackerError, TrackResult
 
@@ -71,22 +72,11 @@ def test_batch_equals_tracking_one_by_one(seq_dir, device, tmp_path):
 
 def test_unreadable_frame_is_held_in_its_slot_only(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
-
-    class Broken:
-        """The same sequence with one unreadable mask file."""
-
-        def __getattr__(self, name):
-            return getattr(seq, name)
-
-        def masks(self, f):
-            if f == 3:
-                raise OSError("masks/cam_01/000003.png: cannot read")
-            return seq.masks(f)
-
+    broken = UnreadableMasks(seq, 3, "masks/cam_01/000003.png: cannot read")
     model = mocap.load_model("full_body")
     bt = BatchTracker(model, seq.cameras, slots=2, config=CFG)
     with pytest.warns(UserWarning, match="frame 3"):
-        res = bt.track([Broken(), seq], frames=[[2, 3, 4], [2, 3, 4]])
+        res = bt.track([broken, seq], frames=[[2, 3, 4], [2, 3, 4]])
     assert res[0].diagnostics["failed"].tolist() == [False, True, False]
     assert not res[1].diagnostics["failed"].any()
     # the held frame keeps the prediction; the next frame tracks again

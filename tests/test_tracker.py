@@ -5,6 +5,7 @@ import pytest
 import warp as wp
 
 import mocap
+from _sequences import UnreadableMasks
 from mocap.model import pose
 from mocap.tracker import Tracker, TrackerConfig, TrackerError, TrackResult
 
@@ -118,8 +119,8 @@ def test_icp_iteration_captures_as_cuda_graph(seq_dir):
 
 
 def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
-    """What the frame's CUDA graph holds (level copies, rays, iterations), run eagerly, equals
-    the host loop over the schedule."""
+    """What the frame's CUDA graph holds (level copies, rays, iterations), launched on its
+    own, equals the frame's ICP (``_icp``: the same launches with the CPU's stop test)."""
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
     cfg = TrackerConfig(iterations=12, tol=0.0, sampling=False, cuda_graph=False)
@@ -173,20 +174,10 @@ def test_interrupted_run_keeps_finished_frames(seq_dir, tmp_path):
 
 def test_unreadable_frame_is_held_and_the_run_goes_on(seq_dir, tmp_path):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
-
-    class Truncated:
-        def __getattr__(self, name):
-            return getattr(seq, name)
-
-        def masks(self, k):
-            if k == 1:
-                raise OSError("cannot read masks/cam_02/000001.png")
-            return seq.masks(k)
-
     model = mocap.load_model("upper_torso")
     tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=5, sampling=False), device="cpu")
     with pytest.warns(UserWarning, match="frame 1"):
-        res = tr.track(Truncated(), out=tmp_path / "out")
+        res = tr.track(UnreadableMasks(seq, 1, "cannot read masks/cam_02/000001.png"), out=tmp_path / "out")
     assert res.diagnostics["failed"].tolist() == [False, True, False, False]
     assert res.summary()["frames_failed"] == [1]
 
