@@ -383,8 +383,8 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
                 p, bi, pr, out = sets[k[0] % n_sets]
                 k[0] += 1
                 wp.launch(K.evolve_step, dim=(C, H, (W + run_len - 1) // run_len),
-                          inputs=[p, bi, state.log_p, pr, cfg.dt, cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda,
-                                  bnd, run_len], outputs=[out], device=d)
+                          inputs=[p, bi, state.log_p, pr, state.bg, 0, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
+                                  cfg.shape_lambda, bnd, run_len], outputs=[out], device=d)
 
             t = time_call(step, device=d, repeats=50 if cuda else 10)
             nbytes = C * H * W * (24 * frac + 8 * (1 - frac))

@@ -319,12 +319,37 @@ def hist_log_density(
     log_p[cam, region, b] = wp.log(p)
 
 
+@wp.func
+def log_p2(
+    log_p: wp.array3d(dtype=wp.float32),
+    bg: wp.array3d(dtype=wp.vec2),
+    use_bg: int,
+    cam: int,
+    row: int,
+    col: int,
+    b: int,
+) -> float:
+    """log p2 of a pixel: the background histogram's, or with a per-pixel background model
+    (``use_bg``) the mixture ``log(exp(bg.x) + exp(bg.y + log p2_hist))``, where ``bg.x`` is
+    the log of the model's weighted probability of the pixel's colour bin and ``bg.y`` the
+    log of the histogram's share (0 where the model has no estimate: the histogram alone)."""
+    lp2 = log_p[cam, 1, b]
+    if use_bg != 0:
+        t = bg[cam, row, col]
+        h = lp2 + t[1]
+        m = wp.max(t[0], h)
+        lp2 = m + wp.log(wp.exp(t[0] - m) + wp.exp(h - m))
+    return lp2
+
+
 @wp.kernel
 def evolve_step(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
     log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance of the prior mask
+    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W) per-pixel background model terms (see log_p2)
+    use_bg: int,  # 1: p2 mixes in the per-pixel background model
     dt: float,  # time step
     nu: float,  # curvature weight of (4.19)
     eps: float,  # Heaviside width, pixels
@@ -356,7 +381,8 @@ def evolve_step(
             phi_out[cam, row, col] = p
             continue
         b = bin_index[cam, row, col]
-        ratio = wp.clamp(log_p[cam, 0, b] - log_p[cam, 1, b], -clip, clip)
+        lp2 = log_p2(log_p, bg, use_bg, cam, row, col, b)
+        ratio = wp.clamp(log_p[cam, 0, b] - lp2, -clip, clip)
         force = ratio + nu * curvature(phi, cam, row, col, 1.0)
         if shape_lambda > 0.0:
             force += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
@@ -369,6 +395,8 @@ def energy_terms(
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
     log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W), as in evolve_step
+    use_bg: int,
     nu: float,
     eps: float,
     clip: float,
@@ -382,7 +410,7 @@ def energy_terms(
     cam, row, col = wp.tid()
     p = phi[cam, row, col]
     b = bin_index[cam, row, col]
-    lp2 = log_p[cam, 1, b]
+    lp2 = log_p2(log_p, bg, use_bg, cam, row, col, b)
     ratio = wp.clamp(log_p[cam, 0, b] - lp2, -clip, clip)
     hp = heaviside(p, eps)
     fx = 0.5 * (clamp_phi(phi, cam, row, col + 1) - clamp_phi(phi, cam, row, col - 1))

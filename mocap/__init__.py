@@ -28,6 +28,8 @@ _EXPORTS = {
     "SequenceError": "mocap.sequence",
     "Segmenter": "mocap.segment",
     "SegmentConfig": "mocap.segment",
+    "BackgroundModel": "mocap.background",
+    "BackgroundError": "mocap.background",
     "Tracker": "mocap.tracker",
     "BatchTracker": "mocap.batch",
     "TrackerConfig": "mocap.tracker",

@@ -128,6 +128,8 @@ def synth(
     blur: float = typer.Option(0.0, help="Gaussian blur sigma, pixels."),
     flicker: float = typer.Option(0.0, help="Brightness flicker, relative gain amplitude."),
     corrupt: float = typer.Option(0.0, help="Fraction of corrupted images (paper Fig. 33)."),
+    empty_frames: int = typer.Option(0, help="Also write this many images of the empty scene per camera "
+                                     "(background/<cam>/), as a lab records before a session."),
     seed: int = typer.Option(0, help="Random seed (the sequence is reproducible from it)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
 ):
@@ -139,7 +141,7 @@ def synth(
         res = synthesize(out, bvh=bvh, model=model, resolution=resolution, n_cameras=cameras,
                          radius=radius, size=(width, height), fps=fps, frames=frames,
                          background=background, noise=noise, blur=blur, flicker=flicker,
-                         corrupt_fraction=corrupt, seed=seed)
+                         corrupt_fraction=corrupt, empty_frames=empty_frames, seed=seed)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     log.info(f"wrote {res.n_frames} frames x {len(res.cameras)} cameras to {res.path}")

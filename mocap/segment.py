@@ -47,7 +47,13 @@ Additions to the paper:
 - the log ratio is clipped to +-``clip`` nats so that one step moves the contour by at most
   ``dt * clip / (pi * eps)`` pixels;
 - a stopping rule: every ``check_every`` iterations, stop once at most ``tol`` times the
-  contour length of pixels changed side in every camera.
+  contour length of pixels changed side in every camera;
+- optionally a per-pixel background model of the static cameras mixed into p2
+  (:mod:`mocap.background`, ``segment(..., background=)``): learnt from images of the empty
+  scene or, while tracking, from the pixels away from the person. Measured on a lab photo
+  behind the rendered subject (frame 6 of the jumping jacks, pixel noise 8, 40 iterations):
+  initialised from the previous frame's true mask, IoU 0.956 -> 0.982 with three empty-scene
+  images; from the true mask dilated by 10 px at 150 iterations, 0.78 -> 0.935.
 
 Degenerate inputs. An empty or full initial mask raises :class:`SegmentError` in
 :meth:`Segmenter.segment` (there is no second region to estimate a density from); on the
@@ -259,6 +265,8 @@ class SegmentState:
         self.mask = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self._labels = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self.counts = wp.zeros((C, 2), dtype=wp.int32, device=dev)
+        self.bg = wp.zeros(self.shape, dtype=wp.vec2, device=dev)
+        self.use_background = 0
         self.energy = wp.zeros((config.iterations, C), dtype=wp.float32, device=dev)
         self._taps = None
         if config.hist_sigma > 0.0:
@@ -300,6 +308,19 @@ class SegmentState:
                   device=self.device)
         self.energy.zero_()
         self.iteration = 0
+
+    def set_background(self, terms: wp.array | None):
+        """Mix a per-pixel background model into p2 (``terms``: (C, H, W) vec2 Warp array, as
+        :meth:`mocap.background.BackgroundModel.terms` computes them), or back to the
+        histograms alone (None)."""
+        if terms is None:
+            self.use_background = 0
+            return
+        if tuple(terms.shape) != self.shape or terms.dtype != wp.vec2:
+            raise SegmentError(f"background terms of shape {tuple(terms.shape)} and dtype {terms.dtype}; "
+                               f"expected {self.shape} vec2")
+        wp.copy(self.bg, terms)
+        self.use_background = 1
 
     def set_prior(self, mask: wp.array):
         """Shape prior of the shape term: the signed distance of ``mask`` ((C, H, W) uint8)."""
@@ -419,8 +440,8 @@ class SegmentState:
         wp.launch(
             K.evolve_step,
             dim=self._run_dim,
-            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
-                    cfg.shape_lambda, self.band, self._run],
+            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.dt,
+                    cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda, self.band, self._run],
             outputs=[self._phi_tmp],
             device=self.device,
         )
@@ -431,8 +452,8 @@ class SegmentState:
         wp.launch(
             K.energy_terms,
             dim=self.shape,
-            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, cfg.nu, cfg.eps, cfg.clip,
-                    cfg.shape_lambda, row],
+            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.nu,
+                    cfg.eps, cfg.clip, cfg.shape_lambda, row],
             outputs=[self.energy],
             device=self.device,
         )
@@ -488,10 +509,13 @@ class Segmenter:
         """Preallocated device state for C cameras of H x W pixels, ``channels`` 3 (RGB) or 1."""
         return SegmentState(self.config, int(cameras), int(height), int(width), int(channels), self.device)
 
-    def segment(self, images, init_masks, *, prior_masks=None, extended_output: bool = False) -> SegmentResult:
+    def segment(self, images, init_masks, *, prior_masks=None, background=None,
+                extended_output: bool = False) -> SegmentResult:
         """Segment ``images`` ((C, H, W, 3) RGB or (C, H, W) grey, uint8) starting from
         ``init_masks`` ((C, H, W), nonzero = person). ``prior_masks`` (same shape) is the
-        shape prior of the shape term; by default the initial masks. Cameras of different
+        shape prior of the shape term; by default the initial masks. ``background``: a
+        :class:`mocap.background.BackgroundModel` of these cameras mixed into p2 where it
+        has learnt the background (None: the histograms alone). Cameras of different
         sizes must be padded to one size by the caller."""
         images = np.asarray(images)
         if images.dtype != np.uint8:
@@ -522,6 +546,13 @@ class Segmenter:
         if prior_masks is not None:
             state.set_prior(wp.array(self._as_mask(prior_masks, shape, "prior_masks"), dtype=wp.uint8, device=dev))
         cfg = self.config
+        terms = None
+        if background is not None:
+            if tuple(background.shape) != tuple(shape) or background.channels != channels:
+                raise SegmentError(f"background model of {background.shape} x {background.channels} channels for "
+                                   f"images of {tuple(shape)} x {channels}")
+            terms = background.terms(images, cfg.bins)
+        state.set_background(None if terms is None else wp.array(terms, dtype=wp.vec2, device=dev))
         done = 0
         converged = False
         while done < cfg.iterations:

@@ -6,6 +6,7 @@
       calibration.toml          # or one *.toml, or EasyMocap intri.yml + extri.yml
       images/<cam>/000000.png   # or videos/<cam>.mp4 (any container OpenCV reads)
       masks/<cam>/000000.png    # optional silhouettes, 0 / 255
+      background/<cam>/0.png    # optional: images of the empty scene (a per-pixel background model)
       ground_truth/joints.csv   # optional: frame,joint,x,y,z (metres, world)
       ground_truth/angles.csv   # optional: frame,<angle columns> (degrees)
       meta.json                 # optional: fps, frame count, notes
@@ -265,6 +266,32 @@ class Sequence:
             return None
         out = [_fit(src.read(n, gray=True), fit) for src, fit in zip(self._mask_sources, self._fit_masks)]
         return np.where(np.stack(out) > 127, 255, 0).astype(np.uint8)
+
+    def background_images(self, max_images: int = 10) -> np.ndarray | None:
+        """Images of the empty scene from ``background/<cam>/`` (recorded before or after
+        the session with the same cameras): (N, C, H, W, 3) uint8 RGB with N the smallest
+        count over the cameras (at most ``max_images``), or None without that folder."""
+        found = _find_sources(self.path, "background", self.camera_names, "background", strict_extra=False)
+        if not found:
+            return None
+        missing = [n for n in self.camera_names if n not in found]
+        if missing:
+            raise SequenceError(f"{self.path}: background/ has no folder for camera(s) {missing}; give every "
+                                "camera images of the empty scene, or remove background/")
+        srcs = [_open_source(n, found[n], "background") for n in self.camera_names]
+        try:
+            n = min(min(s.count for s in srcs), int(max_images))
+            out = []
+            for i in range(n):
+                imgs = []
+                for cam, src in zip(self.cameras, srcs):
+                    img = src.read(i)
+                    imgs.append(_fit(img, _fit_plan(cam, img.shape[:2], "background images")))
+                out.append(np.stack(imgs))
+        finally:
+            for s in srcs:
+                s.close()
+        return np.stack(out)
 
     def __iter__(self):
         """Yields the images (C, H, W, 3) of every selected frame in order."""

@@ -182,6 +182,20 @@ def _vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
 
 
+def _camera_variants(img, t: int, c: int, seed: int, flicker: float, blur: float, noise: float) -> np.ndarray:
+    """(H, W, 3) uint8 of a rendered (H, W, 3) [0, 1] image of camera ``c`` at frame ``t``
+    with the sequence's flicker, blur and pixel noise (seeded by frame and camera)."""
+    if flicker > 0:
+        g = np.random.default_rng((seed, _FLICKER, t, c)).uniform(-1.0, 1.0)
+        img = img * (1.0 + flicker * g)
+    img = np.clip(img * 255.0, 0, 255)
+    if blur > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    if noise > 0:
+        img = img + np.random.default_rng((seed, _NOISE, t, c)).normal(0.0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
 def render_images(buffers, cams, V, F, face_albedo, backgrounds) -> np.ndarray:
     """Shade a rasterised frame: (C, H, W, 3) float RGB in [0, 1].
 
@@ -302,6 +316,7 @@ def synthesize(
     flicker: float = 0.0,
     corrupt_fraction: float = 0.0,
     corrupt_masks: bool = False,
+    empty_frames: int = 0,
     seed: int = 0,
     device="cpu",
 ) -> SynthResult:
@@ -321,6 +336,9 @@ def synthesize(
         colours: "clothes", "segments" or "skin".
         noise (grey levels), blur (px), flicker (relative gain), corrupt_fraction (0..1),
             corrupt_masks: image variants (module docstring).
+        empty_frames: also write this many images of the empty scene per camera to
+            ``background/<cam>/`` (same background, flicker, blur and noise, other draws),
+            as a lab records before a session (``mocap.background``).
         seed: seeds every random draw.
         device: Warp device for rasterisation.
     """
@@ -389,16 +407,7 @@ def synthesize(
         rgb = render_images(bufs, cams, V32.astype(float), faces, face_albedo, backgrounds)
         masks = np.where(bufs.face_id >= 0, 255, 0).astype(np.uint8)
         for c, cam in enumerate(cams):
-            img = rgb[c]
-            if flicker > 0:
-                g = np.random.default_rng((seed, _FLICKER, t, c)).uniform(-1.0, 1.0)
-                img = img * (1.0 + flicker * g)
-            img = np.clip(img * 255.0, 0, 255)
-            if blur > 0:
-                img = cv2.GaussianBlur(img, (0, 0), blur)
-            if noise > 0:
-                img = img + np.random.default_rng((seed, _NOISE, t, c)).normal(0.0, noise, img.shape)
-            img8 = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            img8 = _camera_variants(rgb[c], t, c, seed, flicker, blur, noise)
             mask8 = masks[c]
             if (t, c) in bad:
                 rng = np.random.default_rng((seed, _CORRUPT, t, c))
@@ -409,6 +418,14 @@ def synthesize(
                 corrupted.append({"frame": t, "camera": cam.name, "kinds": kinds})
             cv2.imwrite(str(out / "images" / cam.name / f"{t:06d}.png"), img8[..., ::-1])
             cv2.imwrite(str(out / "masks" / cam.name / f"{t:06d}.png"), mask8)
+
+    for k in range(int(empty_frames)):
+        for c, cam in enumerate(cams):
+            d = out / "background" / cam.name
+            d.mkdir(parents=True, exist_ok=True)
+            # frame numbers past any sequence's give the empty images their own noise draws
+            img8 = _camera_variants(backgrounds[c], 1_000_000 + k, c, seed, flicker, blur, noise)
+            cv2.imwrite(str(d / f"{k:06d}.png"), img8[..., ::-1])
 
     joints = {n: centres[:, j] for j, n in enumerate(names)}
     write_joints_csv(out / "ground_truth" / "joints.csv", joints)
@@ -431,7 +448,8 @@ def synthesize(
         "seed": int(seed),
         "variants": {"background": str(background), "colours": colours, "noise": float(noise),
                      "blur": float(blur), "flicker": float(flicker),
-                     "corrupt_fraction": float(corrupt_fraction), "corrupt_masks": bool(corrupt_masks)},
+                     "corrupt_fraction": float(corrupt_fraction), "corrupt_masks": bool(corrupt_masks),
+                     "empty_frames": int(empty_frames)},
         "corrupted": corrupted,
         "notes": "synthetic: masks are the model's rasterised silhouettes at pixel centres"
                  + ("" if not corrupt_masks else "; masks of corrupted images are corrupted too"),

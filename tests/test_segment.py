@@ -82,11 +82,20 @@ def ref_log_density(bin_index, phi, bins, n_bins, sigma, floor, colour, margin, 
     return np.log(p)
 
 
-def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, band=0.0):
+def ref_log_p2(log_p, bin_index, bg):
+    C = bin_index.shape[0]
+    cam = np.arange(C)[:, None, None]
+    lp2 = log_p[cam, 1, bin_index]
+    if bg is None:
+        return lp2
+    return np.logaddexp(bg[..., 0].astype(np.float64), lp2 + bg[..., 1])
+
+
+def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, band=0.0, bg=None):
     phi64 = phi.astype(np.float64)
     C = phi.shape[0]
     cam = np.arange(C)[:, None, None]
-    ratio = np.clip(log_p[cam, 0, bin_index] - log_p[cam, 1, bin_index], -clip, clip)
+    ratio = np.clip(log_p[cam, 0, bin_index] - ref_log_p2(log_p, bin_index, bg), -clip, clip)
     force = ratio + nu * ref_curvature(phi)
     if lam > 0:
         force += np.clip(lam * prior_phi, -clip, clip)
@@ -94,11 +103,11 @@ def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, ba
     return np.where((band > 0) & (np.abs(phi64) > band), phi64, out)
 
 
-def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam):
+def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam, bg=None):
     phi64 = phi.astype(np.float64)
     C = phi.shape[0]
     cam = np.arange(C)[:, None, None]
-    lp2 = log_p[cam, 1, bin_index]
+    lp2 = ref_log_p2(log_p, bin_index, bg)
     ratio = np.clip(log_p[cam, 0, bin_index] - lp2, -clip, clip)
     p = _pad(phi64)
     fx = 0.5 * (p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
@@ -201,6 +210,16 @@ def _scene(rng, C, H, W, grey=False, noise=12.0):
     return img, truth
 
 
+def _background_terms(rng, C, H, W):
+    """Per-pixel background terms (C, H, W, 2) as BackgroundModel.terms makes them: learnt
+    pixels with a log probability and log(1 - w), the others -1e4 and 0."""
+    bg = np.zeros((C, H, W, 2), np.float32)
+    learnt = rng.random((C, H, W)) < 0.7
+    bg[..., 0] = np.where(learnt, rng.uniform(-12.0, -1.0, (C, H, W)), -1.0e4)
+    bg[..., 1] = np.where(learnt, math.log(0.5), 0.0)
+    return bg
+
+
 def _iou(a, b):
     a, b = a.astype(bool), b.astype(bool)
     return (a & b).sum() / max((a | b).sum(), 1)
@@ -220,11 +239,13 @@ def test_evolve_step_matches_numpy(device, rng):
     bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
     log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
     dt, nu, eps, clip, lam = 0.8, 0.7, 1.5, 3.0, 0.4
+    bg = _background_terms(rng, C, H, W)
     # one pixel per thread, and row segments per thread (8 does not divide W = 30); without
-    # and with a narrow band (1.5 px leaves most pixels of the random blobs outside it)
-    for run, band in ((1, 0.0), (8, 0.0), (1, 1.5), (8, 1.5)):
+    # and with a narrow band (1.5 px leaves most pixels of the random blobs outside it);
+    # without and with a per-pixel background model in p2
+    for run, band, use_bg in ((1, 0.0, 0), (8, 0.0, 0), (1, 1.5, 0), (8, 1.5, 0), (1, 0.0, 1), (8, 1.5, 1)):
         ref = ref_evolve_step(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), dt, nu, eps,
-                              clip, lam, band)
+                              clip, lam, band, bg if use_bg else None)
         if band:
             assert 0.2 < np.mean(np.abs(phi) > band) < 0.9
         out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
@@ -232,7 +253,8 @@ def test_evolve_step_matches_numpy(device, rng):
             K.evolve_step,
             dim=(C, H, (W + run - 1) // run),
             inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                    wp.array(prior, device=device), dt, nu, eps, clip, lam, band, run],
+                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, dt, nu, eps,
+                    clip, lam, band, run],
             outputs=[out],
             device=device,
         )
@@ -265,19 +287,23 @@ def test_energy_matches_numpy(device, rng):
     bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
     log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
     nu, eps, clip, lam = 0.9, 1.2, 2.5, 0.3
-    energy = wp.zeros((3, C), dtype=wp.float32, device=device)
-    wp.launch(
-        K.energy_terms,
-        dim=(C, H, W),
-        inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                wp.array(prior, device=device), nu, eps, clip, lam, 1],
-        outputs=[energy],
-        device=device,
-    )
-    e = energy.numpy()
-    ref = ref_energy(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), nu, eps, clip, lam)
-    np.testing.assert_allclose(e[1], ref, rtol=_ENERGY_RTOL)
-    np.testing.assert_array_equal(e[[0, 2]], 0.0)
+    bg = _background_terms(rng, C, H, W)
+    for use_bg in (0, 1):
+        energy = wp.zeros((3, C), dtype=wp.float32, device=device)
+        wp.launch(
+            K.energy_terms,
+            dim=(C, H, W),
+            inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
+                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, nu, eps, clip,
+                    lam, 1],
+            outputs=[energy],
+            device=device,
+        )
+        e = energy.numpy()
+        ref = ref_energy(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), nu, eps, clip, lam,
+                         bg if use_bg else None)
+        np.testing.assert_allclose(e[1], ref, rtol=_ENERGY_RTOL)
+        np.testing.assert_array_equal(e[[0, 2]], 0.0)
 
 
 def test_signed_distance_matches_jump_flooding_reference(device, rng):

@@ -15,7 +15,7 @@ from mocap.calibration import load_calibration
 from mocap.model import load_model, pose
 from mocap.render import NodeBuffer
 from mocap.evaluate import anatomical_angles, read_angles_csv, read_joints_csv
-from mocap.sequence import open_sequence
+from mocap.sequence import SequenceError, open_sequence
 from mocap.synth import SynthError, synthesize
 
 BVH = Path(__file__).resolve().parents[1] / "mocap" / "data" / "cmu_14_14_jumping_jacks.bvh"
@@ -172,3 +172,24 @@ def test_bad_options_raise(tmp_path):
         synthesize(tmp_path / "x", motion=motion, model=model, background="nothing-here")
     with pytest.raises(SynthError, match="motion must be"):
         synthesize(tmp_path / "x", motion=(motion[0], motion[1][:, :3]), model=model)
+
+
+def test_empty_frames_show_the_background(tmp_path):
+    model = load_model("upper_torso", resolution="paper")
+    motion = _arm_motion(model)
+    res = synthesize(tmp_path / "e", motion=motion, model=model, n_cameras=2, size=(96, 72), seed=3,
+                     background="noise", noise=4.0, empty_frames=2)
+    seq = open_sequence(res.path, use_masks=True)
+    empty = seq.background_images()
+    assert empty.shape == (2, 2, 72, 96, 3) and empty.dtype == np.uint8
+    frame, person = seq.frame(1).astype(float), seq.masks(1) > 0
+    diff = np.abs(empty[0].astype(float) - frame).max(axis=-1)
+    # the same background where the person is not (pixel noise 4 only), not where they are
+    assert np.median(diff[~person]) < 12 and np.median(diff[person]) > 20
+    assert not np.array_equal(empty[0], empty[1])  # their own noise draws
+    assert open_sequence(tmp_path / "e").background_images(max_images=1).shape[0] == 1
+    # a camera without empty-scene images is named
+    import shutil
+    shutil.rmtree(res.path / "background" / "cam_02")
+    with pytest.raises(SequenceError, match="cam_02"):
+        open_sequence(res.path).background_images()

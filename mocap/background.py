@@ -1,0 +1,138 @@
+"""A per-pixel background model of static cameras, learnt while tracking.
+
+The region statistics of the level set (section 4.1) describe the background by one colour
+histogram per camera: where the person wears a colour that also occurs in the room (a blue
+shirt in front of blue mats, dark trousers in front of a black treadmill) log p1/p2 is ~0
+and the contour goes astray. A lab's cameras do not move, so the background behind each
+pixel is the same in every frame and can be learnt: every pixel that is clearly away from
+the person in a tracked frame (outside the union of the segmented and the model's
+silhouettes, grown by ``margin_px``) updates a running mean of its colour. Where the model
+has seen a pixel ``min_count`` times, the level set's background density p2 becomes the
+mixture
+
+    p2(x) = w N(I(x); B(x), sigma^2 (1 + 1/n(x))) |bin| + (1 - w) p2_hist(I(x))
+
+(``w`` = ``weight``, ``|bin|`` the volume of a histogram bin, so that both parts are
+probabilities of the pixel's colour bin; the 1/n(x) term is the uncertainty of a mean of
+n(x) observations): a pixel that looks like its own background is background even when its
+colour also occurs on the person, and one that does not falls back to the histogram. The
+camera noise ``sigma`` is estimated per camera from the residuals of the learnt pixels
+(1.4826 times their median absolute deviation). Pixels the person never leaves (a subject
+standing still) are never learnt and keep the histogram alone, so the model cannot turn a
+still person into background, unlike a temporal median of the frames.
+
+The same model takes images of the empty scene (:meth:`BackgroundModel.add_empty`), which
+many labs record before a session.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+__all__ = ["BackgroundModel", "BackgroundError"]
+
+
+class BackgroundError(ValueError):
+    """Images or masks that do not fit the background model."""
+
+
+class BackgroundModel:
+    """Running per-pixel background colours of C static cameras of H x W pixels.
+
+    Args:
+        cameras, height, width: the image layout; ``channels`` 3 (RGB) or 1 (grey).
+        margin_px: pixels around the person's silhouettes that are not learnt (the model's
+            pose and the segmentation may be off by a few pixels).
+        min_count: observations of a pixel before its background colour is used.
+        max_count: the running mean weighs a new observation at least 1 / max_count, so the
+            model follows slow changes of light.
+        weight: mixture weight ``w`` of the per-pixel model in p2 (0 < w < 1).
+        min_sigma: lower bound of the estimated camera noise, grey levels.
+    """
+
+    def __init__(self, cameras: int, height: int, width: int, channels: int = 3, *, margin_px: float = 15.0,
+                 min_count: int = 3, max_count: int = 30, weight: float = 0.5, min_sigma: float = 3.0):
+        if channels not in (1, 3):
+            raise BackgroundError(f"channels = {channels}; images must be grey (1) or RGB (3)")
+        if not 0.0 < weight < 1.0:
+            raise BackgroundError(f"weight = {weight}; it must lie in (0, 1)")
+        if int(min_count) < 1 or int(max_count) < int(min_count):
+            raise BackgroundError(f"min_count = {min_count}, max_count = {max_count}; need 1 <= min_count <= max_count")
+        self.shape = (int(cameras), int(height), int(width))
+        self.channels = int(channels)
+        self.margin_px = float(margin_px)
+        self.min_count = int(min_count)
+        self.max_count = int(max_count)
+        self.weight = float(weight)
+        self.min_sigma = float(min_sigma)
+        C, H, W = self.shape
+        self.mean = np.zeros((C, H, W, self.channels), np.float32)
+        self.count = np.zeros((C, H, W), np.int32)
+        self.sigma = np.full(C, 8.0, np.float32)  # until estimated from learnt pixels
+
+    def _images(self, images) -> np.ndarray:
+        a = np.asarray(images)
+        C, H, W = self.shape
+        want = (C, H, W, 3) if self.channels == 3 else (C, H, W)
+        if a.shape != want:
+            raise BackgroundError(f"images of shape {a.shape}; this background model holds {want}")
+        a = a.astype(np.float32)
+        return a if self.channels == 3 else a[..., None]
+
+    @property
+    def learnt(self) -> np.ndarray:
+        """(C, H, W) bool: pixels whose background colour is used."""
+        return self.count >= self.min_count
+
+    def update(self, images, person=None) -> None:
+        """Learn from ``images`` ((C, H, W, 3) or (C, H, W) uint8) every pixel farther than
+        ``margin_px`` from ``person`` ((C, H, W), nonzero = the person's silhouettes; None:
+        the whole image is background, as in :meth:`add_empty`)."""
+        img = self._images(images)
+        C, H, W = self.shape
+        if person is None:
+            free = np.ones(self.shape, bool)
+        else:
+            p = np.asarray(person)
+            if p.shape != self.shape:
+                raise BackgroundError(f"person masks of shape {p.shape}; expected {self.shape}")
+            r = max(int(math.ceil(self.margin_px)), 0)
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            free = np.stack([cv2.dilate((p[c] != 0).astype(np.uint8), k) == 0 for c in range(C)])
+        # camera noise from the residuals of pixels learnt before this frame
+        known = free & self.learnt
+        resid = np.abs(img - self.mean)
+        for c in range(C):
+            if known[c].sum() >= 500:
+                mad = float(np.median(resid[c][known[c]]))
+                self.sigma[c] = max(self.min_sigma, 1.4826 * mad)
+        n = np.minimum(self.count + free, self.max_count)
+        rate = np.where(free, 1.0 / np.maximum(n, 1), 0.0).astype(np.float32)[..., None]
+        self.mean += rate * (img - self.mean)
+        self.count = np.where(free, n, self.count).astype(np.int32)
+
+    def add_empty(self, images) -> None:
+        """Learn from images of the empty scene (no person in view)."""
+        self.update(images, None)
+
+    def terms(self, images, bins: int) -> np.ndarray | None:
+        """(C, H, W, 2) float32 per-pixel terms of the level set's p2 for ``images`` with
+        ``bins`` histogram bins per channel (``mocap.kernels.levelset.log_p2``): the log of
+        ``w`` times the model's probability of the pixel's colour bin, and log(1 - w); -1e4
+        and 0 where the pixel is not learnt. None when no pixel is learnt yet."""
+        learnt = self.learnt
+        if not learnt.any():
+            return None
+        img = self._images(images)
+        ch = self.channels
+        var = (self.sigma[:, None, None] ** 2) * (1.0 + 1.0 / np.maximum(self.count, 1))
+        d2 = np.sum((img - self.mean) ** 2, axis=-1)
+        log_bin = ch * math.log(256.0 / float(bins))
+        lg = (math.log(self.weight) + log_bin - 0.5 * ch * np.log(2.0 * math.pi * var) - 0.5 * d2 / var)
+        out = np.empty(self.shape + (2,), np.float32)
+        out[..., 0] = np.where(learnt, lg, -1.0e4)
+        out[..., 1] = np.where(learnt, math.log(1.0 - self.weight), 0.0)
+        return out

@@ -1,0 +1,104 @@
+"""The per-pixel background model (mocap.background) and its use in the level set."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from mocap.background import BackgroundError, BackgroundModel
+from mocap.segment import SegmentConfig, SegmentError, Segmenter
+
+
+def _camouflage_scene(rng, C=2, H=80, W=100, noise=6.0):
+    """A background of two colours in patches, a person (two ellipses) wearing one of them:
+    the colour histograms of the regions overlap, the background behind each pixel does not
+    change. Returns (empty background (C, H, W, 3) float, truth (C, H, W) bool, image fn)."""
+    yy, xx = np.mgrid[:H, :W]
+    truth = np.zeros((C, H, W), bool)
+    for c in range(C):
+        truth[c] |= ((yy - 0.5 * H) / (0.3 * H)) ** 2 + ((xx - 0.45 * W) / (0.12 * W)) ** 2 < 1
+        truth[c] |= ((yy - 0.4 * H) / (0.08 * H)) ** 2 + ((xx - 0.6 * W) / (0.2 * W)) ** 2 < 1
+    a, b = np.array([40.0, 60.0, 170.0]), np.array([200.0, 190.0, 60.0])
+    patches = ndimage.uniform_filter(rng.random((C, H, W)), size=(1, 9, 9)) > 0.5
+    bg = np.where(patches[..., None], a, b) + rng.normal(0, 12, (C, H, W, 3))
+    person = a + rng.normal(0, 10, (C, H, W, 3))
+
+    def image(with_person=True):
+        img = np.where(truth[..., None], person, bg) if with_person else bg
+        return np.clip(img + rng.normal(0, noise, img.shape), 0, 255).astype(np.uint8)
+
+    return truth, image
+
+
+def _iou(a, b):
+    a, b = a.astype(bool), b.astype(bool)
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_learnt_background_separates_a_camouflaged_person(rng):
+    truth, image = _camouflage_scene(rng)
+    C, H, W = truth.shape
+    init = ndimage.binary_dilation(truth, structure=np.ones((1, 7, 7), bool))
+    seg = Segmenter(SegmentConfig(iterations=120, bins=16), device="cpu")
+    img = image()
+    plain = seg.segment(img, init).masks
+    model = BackgroundModel(C, H, W)
+    model.add_empty(image(with_person=False))
+    assert model.terms(img, 16) is None  # one observation: nothing learnt yet (min_count 3)
+    for _ in range(2):
+        model.add_empty(image(with_person=False))
+    assert model.learnt.all()
+    # the camera noise (6 grey levels per channel) is found from the residuals
+    model.add_empty(image(with_person=False))
+    assert np.all(np.abs(model.sigma - 6.0) < 1.5), model.sigma
+    learnt = seg.segment(img, init, background=model).masks
+    for c in range(C):
+        assert _iou(learnt[c], truth[c]) > 0.95, (_iou(learnt[c], truth[c]), _iou(plain[c], truth[c]))
+        assert _iou(learnt[c], truth[c]) > _iou(plain[c], truth[c]) + 0.03
+
+
+def test_the_person_is_never_learnt(rng):
+    truth, image = _camouflage_scene(rng)
+    C, H, W = truth.shape
+    model = BackgroundModel(C, H, W, margin_px=4)
+    for _ in range(5):
+        model.update(image(), truth)
+    # within the 4 px margin of the person: never learnt; beyond it: always
+    dist = np.stack([ndimage.distance_transform_edt(~t) for t in truth])
+    assert not model.learnt[dist <= 3.5].any()
+    assert model.learnt[dist > 5.0].all()
+    terms = model.terms(image(), 32)
+    assert terms.shape == (C, H, W, 2) and terms.dtype == np.float32 and np.all(np.isfinite(terms))
+    # not learnt: the histogram alone (log-weight -1e4, share log 1 = 0)
+    off = ~model.learnt
+    assert off.sum() > truth.sum() and np.all(terms[off, 0] == -1.0e4) and np.all(terms[off, 1] == 0.0)
+    assert np.allclose(terms[model.learnt, 1], math.log(1.0 - model.weight))
+    # a pixel that looks like its background is far more likely under the model than one
+    # that does not
+    far = image().astype(np.float32)
+    far = 255.0 - far
+    worse = model.terms(far.astype(np.uint8), 32)
+    ok = model.learnt
+    assert np.median(terms[ok, 0] - worse[ok, 0]) > 20.0
+
+
+def test_grey_images_and_bad_inputs(rng):
+    truth, image = _camouflage_scene(rng)
+    C, H, W = truth.shape
+    grey = image().mean(axis=-1).astype(np.uint8)
+    model = BackgroundModel(C, H, W, channels=1)
+    for _ in range(3):
+        model.add_empty(image(with_person=False).mean(axis=-1).astype(np.uint8))
+    res = Segmenter(SegmentConfig(iterations=30, bins=64), device="cpu").segment(grey, truth, background=model)
+    assert np.all(np.isfinite(res.phi))
+    with pytest.raises(BackgroundError, match="shape"):
+        model.update(image())  # colour images for a grey model
+    with pytest.raises(BackgroundError, match="person masks"):
+        BackgroundModel(C, H, W).update(image(), truth[:, :10])
+    with pytest.raises(BackgroundError, match="weight"):
+        BackgroundModel(C, H, W, weight=1.0)
+    with pytest.raises(SegmentError, match="background model"):
+        Segmenter(device="cpu").segment(image(), truth, background=BackgroundModel(C, H, W + 1))
