@@ -105,6 +105,16 @@ class TrackerConfig:
             against 20 % without it, 50 starts), so the default stays 0.03.
         cut_keep_px: ... and beyond it, image contour within this many pixels of a modelled
             part that is itself beyond the cut (a hanging hand) is kept too (0: off).
+        cut_absent_depth, cut_absent_share: ... but a camera keeps all its contour when at
+            most ``cut_absent_share`` of it lies more than ``cut_absent_depth`` metres beyond
+            the cut (the image does not show the missing parts: upper_torso on a render of
+            the upper torso, walking with arm swing, 40 frames: elbow RMS 12.6 / 0.9 ->
+            see README).
+        background_model: when segmenting, learn each static camera's background per pixel
+            from the tracked frames and mix it into the level set's background density
+            (:mod:`mocap.background`); pixels the person never leaves keep the histograms.
+        background_margin_px: ... pixels around the segmented and the model's silhouettes
+            that are not learnt (tracking-resolution pixels).
         fit_scale: starting from joint centres (ground truth, ``--init-joints``, another
             system's output), also fit the subject's uniform body scale to the bone lengths
             between them and track the model scaled by it, so subjects taller or shorter
@@ -141,6 +151,10 @@ class TrackerConfig:
     clip_to_model: bool = True
     cut_margin: float = 0.03
     cut_keep_px: float = 4.0
+    cut_absent_depth: float = 0.3
+    cut_absent_share: float = 0.05
+    background_model: bool = True
+    background_margin_px: float = 15.0
     cuda_graph: bool = True
     fit_scale: bool = True
     scale_tolerance: float = 0.01
@@ -545,6 +559,7 @@ class Tracker(_IcpState):
         self.overlap = wp.zeros((1, C, 3), dtype=wp.int32, device=dev)  # silhouette_overlap counts
         self._segmenter = None
         self.history = FrameHistory()  # what the camera check and the sampling step remember
+        self.background = None  # BackgroundModel of the cameras, learnt while segmenting
         self._rng = np.random.default_rng(cfg.seed)
         self.template = model  # the model as given (fit_scale scales copies of it)
         self.set_model(model)
@@ -654,6 +669,13 @@ class Tracker(_IcpState):
             s = -(d[:, :2] @ o[:2]) / dxy
             height = o[2] + s * d[:, 2]
             keep = side * (height - z_cut) >= -self.config.cut_margin
+            # a silhouette without the missing parts (a person behind a desk, a partial
+            # render) keeps its contour: clip only where the image shows far beyond the cut
+            # what the model lacks (legs reach a metre below the hips; a hanging hand does
+            # not reach cut_absent_depth)
+            far = side * (height - z_cut) < -self.config.cut_absent_depth
+            if far.sum() <= self.config.cut_absent_share * len(far):
+                continue
             if near_part is not None:
                 q = np.rint(p).astype(int)
                 qx, qy = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
@@ -701,8 +723,43 @@ class Tracker(_IcpState):
         shape pull so that low-contrast parts (dark clothes on a dark floor) are kept."""
         self._pose_and_render()
         init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
-        res = self.segmenters()[1 if refine else 0].segment(images, init, prior_masks=init)
+        res = self.segmenters()[1 if refine else 0].segment(images, init, prior_masks=init,
+                                                            background=self.background)
         return res.masks
+
+    def background_model(self, empty_images):
+        """A :class:`mocap.background.BackgroundModel` at the tracking resolution, learnt
+        from images of the empty scene ((N, C, H, W, 3) or one (C, H, W, 3)); pass it to
+        :meth:`track` (``background=``). A sequence's ``background/`` folder is used so
+        without asking."""
+        from .background import BackgroundModel
+
+        imgs = np.asarray(empty_images)
+        if imgs.ndim in (3, 4) and imgs.shape[0] == len(self.cameras) and (imgs.ndim == 3 or imgs.shape[-1] == 3):
+            imgs = imgs[None]
+        first = self._prepare_images(imgs[0])
+        C, h, w = first.shape[:3]
+        bgm = BackgroundModel(C, h, w, 3 if first.ndim == 4 else 1, margin_px=self.config.background_margin_px)
+        for im in imgs:
+            bgm.add_empty(self._prepare_images(im))
+        return bgm
+
+    def _learn_background(self, images, masks, used):
+        """Update :attr:`background` from a tracked frame: every pixel away from both the
+        segmented silhouettes and the model's at the device pose, in the cameras used."""
+        from .background import BackgroundModel
+
+        if not self.config.background_model:
+            return
+        C, h, w = images.shape[:3]
+        channels = 3 if images.ndim == 4 else 1
+        bgm = self.background
+        if bgm is None or bgm.shape != (C, h, w) or bgm.channels != channels:
+            bgm = self.background = BackgroundModel(C, h, w, channels, margin_px=self.config.background_margin_px)
+        self._pose_and_render()
+        person = (masks > 0) | (self.nb.face_id.numpy() >= 0)
+        person[~np.asarray(used, bool)] = True  # a camera skipped this frame (corrupted) teaches nothing
+        bgm.update(images, person)
 
     def segmenters(self):
         """The level-set segmenters of the first round and of the later (``refine``) rounds,
@@ -933,6 +990,8 @@ class Tracker(_IcpState):
         iou = self._silhouette_iou(masks)
         centres = self.poser.out.centres.numpy()[0].astype(np.float64)  # posed by that render
         M, theta, iou, sampled, extra = self._sampling_step(masks, M, theta, iou, used, theta_pred)
+        if images is not None:
+            self._learn_background(images, masks, used)
         info["sampled"] = sampled
         info["centres"] = None if sampled else centres
         iters += extra
@@ -987,7 +1046,8 @@ class Tracker(_IcpState):
         h.theta_prev = np.asarray(theta, np.float64).copy()
 
     def track(self, sequence, *, init=None, frames=None, use_masks=None, out=None,
-              progress=None, save_every: int = 25, save_silhouettes: bool = True) -> TrackResult:
+              progress=None, save_every: int = 25, save_silhouettes: bool = True,
+              background=None) -> TrackResult:
         """Track a sequence.
 
         Args:
@@ -1003,6 +1063,9 @@ class Tracker(_IcpState):
             progress: a callable ``progress(i, n)`` or None.
             save_silhouettes: with ``out`` and segmentation, also write the silhouettes
                 used to ``out/silhouettes/<cam>/<frame>.png`` (tracking resolution).
+            background: a :class:`mocap.background.BackgroundModel` to start from (e.g. fed
+                images of the empty scene by ``add_empty``, at the tracking resolution);
+                None starts an empty one (with ``config.background_model``).
         """
         from .model import pose as pose_numpy
 
@@ -1015,6 +1078,11 @@ class Tracker(_IcpState):
         if use_masks and not has_masks:
             raise TrackerError("use_masks=True but the sequence has no masks/ folder")
         M, theta = self.initial_pose(sequence, init, frames[0])
+        if background is None and not use_masks and self.config.background_model:
+            empty = getattr(sequence, "background_images", lambda: None)()
+            if empty is not None:
+                background = self.background_model(empty)
+        self.background = background  # learnt further from this sequence's frames
         model = self.model
         rec = {k: [] for k in ("frames", "M", "theta", "centres")}
         diag = {k: [] for k in ("iou", "prediction_iou", "pairs", "cameras_used", "iterations",

@@ -1,5 +1,6 @@
 """The tracking loop on a small synthetic sequence (given masks)."""
 
+import cv2
 import numpy as np
 import pytest
 import warp as wp
@@ -300,3 +301,24 @@ def seq_dir_template(tmp_path):
     if not (out / "meta.json").is_file():
         mocap.synthesize(out, bvh=BVH, frames=1, size=(328, 245), resolution="paper", seed=4)
     return out
+
+
+def test_background_model_from_empty_frames_and_tracked_frames(tmp_path):
+    out = tmp_path / "bg"
+    mocap.synthesize(out, bvh=BVH, frames=2, size=(328, 245), resolution="paper", seed=5,
+                     background="noise", noise=4.0, empty_frames=3)
+    seq = mocap.open_sequence(out, use_masks=True)
+    tr = Tracker(mocap.load_model("full_body", resolution="paper"), seq.cameras,
+                 config=TrackerConfig(iterations=8, segmentation_rounds=1, sampling=False), device="cpu")
+    bgm = tr.background_model(seq.background_images())
+    assert bgm.shape == (4, 245, 328) and bgm.learnt.all() and np.all(bgm.count == 3)
+    # tracking from the images picks up background/ itself and learns on from each frame,
+    # away from the person only
+    res = tr.track(seq, use_masks=False)
+    assert len(res.frames) == 2 and not np.any(res.diagnostics["failed"])
+    count = tr.background.count
+    person = (seq.masks(0) > 0) | (seq.masks(1) > 0)
+    assert np.all(count[person] == 3)
+    far = np.stack([cv2.dilate(p.astype(np.uint8), np.ones((61, 61), np.uint8)) == 0 for p in person])
+    assert np.all(count[far] == 5)
+    assert np.all(np.abs(tr.background.sigma - 4.0) < 1.5), tr.background.sigma
