@@ -141,13 +141,19 @@ def render_person(rng, lab, texture):
     return img
 
 
-def make_scene(background: str, noisy: bool, frames: int, seed: int = 0):
-    """(images (F, C, H, W, 3) uint8 RGB, masks (F, C, H, W) bool) of one synthetic scene."""
+def make_scene(background: str, noisy: bool, frames: int, seed: int = 0, n_empty: int = 3):
+    """(images (F, C, H, W, 3) uint8 RGB, masks (F, C, H, W) bool, empty (n_empty, C, H, W, 3)
+    uint8: images of the empty scene with their own noise) of one synthetic scene."""
     rng = np.random.default_rng(seed)
     images = np.empty((frames, CAMERAS, H_IMG, W_IMG, 3), np.uint8)
     masks = np.empty((frames, CAMERAS, H_IMG, W_IMG), bool)
+    empty = np.empty((n_empty, CAMERAS, H_IMG, W_IMG, 3), np.uint8)
     for cam in range(CAMERAS):
         bg = texture_background(rng, H_IMG, W_IMG) if background == "texture" else photo_background(cam, H_IMG, W_IMG)
+        erng = np.random.default_rng((seed, 1, cam))  # own draws: the scene stays as before
+        for k in range(n_empty):
+            e = bg + erng.normal(0, 12.0, bg.shape) if noisy else bg
+            empty[k, cam] = np.clip(e, 0, 255).astype(np.uint8)
         tex = _smooth_noise(rng, (H_IMG, W_IMG), 3.0)
         pose = dict(centre=(rng.uniform(0.4, 0.6) * W_IMG, rng.uniform(0.5, 0.56) * H_IMG),
                     scale=rng.uniform(0.67, 0.78) * H_IMG, ls=20, le=15, rs=25, re=10, lh=5, lk=5, rh=8, rk=10)
@@ -167,7 +173,7 @@ def make_scene(background: str, noisy: bool, frames: int, seed: int = 0):
             pose["centre"] = (pose["centre"][0] + step * math.cos(a), pose["centre"][1] + step * math.sin(a))
             for k in ("ls", "le", "rs", "re", "lh", "lk", "rh", "rk"):
                 pose[k] += rng.uniform(-5, 5)
-    return images, masks
+    return images, masks, empty
 
 
 def dilate(masks, radius=10):
@@ -221,12 +227,13 @@ SCENES = [("texture", False), ("texture", True), ("photo", False), ("photo", Tru
 
 
 def _cases(frames):
-    """Yield (scene name, frame, images (C,H,W,3), truth (C,H,W), {init name: (C,H,W)})."""
+    """Yield (scene name, frame, images (C,H,W,3), truth (C,H,W), {init name: (C,H,W)},
+    empty-scene images (N,C,H,W,3))."""
     for i, (bg, noisy) in enumerate(SCENES):
-        images, masks = make_scene(bg, noisy, frames + 1, seed=100 + i)
+        images, masks, empty = make_scene(bg, noisy, frames + 1, seed=100 + i)
         name = bg + ("+noise" if noisy else "")
         for f in range(1, frames + 1):
-            yield name, f - 1, images[f], masks[f], {"previous": masks[f - 1], "dilated": dilate(masks[f])}
+            yield name, f - 1, images[f], masks[f], {"previous": masks[f - 1], "dilated": dilate(masks[f])}, empty
 
 
 def synth_cases(frames: int, workdir: Path, device: str = "cpu"):
@@ -242,7 +249,8 @@ def synth_cases(frames: int, workdir: Path, device: str = "cpu"):
     for name, bg in (("synth noise+noise", "noise"), ("synth photo+noise", str(photo))):
         d = workdir / name.replace(" ", "_").replace("+", "_")
         synthesize(d, bvh=bvh, frames=frames + 1, seed=3, background=bg, noise=8.0, size=(W_IMG, H_IMG),
-                   device=device)
+                   empty_frames=3, device=device)
+        empty = mocap.open_sequence(d).background_images()
         cams = sorted(p.name for p in (d / "images").iterdir())
         imgs = np.stack([[cv2.imread(str(d / "images" / c / f"{i:06d}.png"))[..., ::-1] for c in cams]
                          for i in range(frames + 1)])
@@ -250,7 +258,7 @@ def synth_cases(frames: int, workdir: Path, device: str = "cpu"):
                           for i in range(frames + 1)])
         for f in range(1, frames + 1):
             yield name, f - 1, np.ascontiguousarray(imgs[f]), masks[f], {"previous": masks[f - 1],
-                                                                         "dilated": dilate(masks[f])}
+                                                                         "dilated": dilate(masks[f])}, empty
 
 
 def run(devices, frames: int = 8, peer_frames: int = 1, config=None, synth_frames: int = 5):
@@ -276,21 +284,28 @@ def run(devices, frames: int = 8, peer_frames: int = 1, config=None, synth_frame
             cases = itertools.chain(cases, synth_cases(synth_frames, Path(tmp.name), device=devices[-1]))
     except ImportError:
         pass
-    for scene, f, images, truth, inits in cases:
+    from mocap.background import BackgroundModel
+
+    for scene, f, images, truth, inits, empty in cases:
+        # the per-pixel background model of the static cameras, from 3 empty-scene images
+        bgm = BackgroundModel(CAMERAS, H_IMG, W_IMG)
+        for e in empty:
+            bgm.add_empty(e)
         for init_name, init in inits.items():
             for d in devices:
                 if wp.get_device(d).is_cpu and (f >= peer_frames or scene != cpu_scene):
                     continue  # Warp CPU is slow on 4 x 656 x 490 (timed on one scene); its IoU equals cuda's
                 seg = segs[d]
-                seg.segment(images, init)  # warm-up (kernel load, state allocation)
-                wp.synchronize_device(d)
-                t0 = time.perf_counter()
-                res = seg.segment(images, init)
-                wp.synchronize_device(d)
-                ms = (time.perf_counter() - t0) * 1e3 / CAMERAS
-                for c in range(CAMERAS):
-                    per.setdefault(("warp", d, scene, init_name), []).append(
-                        (iou(res.masks[c], truth[c]), ms, f < peer_frames, res.iterations))
+                for impl, background in (("warp", None), ("warp+empty-scene background", bgm)):
+                    seg.segment(images, init, background=background)  # warm-up (kernel load, state allocation)
+                    wp.synchronize_device(d)
+                    t0 = time.perf_counter()
+                    res = seg.segment(images, init, background=background)
+                    wp.synchronize_device(d)
+                    ms = (time.perf_counter() - t0) * 1e3 / CAMERAS
+                    for c in range(CAMERAS):
+                        per.setdefault((impl, d, scene, init_name), []).append(
+                            (iou(res.masks[c], truth[c]), ms, f < peer_frames, res.iterations))
             if f < peer_frames:
                 for impl, fn in PEERS.items():
                     for c in range(CAMERAS):
@@ -315,7 +330,7 @@ def run(devices, frames: int = 8, peer_frames: int = 1, config=None, synth_frame
             iou_peer_frames=float(peer.mean()) if len(peer) else None,
             note="ms per camera-frame; Warp segments 4 cameras per call",
         )
-        if impl == "warp":
+        if impl.startswith("warp"):
             row["iterations_median"] = float(np.median([v[3] for v in vals]))
             row["reference_ms"] = 50.0
             row["reference_note"] = "paper: 200 ms image processing for 4 cameras (2005), i.e. 50 ms per camera-frame"
@@ -349,7 +364,7 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
 
     # the photo scene needs the lab videos; the texture scene stands in without them
     scene = "photo" if (VIDEOS / "cam01.mp4").is_file() else "texture"
-    images, masks = make_scene(scene, True, 2, seed=7)
+    images, masks, _ = make_scene(scene, True, 2, seed=7)
     C, H, W = CAMERAS, H_IMG, W_IMG
     rows = []
     for d in devices:
@@ -417,7 +432,7 @@ def _fixed_iteration_rows(devices, cfg, iterations=(20, 50)):
         sys.path.insert(0, str(sys_path_dir))
     from run import time_call
 
-    images, masks = make_scene("photo", True, 2, seed=7)
+    images, masks, _ = make_scene("photo", True, 2, seed=7)
     rows = []
     for d in devices:
         state = Segmenter(cfg, device=d).bind(CAMERAS, H_IMG, W_IMG)

@@ -390,6 +390,54 @@ def evolve_step(
 
 
 @wp.kernel
+def nucleate_holes(
+    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
+    log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W), as in evolve_step
+    use_bg: int,
+    clip: float,
+    shape_lambda: float,
+    threshold: float,  # nats: open a hole where the mean force is below -threshold
+    radius: int,  # the mean is over the (2 radius + 1)^2 window (inside the image)
+    # in and out
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+):
+    """Open holes in the foreground where the data say background: an inside pixel
+    (Phi > 0) whose window's mean force (the clipped log p1/p2 plus the shape term, as in
+    :func:`evolve_step`) is below ``-threshold`` is set to Phi = -1; the re-initialisation
+    that follows makes the new zero level a contour that then evolves. Phi far inside barely
+    moves under (4.20) (H'(Phi) ~ 1 / Phi^2), so without this a gap that the initial mask
+    closed (between an arm and the trunk, between the legs) stays foreground. The window's
+    mean is the topological derivative of (4.19) for flipping it; a window of radius r
+    outweighs its curvature cost 2 pi r nu when the mean exceeds 2 nu / r in magnitude.
+    One thread per (camera, pixel); reads Phi only at its own pixel, so in place."""
+    cam, row, col = wp.tid()
+    if phi[cam, row, col] <= 0.0:
+        return
+    h = phi.shape[1]
+    w = phi.shape[2]
+    total = float(0.0)
+    n = float(0.0)
+    for dy in range(-radius, radius + 1):
+        r = row + dy
+        if r < 0 or r >= h:
+            continue
+        for dx in range(-radius, radius + 1):
+            c = col + dx
+            if c < 0 or c >= w:
+                continue
+            b = bin_index[cam, r, c]
+            f = wp.clamp(log_p[cam, 0, b] - log_p2(log_p, bg, use_bg, cam, r, c, b), -clip, clip)
+            if shape_lambda > 0.0:
+                f += wp.clamp(shape_lambda * prior_phi[cam, r, c], -clip, clip)
+            total += f
+            n += 1.0
+    if total < -threshold * n:
+        phi[cam, row, col] = -1.0
+
+
+@wp.kernel
 def energy_terms(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)

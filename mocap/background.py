@@ -49,12 +49,19 @@ class BackgroundModel:
         min_count: observations of a pixel before its background colour is used.
         max_count: the running mean weighs a new observation at least 1 / max_count, so the
             model follows slow changes of light.
-        weight: mixture weight ``w`` of the per-pixel model in p2 (0 < w < 1).
+        weight: mixture weight ``w`` of the per-pixel model in p2 (0 < w < 1). A pixel that
+            does not look like its background has p2 = (1 - w) p2_hist, i.e. log(1 - w)
+            nats more foreground (2.3 at 0.9): a shadow the empty scene did not have leans
+            towards the person by that much. Measured with three empty-scene images, lab
+            photo behind the subject, full_body with level-set segmentation, 20 frames:
+            jumping jacks 4.28 mm (elbow RMS 4.07 / 3.18 deg) at w = 0.5, 2.30 mm (1.91 /
+            1.12) at 0.9; walking with arm swing 6.79 mm (4.87 / 5.45) and 5.34 mm (2.76 /
+            2.98).
         min_sigma: lower bound of the estimated camera noise, grey levels.
     """
 
     def __init__(self, cameras: int, height: int, width: int, channels: int = 3, *, margin_px: float = 15.0,
-                 min_count: int = 3, max_count: int = 30, weight: float = 0.5, min_sigma: float = 3.0):
+                 min_count: int = 3, max_count: int = 30, weight: float = 0.9, min_sigma: float = 3.0):
         if channels not in (1, 3):
             raise BackgroundError(f"channels = {channels}; images must be grey (1) or RGB (3)")
         if not 0.0 < weight < 1.0:

@@ -112,6 +112,10 @@ class SegmentConfig:
         distance, pixels (0: every pixel weighs 1).
     bg_band: p2 is estimated from background pixels within this distance of the contour,
         pixels (0: the whole background).
+    hole_threshold: before each re-initialisation, open a hole in the foreground wherever
+        the mean force over a window is below -hole_threshold nats (0: off; see
+        ``mocap.kernels.levelset.nucleate_holes``).
+    hole_radius: ... the window's radius, pixels.
     narrow_band: evolve only the pixels that could reach the zero level before the next
         re-initialisation (:attr:`band`); the others keep their distance. Same masks,
         a fraction of the work (the band is a few per cent of an image).
@@ -137,6 +141,8 @@ class SegmentConfig:
     floor: float = 0.01
     hist_margin: float = 8.0
     bg_band: float = 50.0
+    hole_threshold: float = 2.0
+    hole_radius: int = 2
     narrow_band: bool = True
     distance: str = "auto"
 
@@ -162,7 +168,9 @@ class SegmentConfig:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0.0):
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number > 0")
-        for name in ("nu", "hist_sigma", "shape_lambda", "tol", "hist_margin", "bg_band"):
+        if int(self.hole_radius) < 0:
+            raise SegmentError(f"SegmentConfig.hole_radius = {self.hole_radius}; it must be >= 0")
+        for name in ("nu", "hist_sigma", "shape_lambda", "tol", "hist_margin", "bg_band", "hole_threshold"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0.0):
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number >= 0")
@@ -413,6 +421,16 @@ class SegmentState:
         """Reset Phi to the signed distance of its zero level (``SegmentConfig.distance``)."""
         self._signed_distance(self.phi)
 
+    def open_holes(self):
+        """Open holes where the data say background (``SegmentConfig.hole_threshold``)."""
+        cfg = self.config
+        if cfg.hole_threshold <= 0.0:
+            return
+        wp.launch(K.nucleate_holes, dim=self.shape,
+                  inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.clip,
+                          cfg.shape_lambda, cfg.hole_threshold, int(cfg.hole_radius)],
+                  outputs=[self.phi], device=self.device)
+
     def update_histograms(self):
         """EM re-estimation of log p1, log p2 from the current regions (section 4.1)."""
         C = self.shape[0]
@@ -472,6 +490,7 @@ class SegmentState:
                 self.update_histograms()
             self.step()
             if (it + 1) % cfg.reinit_every == 0:
+                self.open_holes()
                 self.reinitialise()
             if record_energy and it < cfg.iterations:
                 self.record_energy(it)

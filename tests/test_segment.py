@@ -119,6 +119,21 @@ def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam, bg=None):
     return e.reshape(C, -1).sum(axis=1)
 
 
+def ref_nucleate_holes(phi, bin_index, log_p, prior_phi, bg, clip, lam, threshold, radius):
+    C, H, W = phi.shape
+    cam = np.arange(C)[:, None, None]
+    force = np.clip(log_p[cam, 0, bin_index] - ref_log_p2(log_p, bin_index, bg), -clip, clip)
+    if lam > 0:
+        force = force + np.clip(lam * prior_phi, -clip, clip)
+    k = 2 * radius + 1
+    # window sums and counts inside the image (no padding values)
+    total = ndimage.uniform_filter(force, size=(1, k, k), mode="constant", cval=0.0) * k * k
+    count = ndimage.uniform_filter(np.ones_like(force), size=(1, k, k), mode="constant", cval=0.0) * k * k
+    out = phi.astype(np.float64).copy()
+    out[(phi > 0) & (total < -threshold * count)] = -1.0
+    return out
+
+
 def ref_seeds(phi):
     """Sub-pixel zero crossings of each contour pixel, as jfa_seed."""
     C, H, W = phi.shape
@@ -259,6 +274,48 @@ def test_evolve_step_matches_numpy(device, rng):
             device=device,
         )
         np.testing.assert_allclose(out.numpy(), ref, rtol=_STEP_RTOL, atol=_STEP_ATOL)
+
+
+def test_nucleate_holes_matches_numpy(device, rng):
+    C, H, W, nb = 2, 26, 31, 40
+    phi = _sdf(_blobs(rng, C, H, W))
+    prior = _sdf(_blobs(rng, C, H, W))
+    bin_index = rng.integers(0, nb, (C, H, W)).astype(np.int32)
+    log_p = np.log(rng.dirichlet(np.ones(nb) * 0.3, size=(C, 2))).astype(np.float32)
+    bg = _background_terms(rng, C, H, W)
+    clip, lam, threshold, radius = 3.0, 0.2, 0.8, 2
+    for use_bg in (0, 1):
+        ref = ref_nucleate_holes(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64),
+                                 bg if use_bg else None, clip, lam, threshold, radius)
+        opened = (phi > 0) & (ref < 0)
+        assert 0 < opened.sum() < (phi > 0).sum()  # the case opens some holes, not all
+        out = wp.array(phi, device=device)
+        wp.launch(K.nucleate_holes, dim=(C, H, W),
+                  inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
+                          wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, clip, lam,
+                          threshold, radius],
+                  outputs=[out], device=device)
+        np.testing.assert_array_equal(out.numpy(), ref.astype(np.float32))
+
+
+def test_holes_open_where_the_initial_mask_closed_a_gap(rng):
+    # two blobs whose dilated union closes the gap between them: without hole opening the
+    # gap stays foreground (Phi deep inside barely moves), with it the gap opens (the gap's
+    # log p1/p2 ends near -2.2 here, the shape term adds ~0.4: a threshold of 1 nat opens it)
+    C, H, W = 1, 80, 110
+    yy, xx = np.mgrid[:H, :W]
+    truth = np.zeros((C, H, W), bool)
+    truth[0] = ((np.abs(xx - 40) < 12) | (np.abs(xx - 70) < 12)) & (np.abs(yy - 40) < 25)
+    bgc, fgc = np.array([60.0, 90.0, 160.0]), np.array([200.0, 120.0, 50.0])
+    img = np.where(truth[..., None], fgc, bgc) + rng.normal(0, 10, (C, H, W, 3))
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    init = ndimage.binary_dilation(truth, structure=np.ones((1, 21, 21), bool))
+    gap = (np.abs(xx - 55) < 2) & (np.abs(yy - 40) < 15)
+    closed = Segmenter(SegmentConfig(iterations=150, tol=0.0, hole_threshold=0.0), device="cpu").segment(img, init)
+    opened = Segmenter(SegmentConfig(iterations=150, tol=0.0, hole_threshold=1.0), device="cpu").segment(img, init)
+    assert closed.masks[0][gap].mean() > 0.9 * 255
+    assert opened.masks[0][gap].mean() < 0.1 * 255
+    assert _iou(opened.masks[0], truth[0]) > 0.95 > _iou(closed.masks[0], truth[0])
 
 
 @pytest.mark.parametrize("colour", [True, False])
