@@ -513,3 +513,101 @@ def label_changes(
             edge = True
     if edge:
         wp.atomic_add(counts, cam, 1, 1)
+
+
+# -- per-pixel background model of static cameras (mocap.background) ------------------------
+@wp.kernel
+def background_stats(
+    image: wp.array4d(dtype=wp.uint8),  # (C, H, W, ch) the frame (ch = 3 RGB or 1 grey)
+    mean: wp.array4d(dtype=wp.float32),  # (C, H, W, ch) learnt background colour
+    count: wp.array3d(dtype=wp.int32),  # (C, H, W) observations of each pixel
+    free: wp.array3d(dtype=wp.uint8),  # (C, H, W) 1 = away from the person this frame
+    sigma: wp.array(dtype=wp.float32),  # (C,) current noise estimate
+    min_count: int,
+    # outputs
+    sums: wp.array2d(dtype=wp.float32),  # (C, 2) [sum of |residual|, pixels], zeroed by the caller
+):
+    """Residuals of the learnt pixels seen again this frame: the mean absolute difference
+    over the channels between the frame and the learnt colour, clipped at 4 sigma (a pixel
+    the person's margin missed counts as a 4-sigma residual, not as its full difference).
+    One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    if free[cam, row, col] == wp.uint8(0) or count[cam, row, col] < min_count:
+        return
+    ch = image.shape[3]
+    r = float(0.0)
+    for k in range(ch):
+        r += wp.abs(float(image[cam, row, col, k]) - mean[cam, row, col, k])
+    r = wp.min(r / float(ch), 4.0 * sigma[cam])
+    wp.atomic_add(sums, cam, 0, r)
+    wp.atomic_add(sums, cam, 1, 1.0)
+
+
+@wp.kernel
+def background_sigma(
+    sums: wp.array2d(dtype=wp.float32),  # (C, 2) from background_stats
+    min_sigma: float,
+    min_pixels: float,  # keep the old estimate below this many learnt pixels
+    # in and out
+    sigma: wp.array(dtype=wp.float32),  # (C,)
+):
+    """Camera noise from the mean absolute residual (a Gaussian's is sigma sqrt(2 / pi)).
+    One thread per camera."""
+    cam = wp.tid()
+    n = sums[cam, 1]
+    if n >= min_pixels:
+        sigma[cam] = wp.max(min_sigma, sums[cam, 0] / n * 1.2533141)
+
+
+@wp.kernel
+def background_update(
+    image: wp.array4d(dtype=wp.uint8),  # (C, H, W, ch)
+    free: wp.array3d(dtype=wp.uint8),  # (C, H, W) 1 = learn this pixel
+    max_count: int,
+    # in and out
+    mean: wp.array4d(dtype=wp.float32),  # (C, H, W, ch)
+    count: wp.array3d(dtype=wp.int32),  # (C, H, W)
+):
+    """Running mean of each free pixel's colour, weighing a new observation at least
+    1 / max_count. One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    if free[cam, row, col] == wp.uint8(0):
+        return
+    n = wp.min(count[cam, row, col] + 1, max_count)
+    rate = 1.0 / float(n)
+    for k in range(image.shape[3]):
+        m = mean[cam, row, col, k]
+        mean[cam, row, col, k] = m + rate * (float(image[cam, row, col, k]) - m)
+    count[cam, row, col] = n
+
+
+@wp.kernel
+def background_terms(
+    image: wp.array4d(dtype=wp.uint8),  # (C, H, W, ch)
+    mean: wp.array4d(dtype=wp.float32),  # (C, H, W, ch)
+    count: wp.array3d(dtype=wp.int32),  # (C, H, W)
+    sigma: wp.array(dtype=wp.float32),  # (C,)
+    min_count: int,
+    log_weight: float,  # log w
+    log_rest: float,  # log (1 - w)
+    log_bin: float,  # log of a histogram bin's volume, ch log(256 / bins)
+    # outputs
+    terms: wp.array3d(dtype=wp.vec2),  # (C, H, W) the (x, y) of log_p2
+):
+    """The per-pixel terms of :func:`log_p2`: x = log(w N(I; B, sigma^2 (1 + 1/n)) |bin|),
+    the model's weighted probability of the pixel's colour bin, y = log(1 - w); (-1e4, 0)
+    where the pixel is not learnt (the histogram alone). One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    n = count[cam, row, col]
+    if n < min_count:
+        terms[cam, row, col] = wp.vec2(-1.0e4, 0.0)
+        return
+    ch = image.shape[3]
+    s = sigma[cam]
+    var = s * s * (1.0 + 1.0 / float(n))
+    d2 = float(0.0)
+    for k in range(ch):
+        d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
+        d2 += d * d
+    lg = log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var) - 0.5 * d2 / var
+    terms[cam, row, col] = wp.vec2(lg, log_rest)

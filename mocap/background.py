@@ -16,13 +16,14 @@ mixture
 probabilities of the pixel's colour bin; the 1/n(x) term is the uncertainty of a mean of
 n(x) observations): a pixel that looks like its own background is background even when its
 colour also occurs on the person, and one that does not falls back to the histogram. The
-camera noise ``sigma`` is estimated per camera from the residuals of the learnt pixels
-(1.4826 times their median absolute deviation). Pixels the person never leaves (a subject
+camera noise ``sigma`` is estimated per camera from the residuals of the learnt pixels seen
+again (their mean absolute residual, each clipped at 4 sigma, times sqrt(pi / 2)). Pixels the person never leaves (a subject
 standing still) are never learnt and keep the histogram alone, so the model cannot turn a
 still person into background, unlike a temporal median of the frames.
 
 The same model takes images of the empty scene (:meth:`BackgroundModel.add_empty`), which
-many labs record before a session.
+many labs record before a session. The model lives on a Warp device (kernels in
+:mod:`mocap.kernels.levelset`); only the person's margin is grown on the host (OpenCV).
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ import math
 
 import cv2
 import numpy as np
+import warp as wp
+
+from mocap.kernels import levelset as K
 
 __all__ = ["BackgroundModel", "BackgroundError"]
 
@@ -58,10 +62,15 @@ class BackgroundModel:
             1.12) at 0.9; walking with arm swing 6.79 mm (4.87 / 5.45) and 5.34 mm (2.76 /
             2.98).
         min_sigma: lower bound of the estimated camera noise, grey levels.
+        device: Warp device of the model's arrays (that of the segmenter it feeds).
+
+    Fields (Warp arrays on ``device``): ``mean`` (C, H, W, channels) float32, ``count``
+    (C, H, W) int32, ``sigma_device`` (C,) float32.
     """
 
     def __init__(self, cameras: int, height: int, width: int, channels: int = 3, *, margin_px: float = 15.0,
-                 min_count: int = 3, max_count: int = 30, weight: float = 0.9, min_sigma: float = 3.0):
+                 min_count: int = 3, max_count: int = 30, weight: float = 0.9, min_sigma: float = 3.0,
+                 device="cpu"):
         if channels not in (1, 3):
             raise BackgroundError(f"channels = {channels}; images must be grey (1) or RGB (3)")
         if not 0.0 < weight < 1.0:
@@ -75,71 +84,96 @@ class BackgroundModel:
         self.max_count = int(max_count)
         self.weight = float(weight)
         self.min_sigma = float(min_sigma)
+        self.device = wp.get_device(device)
         C, H, W = self.shape
-        self.mean = np.zeros((C, H, W, self.channels), np.float32)
-        self.count = np.zeros((C, H, W), np.int32)
-        self.sigma = np.full(C, 8.0, np.float32)  # until estimated from learnt pixels
+        dev = self.device
+        self.mean = wp.zeros((C, H, W, self.channels), dtype=wp.float32, device=dev)
+        self.count = wp.zeros(self.shape, dtype=wp.int32, device=dev)
+        self.sigma_device = wp.full(C, 8.0, dtype=wp.float32, device=dev)  # until estimated
+        self._sums = wp.zeros((C, 2), dtype=wp.float32, device=dev)
+        self._terms = wp.zeros(self.shape, dtype=wp.vec2, device=dev)
+        self._image = wp.zeros((C, H, W, self.channels), dtype=wp.uint8, device=dev)
+        self._free = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
+        self._learnt_any = False  # host flag: some pixel reached min_count (no device read)
+        self._updates = 0
 
-    def _images(self, images) -> np.ndarray:
-        a = np.asarray(images)
+    # -- inputs --------------------------------------------------------------------------
+    def _upload(self, images) -> wp.array:
+        """The frame as a (C, H, W, channels) uint8 device array (copied into a buffer)."""
         C, H, W = self.shape
         want = (C, H, W, 3) if self.channels == 3 else (C, H, W)
-        if a.shape != want:
-            raise BackgroundError(f"images of shape {a.shape}; this background model holds {want}")
-        a = a.astype(np.float32)
-        return a if self.channels == 3 else a[..., None]
+        if isinstance(images, wp.array):
+            shape = tuple(images.shape)
+            if shape != want or images.dtype != wp.uint8:
+                raise BackgroundError(f"images of shape {shape} ({images.dtype}); this background model holds {want} uint8")
+            src = images.reshape((C, H, W, self.channels))
+        else:
+            a = np.asarray(images)
+            if a.shape != want:
+                raise BackgroundError(f"images of shape {a.shape}; this background model holds {want}")
+            if a.dtype != np.uint8:
+                raise BackgroundError(f"images have dtype {a.dtype}; give uint8 (0..255)")
+            src = wp.array(np.ascontiguousarray(a).reshape(C, H, W, self.channels), dtype=wp.uint8, device=self.device)
+        wp.copy(self._image, src)
+        return self._image
 
     @property
     def learnt(self) -> np.ndarray:
-        """(C, H, W) bool: pixels whose background colour is used."""
-        return self.count >= self.min_count
+        """(C, H, W) bool: pixels whose background colour is used (reads the device)."""
+        return self.count.numpy() >= self.min_count
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """(C,) estimated camera noise, grey levels (reads the device)."""
+        return self.sigma_device.numpy().copy()
 
     def update(self, images, person=None) -> None:
-        """Learn from ``images`` ((C, H, W, 3) or (C, H, W) uint8) every pixel farther than
-        ``margin_px`` from ``person`` ((C, H, W), nonzero = the person's silhouettes; None:
-        the whole image is background, as in :meth:`add_empty`)."""
-        img = self._images(images)
+        """Learn from ``images`` ((C, H, W, 3) or (C, H, W) uint8, NumPy or Warp) every pixel
+        farther than ``margin_px`` from ``person`` ((C, H, W) NumPy, nonzero = the person's
+        silhouettes; None: the whole image is background, as in :meth:`add_empty`)."""
+        img = self._upload(images)
         C, H, W = self.shape
         if person is None:
-            free = np.ones(self.shape, bool)
+            free = np.ones(self.shape, np.uint8)
         else:
             p = np.asarray(person)
             if p.shape != self.shape:
                 raise BackgroundError(f"person masks of shape {p.shape}; expected {self.shape}")
             r = max(int(math.ceil(self.margin_px)), 0)
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            free = np.stack([cv2.dilate((p[c] != 0).astype(np.uint8), k) == 0 for c in range(C)])
-        # camera noise from the residuals of pixels learnt before this frame
-        known = free & self.learnt
-        resid = np.abs(img - self.mean)
-        for c in range(C):
-            if known[c].sum() >= 500:
-                mad = float(np.median(resid[c][known[c]]))
-                self.sigma[c] = max(self.min_sigma, 1.4826 * mad)
-        n = np.minimum(self.count + free, self.max_count)
-        rate = np.where(free, 1.0 / np.maximum(n, 1), 0.0).astype(np.float32)[..., None]
-        self.mean += rate * (img - self.mean)
-        self.count = np.where(free, n, self.count).astype(np.int32)
+            free = np.stack([(cv2.dilate((p[c] != 0).astype(np.uint8), k) == 0).astype(np.uint8) for c in range(C)])
+        self._free.assign(wp.array(free, dtype=wp.uint8, device=self.device))
+        dev = self.device
+        # camera noise from the residuals of the pixels learnt before this frame
+        self._sums.zero_()
+        wp.launch(K.background_stats, dim=self.shape,
+                  inputs=[img, self.mean, self.count, self._free, self.sigma_device, self.min_count],
+                  outputs=[self._sums], device=dev)
+        wp.launch(K.background_sigma, dim=C, inputs=[self._sums, self.min_sigma, 500.0],
+                  outputs=[self.sigma_device], device=dev)
+        wp.launch(K.background_update, dim=self.shape, inputs=[img, self._free, self.max_count],
+                  outputs=[self.mean, self.count], device=dev)
+        self._updates += 1
+        if self._updates >= self.min_count:
+            self._learnt_any = True
 
     def add_empty(self, images) -> None:
         """Learn from images of the empty scene (no person in view)."""
         self.update(images, None)
 
-    def terms(self, images, bins: int) -> np.ndarray | None:
-        """(C, H, W, 2) float32 per-pixel terms of the level set's p2 for ``images`` with
-        ``bins`` histogram bins per channel (``mocap.kernels.levelset.log_p2``): the log of
-        ``w`` times the model's probability of the pixel's colour bin, and log(1 - w); -1e4
-        and 0 where the pixel is not learnt. None when no pixel is learnt yet."""
-        learnt = self.learnt
-        if not learnt.any():
+    def terms(self, images, bins: int) -> wp.array | None:
+        """(C, H, W) vec2 Warp array of the per-pixel terms of the level set's p2 for
+        ``images`` with ``bins`` histogram bins per channel
+        (``mocap.kernels.levelset.log_p2``): the log of ``w`` times the model's probability
+        of the pixel's colour bin, and log(1 - w); (-1e4, 0) where the pixel is not learnt.
+        None until ``min_count`` updates have been made (no pixel can be learnt before).
+        The array is the model's own buffer, overwritten by the next call."""
+        if not self._learnt_any:
             return None
-        img = self._images(images)
-        ch = self.channels
-        var = (self.sigma[:, None, None] ** 2) * (1.0 + 1.0 / np.maximum(self.count, 1))
-        d2 = np.sum((img - self.mean) ** 2, axis=-1)
-        log_bin = ch * math.log(256.0 / float(bins))
-        lg = (math.log(self.weight) + log_bin - 0.5 * ch * np.log(2.0 * math.pi * var) - 0.5 * d2 / var)
-        out = np.empty(self.shape + (2,), np.float32)
-        out[..., 0] = np.where(learnt, lg, -1.0e4)
-        out[..., 1] = np.where(learnt, math.log(1.0 - self.weight), 0.0)
-        return out
+        img = self._upload(images)
+        log_bin = self.channels * math.log(256.0 / float(bins))
+        wp.launch(K.background_terms, dim=self.shape,
+                  inputs=[img, self.mean, self.count, self.sigma_device, self.min_count, math.log(self.weight),
+                          math.log(1.0 - self.weight), log_bin],
+                  outputs=[self._terms], device=self.device)
+        return self._terms

@@ -570,8 +570,11 @@ class Segmenter:
             if tuple(background.shape) != tuple(shape) or background.channels != channels:
                 raise SegmentError(f"background model of {background.shape} x {background.channels} channels for "
                                    f"images of {tuple(shape)} x {channels}")
-            terms = background.terms(images, cfg.bins)
-        state.set_background(None if terms is None else wp.array(terms, dtype=wp.vec2, device=dev))
+            if background.device != dev:
+                raise SegmentError(f"background model on {background.device}, segmenter on {dev}; make the "
+                                   "model on the segmenter's device")
+            terms = background.terms(state.image, cfg.bins)
+        state.set_background(terms)
         done = 0
         converged = False
         while done < cfg.iterations:

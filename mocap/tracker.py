@@ -739,7 +739,8 @@ class Tracker(_IcpState):
             imgs = imgs[None]
         first = self._prepare_images(imgs[0])
         C, h, w = first.shape[:3]
-        bgm = BackgroundModel(C, h, w, 3 if first.ndim == 4 else 1, margin_px=self.config.background_margin_px)
+        bgm = BackgroundModel(C, h, w, 3 if first.ndim == 4 else 1, margin_px=self.config.background_margin_px,
+                              device=self.device)
         for im in imgs:
             bgm.add_empty(self._prepare_images(im))
         return bgm
@@ -755,7 +756,8 @@ class Tracker(_IcpState):
         channels = 3 if images.ndim == 4 else 1
         bgm = self.background
         if bgm is None or bgm.shape != (C, h, w) or bgm.channels != channels:
-            bgm = self.background = BackgroundModel(C, h, w, channels, margin_px=self.config.background_margin_px)
+            bgm = self.background = BackgroundModel(C, h, w, channels, margin_px=self.config.background_margin_px,
+                                                    device=self.device)
         self._pose_and_render()
         person = (masks > 0) | (self.nb.face_id.numpy() >= 0)
         person[~np.asarray(used, bool)] = True  # a camera skipped this frame (corrupted) teaches nothing

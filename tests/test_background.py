@@ -8,8 +8,62 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+import cv2
+import warp as wp
+
 from mocap.background import BackgroundError, BackgroundModel
 from mocap.segment import SegmentConfig, SegmentError, Segmenter
+
+
+# -- NumPy reference of the model's kernels --------------------------------------------------
+def ref_update(mean, count, img, free, sigma, min_count, max_count, min_sigma):
+    """(mean, count, sigma) after one update with frame ``img`` (C, H, W, ch) float."""
+    known = free & (count >= min_count)
+    r = np.minimum(np.abs(img - mean).mean(axis=-1), 4.0 * sigma[:, None, None])
+    sigma = sigma.copy()
+    for c in range(len(sigma)):
+        if known[c].sum() >= 500:
+            sigma[c] = max(min_sigma, r[c][known[c]].mean() * math.sqrt(math.pi / 2))
+    n = np.minimum(count + free, max_count)
+    rate = np.where(free, 1.0 / np.maximum(n, 1), 0.0)[..., None]
+    return mean + rate * (img - mean), np.where(free, n, count), sigma
+
+
+def ref_terms(mean, count, img, sigma, min_count, weight, bins):
+    ch = img.shape[-1]
+    var = sigma[:, None, None] ** 2 * (1.0 + 1.0 / np.maximum(count, 1))
+    d2 = ((img - mean) ** 2).sum(axis=-1)
+    lg = math.log(weight) + ch * math.log(256.0 / bins) - 0.5 * ch * np.log(2 * math.pi * var) - 0.5 * d2 / var
+    learnt = count >= min_count
+    return np.stack([np.where(learnt, lg, -1.0e4), np.where(learnt, math.log(1 - weight), 0.0)], axis=-1)
+
+
+@pytest.mark.parametrize("channels", [3, 1])
+def test_kernels_match_numpy(device, rng, channels):
+    C, H, W = 2, 40, 52
+    truth, image = _camouflage_scene(rng, C, H, W)
+    frames = [image() for _ in range(5)]
+    if channels == 1:
+        frames = [f.mean(axis=-1).astype(np.uint8) for f in frames]
+    model = BackgroundModel(C, H, W, channels, margin_px=3, min_count=2, max_count=3, device=device)
+    mean = np.zeros((C, H, W, channels))
+    count = np.zeros((C, H, W), np.int64)
+    sigma = np.full(C, 8.0)
+    r = 3
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    for i, f in enumerate(frames):
+        person = None if i == 0 else np.roll(truth, 3 * i, axis=2)
+        model.update(f, person)
+        free = np.ones((C, H, W), bool) if person is None else np.stack([cv2.dilate(p.astype(np.uint8), k) == 0 for p in person])
+        mean, count, sigma = ref_update(mean, count, f.reshape(C, H, W, channels).astype(np.float64), free, sigma,
+                                        2, 3, model.min_sigma)
+        np.testing.assert_allclose(model.mean.numpy(), mean, rtol=1e-5, atol=1e-3)
+        np.testing.assert_array_equal(model.count.numpy(), count)
+        np.testing.assert_allclose(model.sigma, sigma, rtol=1e-4)
+    assert np.any(sigma != 8.0)  # the noise was estimated on the way
+    terms = model.terms(frames[-1], 16).numpy()
+    ref = ref_terms(mean, count, frames[-1].reshape(C, H, W, channels).astype(np.float64), sigma, 2, model.weight, 16)
+    np.testing.assert_allclose(terms, ref, rtol=1e-4, atol=1e-3)
 
 
 def _camouflage_scene(rng, C=2, H=80, W=100, noise=6.0):
@@ -70,7 +124,7 @@ def test_the_person_is_never_learnt(rng):
     dist = np.stack([ndimage.distance_transform_edt(~t) for t in truth])
     assert not model.learnt[dist <= 3.5].any()
     assert model.learnt[dist > 5.0].all()
-    terms = model.terms(image(), 32)
+    terms = model.terms(image(), 32).numpy().copy()  # the model reuses its buffer
     assert terms.shape == (C, H, W, 2) and terms.dtype == np.float32 and np.all(np.isfinite(terms))
     # not learnt: the histogram alone (log-weight -1e4, share log 1 = 0)
     off = ~model.learnt
@@ -80,7 +134,7 @@ def test_the_person_is_never_learnt(rng):
     # that does not
     far = image().astype(np.float32)
     far = 255.0 - far
-    worse = model.terms(far.astype(np.uint8), 32)
+    worse = model.terms(far.astype(np.uint8), 32).numpy()
     ok = model.learnt
     assert np.median(terms[ok, 0] - worse[ok, 0]) > 20.0
 

@@ -311,12 +311,12 @@ def test_background_model_from_empty_frames_and_tracked_frames(tmp_path):
     tr = Tracker(mocap.load_model("full_body", resolution="paper"), seq.cameras,
                  config=TrackerConfig(iterations=8, segmentation_rounds=1, sampling=False), device="cpu")
     bgm = tr.background_model(seq.background_images())
-    assert bgm.shape == (4, 245, 328) and bgm.learnt.all() and np.all(bgm.count == 3)
+    assert bgm.shape == (4, 245, 328) and bgm.learnt.all() and np.all(bgm.count.numpy() == 3)
     # tracking from the images picks up background/ itself and learns on from each frame,
     # away from the person only
     res = tr.track(seq, use_masks=False)
     assert len(res.frames) == 2 and not np.any(res.diagnostics["failed"])
-    count = tr.background.count
+    count = tr.background.count.numpy()
     person = (seq.masks(0) > 0) | (seq.masks(1) > 0)
     assert np.all(count[person] == 3)
     far = np.stack([cv2.dilate(p.astype(np.uint8), np.ones((61, 61), np.uint8)) == 0 for p in person])
