@@ -127,14 +127,30 @@ class BackgroundModel:
         """(C,) estimated camera noise, grey levels (reads the device)."""
         return self.sigma_device.numpy().copy()
 
-    def update(self, images, person=None) -> None:
+    def reset(self, cameras) -> None:
+        """Forget what was learnt for the cameras (indices) ``cameras``."""
+        idx = [int(c) for c in cameras]
+        count = self.count.numpy()
+        count[idx] = 0
+        sigma = self.sigma_device.numpy()
+        sigma[idx] = 8.0
+        self.count.assign(wp.array(count, dtype=wp.int32, device=self.device))
+        self.sigma_device.assign(wp.array(sigma, dtype=wp.float32, device=self.device))
+
+    def update(self, images, person=None, *, margin: bool = True) -> None:
         """Learn from ``images`` ((C, H, W, 3) or (C, H, W) uint8, NumPy or Warp) every pixel
         farther than ``margin_px`` from ``person`` ((C, H, W) NumPy, nonzero = the person's
-        silhouettes; None: the whole image is background, as in :meth:`add_empty`)."""
+        silhouettes; None: the whole image is background, as in :meth:`add_empty`);
+        ``margin=False``: every pixel outside ``person`` (a mask of what must not learn)."""
         img = self._upload(images)
         C, H, W = self.shape
         if person is None:
             free = np.ones(self.shape, np.uint8)
+        elif not margin:
+            p = np.asarray(person)
+            if p.shape != self.shape:
+                raise BackgroundError(f"person masks of shape {p.shape}; expected {self.shape}")
+            free = (p == 0).astype(np.uint8)
         else:
             p = np.asarray(person)
             if p.shape != self.shape:

@@ -54,6 +54,7 @@ class _Slot:
     diag: dict = field(default_factory=lambda: {k: [] for k in _DIAG_KEYS})
     start: tuple = None  # the first frame's pose
     rng: object = None  # the sampling step's random numbers, as a single tracker's
+    fresh_background: bool = True  # its cameras' background model is still the previous sequence's
 
     @property
     def done(self) -> bool:
@@ -115,6 +116,7 @@ class BatchTracker(_IcpState):
         self.overlap = z(B, C, 3, dtype=wp.int32)
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
+        self._bg = None  # BackgroundModel of slots x cameras, when segmenting
 
     def _icp(self, masks, n_iter, active):
         """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
@@ -150,7 +152,8 @@ class BatchTracker(_IcpState):
         failed = np.zeros(B, bool)
         try:
             flat = init.reshape(B * C, *init.shape[2:])
-            res = seg.segment(images.reshape(B * C, *images.shape[2:]), flat, prior_masks=flat)
+            res = seg.segment(images.reshape(B * C, *images.shape[2:]), flat, prior_masks=flat,
+                              background=self._bg)
             return res.masks.reshape(init.shape), failed
         except SegmentError:
             masks = np.zeros_like(init)
@@ -161,6 +164,46 @@ class BatchTracker(_IcpState):
                     warnings.warn(f"slot {b}: {exc}; holding the predicted pose")
                     failed[b] = True
             return masks, failed
+
+    def _background_for(self, slots, images):
+        """The background model of every slot's cameras (slots x cameras as cameras, as the
+        segmentation sees them), made on first use; a slot that took a new sequence starts
+        afresh, from that sequence's ``background/`` images when it has them."""
+        from .background import BackgroundModel
+
+        if not self.config.background_model:
+            return
+        B, C = self.slots, len(self.cameras)
+        _, _, h, w = images.shape[:4]
+        channels = 3 if images.ndim == 5 else 1
+        if self._bg is None:
+            self._bg = BackgroundModel(B * C, h, w, channels, margin_px=self.config.background_margin_px,
+                                       device=self.device)
+        for b, s in enumerate(slots):
+            if s is None or not s.fresh_background:
+                continue
+            s.fresh_background = False
+            self._bg.reset(range(b * C, (b + 1) * C))
+            empty = getattr(s.sequence, "background_images", lambda: None)()
+            if empty is None:
+                continue
+            others = np.ones((B, C, h, w), bool)
+            others[b] = False  # only slot b's cameras learn
+            for im in empty:
+                frame = np.zeros_like(images)
+                frame[b] = self.one._prepare_images(im)
+                self._bg.update(frame.reshape(B * C, *images.shape[2:]), others.reshape(B * C, h, w), margin=False)
+
+    def _learn_background(self, images, masks, used, live):
+        """Learn every live slot's used cameras from the frame, away from the person (the
+        segmented and the model's silhouettes at the device poses)."""
+        if self._bg is None:
+            return
+        B, C = self.slots, len(self.cameras)
+        person = (masks > 0) | (self.nb.batched["face_id"].numpy() >= 0)
+        person[~live] = True
+        person[~np.asarray(used, bool)] = True
+        self._bg.update(images.reshape(B * C, *images.shape[2:]), person.reshape(B * C, *person.shape[2:]))
 
     # ----------------------------------------------------------------------------------
     def _read(self, slot, f):
@@ -208,6 +251,7 @@ class BatchTracker(_IcpState):
             stack = np.stack([data[k] for k in src])
             if segmenting:
                 images = stack
+                self._background_for(slots, images)
                 masks, bad = self._segment(images, live)
                 failed |= bad
                 live &= ~bad
@@ -237,6 +281,8 @@ class BatchTracker(_IcpState):
             self._pose_and_render()
             iou = self._rendered_agreement(masks)
             centres = self.poser.out.centres.numpy().astype(np.float64)  # posed by the agreement's render
+            if segmenting:
+                self._learn_background(images, masks, used, live)
             steps = self.solver.step_norm.numpy()
             pairs = self.solver.n_pairs.numpy()
         seconds = (time.perf_counter() - t0) / max(1, int(active.sum()))

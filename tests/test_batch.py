@@ -17,7 +17,8 @@ CFG = TrackerConfig(iterations=12)
 @pytest.fixture(scope="module")
 def seq_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("bseq")
-    mocap.synthesize(out, bvh=BVH, frames=6, size=(328, 245), resolution="paper", seed=5)
+    # with images of the empty scene: segmenting slots start from a learnt background
+    mocap.synthesize(out, bvh=BVH, frames=6, size=(328, 245), resolution="paper", seed=5, empty_frames=3)
     return out
 
 
@@ -127,8 +128,16 @@ def test_batched_segmentation_equals_one_by_one(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=False)
     model = mocap.load_model("full_body")
     cfg = dataclasses.replace(CFG, segment_iterations=20, segmentation_rounds=2)
-    windows = [[0, 1], [3, 4]]
-    one = [Tracker(model, seq.cameras, config=cfg).track(seq, frames=w, use_masks=False) for w in windows]
-    res = BatchTracker(model, seq.cameras, slots=2, config=cfg).track([seq, seq], frames=windows, use_masks=False)
+    windows = [[0, 1], [3, 4], [2, 3]]  # three sequences in two slots: one slot takes a second
+    trackers = [Tracker(model, seq.cameras, config=cfg) for _ in windows]
+    one = [t.track(seq, frames=w, use_masks=False) for t, w in zip(trackers, windows)]
+    bt = BatchTracker(model, seq.cameras, slots=2, config=cfg)
+    res = bt.track([seq, seq, seq], frames=windows, use_masks=False)
     for a, b in zip(one, res):
         _close(a, b, seq)
+    # each slot's cameras learnt the background as its sequence's tracker did: the empty
+    # scene (3 images) and the sequence's frames (the slot of [0, 1] then took [2, 3])
+    counts = bt._bg.count.numpy().reshape(2, len(seq.cameras), *bt._bg.shape[1:])
+    np.testing.assert_array_equal(counts[0], trackers[2].background.count.numpy())
+    np.testing.assert_array_equal(counts[1], trackers[1].background.count.numpy())
+    assert counts.max() == 5
