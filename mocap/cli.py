@@ -148,7 +148,7 @@ def synth(
 
 
 def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_joints,
-           init_pose, init_from_truth, iterations, skinning, quiet, facing=None):
+           init_pose, init_from_truth, iterations, skinning, quiet, facing=None, background_model=True):
     from . import open_sequence
     from .model import load_model
     from .tracker import Tracker, TrackerConfig
@@ -157,11 +157,17 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     seq = open_sequence(seq_path, cameras=cams, frames=_parse_range(frames), use_masks=use_masks)
     model = load_model(model_name, skinning=skinning)
     init = _load_init(init_joints, init_pose, init_from_truth, seq, model)
-    tracker = Tracker(model, seq.cameras, config=TrackerConfig(iterations=iterations), device=device)
+    config = TrackerConfig(iterations=iterations, background_model=background_model)
+    tracker = Tracker(model, seq.cameras, config=config, device=device)
     if isinstance(init, str):
         init = tracker.auto_initial_pose(seq, facing=facing)
+    how = "given masks" if use_masks else "segmentation"
+    if not use_masks and background_model:
+        empty = seq.background_images(max_images=1)
+        how += (", background model from background/ and the frames" if empty is not None
+                else ", background model learnt from the frames")
     log.info(f"tracking {seq.n_frames} frames of {len(seq.cameras)} cameras with {model.name} "
-             f"({model.n_dofs} DOF) on {device}, {'given masks' if use_masks else 'segmentation'}")
+             f"({model.n_dofs} DOF) on {device}, {how}")
     t0 = time.perf_counter()
     res = tracker.track(seq, init=init, out=out, progress=_progress(quiet, seq.n_frames, "track"))
     dt = time.perf_counter() - t0
@@ -187,6 +193,9 @@ def track(
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
     facing: Optional[str] = typer.Option(None, help="Automatic start: a camera the subject faces in the "
                                          "first frame (silhouettes barely tell front from back)."),
+    background_model: bool = typer.Option(True, "--background-model/--no-background-model",
+                                           help="When segmenting, learn each static camera's background per "
+                                                "pixel (from background/<cam>/ and the tracked frames)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track a sequence and write joints.csv, angles.csv, pose.npz, motion files and summary.json.
@@ -195,7 +204,7 @@ def track(
     _setup_logging(out, quiet)
     try:
         _, _, res = _track(seq, out, model, device, frames, cameras, use_masks, init_joints,
-                           init_pose, init_from_truth, iterations, skinning, quiet, facing)
+                           init_pose, init_from_truth, iterations, skinning, quiet, facing, background_model)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     if np.any(res.diagnostics["failed"]):
@@ -214,6 +223,9 @@ def batch(
     init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start each from its ground_truth/joints.csv."),
     iterations: int = typer.Option(40, help="ICP iterations per frame."),
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
+    background_model: bool = typer.Option(True, "--background-model/--no-background-model",
+                                           help="When segmenting, learn each static camera's background per "
+                                                "pixel (from background/<cam>/ and the tracked frames)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track many sequences of one rig headless, SLOTS at a time (mocap.BatchTracker).
@@ -243,7 +255,8 @@ def batch(
                 _fail(f"--init-from-truth: no ground_truth/joints.csv in {', '.join(missing)}")
         inits = None if init_from_truth else ["auto"] * len(opened)
         bt = BatchTracker(mdl, opened[0].cameras, slots=min(slots, len(opened)),
-                          config=TrackerConfig(iterations=iterations), device=device)
+                          config=TrackerConfig(iterations=iterations, background_model=background_model),
+                          device=device)
         total = sum(s.n_frames for s in opened)
         log.info(f"tracking {len(opened)} sequences ({total} frames) with {mdl.name} on {device}, "
                  f"{bt.slots} at a time, {'given masks' if use_masks else 'segmentation'}")
