@@ -284,6 +284,14 @@ def test_nucleate_holes_matches_numpy(device, rng):
     log_p = np.log(rng.dirichlet(np.ones(nb) * 0.3, size=(C, 2))).astype(np.float32)
     bg = _background_terms(rng, C, H, W)
     clip, lam, threshold, radius = 3.0, 0.2, 0.8, 2
+    # a block deep inside camera 0's foreground whose colour bin says background, outside
+    # the prior's pull: it must open whatever the random draws did elsewhere
+    r0, q0 = np.unravel_index(np.argmax(phi[0]), phi[0].shape)
+    blk = (0, slice(max(r0 - 4, 0), r0 + 5), slice(max(q0 - 4, 0), q0 + 5))
+    bin_index[blk] = 0
+    log_p[0, 0, 0], log_p[0, 1, 0] = -8.0, -1.0
+    prior[blk] = 0.0
+    bg[blk] = (-1.0e4, 0.0)
     for use_bg in (0, 1):
         ref = ref_nucleate_holes(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64),
                                  bg if use_bg else None, clip, lam, threshold, radius)
