@@ -171,8 +171,13 @@ class BatchTracker(_IcpState):
         afresh, from that sequence's ``background/`` images when it has them."""
         from .background import BackgroundModel
 
-        if not self.config.background_model:
+        cfg = self.config
+        if not cfg.background_model:
             return
+        if self._bg is None and not cfg.background_learn and not any(
+                s is not None and getattr(s.sequence, "background_images", lambda **k: None)(max_images=1) is not None
+                for s in slots):
+            return  # nothing to learn from
         B, C = self.slots, len(self.cameras)
         _, _, h, w = images.shape[:4]
         channels = 3 if images.ndim == 5 else 1
@@ -197,7 +202,7 @@ class BatchTracker(_IcpState):
     def _learn_background(self, images, masks, used, live):
         """Learn every live slot's used cameras from the frame, away from the person (the
         segmented and the model's silhouettes at the device poses)."""
-        if self._bg is None:
+        if self._bg is None or not self.config.background_learn:
             return
         B, C = self.slots, len(self.cameras)
         person = (masks > 0) | (self.nb.batched["face_id"].numpy() >= 0)

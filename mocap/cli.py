@@ -148,7 +148,8 @@ def synth(
 
 
 def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_joints,
-           init_pose, init_from_truth, iterations, skinning, quiet, facing=None, background_model=True):
+           init_pose, init_from_truth, iterations, skinning, quiet, facing=None, background_model=True,
+           learn_background=False):
     from . import open_sequence
     from .model import load_model
     from .tracker import Tracker, TrackerConfig
@@ -157,15 +158,17 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     seq = open_sequence(seq_path, cameras=cams, frames=_parse_range(frames), use_masks=use_masks)
     model = load_model(model_name, skinning=skinning)
     init = _load_init(init_joints, init_pose, init_from_truth, seq, model)
-    config = TrackerConfig(iterations=iterations, background_model=background_model)
+    config = TrackerConfig(iterations=iterations, background_model=background_model,
+                           background_learn=learn_background)
     tracker = Tracker(model, seq.cameras, config=config, device=device)
     if isinstance(init, str):
         init = tracker.auto_initial_pose(seq, facing=facing)
     how = "given masks" if use_masks else "segmentation"
     if not use_masks and background_model:
-        empty = seq.background_images(max_images=1)
-        how += (", background model from background/ and the frames" if empty is not None
-                else ", background model learnt from the frames")
+        empty = seq.background_images(max_images=1) is not None
+        if empty or learn_background:
+            how += ", background model from " + " and ".join(
+                (["background/"] if empty else []) + (["the frames"] if learn_background else []))
     log.info(f"tracking {seq.n_frames} frames of {len(seq.cameras)} cameras with {model.name} "
              f"({model.n_dofs} DOF) on {device}, {how}")
     t0 = time.perf_counter()
@@ -194,8 +197,11 @@ def track(
     facing: Optional[str] = typer.Option(None, help="Automatic start: a camera the subject faces in the "
                                          "first frame (silhouettes barely tell front from back)."),
     background_model: bool = typer.Option(True, "--background-model/--no-background-model",
-                                           help="When segmenting, learn each static camera's background per "
-                                                "pixel (from background/<cam>/ and the tracked frames)."),
+                                           help="When segmenting, use the per-pixel background of each static "
+                                                "camera from the sequence's background/<cam>/ images of the empty scene."),
+    learn_background: bool = typer.Option(False, "--learn-background",
+                                          help="... and learn it further from the tracked frames (also without "
+                                               "background/)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track a sequence and write joints.csv, angles.csv, pose.npz, motion files and summary.json.
@@ -204,7 +210,8 @@ def track(
     _setup_logging(out, quiet)
     try:
         _, _, res = _track(seq, out, model, device, frames, cameras, use_masks, init_joints,
-                           init_pose, init_from_truth, iterations, skinning, quiet, facing, background_model)
+                           init_pose, init_from_truth, iterations, skinning, quiet, facing, background_model,
+                           learn_background)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     if np.any(res.diagnostics["failed"]):
@@ -224,8 +231,11 @@ def batch(
     iterations: int = typer.Option(40, help="ICP iterations per frame."),
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
     background_model: bool = typer.Option(True, "--background-model/--no-background-model",
-                                           help="When segmenting, learn each static camera's background per "
-                                                "pixel (from background/<cam>/ and the tracked frames)."),
+                                           help="When segmenting, use the per-pixel background of each static "
+                                                "camera from the sequence's background/<cam>/ images of the empty scene."),
+    learn_background: bool = typer.Option(False, "--learn-background",
+                                          help="... and learn it further from the tracked frames (also without "
+                                               "background/)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track many sequences of one rig headless, SLOTS at a time (mocap.BatchTracker).
@@ -255,7 +265,8 @@ def batch(
                 _fail(f"--init-from-truth: no ground_truth/joints.csv in {', '.join(missing)}")
         inits = None if init_from_truth else ["auto"] * len(opened)
         bt = BatchTracker(mdl, opened[0].cameras, slots=min(slots, len(opened)),
-                          config=TrackerConfig(iterations=iterations, background_model=background_model),
+                          config=TrackerConfig(iterations=iterations, background_model=background_model,
+                                               background_learn=learn_background),
                           device=device)
         total = sum(s.n_frames for s in opened)
         log.info(f"tracking {len(opened)} sequences ({total} frames) with {mdl.name} on {device}, "

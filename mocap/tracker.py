@@ -110,9 +110,16 @@ class TrackerConfig:
             the cut (the image does not show the missing parts: upper_torso on a render of
             the upper torso, walking with arm swing, 40 frames: elbow RMS 12.6 / 0.9 ->
             see README).
-        background_model: when segmenting, learn each static camera's background per pixel
-            from the tracked frames and mix it into the level set's background density
-            (:mod:`mocap.background`); pixels the person never leaves keep the histograms.
+        background_model: when segmenting a sequence with images of the empty scene
+            (``background/<cam>/``), mix each camera's per-pixel background into the level
+            set's background density (:mod:`mocap.background`).
+        background_learn: ... and learn it further from the tracked frames, away from the
+            person (without empty-scene images: from the frames alone). Off by default:
+            measured on synthetic in-place motion it changed little (jumping jacks in front
+            of a lab photo, full_body, 20 frames: 6.59 -> 6.27 mm), and on the Pose2Sim
+            footage the mean model/silhouette agreement fell 0.891 -> 0.851 over 10 frames
+            (a bystander and compression noise differ from the learnt colours and lean
+            towards the person).
         background_margin_px: ... pixels around the segmented and the model's silhouettes
             that are not learnt (tracking-resolution pixels).
         fit_scale: starting from joint centres (ground truth, ``--init-joints``, another
@@ -154,6 +161,7 @@ class TrackerConfig:
     cut_absent_depth: float = 0.3
     cut_absent_share: float = 0.05
     background_model: bool = True
+    background_learn: bool = False
     background_margin_px: float = 15.0
     cuda_graph: bool = True
     fit_scale: bool = True
@@ -750,7 +758,7 @@ class Tracker(_IcpState):
         segmented silhouettes and the model's at the device pose, in the cameras used."""
         from .background import BackgroundModel
 
-        if not self.config.background_model:
+        if not (self.config.background_model and self.config.background_learn):
             return
         C, h, w = images.shape[:3]
         channels = 3 if images.ndim == 4 else 1

@@ -127,7 +127,7 @@ def test_batch_checks_its_inputs(seq_dir):
 def test_batched_segmentation_equals_one_by_one(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=False)
     model = mocap.load_model("full_body")
-    cfg = dataclasses.replace(CFG, segment_iterations=20, segmentation_rounds=2)
+    cfg = dataclasses.replace(CFG, segment_iterations=20, segmentation_rounds=2, background_learn=True)
     windows = [[0, 1], [3, 4], [2, 3]]  # three sequences in two slots: one slot takes a second
     trackers = [Tracker(model, seq.cameras, config=cfg) for _ in windows]
     one = [t.track(seq, frames=w, use_masks=False) for t, w in zip(trackers, windows)]

@@ -309,7 +309,8 @@ def test_background_model_from_empty_frames_and_tracked_frames(tmp_path):
                      background="noise", noise=4.0, empty_frames=3)
     seq = mocap.open_sequence(out, use_masks=True)
     tr = Tracker(mocap.load_model("full_body", resolution="paper"), seq.cameras,
-                 config=TrackerConfig(iterations=8, segmentation_rounds=1, sampling=False), device="cpu")
+                 config=TrackerConfig(iterations=8, segmentation_rounds=1, sampling=False, background_learn=True),
+                 device="cpu")
     bgm = tr.background_model(seq.background_images())
     assert bgm.shape == (4, 245, 328) and bgm.learnt.all() and np.all(bgm.count.numpy() == 3)
     # tracking from the images picks up background/ itself and learns on from each frame,
