@@ -288,15 +288,17 @@ def run(devices, frames: int = 8, peer_frames: int = 1, config=None, synth_frame
 
     for scene, f, images, truth, inits, empty in cases:
         # the per-pixel background model of the static cameras, from 3 empty-scene images
-        bgm = BackgroundModel(CAMERAS, H_IMG, W_IMG)
-        for e in empty:
-            bgm.add_empty(e)
+        bgms = {}
+        for d in devices:
+            bgms[d] = BackgroundModel(CAMERAS, H_IMG, W_IMG, device=d)
+            for e in empty:
+                bgms[d].add_empty(e)
         for init_name, init in inits.items():
             for d in devices:
                 if wp.get_device(d).is_cpu and (f >= peer_frames or scene != cpu_scene):
                     continue  # Warp CPU is slow on 4 x 656 x 490 (timed on one scene); its IoU equals cuda's
                 seg = segs[d]
-                for impl, background in (("warp", None), ("warp+empty-scene background", bgm)):
+                for impl, background in (("warp", None), ("warp+empty-scene background", bgms[d])):
                     seg.segment(images, init, background=background)  # warm-up (kernel load, state allocation)
                     wp.synchronize_device(d)
                     t0 = time.perf_counter()
