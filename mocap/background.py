@@ -56,8 +56,9 @@ class BackgroundModel:
         weight: mixture weight ``w`` of the per-pixel model in p2 (0 < w < 1). A pixel that
             does not look like its background has p2 = (1 - w) p2_hist, i.e. log(1 - w)
             nats more foreground (2.3 at 0.9): a shadow the empty scene did not have leans
-            towards the person by that much. Measured with three empty-scene images, lab
-            photo behind the subject, full_body with level-set segmentation, 20 frames:
+            towards the person by that much. Measured with three empty-scene images (and
+            learning from the frames, before the level set opened holes), lab photo
+            behind the subject, full_body with level-set segmentation, 20 frames:
             jumping jacks 4.28 mm (elbow RMS 4.07 / 3.18 deg) at w = 0.5, 2.30 mm (1.91 /
             1.12) at 0.9; walking with arm swing 6.79 mm (4.87 / 5.45) and 5.34 mm (2.76 /
             2.98).
