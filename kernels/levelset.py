@@ -342,6 +342,28 @@ def log_p2(
     return lp2
 
 
+@wp.func
+def region_force(
+    log_p: wp.array3d(dtype=wp.float32),
+    bg: wp.array3d(dtype=wp.vec2),
+    use_bg: int,
+    prior_phi: wp.array3d(dtype=wp.float32),
+    clip: float,
+    shape_lambda: float,
+    cam: int,
+    row: int,
+    col: int,
+    b: int,
+) -> float:
+    """The data part of the force of (4.20) at a pixel of colour bin ``b``: log p1/p2
+    clipped to +-``clip``, plus the shape term ``clamp(lambda Phi_prior, -clip, clip)`` when
+    ``shape_lambda`` > 0."""
+    f = wp.clamp(log_p[cam, 0, b] - log_p2(log_p, bg, use_bg, cam, row, col, b), -clip, clip)
+    if shape_lambda > 0.0:
+        f += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
+    return f
+
+
 @wp.kernel
 def evolve_step(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
@@ -381,11 +403,8 @@ def evolve_step(
             phi_out[cam, row, col] = p
             continue
         b = bin_index[cam, row, col]
-        lp2 = log_p2(log_p, bg, use_bg, cam, row, col, b)
-        ratio = wp.clamp(log_p[cam, 0, b] - lp2, -clip, clip)
-        force = ratio + nu * curvature(phi, cam, row, col, 1.0)
-        if shape_lambda > 0.0:
-            force += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
+        force = region_force(log_p, bg, use_bg, prior_phi, clip, shape_lambda, cam, row, col, b)
+        force += nu * curvature(phi, cam, row, col, 1.0)
         phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
 
 
@@ -427,11 +446,7 @@ def nucleate_holes(
             c = col + dx
             if c < 0 or c >= w:
                 continue
-            b = bin_index[cam, r, c]
-            f = wp.clamp(log_p[cam, 0, b] - log_p2(log_p, bg, use_bg, cam, r, c, b), -clip, clip)
-            if shape_lambda > 0.0:
-                f += wp.clamp(shape_lambda * prior_phi[cam, r, c], -clip, clip)
-            total += f
+            total += region_force(log_p, bg, use_bg, prior_phi, clip, shape_lambda, cam, r, c, bin_index[cam, r, c])
             n += 1.0
     if total < -threshold * n:
         phi[cam, row, col] = -1.0

@@ -95,27 +95,26 @@ class BackgroundModel:
         self._terms = wp.zeros(self.shape, dtype=wp.vec2, device=dev)
         self._image = wp.zeros((C, H, W, self.channels), dtype=wp.uint8, device=dev)
         self._free = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
-        self._learnt_any = False  # host flag: some pixel reached min_count (no device read)
-        self._updates = 0
+        self._updates = 0  # no pixel can reach min_count before that many updates (no device read)
 
     # -- inputs --------------------------------------------------------------------------
     def _upload(self, images) -> wp.array:
-        """The frame as a (C, H, W, channels) uint8 device array (copied into a buffer)."""
+        """The frame as a (C, H, W, channels) uint8 device array: a Warp array of the
+        segmenter's as a view, a NumPy one copied into the model's buffer."""
         C, H, W = self.shape
         want = (C, H, W, 3) if self.channels == 3 else (C, H, W)
         if isinstance(images, wp.array):
             shape = tuple(images.shape)
             if shape != want or images.dtype != wp.uint8:
                 raise BackgroundError(f"images of shape {shape} ({images.dtype}); this background model holds {want} uint8")
-            src = images.reshape((C, H, W, self.channels))
-        else:
-            a = np.asarray(images)
-            if a.shape != want:
-                raise BackgroundError(f"images of shape {a.shape}; this background model holds {want}")
-            if a.dtype != np.uint8:
-                raise BackgroundError(f"images have dtype {a.dtype}; give uint8 (0..255)")
-            src = wp.array(np.ascontiguousarray(a).reshape(C, H, W, self.channels), dtype=wp.uint8, device=self.device)
-        wp.copy(self._image, src)
+            return images.reshape((C, H, W, self.channels))
+        a = np.asarray(images)
+        if a.shape != want:
+            raise BackgroundError(f"images of shape {a.shape}; this background model holds {want}")
+        if a.dtype != np.uint8:
+            raise BackgroundError(f"images have dtype {a.dtype}; give uint8 (0..255)")
+        self._image.assign(wp.array(np.ascontiguousarray(a).reshape(C, H, W, self.channels), dtype=wp.uint8,
+                                    device=self.device))
         return self._image
 
     @property
@@ -147,18 +146,15 @@ class BackgroundModel:
         C, H, W = self.shape
         if person is None:
             free = np.ones(self.shape, np.uint8)
-        elif not margin:
-            p = np.asarray(person)
-            if p.shape != self.shape:
-                raise BackgroundError(f"person masks of shape {p.shape}; expected {self.shape}")
-            free = (p == 0).astype(np.uint8)
         else:
-            p = np.asarray(person)
+            p = np.asarray(person) != 0
             if p.shape != self.shape:
                 raise BackgroundError(f"person masks of shape {p.shape}; expected {self.shape}")
-            r = max(int(math.ceil(self.margin_px)), 0)
-            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-            free = np.stack([(cv2.dilate((p[c] != 0).astype(np.uint8), k) == 0).astype(np.uint8) for c in range(C)])
+            if margin:
+                r = max(int(math.ceil(self.margin_px)), 0)
+                k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                p = np.stack([cv2.dilate(p[c].astype(np.uint8), k) > 0 for c in range(C)])
+            free = (~p).astype(np.uint8)
         self._free.assign(wp.array(free, dtype=wp.uint8, device=self.device))
         dev = self.device
         # camera noise from the residuals of the pixels learnt before this frame
@@ -171,8 +167,6 @@ class BackgroundModel:
         wp.launch(K.background_update, dim=self.shape, inputs=[img, self._free, self.max_count],
                   outputs=[self.mean, self.count], device=dev)
         self._updates += 1
-        if self._updates >= self.min_count:
-            self._learnt_any = True
 
     def add_empty(self, images) -> None:
         """Learn from images of the empty scene (no person in view)."""
@@ -185,7 +179,7 @@ class BackgroundModel:
         of the pixel's colour bin, and log(1 - w); (-1e4, 0) where the pixel is not learnt.
         None until ``min_count`` updates have been made (no pixel can be learnt before).
         The array is the model's own buffer, overwritten by the next call."""
-        if not self._learnt_any:
+        if self._updates < self.min_count:
             return None
         img = self._upload(images)
         log_bin = self.channels * math.log(256.0 / float(bins))

@@ -174,22 +174,22 @@ class BatchTracker(_IcpState):
         cfg = self.config
         if not cfg.background_model:
             return
-        if self._bg is None and not cfg.background_learn and not any(
-                s is not None and getattr(s.sequence, "background_images", lambda **k: None)(max_images=1) is not None
-                for s in slots):
-            return  # nothing to learn from
+        # each sequence's empty-scene images are read once, when it enters its slot
+        fresh = {}
+        for b, s in enumerate(slots):
+            if s is not None and s.fresh_background:
+                s.fresh_background = False
+                fresh[b] = getattr(s.sequence, "background_images", lambda: None)()
+        if self._bg is None and not cfg.background_learn and all(e is None for e in fresh.values()):
+            return  # nothing to learn from (a model made later starts from nothing anyway)
         B, C = self.slots, len(self.cameras)
         _, _, h, w = images.shape[:4]
         channels = 3 if images.ndim == 5 else 1
         if self._bg is None:
-            self._bg = BackgroundModel(B * C, h, w, channels, margin_px=self.config.background_margin_px,
+            self._bg = BackgroundModel(B * C, h, w, channels, margin_px=cfg.background_margin_px,
                                        device=self.device)
-        for b, s in enumerate(slots):
-            if s is None or not s.fresh_background:
-                continue
-            s.fresh_background = False
+        for b, empty in fresh.items():
             self._bg.reset(range(b * C, (b + 1) * C))
-            empty = getattr(s.sequence, "background_images", lambda: None)()
             if empty is None:
                 continue
             others = np.ones((B, C, h, w), bool)

@@ -179,6 +179,14 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     return seq, model, res
 
 
+# the background options of track and batch
+_BACKGROUND_MODEL = typer.Option(True, "--background-model/--no-background-model",
+                                 help="When segmenting, use the per-pixel background of each static camera from "
+                                      "the sequence's background/<cam>/ images of the empty scene.")
+_LEARN_BACKGROUND = typer.Option(False, "--learn-background",
+                                 help="... and learn it further from the tracked frames (also without background/).")
+
+
 @app.command()
 def track(
     seq: Path = typer.Argument(..., help="Sequence folder (calibration.toml, images/ or videos/, ...)."),
@@ -196,12 +204,8 @@ def track(
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
     facing: Optional[str] = typer.Option(None, help="Automatic start: a camera the subject faces in the "
                                          "first frame (silhouettes barely tell front from back)."),
-    background_model: bool = typer.Option(True, "--background-model/--no-background-model",
-                                           help="When segmenting, use the per-pixel background of each static "
-                                                "camera from the sequence's background/<cam>/ images of the empty scene."),
-    learn_background: bool = typer.Option(False, "--learn-background",
-                                          help="... and learn it further from the tracked frames (also without "
-                                               "background/)."),
+    background_model: bool = _BACKGROUND_MODEL,
+    learn_background: bool = _LEARN_BACKGROUND,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track a sequence and write joints.csv, angles.csv, pose.npz, motion files and summary.json.
@@ -230,12 +234,8 @@ def batch(
     init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start each from its ground_truth/joints.csv."),
     iterations: int = typer.Option(40, help="ICP iterations per frame."),
     skinning: str = typer.Option("blend", help="'blend' (linear blend skinning) or 'rigid' segments."),
-    background_model: bool = typer.Option(True, "--background-model/--no-background-model",
-                                           help="When segmenting, use the per-pixel background of each static "
-                                                "camera from the sequence's background/<cam>/ images of the empty scene."),
-    learn_background: bool = typer.Option(False, "--learn-background",
-                                          help="... and learn it further from the tracked frames (also without "
-                                               "background/)."),
+    background_model: bool = _BACKGROUND_MODEL,
+    learn_background: bool = _LEARN_BACKGROUND,
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track many sequences of one rig headless, SLOTS at a time (mocap.BatchTracker).

@@ -753,9 +753,10 @@ class Tracker(_IcpState):
             bgm.add_empty(self._prepare_images(im))
         return bgm
 
-    def _learn_background(self, images, masks, used):
+    def _learn_background(self, images, masks, used, render: bool = True):
         """Update :attr:`background` from a tracked frame: every pixel away from both the
-        segmented silhouettes and the model's at the device pose, in the cameras used."""
+        segmented silhouettes and the model's at the device pose, in the cameras used.
+        ``render=False``: the node buffer already holds the device pose's render."""
         from .background import BackgroundModel
 
         if not (self.config.background_model and self.config.background_learn):
@@ -766,7 +767,8 @@ class Tracker(_IcpState):
         if bgm is None or bgm.shape != (C, h, w) or bgm.channels != channels:
             bgm = self.background = BackgroundModel(C, h, w, channels, margin_px=self.config.background_margin_px,
                                                     device=self.device)
-        self._pose_and_render()
+        if render:
+            self._pose_and_render()
         person = (masks > 0) | (self.nb.face_id.numpy() >= 0)
         person[~np.asarray(used, bool)] = True  # a camera skipped this frame (corrupted) teaches nothing
         bgm.update(images, person)
@@ -1001,7 +1003,8 @@ class Tracker(_IcpState):
         centres = self.poser.out.centres.numpy()[0].astype(np.float64)  # posed by that render
         M, theta, iou, sampled, extra = self._sampling_step(masks, M, theta, iou, used, theta_pred)
         if images is not None:
-            self._learn_background(images, masks, used)
+            # the agreement's render is still the device pose's unless the sampling step ran ICP
+            self._learn_background(images, masks, used, render=extra > 0)
         info["sampled"] = sampled
         info["centres"] = None if sampled else centres
         iters += extra
