@@ -348,6 +348,91 @@ def solve_damped(
         delta[b, i] = wp.clamp(delta[b, i], -max_step, max_step)
 
 
+# padded size of the tiled solve (CUDA): models of up to TILE_DOFS degrees of freedom
+TILE_DOFS = wp.constant(64)
+
+
+@wp.kernel
+def assemble_damped(
+    H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1) upper triangle + rhs column
+    n_used: wp.array(dtype=wp.int32),  # (B,)
+    theta: wp.array2d(dtype=wp.float32),  # (B, J)
+    theta_prior: wp.array2d(dtype=wp.float32),  # (B, J)
+    prior_weight: wp.array(dtype=wp.float32),  # (J,)
+    damping: float,
+    damping_abs: float,
+    M_R: wp.array(dtype=wp.mat33),  # (B,)
+    M_t: wp.array(dtype=wp.vec3),  # (B,)
+    prior_R: wp.array(dtype=wp.mat33),  # (B,)
+    prior_t: wp.array(dtype=wp.vec3),  # (B,)
+    pivot_rest: wp.vec3,
+    root_weight: wp.vec2,
+    # outputs
+    A: wp.array3d(dtype=wp.float32),  # (B, TILE_DOFS, TILE_DOFS) the damped system, padded by identity
+    g: wp.array2d(dtype=wp.float32),  # (B, TILE_DOFS) its right-hand side, padded by 0
+):
+    """The system that ``solve_damped`` factors (same terms, full symmetric matrix), for the
+    tiled solve. One thread per (problem, row)."""
+    b, i = wp.tid()
+    n = H.shape[1]
+    if i >= n:
+        for j in range(TILE_DOFS):
+            A[b, i, j] = 0.0
+        A[b, i, i] = 1.0
+        g[b, i] = 0.0
+        return
+    scale = 1.0 / float(wp.max(n_used[b], 1))
+    for j in range(TILE_DOFS):
+        v = float(0.0)
+        if j < i:
+            v = H[b, j, i] * scale
+        elif j < n:
+            v = H[b, i, j] * scale
+        A[b, i, j] = v
+    diag = H[b, i, i] * scale * (1.0 + damping) + damping_abs
+    rhs = H[b, i, n] * scale
+    if i >= 6:
+        wgt = prior_weight[i - 6]
+        diag += wgt
+        rhs += wgt * (theta_prior[b, i - 6] - theta[b, i - 6])
+    else:
+        Rd = prior_R[b] @ wp.transpose(M_R[b])
+        rv = 0.5 * wp.vec3(Rd[2, 1] - Rd[1, 2], Rd[0, 2] - Rd[2, 0], Rd[1, 0] - Rd[0, 1])
+        tv = (prior_R[b] @ pivot_rest + prior_t[b]) - (M_R[b] @ pivot_rest + M_t[b])
+        if i < 3:
+            diag += root_weight[0]
+            rhs += root_weight[0] * rv[i]
+        else:
+            diag += root_weight[1]
+            rhs += root_weight[1] * tv[i - 3]
+    A[b, i, i] = diag
+    g[b, i] = rhs
+
+
+@wp.func
+def _clamp_abs(v: float, m: float) -> float:
+    return wp.clamp(v, -m, m)
+
+
+@wp.kernel
+def solve_tiled(
+    A: wp.array3d(dtype=wp.float32),  # (B, TILE_DOFS, TILE_DOFS) from assemble_damped
+    g: wp.array2d(dtype=wp.float32),  # (B, TILE_DOFS)
+    max_step: float,
+    # outputs
+    delta: wp.array2d(dtype=wp.float32),  # (B, TILE_DOFS) update (padding 0)
+):
+    """Cholesky solve of the damped system by one thread block per problem (cooperative
+    tile Cholesky: cuSolverDx where Warp has it). Launched with ``wp.launch_tiled``."""
+    b = wp.tid()
+    a = wp.tile_load(A[b], shape=(TILE_DOFS, TILE_DOFS))
+    r = wp.tile_load(g[b], shape=TILE_DOFS)
+    L = wp.tile_cholesky(a)
+    x = wp.tile_cholesky_solve(L, r)
+    m = wp.tile_ones(shape=TILE_DOFS, dtype=float) * max_step
+    wp.tile_store(delta[b], wp.tile_map(_clamp_abs, x, m))
+
+
 @wp.func
 def _axis_rotation(a: wp.vec3, angle: float) -> wp.mat33:
     return exp_so3(a * angle)

@@ -182,3 +182,117 @@ def silhouette_overlap(
         wp.atomic_add(counts, b, c, 0, inter)
         wp.atomic_add(counts, b, c, 1, union)
         wp.atomic_add(counts, b, c, 2, area)
+
+
+# --- a partial model's contour clipping (Tracker._clip_levels) ---------------------------
+@wp.kernel
+def faces_beyond_cut(
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world
+    faces: wp.array(dtype=wp.vec3i),  # (F,)
+    M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation
+    M_t: wp.array(dtype=wp.vec3),  # (B,) root translation
+    z_cut: float,  # model-frame height of the cut plane
+    side: float,  # +1: the model lies above the cut, -1: below
+    margin: float,  # metres beyond the cut that still count as modelled
+    # outputs
+    beyond: wp.array2d(dtype=wp.uint8),  # (B, F) 1: the face's centroid lies beyond the cut
+):
+    """Faces of the posed model beyond its own cut plane (a hand hanging below the waist of
+    ``upper_torso``). One thread per (problem, face)."""
+    b, f = wp.tid()
+    R = M_R[b]
+    up = wp.vec3(R[0, 2], R[1, 2], R[2, 2])  # the model's vertical axis, world
+    fc = faces[f]
+    t = M_t[b]
+    z = (wp.dot(vertices[b, fc[0]] - t, up) + wp.dot(vertices[b, fc[1]] - t, up)
+         + wp.dot(vertices[b, fc[2]] - t, up)) / 3.0
+    beyond[b, f] = wp.uint8(0)
+    if side * (z - z_cut) < -margin:
+        beyond[b, f] = wp.uint8(1)
+
+
+@wp.kernel
+def clip_to_cut(
+    pts: wp.array4d(dtype=wp.vec2),  # (L, B, C, NI) image-contour points of every level
+    count: wp.array3d(dtype=wp.int32),  # (L, B, C)
+    K: wp.array(dtype=wp.mat33),  # (C,)
+    dist: wp.array2d(dtype=wp.float32),  # (C, 5)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
+    M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation of the pose clipped for
+    M_t: wp.array(dtype=wp.vec3),  # (B,)
+    z_cut: float,
+    side: float,
+    margin: float,  # a point is kept when its ray passes the body axis at most this far beyond the cut
+    absent_depth: float,  # ... points passing farther than this are counted as "far"
+    face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) node buffer of that pose
+    beyond: wp.array2d(dtype=wp.uint8),  # (B, F) from faces_beyond_cut
+    keep_px: int,  # ... and kept within this many pixels of a modelled face beyond the cut
+    # outputs
+    keep: wp.array4d(dtype=wp.int32),  # (L, B, C, NI) 1: keep the point
+    n_far: wp.array2d(dtype=wp.int32),  # (B, C) far points over every level (accumulated)
+):
+    """Which image-contour points a partial model explains: the ray of the point, in the
+    model frame, passes the body's vertical axis (closest approach in the horizontal plane)
+    at a height on the modelled side of the cut, or the point lies within ``keep_px`` (a
+    disc) of the projection of a modelled face beyond the cut. One thread per (level,
+    problem, camera, point)."""
+    l, b, c, i = wp.tid()
+    keep[l, b, c, i] = 0
+    if i >= count[l, b, c]:
+        return
+    p = pts[l, b, c, i]
+    n = pixel_ray_n(p[0], p[1], K, dist, R, c)
+    Rt = wp.transpose(M_R[b])
+    o = Rt @ (center[c] - M_t[b])  # camera centre, model frame
+    d = Rt @ n
+    dxy = wp.max(d[0] * d[0] + d[1] * d[1], 1.0e-12)
+    s = -(d[0] * o[0] + d[1] * o[1]) / dxy
+    h = side * (o[2] + s * d[2] - z_cut)
+    if h < -absent_depth:
+        wp.atomic_add(n_far, b, c, 1)
+    if h >= -margin:
+        keep[l, b, c, i] = 1
+        return
+    if keep_px <= 0:
+        return
+    H = face_id.shape[2]
+    W = face_id.shape[3]
+    qx = wp.clamp(int(wp.round(p[0])), 0, W - 1)
+    qy = wp.clamp(int(wp.round(p[1])), 0, H - 1)
+    for dy in range(-keep_px, keep_px + 1):
+        for dx in range(-keep_px, keep_px + 1):
+            x = qx + dx
+            y = qy + dy
+            if dx * dx + dy * dy <= keep_px * keep_px and x >= 0 and x < W and y >= 0 and y < H:
+                f = face_id[b, c, y, x]
+                if f >= 0:
+                    if beyond[b, f] != wp.uint8(0):
+                        keep[l, b, c, i] = 1
+                        return
+
+
+@wp.kernel
+def compact_clipped(
+    keep: wp.array4d(dtype=wp.int32),  # (L, B, C, NI) from clip_to_cut
+    n_far: wp.array2d(dtype=wp.int32),  # (B, C)
+    absent_share: float,  # a camera with at most this share of far points keeps everything
+    # in / out
+    pts: wp.array4d(dtype=wp.vec2),  # (L, B, C, NI)
+    count: wp.array3d(dtype=wp.int32),  # (L, B, C)
+):
+    """Drops the points ``clip_to_cut`` rejected, in order, unless the camera's image shows
+    (almost) nothing far beyond the cut (a partial render, a person behind a desk). One
+    thread per (level, problem, camera)."""
+    l, b, c = wp.tid()
+    total = int(0)
+    for k in range(count.shape[0]):
+        total += count[k, b, c]
+    if float(n_far[b, c]) <= absent_share * float(total):
+        return
+    w = int(0)
+    for i in range(count[l, b, c]):
+        if keep[l, b, c, i] != 0:
+            pts[l, b, c, w] = pts[l, b, c, i]
+            w += 1
+    count[l, b, c] = w

@@ -105,6 +105,7 @@ class BatchTracker(_IcpState):
                                   rim_capacity=self.rim.capacity, options=cfg.solver)
         self.faces, self.vertex_segment = one.faces, one.vertex_segment
         self.partial, self.pivot_rest = one.partial, one.pivot_rest
+        self.cut = one.cut  # a partial model's cut plane (contour clipping)
         z = lambda *shape, dtype=wp.float32: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731
         self.M_R, self.M_t, self.theta = z(B, dtype=wp.mat33), z(B, dtype=wp.vec3), z(B, J)
         self.M_R_prior, self.M_t_prior, self.theta_prior = z(B, dtype=wp.mat33), z(B, dtype=wp.vec3), z(B, J)
@@ -125,17 +126,7 @@ class BatchTracker(_IcpState):
         sched, levels = per[0][0], per[0][1]
         pts = np.stack([p[2] for p in per], axis=1)  # (L, B, C, NI, 2)
         cnt = np.stack([p[3] for p in per], axis=1)  # (L, B, C)
-        if one.cut is not None:
-            M_now, _ = self._download_poses()
-            cache = {}
-            if one.config.cut_keep_px > 0:  # one batched render and read-back serves every slot
-                out = self._pose_and_render()
-                cache["V"] = out.vertices.numpy().astype(np.float64)
-                cache["fid"] = self.nb.batched["face_id"].numpy()
-
-            for b in np.flatnonzero(active):
-                one._clip_to_model(pts[:, b], cnt[:, b], M=M_now[b],
-                                   render=lambda b=b: (cache["V"][b], cache["fid"][b]))
+        # a partial model clips every slot's levels on the device (ScheduleGraph.ops)
         return self._run_schedule(sched, levels, pts, cnt, active)
 
     def _segment(self, images, live, refine=False):

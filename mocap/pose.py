@@ -80,10 +80,14 @@ class ChainSolver:
         n_cameras: C.
         image_capacity: NI, sampled image-contour points per camera.
         rim_capacity: NR, rim points per camera (the rim buffer's capacity).
+        options: ``SolverOptions``.
+        tiled: solve the damped normal equations by the tiled Cholesky (one thread block
+            per problem) instead of one thread per problem; default: on CUDA, for models of
+            up to ``kernels.constraints.TILE_DOFS`` degrees of freedom.
     """
 
     def __init__(self, poser, *, n_problems: int, n_cameras: int, image_capacity: int,
-                 rim_capacity: int, options: SolverOptions | None = None):
+                 rim_capacity: int, options: SolverOptions | None = None, tiled: bool | None = None):
         model = poser.model
         self.model = model
         self.device = poser.device
@@ -124,6 +128,15 @@ class ChainSolver:
         self.H = wp.zeros((B, n, n + 1), dtype=wp.float32, device=dev)
         self.L = wp.zeros((B, n, n), dtype=wp.float32, device=dev)
         self.delta = wp.zeros((B, n), dtype=wp.float32, device=dev)
+        # CUDA: the damped system padded to the tile size and solved by one block per
+        # problem (solve_tiled); the single-thread solve_damped took 152 us of a 0.7 ms ICP
+        # iteration on an H100 (bench/NOTES.md section 8). The CPU keeps solve_damped.
+        self.tiled = bool(self.device.is_cuda and n <= kc.TILE_DOFS) if tiled is None else bool(tiled)
+        if self.tiled:
+            T = int(kc.TILE_DOFS)
+            self.A_tile = wp.zeros((B, T, T), dtype=wp.float32, device=dev)
+            self.g_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
+            self.delta_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
         self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
 
     def set_image_points(self, cams, img_pts, img_count):
@@ -164,14 +177,25 @@ class ChainSolver:
         else:
             wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                       inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
-        wp.launch(kc.solve_damped, dim=B,
-                  inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight,
-                          float(o.damping), float(o.damping_abs), float(o.max_step),
-                          M_R, M_t, prior_R, prior_t, wp.vec3(*pivot_rest),
-                          wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))],
-                  outputs=[self.L, self.delta], device=dev)
+        root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
+        if self.tiled:
+            T = int(kc.TILE_DOFS)
+            wp.launch(kc.assemble_damped, dim=(B, T),
+                      inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
+                              float(o.damping_abs), M_R, M_t, prior_R, prior_t, wp.vec3(*pivot_rest), root_w],
+                      outputs=[self.A_tile, self.g_tile], device=dev)
+            wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[self.A_tile, self.g_tile, float(o.max_step)],
+                            outputs=[self.delta_tile], block_dim=T, device=dev)
+            delta = self.delta_tile
+        else:
+            wp.launch(kc.solve_damped, dim=B,
+                      inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight,
+                              float(o.damping), float(o.damping_abs), float(o.max_step),
+                              M_R, M_t, prior_R, prior_t, wp.vec3(*pivot_rest), root_w],
+                      outputs=[self.L, self.delta], device=dev)
+            delta = self.delta
         wp.launch(kc.update_pose, dim=B,
-                  inputs=[self.delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
+                  inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
                           self.joint_limits],
                   outputs=[M_R, M_t, theta, self.step_norm], device=dev)
 

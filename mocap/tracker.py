@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -349,6 +350,67 @@ def _resize_mask(mask, size):
     return (cv2.resize((mask > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) >= 0.5).astype(np.uint8) * 255
 
 
+def clip_contours_reference(cameras, pts, cnt, M, cut, config, vertices, face_id, faces):
+    """NumPy reference of a partial model's contour clipping (kernels ``faces_beyond_cut``,
+    ``clip_to_cut``, ``compact_clipped``), in place on contour levels (L, C, NI, 2) and
+    counts (L, C) of one problem.
+
+    Drops image-contour points of body parts a partial model does not have (the legs below
+    ``upper_torso``'s cut, the trunk above ``lower_body``'s): a point goes when its ray
+    passes the body's vertical axis (model frame, the pose ``M``) beyond the cut plane
+    ``cut = (z_cut, side)`` by more than ``config.cut_margin``, unless it lies within
+    ``config.cut_keep_px`` pixels (a disc) of the projection of a modelled face that is
+    itself beyond the cut (a hand hanging below the waist; ``vertices`` (V, 3) posed and
+    ``face_id`` (C, H, W) are that pose's render). Without the first rule a hanging hand
+    merged with the thigh in the image pulls the arm towards the leg's contour; without the
+    second the hand loses its own contour and the elbow straightens (measured on jumping
+    jacks, arms down: elbow flexion 12-17 deg against 29.5 deg true). A camera keeps all its
+    contour when at most ``config.cut_absent_share`` of its points (over every level) pass
+    more than ``config.cut_absent_depth`` beyond the cut: a silhouette without the missing
+    parts (a person behind a desk, a partial render); legs reach a metre below the hips, a
+    hanging hand does not reach that depth."""
+    z_cut, side = cut
+    M = np.asarray(M, np.float64)
+    Rt = M[:3, :3].T
+    r = int(round(config.cut_keep_px))
+    near_part = None
+    if r > 0:
+        z = (np.asarray(vertices, np.float64) - M[:3, 3]) @ M[:3, :3][:, 2]
+        beyond = side * (z[np.asarray(faces)].mean(axis=1) - z_cut) < -config.cut_margin
+        lut = np.concatenate([beyond, [False]])
+        part = lut[np.where(face_id >= 0, face_id, len(beyond))].astype(np.uint8)
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+        disc = (xx * xx + yy * yy <= r * r).astype(np.uint8)
+        near_part = np.stack([cv2.dilate(q, disc, borderType=cv2.BORDER_CONSTANT, borderValue=0) > 0
+                              for q in part])
+    L, C, NI = pts.shape[:3]
+    slot = np.arange(NI)[None, :] < cnt[:, :, None]  # (L, C, NI) filled entries
+    for c, cam in enumerate(cameras):
+        valid = slot[:, c]
+        if not valid.any():
+            continue
+        p = pts[:, c][valid].astype(np.float64)
+        o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
+        n, _ = cam.pixel_rays(p)
+        d = n @ Rt.T  # model-frame directions
+        dxy = np.maximum(np.sum(d[:, :2] ** 2, axis=1), 1e-12)
+        s = -(d[:, :2] @ o[:2]) / dxy
+        h = side * (o[2] + s * d[:, 2] - z_cut)
+        keep = h >= -config.cut_margin
+        if (h < -config.cut_absent_depth).sum() <= config.cut_absent_share * len(h):
+            continue
+        if near_part is not None:
+            hgt, wid = near_part.shape[1:]
+            q = np.rint(p).astype(int)
+            keep |= near_part[c, np.clip(q[:, 1], 0, hgt - 1), np.clip(q[:, 0], 0, wid - 1)]
+        full = np.zeros((L, NI), bool)
+        full[valid] = keep
+        for li in range(L):
+            kk_ = int(full[li].sum())
+            pts[li, c, :kk_] = pts[li, c][full[li]]
+            cnt[li, c] = kk_
+
+
 class ScheduleGraph:
     """The ICP iterations of a frame's whole low-pass schedule as one CUDA graph.
 
@@ -372,6 +434,8 @@ class ScheduleGraph:
         self._host_pts = np.zeros((n_levels, B, C, NI, 2), np.float32)
         self._host_count = np.zeros((n_levels, B, C), np.int32)
         self.graphs = {}
+        # a partial model's clipping (_IcpState._clip_levels): scratch
+        self.keep = wp.zeros((n_levels, B, C, NI), dtype=wp.int32, device=dev) if owner.cut is not None else None
 
     def upload(self, pts, cnt):
         L = pts.shape[0]
@@ -383,6 +447,10 @@ class ScheduleGraph:
         """The launches of the schedule (what the graph holds). Eager runs may pass
         ``stop(iteration, cut_off)``, asked after each iteration; returns iterations run."""
         o = self.owner
+        if o.cut is not None:
+            # a partial model drops the contour of the parts it lacks, for the frame's
+            # starting pose, on the device (part of the graph)
+            o._clip_levels(self.pts, self.count, self.keep)
         current, it = None, 0
         for it, h in enumerate(sched, start=1):
             li = levels.index(h)
@@ -468,6 +536,34 @@ class _IcpState:
         inter, union, area = c[..., 0], c[..., 1], c[..., 2]
         denom = (union - area + inter) if self.partial else union
         return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
+
+    def _clip_levels(self, pts, count, keep=None):
+        """Clip contour levels (L, B, C, NI) / (L, B, C) on the device for the device poses
+        of a partial model (cut plane ``self.cut``): renders the poses, marks the faces
+        beyond the cut and drops the image-contour points the model cannot explain
+        (:func:`clip_contours_reference` states the rules). Launches only."""
+        cfg = self.config
+        z_cut, side = self.cut
+        L, B, C, NI = pts.shape
+        if keep is None:
+            keep = wp.empty((L, B, C, NI), dtype=wp.int32, device=self.device)
+        if getattr(self, "_clip_scratch", None) is None or self._clip_scratch[0].shape != (B, len(self.faces)):
+            self._clip_scratch = (wp.zeros((B, len(self.faces)), dtype=wp.uint8, device=self.device),
+                                  wp.zeros((B, C), dtype=wp.int32, device=self.device))
+        beyond, n_far = self._clip_scratch
+        out = self._pose_and_render()
+        dc = self.dcams
+        wp.launch(kk.faces_beyond_cut, dim=(B, len(self.faces)),
+                  inputs=[out.vertices, self.faces, self.M_R, self.M_t, float(z_cut), float(side), float(cfg.cut_margin)],
+                  outputs=[beyond], device=self.device)
+        n_far.zero_()
+        wp.launch(kk.clip_to_cut, dim=(L, B, C, NI),
+                  inputs=[pts, count, dc["K"], dc["dist"], dc["R"], dc["center"], self.M_R, self.M_t,
+                          float(z_cut), float(side), float(cfg.cut_margin), float(cfg.cut_absent_depth),
+                          self.nb.batched["face_id"], beyond, int(round(cfg.cut_keep_px))],
+                  outputs=[keep, n_far], device=self.device)
+        wp.launch(kk.compact_clipped, dim=(L, B, C), inputs=[keep, n_far, float(cfg.cut_absent_share)],
+                  outputs=[pts, count], device=self.device)
 
     def _iteration(self):
         """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
@@ -620,12 +716,10 @@ class Tracker(_IcpState):
         M, theta = self._download_poses()
         return M[0], theta[0]
 
-    def _icp(self, masks, n_iter):
-        """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run."""
-        cfg = self.config
-        sched, levels, pts, cnt = self._contour_levels(masks, n_iter)
-        if self.cut is not None:
-            self._clip_to_model(pts, cnt)
+    def _icp(self, masks, n_iter, contours=None):
+        """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run.
+        ``contours``: their levels from :meth:`_contour_levels` when already computed."""
+        sched, levels, pts, cnt = contours if contours is not None else self._contour_levels(masks, n_iter)
         return self._run_schedule(sched, levels, pts[:, None], cnt[:, None], [0])
 
     def _contour_levels(self, masks, n_iter):
@@ -642,81 +736,15 @@ class Tracker(_IcpState):
             pts[:, c], cnt[:, c] = contour_levels(masks[c], cfg.image_capacity, levels)
         return sched, levels, pts, cnt
 
-    def _clip_to_model(self, pts, cnt, M=None, render=None):
-        """Drop image-contour points of body parts a partial model does not have (the legs
-        below ``upper_torso``'s cut, the trunk above ``lower_body``'s): a point goes when its
-        ray passes the body's vertical axis (model frame, current pose) beyond the cut plane
-        by more than ``cut_margin``, unless it lies within ``cut_keep_px`` pixels of the
-        projection of a modelled part that is itself beyond the cut (a hand hanging below
-        the waist). Without the first rule a hanging hand merged with the thigh in the
-        image pulls the arm towards the leg's contour; without the second the hand loses
-        its own contour and the elbow straightens (measured on jumping jacks, arms down:
-        elbow flexion 12-17 deg against 29.5 deg true).
-
-        ``M`` is the root motion of the pose the contours are clipped for (default: the
-        device pose) and ``render()`` returns that pose's vertices (V, 3) and face ids
-        (C, H, W) (default: rendered here); the batch tracker passes its own."""
-        z_cut, side = self.cut
-        if M is None:
-            M, _ = self._download_pose()
-        Rt = M[:3, :3].T
-        near_part = self._beyond_cut_masks(M, render or self._render_numpy)
-        w, h = self.size
-        L, _, NI = pts.shape[:3]
-        slot = np.arange(NI)[None, :] < cnt[:, :, None]  # (L, C, NI) filled entries
-        for c, cam in enumerate(self.cameras):
-            valid = slot[:, c]
-            if not valid.any():
-                continue
-            # every level's points of this camera in one call (rays, then the rule)
-            p = pts[:, c][valid].astype(np.float64)
-            o = Rt @ (cam.center - M[:3, 3])  # camera centre, model frame
-            n, _ = cam.pixel_rays(p)
-            d = n @ Rt.T  # model-frame directions
-            dxy = np.maximum(np.sum(d[:, :2] ** 2, axis=1), 1e-12)
-            s = -(d[:, :2] @ o[:2]) / dxy
-            height = o[2] + s * d[:, 2]
-            keep = side * (height - z_cut) >= -self.config.cut_margin
-            # a silhouette without the missing parts (a person behind a desk, a partial
-            # render) keeps its contour: clip only where the image shows far beyond the cut
-            # what the model lacks (legs reach a metre below the hips; a hanging hand does
-            # not reach cut_absent_depth)
-            far = side * (height - z_cut) < -self.config.cut_absent_depth
-            if far.sum() <= self.config.cut_absent_share * len(far):
-                continue
-            if near_part is not None:
-                q = np.rint(p).astype(int)
-                qx, qy = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
-                keep |= near_part[c, qy, qx]
-            full = np.zeros((L, NI), bool)
-            full[valid] = keep
-            for li in range(L):
-                kk = int(full[li].sum())
-                pts[li, c, :kk] = pts[li, c][full[li]]
-                cnt[li, c] = kk
-
-    def _render_numpy(self):
-        out = self._pose_and_render()
-        return out.vertices.numpy()[0].astype(np.float64), self.nb.face_id.numpy()
-
-    def _beyond_cut_masks(self, M, render):
-        """(C, H, W) bool: pixels within ``cut_keep_px`` of the silhouette of the model's
-        faces that lie beyond its cut plane at the current pose, or None when there are
-        none (or the rule is off)."""
-        r = int(round(self.config.cut_keep_px))
-        if r <= 0:
-            return None
-        z_cut, side = self.cut
-        V, fid = render()
-        z = (V - M[:3, 3]) @ M[:3, :3][:, 2]  # model-frame height of the posed vertices
-        faces = np.asarray(self.model.faces)
-        beyond = side * (z[faces].mean(axis=1) - z_cut) < -self.config.cut_margin
-        if not beyond.any():
-            return None
-        lut = np.concatenate([beyond, [False]])
-        part = lut[np.where(fid >= 0, fid, len(beyond))].astype(np.uint8)
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        return np.stack([cv2.dilate(p, k) > 0 for p in part])
+    def _clip_to_model(self, pts, cnt):
+        """Clip host contour levels (L, C, NI, 2), (L, C) in place for the device pose, by
+        the same kernels as the frame's ICP (:meth:`_IcpState._clip_levels`)."""
+        L, C, NI = pts.shape[:3]
+        lp = wp.array(np.ascontiguousarray(pts[:, None], np.float32), dtype=wp.vec2, device=self.device)
+        lc = wp.array(np.ascontiguousarray(cnt[:, None], np.int32), dtype=wp.int32, device=self.device)
+        self._clip_levels(lp, lc)
+        pts[:] = lp.numpy()[:, 0]
+        cnt[:] = lc.numpy()[:, 0]
 
     def _silhouette_iou(self, masks):
         """(C,) agreement (:meth:`_agreement`) of the image masks (C, H, W) and the model at
@@ -806,6 +834,24 @@ class Tracker(_IcpState):
         if not np.any(used):
             used[:] = True  # nothing plausible: trust every camera rather than none
         return used
+
+    def _frame_masks(self, masks):
+        """(C, H, W) uint8 0/255 silhouettes at the tracking resolution."""
+        masks = np.asarray(masks)
+        if masks.ndim != 3 or masks.shape[0] != len(self.cameras):
+            raise TrackerError(f"got masks of shape {masks.shape}, expected one (H, W) mask for each of the "
+                               f"{len(self.cameras)} cameras")
+        return np.stack([_resize_mask(m, self.size) for m in masks])
+
+    def _read_frame(self, sequence, f, use_masks):
+        """What a frame's tracking needs from the sequence, made without touching the device
+        (so it may run on the read-ahead thread while the device tracks the previous frame):
+        the masks at the tracking resolution and their first-round contour levels, or the
+        images at the tracking resolution."""
+        if use_masks:
+            masks = self._frame_masks(sequence.masks(f))
+            return {"masks": masks, "contours": self._contour_levels(masks, self.config.iterations)}
+        return {"images": self._prepare_images(sequence.frame(f))}
 
     def _prepare_images(self, images):
         if images is None:
@@ -963,8 +1009,10 @@ class Tracker(_IcpState):
         return s0, best[0], best[1], best[2]
 
     # ----------------------------------------------------------------------------------
-    def track_frame(self, M_pred, theta_pred, *, images=None, masks=None):
-        """Track one frame from the predicted pose. Returns (M, theta, info dict)."""
+    def track_frame(self, M_pred, theta_pred, *, images=None, masks=None, contours=None):
+        """Track one frame from the predicted pose. Returns (M, theta, info dict).
+        ``contours``: the first round's contour levels of ``masks`` when already made
+        (:meth:`_read_frame`)."""
         cfg = self.config
         t0 = time.perf_counter()
         self._upload_pose(M_pred, theta_pred)
@@ -973,7 +1021,7 @@ class Tracker(_IcpState):
         w, h = self.size
         info = {"sampled": False}
         if masks is not None:
-            masks = np.stack([_resize_mask(m, (w, h)) for m in np.asarray(masks)])
+            masks = self._frame_masks(masks)
             rounds = 1
         else:
             if images is None:
@@ -988,7 +1036,7 @@ class Tracker(_IcpState):
         iters = 0
         for r in range(rounds):
             n_iter = cfg.iterations if r == 0 else max(5, cfg.iterations // 2)
-            iters += self._icp(masks, n_iter)
+            iters += self._icp(masks, n_iter, contours if r == 0 else None)
             if r + 1 < rounds:
                 # Fig. 24: re-segment from the new pose; stop alternating once the
                 # silhouettes no longer change
@@ -1108,15 +1156,23 @@ class Tracker(_IcpState):
                                             body_scale=self.body_scale)
 
         C = len(self.cameras)
+        # frame f + 1 is read (and its contours made) on a thread while frame f is tracked:
+        # decoding and the host's contour work overlap the device's ICP
+        reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mocap-read")
+        ahead = reader.submit(self._read_frame, sequence, frames[0], use_masks)
         try:
             for i, f in enumerate(frames):
                 M_pred, th_pred = predict_pose(model, hist, self.config.velocity_damping) if hist else (M, theta)
                 failed = False
+                current = ahead
+                if i + 1 < len(frames):
+                    ahead = reader.submit(self._read_frame, sequence, frames[i + 1], use_masks)
                 try:
+                    data = current.result()
                     if use_masks:
-                        Mf, thf, info = self.track_frame(M_pred, th_pred, masks=sequence.masks(f))
+                        Mf, thf, info = self.track_frame(M_pred, th_pred, masks=data["masks"], contours=data["contours"])
                     else:
-                        Mf, thf, info = self.track_frame(M_pred, th_pred, images=sequence.frame(f))
+                        Mf, thf, info = self.track_frame(M_pred, th_pred, images=data["images"])
                 except (OSError, ValueError) as exc:
                     # one unreadable frame must not lose the run: hold the prediction
                     warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
@@ -1147,6 +1203,8 @@ class Tracker(_IcpState):
             if out is not None and rec["frames"]:
                 result().save(out)
             raise
+        finally:
+            reader.shutdown(wait=True, cancel_futures=True)
         res = result()
         if out is not None:
             res.save(out)

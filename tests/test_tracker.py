@@ -138,7 +138,6 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
             assert tr._icp(masks, cfg.iterations) == cfg.iterations
         else:
             sched, levels, pts, cnt = tr._contour_levels(masks, cfg.iterations)
-            tr._clip_to_model(pts, cnt)
             g = tr.schedule_graph()
             g.upload(pts[:, None], cnt[:, None])
             g.ops(sched, levels)
@@ -154,6 +153,43 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
         err = [np.mean([np.linalg.norm(c[j] - gt[n][1]) for j, n in enumerate(model.centre_names)]) for c in out]
         assert abs(err[1] - err[0]) <= 2 * abs(err[2] - err[0]) + 1e-3
         assert np.abs(out[0] - out[1]).max() <= 5e-3
+
+
+@pytest.mark.parametrize("margin", [0.03, -0.12])
+def test_partial_model_clipping_on_the_device_equals_numpy(seq_dir, device, margin):
+    """upper_torso on a whole-body render: the legs' contour goes, the rest stays, and the
+    kernels (faces_beyond_cut, clip_to_cut, compact_clipped) keep what the NumPy reference
+    keeps (float32 rays: a point exactly at a threshold may differ). With the cut raised
+    into the trunk (negative margin) the lower trunk counts as a modelled part beyond it,
+    whose contour the ``cut_keep_px`` rule keeps."""
+    from mocap.tracker import clip_contours_reference
+
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    kept = []
+    for keep_px in (4.0, 0.0):
+        cfg = TrackerConfig(iterations=12, cut_keep_px=keep_px, cut_margin=margin)
+        tr = Tracker(model, seq.cameras, config=cfg, device=device)
+        M0, th0 = tr.initial_pose(seq, None, 1)
+        tr._upload_pose(M0, th0)
+        sched, levels, pts, cnt = tr._contour_levels(seq.masks(1), cfg.iterations)
+        full = cnt.copy()
+        ref_pts, ref_cnt = pts.copy(), cnt.copy()
+        out = tr._pose_and_render()
+        clip_contours_reference(tr.cameras, ref_pts, ref_cnt, tr._download_pose()[0], tr.cut, cfg,
+                                out.vertices.numpy()[0], tr.nb.face_id.numpy(), np.asarray(model.faces))
+        tr._clip_to_model(pts, cnt)
+        assert np.all(ref_cnt < 0.9 * full), "the legs' contour should go"
+        assert np.abs(cnt - ref_cnt).max() <= 2
+        for li in range(len(levels)):
+            for c in range(len(tr.cameras)):
+                a, b = pts[li, c, :cnt[li, c]], ref_pts[li, c, :ref_cnt[li, c]]
+                # the kept points are the same points (at most a threshold case apart)
+                d = np.abs(a[:, None] - b[None]).max(axis=2).min(axis=1)
+                assert np.sum(d > 1e-4) <= 2
+        kept.append(cnt.sum())
+    if margin < 0:
+        assert kept[0] > kept[1] + 20
 
 
 def test_interrupted_run_keeps_finished_frames(seq_dir, tmp_path):
