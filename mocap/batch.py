@@ -202,6 +202,13 @@ class BatchTracker(_IcpState):
         self._bg.update(images.reshape(B * C, *images.shape[2:]), person.reshape(B * C, *person.shape[2:]))
 
     # ----------------------------------------------------------------------------------
+    def _reader_pool(self):
+        if getattr(self, "_pool", None) is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=min(8, self.slots), thread_name_prefix="mocap-batch-read")
+        return self._pool
+
     def _read(self, slot, f):
         """Masks (C, H, W) or images (C, H, W[, 3]) of one slot's frame at tracking size."""
         if slot.use_masks:
@@ -219,12 +226,16 @@ class BatchTracker(_IcpState):
         data = [None] * B
         failed = np.zeros(B, bool)
         active = np.array([s is not None for s in slots])
+        # the slots' frames are decoded in parallel (OpenCV's reading releases the
+        # interpreter lock; the batch's host time is mostly this and the contours)
+        pool = self._reader_pool()
+        reads = {b: pool.submit(self._read, s, s.frames[s.pos]) for b, s in enumerate(slots) if s is not None}
         for b, s in enumerate(slots):
             if s is None:
                 continue
             preds[b] = predict_pose(model, s.poses, cfg.velocity_damping) if s.poses else s.start
             try:
-                data[b] = self._read(s, s.frames[s.pos])
+                data[b] = reads[b].result()
             except (OSError, ValueError) as exc:
                 # one unreadable frame must not lose the run: hold the prediction
                 warnings.warn(f"sequence {s.index}, frame {s.frames[s.pos]}: {exc}; holding the predicted pose")

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import json
 import re
+import threading
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,10 +87,12 @@ class _ImageFiles:
 
 
 class _VideoFile:
-    """One camera's frames from a video; sequential reads avoid seeking."""
+    """One camera's frames from a video; sequential reads avoid seeking. Reads are
+    serialised (the tracker reads ahead on a thread; a batch may hold one sequence twice)."""
 
     def __init__(self, cam: str, path: Path, kind: str):
         self.cam, self.path, self.kind = cam, path, kind
+        self._lock = threading.Lock()
         self.cap = cv2.VideoCapture(str(path))
         if not self.cap.isOpened():
             raise SequenceError(f"camera {self.cam!r}: video {path} cannot be opened (corrupt, or a codec OpenCV lacks); convert it to mp4 (H.264) or to images/")
@@ -101,16 +104,17 @@ class _VideoFile:
             raise SequenceError(f"camera {self.cam!r}: video {path} reports no frames; re-encode it")
 
     def read(self, i: int, *, gray: bool = False) -> np.ndarray:
-        if i != self.next:
-            self.cap.set(cv2.CAP_PROP_POS_FRAMES, i)
-        ok, img = self.cap.read()
-        if not ok or img is None:
-            self.next = -1
-            raise SequenceError(
-                f"camera {self.cam!r}: video {self.path} ends or breaks at frame {i} although it "
-                f"reports {self.count} frames (truncated?); re-encode it or select fewer frames"
-            )
-        self.next = i + 1
+        with self._lock:
+            if i != self.next:
+                self.cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+            ok, img = self.cap.read()
+            if not ok or img is None:
+                self.next = -1
+                raise SequenceError(
+                    f"camera {self.cam!r}: video {self.path} ends or breaks at frame {i} although it "
+                    f"reports {self.count} frames (truncated?); re-encode it or select fewer frames"
+                )
+            self.next = i + 1
         if gray:
             return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
