@@ -153,3 +153,28 @@ def pixel_ray_n(
     xn = undistort(wp.vec2(xd, yd), dist, cam)
     d = wp.transpose(R[cam]) @ wp.vec3(xn[0], xn[1], 1.0)
     return wp.normalize(d)
+
+
+@wp.func_native(
+    """
+union { float f; unsigned int u; } bits;
+bits.f = x;
+return bits.u;
+"""
+)
+def float_bits(x: float) -> wp.uint32:
+    """The IEEE-754 bit pattern of a float32 (monotone in x for x >= 0): packed above an
+    index it makes a 64-bit key whose atomic minimum is the nearest (then first) element."""
+    ...
+
+
+@wp.func_native(
+    """
+union { float f; unsigned int u; } bits;
+bits.u = u;
+return bits.f;
+"""
+)
+def bits_float(u: wp.uint32) -> float:
+    """The float32 of an IEEE-754 bit pattern (inverse of ``float_bits``)."""
+    ...

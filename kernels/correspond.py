@@ -18,7 +18,7 @@ histogram on the device, so no host round trip is needed (DESIGN section 4).
 
 import warp as wp
 
-from .common import pixel_ray_n
+from .common import bits_float, float_bits, pixel_ray_n
 
 # log-spaced histogram of pair distances in pixels: bin = floor(HIST_SCALE * log2(1 + d))
 HIST_BINS = wp.constant(128)
@@ -124,6 +124,101 @@ def match_pairs(
     pair_rim[b, c, p] = best
     pair_n[b, c, p] = n
     pair_m[b, c, p] = m
+    pair_dist[b, c, p] = d_px
+    wp.atomic_add(hist, b, c, _hist_bin(d_px), 1)
+
+
+# key of an empty slot of match_partial
+NO_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+
+
+@wp.kernel
+def match_partial(
+    img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_m: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR)
+    rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    two_sided: int,
+    chunk: int,  # partners per thread
+    # outputs
+    keys: wp.array3d(dtype=wp.uint64),  # (B, C, NI + NR) distance bits << 32 | partner; NO_KEY cleared
+):
+    """``match_pairs`` split over the partners: one thread per (problem, camera, pair slot,
+    chunk of ``chunk`` partners) finds the nearest in its chunk and merges it by an atomic
+    minimum of (distance, index), so the pair is the one the single loop finds (nearest,
+    then first). The GPU path: ``match_pairs`` gives ~8,000 threads 600-1,500 serial steps."""
+    b, c, p, k = wp.tid()
+    ni = img_n.shape[2]
+    lo = k * chunk
+    best = int(-1)
+    best_d = float(1.0e30)
+    if p < ni:
+        if p >= img_count[b, c]:
+            return
+        hi = wp.min(lo + chunk, rim_count[b, c])
+        n = img_n[b, c, p]
+        m = img_m[b, c, p]
+        for j in range(lo, hi):
+            d = wp.length(wp.cross(rim_point[b, c, j], n) - m)
+            if d < best_d:
+                best_d = d
+                best = j
+    else:
+        j = p - ni
+        if two_sided == 0 or j >= rim_count[b, c]:
+            return
+        hi = wp.min(lo + chunk, img_count[b, c])
+        X = rim_point[b, c, j]
+        for q in range(lo, hi):
+            d = wp.length(wp.cross(X, img_n[b, c, q]) - img_m[b, c, q])
+            if d < best_d:
+                best_d = d
+                best = q
+    if best >= 0:
+        wp.atomic_min(keys, b, c, p, (wp.uint64(float_bits(best_d)) << wp.uint64(32)) | wp.uint64(best))
+
+
+@wp.kernel
+def match_finish(
+    keys: wp.array3d(dtype=wp.uint64),  # (B, C, NI + NR) from match_partial
+    img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_m: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    t: wp.array(dtype=wp.vec3),  # (C,)
+    focal: wp.array(dtype=wp.float32),  # (C,)
+    # outputs: as match_pairs
+    pair_rim: wp.array3d(dtype=wp.int32),
+    pair_n: wp.array3d(dtype=wp.vec3),
+    pair_m: wp.array3d(dtype=wp.vec3),
+    pair_dist: wp.array3d(dtype=wp.float32),
+    hist: wp.array3d(dtype=wp.int32),
+):
+    """The pairs of ``match_partial``'s keys, written as ``match_pairs`` writes them. One
+    thread per (problem, camera, pair slot)."""
+    b, c, p = wp.tid()
+    ni = img_n.shape[2]
+    key = keys[b, c, p]
+    if key == NO_KEY:
+        pair_rim[b, c, p] = -1
+        pair_dist[b, c, p] = 0.0
+        pair_n[b, c, p] = wp.vec3(0.0)
+        pair_m[b, c, p] = wp.vec3(0.0)
+        return
+    idx = int(key & wp.uint64(0xFFFFFFFF))
+    best_d = bits_float(wp.uint32(key >> wp.uint64(32)))
+    best = idx
+    q = p
+    if p >= ni:
+        best = p - ni
+        q = idx
+    X = rim_point[b, c, best]
+    z = (R[c] @ X + t[c])[2]
+    d_px = best_d * focal[c] / wp.max(z, 1.0e-3)
+    pair_rim[b, c, p] = best
+    pair_n[b, c, p] = img_n[b, c, q]
+    pair_m[b, c, p] = img_m[b, c, q]
     pair_dist[b, c, p] = d_px
     wp.atomic_add(hist, b, c, _hist_bin(d_px), 1)
 

@@ -35,24 +35,12 @@ Conventions:
 
 import warp as wp
 
-from .common import project
+from .common import float_bits, project
 
 # key of a pixel no triangle covers: every real key is smaller
 EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 # below this image area (px^2) a triangle is degenerate and skipped
 MIN_AREA = wp.constant(1.0e-12)
-
-
-@wp.func_native(
-    """
-union { float f; unsigned int u; } bits;
-bits.f = x;
-return bits.u;
-"""
-)
-def float_bits(x: float) -> wp.uint32:
-    """The IEEE-754 bit pattern of a float32 (monotone in x for x >= 0)."""
-    ...
 
 
 @wp.func

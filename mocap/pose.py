@@ -84,10 +84,13 @@ class ChainSolver:
         tiled: solve the damped normal equations by the tiled Cholesky (one thread block
             per problem) instead of one thread per problem; default: on CUDA, for models of
             up to ``kernels.constraints.TILE_DOFS`` degrees of freedom.
+        match_chunk: split the nearest-partner search over threads of this many partners
+            each (``match_partial``; default: 128 on CUDA, 0 = one thread per pair on the CPU).
     """
 
     def __init__(self, poser, *, n_problems: int, n_cameras: int, image_capacity: int,
-                 rim_capacity: int, options: SolverOptions | None = None, tiled: bool | None = None):
+                 rim_capacity: int, options: SolverOptions | None = None, tiled: bool | None = None,
+                 match_chunk: int | None = None):
         model = poser.model
         self.model = model
         self.device = poser.device
@@ -138,6 +141,10 @@ class ChainSolver:
             self.g_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
             self.delta_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
         self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
+        # CUDA: pairs by match_partial / match_finish in chunks of this many partners
+        self.match_chunk = int(match_chunk if match_chunk is not None else (128 if self.device.is_cuda else 0))
+        if self.match_chunk:
+            self.match_keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
 
     def set_image_points(self, cams, img_pts, img_count):
         """Rays of the sampled image contours (B, C, NI) for the coming steps (3.1.1)."""
@@ -157,11 +164,22 @@ class ChainSolver:
         self.hist.zero_()
         self.n_used.zero_()
         self.H.zero_()
-        wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
-                  inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count,
-                          cams["R"], cams["t"], cams["focal"], int(o.two_sided)],
-                  outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist],
-                  device=dev)
+        if self.match_chunk:
+            # CUDA: the partner loops split into chunks, merged by an atomic minimum
+            ch = self.match_chunk
+            self.match_keys.fill_(kk.NO_KEY)
+            wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
+                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided), ch],
+                      outputs=[self.match_keys], device=dev)
+            wp.launch(kk.match_finish, dim=(B, C, NI + NR),
+                      inputs=[self.match_keys, self.img_n, self.img_m, rim_point, cams["R"], cams["t"], cams["focal"]],
+                      outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist], device=dev)
+        else:
+            wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
+                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count,
+                              cams["R"], cams["t"], cams["focal"], int(o.two_sided)],
+                      outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist],
+                      device=dev)
         wp.launch(kk.pair_thresholds, dim=(B, C),
                   inputs=[self.hist, float(o.k_median), float(o.floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)

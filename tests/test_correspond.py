@@ -60,6 +60,24 @@ def test_match_pairs_equals_reference(device, rng):
     assert np.mean(rim[valid] == ref[0][valid]) > 0.98
     assert hist.numpy().sum() == valid.sum()
 
+    # the chunked search (CUDA's path) finds exactly the single loop's pairs, at chunk
+    # sizes that split both partner lists unevenly and that hold them whole
+    for chunk in (7, 64):
+        keys = wp.zeros((1, C, NP), dtype=wp.uint64, device=device)
+        keys.fill_(kk.NO_KEY)
+        outs2 = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+        hist2 = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
+        wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
+                  inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
+                          wp.array(rim_count, dtype=wp.int32, device=device), 1, chunk],
+                  outputs=[keys], device=device)
+        wp.launch(kk.match_finish, dim=(1, C, NP),
+                  inputs=[keys, img_n, img_m, wp.array(X[None], dtype=wp.vec3, device=device), dc["R"], dc["t"],
+                          dc["focal"]], outputs=outs2 + [hist2], device=device)
+        for a, b in zip(outs, outs2):
+            np.testing.assert_array_equal(a.numpy(), b.numpy())
+        np.testing.assert_array_equal(hist.numpy(), hist2.numpy())
+
 
 def test_threshold_is_floored_median(device, rng):
     d = rng.exponential(4.0, size=(1, 2, 500)).astype(np.float32)
