@@ -473,6 +473,8 @@ class ScheduleGraph:
             # warm-up (module loads, buffers) outside the capture; the pose is put back
             o = self.owner
             saved = [wp.clone(a) for a in (o.M_R, o.M_t, o.theta)]
+            if o.cut is not None:
+                o._clip_buffers(*self.count.shape[1:])
             o._iteration()
             for a, b in zip((o.M_R, o.M_t, o.theta), saved):
                 wp.copy(a, b)
@@ -537,6 +539,13 @@ class _IcpState:
         denom = (union - area + inter) if self.partial else union
         return np.where(denom > 0, inter / np.maximum(denom, 1), 0.0)
 
+    def _clip_buffers(self, B, C):
+        """Scratch of the clipping (made outside any graph capture)."""
+        if getattr(self, "_clip_scratch", None) is None or self._clip_scratch[0].shape != (B, len(self.faces)):
+            self._clip_scratch = (wp.zeros((B, len(self.faces)), dtype=wp.uint8, device=self.device),
+                                  wp.zeros((B, C), dtype=wp.int32, device=self.device))
+        return self._clip_scratch
+
     def _clip_levels(self, pts, count, keep=None):
         """Clip contour levels (L, B, C, NI) / (L, B, C) on the device for the device poses
         of a partial model (cut plane ``self.cut``): renders the poses, marks the faces
@@ -547,10 +556,7 @@ class _IcpState:
         L, B, C, NI = pts.shape
         if keep is None:
             keep = wp.empty((L, B, C, NI), dtype=wp.int32, device=self.device)
-        if getattr(self, "_clip_scratch", None) is None or self._clip_scratch[0].shape != (B, len(self.faces)):
-            self._clip_scratch = (wp.zeros((B, len(self.faces)), dtype=wp.uint8, device=self.device),
-                                  wp.zeros((B, C), dtype=wp.int32, device=self.device))
-        beyond, n_far = self._clip_scratch
+        beyond, n_far = self._clip_buffers(B, C)
         out = self._pose_and_render()
         dc = self.dcams
         wp.launch(kk.faces_beyond_cut, dim=(B, len(self.faces)),
