@@ -61,6 +61,47 @@ def contour_rays(
     img_m[b, c, i] = wp.cross(center[c], n)
 
 
+@wp.func
+def _rim_pulls(
+    b: int,
+    c: int,
+    j: int,
+    rim_uv: wp.array3d(dtype=wp.vec2),
+    rim_point: wp.array3d(dtype=wp.vec3),
+    img_mask: wp.array4d(dtype=wp.uint8),
+    unmodelled: wp.array2d(dtype=wp.int32),
+    inside_px: int,
+    M_R: wp.array(dtype=wp.mat33),
+    M_t: wp.array(dtype=wp.vec3),
+    cut: wp.vec3,
+) -> bool:
+    """Whether rim point ``j`` gets a rim -> image pair. Not where the image shows parts the
+    (partial) model lacks (``unmodelled[b, c]``, set by the contour clipping), the rim point
+    lies beyond or near the model's cut plane (``cut`` = (z_cut, side, reach): model-frame
+    height ``side * (z - z_cut) < reach``) and its pixel at least ``inside_px`` inside the
+    image silhouette: a hand against the thigh the model does not have has a model rim there
+    but no image contour, and its pull would go to whichever contour is nearest. Far from
+    the cut (legs crossing, an arm before the chest) the pull stays."""
+    if unmodelled[b, c] == 0:
+        return True
+    R = M_R[b]
+    up = wp.vec3(R[0, 2], R[1, 2], R[2, 2])
+    if cut[1] * (wp.dot(rim_point[b, c, j] - M_t[b], up) - cut[0]) >= cut[2]:
+        return True
+    H = img_mask.shape[2]
+    W = img_mask.shape[3]
+    uv = rim_uv[b, c, j]
+    x = int(wp.round(uv[0]))
+    y = int(wp.round(uv[1]))
+    if x - inside_px < 0 or x + inside_px >= W or y - inside_px < 0 or y + inside_px >= H:
+        return True
+    z = wp.uint8(0)
+    if (img_mask[b, c, y, x] == z or img_mask[b, c, y, x - inside_px] == z or img_mask[b, c, y, x + inside_px] == z
+            or img_mask[b, c, y - inside_px, x] == z or img_mask[b, c, y + inside_px, x] == z):
+        return True
+    return False
+
+
 @wp.kernel
 def match_pairs(
     img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
@@ -72,6 +113,13 @@ def match_pairs(
     t: wp.array(dtype=wp.vec3),  # (C,)
     focal: wp.array(dtype=wp.float32),  # (C,) mean focal length, pixels
     two_sided: int,  # 1: also rim -> image pairs
+    rim_uv: wp.array3d(dtype=wp.vec2),  # (B, C, NR) pixels of the rim points
+    img_mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) image silhouettes (for _rim_pulls)
+    unmodelled: wp.array2d(dtype=wp.int32),  # (B, C) 1: the image shows parts the model lacks
+    inside_px: int,
+    M_R: wp.array(dtype=wp.mat33),  # (B,) root pose (model frame of the cut)
+    M_t: wp.array(dtype=wp.vec3),  # (B,)
+    cut: wp.vec3,  # (z_cut, side, reach) of _rim_pulls
     # outputs
     pair_rim: wp.array3d(dtype=wp.int32),  # (B, C, NI + NR) rim index, -1 = no pair
     pair_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI + NR)
@@ -100,7 +148,7 @@ def match_pairs(
                     best = j
     else:
         j = p - ni
-        if two_sided != 0 and j < nr_count:
+        if two_sided != 0 and j < nr_count and _rim_pulls(b, c, j, rim_uv, rim_point, img_mask, unmodelled, inside_px, M_R, M_t, cut):
             X = rim_point[b, c, j]
             best_k = int(-1)
             for k in range(ni_count):
@@ -140,6 +188,13 @@ def match_partial(
     rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR)
     rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
     two_sided: int,
+    rim_uv: wp.array3d(dtype=wp.vec2),  # as match_pairs
+    img_mask: wp.array4d(dtype=wp.uint8),
+    unmodelled: wp.array2d(dtype=wp.int32),
+    inside_px: int,
+    M_R: wp.array(dtype=wp.mat33),
+    M_t: wp.array(dtype=wp.vec3),
+    cut: wp.vec3,
     chunk: int,  # partners per thread
     # outputs
     keys: wp.array3d(dtype=wp.uint64),  # (B, C, NI + NR) distance bits << 32 | partner; NO_KEY cleared
@@ -167,6 +222,8 @@ def match_partial(
     else:
         j = p - ni
         if two_sided == 0 or j >= rim_count[b, c]:
+            return
+        if not _rim_pulls(b, c, j, rim_uv, rim_point, img_mask, unmodelled, inside_px, M_R, M_t, cut):
             return
         hi = wp.min(lo + chunk, img_count[b, c])
         X = rim_point[b, c, j]
@@ -375,6 +432,7 @@ def compact_clipped(
     # in / out
     pts: wp.array4d(dtype=wp.vec2),  # (L, B, C, NI)
     count: wp.array3d(dtype=wp.int32),  # (L, B, C)
+    unmodelled: wp.array2d(dtype=wp.int32),  # (B, C) 1: clipped (the image shows unmodelled parts)
 ):
     """Drops the points ``clip_to_cut`` rejected, in order, unless the camera's image shows
     (almost) nothing far beyond the cut (a partial render, a person behind a desk). One
@@ -384,7 +442,11 @@ def compact_clipped(
     for k in range(count.shape[0]):
         total += count[k, b, c]
     if float(n_far[b, c]) <= absent_share * float(total):
+        if l == 0:
+            unmodelled[b, c] = 0
         return
+    if l == 0:
+        unmodelled[b, c] = 1
     w = int(0)
     for i in range(count[l, b, c]):
         if keep[l, b, c, i] != 0:

@@ -114,6 +114,7 @@ class BatchTracker(_IcpState):
         self.img_count = z(B, C, dtype=wp.int32)
         w, h = self.size
         self.img_mask = z(B, C, h, w, dtype=wp.uint8)
+        self.solver.set_silhouettes(self.img_mask, self.cut)
         self.overlap = z(B, C, 3, dtype=wp.int32)
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph

@@ -55,6 +55,11 @@ class SolverOptions:
         tangent_weight: weight of the residual component along the contour; the paper's
             point-line constraint (3.2) is 1, smaller values let pairs slide along the
             contour as point-to-plane ICP does, which converges in fewer iterations.
+        rim_inside_px: in a camera whose image shows parts a partial model lacks (its
+            contour was clipped), rim points at least this many pixels inside the image
+            silhouette get no rim -> image pair (0: off; ``correspond._rim_pulls``) ...
+        rim_inside_reach: ... when they lie beyond the model's cut plane or less than this
+            many metres before it (a hand hanging against the thigh of ``upper_torso``).
     """
 
     k_median: float = 3.0
@@ -67,6 +72,8 @@ class SolverOptions:
     root_prior_rotation: float = 1e-5
     root_prior_translation: float = 1e-4
     tangent_weight: float = 0.3
+    rim_inside_px: int = 3
+    rim_inside_reach: float = 0.15
 
 
 class ChainSolver:
@@ -141,10 +148,23 @@ class ChainSolver:
             self.g_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
             self.delta_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
         self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
+        # the image silhouettes and the cameras that show unmodelled parts (_rim_pulls);
+        # the tracker points img_mask at its masks and the clipping writes unmodelled
+        self.unmodelled = wp.zeros((B, C), dtype=wp.int32, device=dev)
+        self.img_mask = wp.zeros((B, C, 1, 1), dtype=wp.uint8, device=dev)
+        self.cut = wp.vec3(0.0, 1.0, 0.0)
         # CUDA: pairs by match_partial / match_finish in chunks of this many partners
         self.match_chunk = int(match_chunk if match_chunk is not None else (128 if self.device.is_cuda else 0))
         if self.match_chunk:
             self.match_keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
+
+    def set_silhouettes(self, img_mask, cut=None):
+        """The image silhouettes (B, C, H, W) uint8 the rim -> image rule reads (a device
+        array updated in place per frame; see ``SolverOptions.rim_inside_px``) and the
+        partial model's cut plane ``(z_cut, side)`` (model frame)."""
+        self.img_mask = img_mask
+        if cut is not None:
+            self.cut = wp.vec3(float(cut[0]), float(cut[1]), float(self.options.rim_inside_reach))
 
     def set_image_points(self, cams, img_pts, img_count):
         """Rays of the sampled image contours (B, C, NI) for the coming steps (3.1.1)."""
@@ -169,7 +189,8 @@ class ChainSolver:
             ch = self.match_chunk
             self.match_keys.fill_(kk.NO_KEY)
             wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
-                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided), ch],
+                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided),
+                              rim_uv, self.img_mask, self.unmodelled, int(o.rim_inside_px), M_R, M_t, self.cut, ch],
                       outputs=[self.match_keys], device=dev)
             wp.launch(kk.match_finish, dim=(B, C, NI + NR),
                       inputs=[self.match_keys, self.img_n, self.img_m, rim_point, cams["R"], cams["t"], cams["focal"]],
@@ -177,7 +198,8 @@ class ChainSolver:
         else:
             wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
                       inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count,
-                              cams["R"], cams["t"], cams["focal"], int(o.two_sided)],
+                              cams["R"], cams["t"], cams["focal"], int(o.two_sided),
+                              rim_uv, self.img_mask, self.unmodelled, int(o.rim_inside_px), M_R, M_t, self.cut],
                       outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist],
                       device=dev)
         wp.launch(kk.pair_thresholds, dim=(B, C),
@@ -222,8 +244,12 @@ class ChainSolver:
 # NumPy references
 # ------------------------------------------------------------------------------------
 
-def match_pairs_numpy(img_n, img_m, img_count, rim_point, rim_count, R, t, focal, two_sided=True):
-    """Reference of ``correspond.match_pairs`` for one problem: arrays (C, ...)."""
+def match_pairs_numpy(img_n, img_m, img_count, rim_point, rim_count, R, t, focal, two_sided=True,
+                      rim_uv=None, img_mask=None, unmodelled=None, inside_px=0, M=None, cut=None):
+    """Reference of ``correspond.match_pairs`` for one problem: arrays (C, ...); with
+    ``unmodelled`` (C,) set, rim points (pixels ``rim_uv`` (C, NR, 2)) at least ``inside_px``
+    inside ``img_mask`` (C, H, W) and short of ``cut = (z_cut, side, reach)`` (model frame
+    of the root motion ``M``) get no rim -> image pair."""
     C, NI = img_n.shape[:2]
     NR = rim_point.shape[1]
     pair_rim = -np.ones((C, NI + NR), np.int64)
@@ -249,6 +275,21 @@ def match_pairs_numpy(img_n, img_m, img_count, rim_point, rim_count, R, t, focal
             pair_rim[c, sl] = np.arange(len(X))
             pair_n[c, sl], pair_m[c, sl] = n[k], m[k]
             pair_d[c, sl] = D[k, np.arange(len(X))] * focal[c] / np.maximum(z, 1e-3)
+            if unmodelled is not None and unmodelled[c] and inside_px > 0:
+                H, W = img_mask.shape[1:]
+                x, y = np.rint(rim_uv[c, : len(X)]).astype(int).T
+                e = inside_px
+                ok = (x - e >= 0) & (x + e < W) & (y - e >= 0) & (y + e < H)
+                inside = np.zeros(len(X), bool)
+                xs, ys = x[ok], y[ok]
+                m_ = img_mask[c] > 0
+                inside[ok] = (m_[ys, xs] & m_[ys, xs - e] & m_[ys, xs + e] & m_[ys - e, xs] & m_[ys + e, xs])
+                hgt = (X - M[:3, 3]) @ M[:3, 2]
+                inside &= cut[1] * (hgt - cut[0]) < cut[2]
+                drop = NI + np.flatnonzero(inside)
+                pair_rim[c, drop] = -1
+                pair_n[c, drop] = pair_m[c, drop] = 0.0
+                pair_d[c, drop] = 0.0
     return pair_rim, pair_n, pair_m, pair_d
 
 

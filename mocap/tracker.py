@@ -569,7 +569,7 @@ class _IcpState:
                           self.nb.batched["face_id"], beyond, int(round(cfg.cut_keep_px))],
                   outputs=[keep, n_far], device=self.device)
         wp.launch(kk.compact_clipped, dim=(L, B, C), inputs=[keep, n_far, float(cfg.cut_absent_share)],
-                  outputs=[pts, count], device=self.device)
+                  outputs=[pts, count, self.solver.unmodelled], device=self.device)
 
     def _iteration(self):
         """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
@@ -702,6 +702,7 @@ class Tracker(_IcpState):
             rest = np.asarray(model.rest_vertices, np.float64)
             z_cut = float(rest[np.unique(np.asarray(model.faces)[np.asarray(model.face_open, bool)]), 2].mean())
             self.cut = (z_cut, 1.0 if rest[:, 2].mean() > z_cut else -1.0)
+        self.solver.set_silhouettes(self.img_mask, self.cut)
         self._limb_tables = None  # limbs, limb per face, left/right twin per joint (_limbs)
         self._graph = None
         self._schedule = None  # the frame's ICP as one CUDA graph (schedule_graph)

@@ -43,11 +43,25 @@ def test_match_pairs_equals_reference(device, rng):
         np.testing.assert_allclose(img_n.numpy()[0, c, : img_count[0, c]], n_ref, atol=1e-5)
         np.testing.assert_allclose(img_m.numpy()[0, c, : img_count[0, c]], m_ref, atol=1e-4)
     NP = NI + NR
+    # rim pixels and image silhouettes for the partial-model rule (off here: unmodelled = 0)
+    rim_uv = np.stack([cam.project(X[c]) for c, cam in enumerate(cams)]).astype(np.float32)
+    sil = np.zeros((1, C, 120, 160), np.uint8)
+    sil[..., 20:100, 40:120] = 255
+    unmod = np.zeros((1, C), np.int32)
+    # the cut plane at model-frame height 1.0 (identity root): rim points up to 0.15 m above
+    # it and everything below may lose their pull
+    M = np.eye(4)
+    cut = (1.0, 1.0, 0.15)
+    rule_pose = [wp.array(M[None, :3, :3].astype(np.float32), dtype=wp.mat33, device=device),
+                 wp.array(M[None, :3, 3].astype(np.float32), dtype=wp.vec3, device=device), wp.vec3(*cut)]
+    rule = [wp.array(rim_uv[None], dtype=wp.vec2, device=device), wp.array(sil, dtype=wp.uint8, device=device),
+            wp.array(unmod, dtype=wp.int32, device=device), 3, *rule_pose]
     outs = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
     hist = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
     wp.launch(kk.match_pairs, dim=(1, C, NP),
               inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
-                      wp.array(rim_count, dtype=wp.int32, device=device), dc["R"], dc["t"], dc["focal"], 1],
+                      wp.array(rim_count, dtype=wp.int32, device=device), dc["R"], dc["t"], dc["focal"], 1,
+                      *rule],
               outputs=outs + [hist], device=device)
     rim, n, m, d = (o.numpy()[0] for o in outs)
     ref = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X, rim_count[0],
@@ -69,7 +83,7 @@ def test_match_pairs_equals_reference(device, rng):
         hist2 = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
         wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
                   inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
-                          wp.array(rim_count, dtype=wp.int32, device=device), 1, chunk],
+                          wp.array(rim_count, dtype=wp.int32, device=device), 1, *rule, chunk],
                   outputs=[keys], device=device)
         wp.launch(kk.match_finish, dim=(1, C, NP),
                   inputs=[keys, img_n, img_m, wp.array(X[None], dtype=wp.vec3, device=device), dc["R"], dc["t"],
@@ -77,6 +91,36 @@ def test_match_pairs_equals_reference(device, rng):
         for a, b in zip(outs, outs2):
             np.testing.assert_array_equal(a.numpy(), b.numpy())
         np.testing.assert_array_equal(hist.numpy(), hist2.numpy())
+
+    # camera 1 shows parts the model lacks: its rim points well inside the silhouette pull
+    # no more (both searches), the others keep their pairs; the reference agrees
+    unmod[0, 1] = 1
+    rule[2] = wp.array(unmod, dtype=wp.int32, device=device)
+    ref2 = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X, rim_count[0],
+                             np.stack([c.R for c in cams]), np.stack([c.t for c in cams]), dc["focal"].numpy(),
+                             rim_uv=rim_uv, img_mask=sil[0], unmodelled=unmod[0], inside_px=3, M=M, cut=cut)
+    dropped = (ref[0][1, NI:] >= 0) & (ref2[0][1, NI:] < 0)
+    assert 5 < dropped.sum() < rim_count[0, 1] - 5
+    assert np.all(X[1, np.flatnonzero(dropped), 2] < 1.15)  # none far above the cut
+    np.testing.assert_array_equal(ref2[0][0], ref[0][0])
+    for chunk in (0, 16):
+        keys = wp.zeros((1, C, NP), dtype=wp.uint64, device=device)
+        keys.fill_(kk.NO_KEY)
+        outs3 = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+        h3 = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
+        Xw = wp.array(X[None], dtype=wp.vec3, device=device)
+        rc = wp.array(rim_count, dtype=wp.int32, device=device)
+        if chunk == 0:
+            wp.launch(kk.match_pairs, dim=(1, C, NP), inputs=[img_n, img_m, wp_icount, Xw, rc, dc["R"], dc["t"],
+                                                              dc["focal"], 1, *rule], outputs=outs3 + [h3], device=device)
+        else:
+            wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
+                      inputs=[img_n, img_m, wp_icount, Xw, rc, 1, *rule, chunk], outputs=[keys], device=device)
+            wp.launch(kk.match_finish, dim=(1, C, NP), inputs=[keys, img_n, img_m, Xw, dc["R"], dc["t"], dc["focal"]],
+                      outputs=outs3 + [h3], device=device)
+        got = outs3[0].numpy()[0]
+        np.testing.assert_array_equal(got[:, NI:] >= 0, ref2[0][:, NI:] >= 0)
+        np.testing.assert_array_equal(got[0], outs[0].numpy()[0, 0])
 
 
 def test_threshold_is_floored_median(device, rng):
