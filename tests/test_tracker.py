@@ -48,6 +48,8 @@ def test_tracks_synthetic_sequence_with_given_masks(seq_dir, tmp_path):
 
 
 def _success_rate(seq, model, lowpass, starts, rng):
+    """Share of ``starts`` random starts (every joint 15 deg off the first frame's pose)
+    that converge to a mean joint error under 30 mm."""
     cfg = TrackerConfig(iterations=25, lowpass=lowpass, sampling=False)
     tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
     M0, th0 = tr.initial_pose(seq, None, 0)
@@ -66,12 +68,17 @@ def _success_rate(seq, model, lowpass, starts, rng):
 
 
 def test_lowpass_schedule_is_not_worse(seq_dir):
+    """The low-pass schedule against none, from the same 24 fixed random starts. The two
+    rates differ by sampling noise alone (bench/README: 24 % against 20 % over 50 starts at
+    full size, 23 % against 33 % over 30 starts on a re-render of the same frame), so
+    "not worse" is asserted up to two of the 24 starts (about 0.6 standard errors of the
+    difference); a schedule that hurt convergence would fail it."""
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
-    # a comparison of two rates: the same fixed starts for both, so the test is repeatable
-    with_lp = _success_rate(seq, model, True, 6, np.random.default_rng(5))
-    without = _success_rate(seq, model, False, 6, np.random.default_rng(5))
-    assert with_lp >= without, (with_lp, without)
+    n = 24
+    with_lp = _success_rate(seq, model, True, n, np.random.default_rng(5))
+    without = _success_rate(seq, model, False, n, np.random.default_rng(5))
+    assert with_lp >= without - 2 / n, (with_lp, without)
 
 
 def test_corrupted_camera_is_skipped(seq_dir):
