@@ -275,6 +275,8 @@ class BatchTracker(_IcpState):
             rounds = max(1, cfg.segmentation_rounds) if segmenting else 1
             for r in range(rounds):
                 if live.any():
+                    if r > 0:  # re-segmented: the partial model's rim rule reads the new silhouettes
+                        self._upload_masks(masks)
                     iters += self._icp(masks, cfg.iterations if r == 0 else max(5, cfg.iterations // 2), live)
                 if r + 1 < rounds and live.any():
                     # Fig. 24: re-segment from the new poses until no silhouette changes

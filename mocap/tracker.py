@@ -520,10 +520,17 @@ class _IcpState:
         self.rim.extract(self.vertex_segment)
         return out
 
-    def _rendered_agreement(self, masks) -> np.ndarray:
-        """(B, C) agreement (:meth:`_agreement`) of the image masks (B, C, H, W) with what
-        the node buffer holds; counted on the device, only the counts are read back."""
+    def _upload_masks(self, masks):
+        """The image masks (B, C, H, W) into ``img_mask`` (read by the agreement counts and,
+        during the ICP, by the partial model's rim rule)."""
         self.img_mask.assign(wp.array(np.ascontiguousarray(masks, np.uint8), dtype=wp.uint8, device=self.device))
+
+    def _rendered_agreement(self, masks, upload: bool = True) -> np.ndarray:
+        """(B, C) agreement (:meth:`_agreement`) of the image masks (B, C, H, W) with what
+        the node buffer holds; counted on the device, only the counts are read back.
+        ``upload=False``: ``img_mask`` already holds these masks."""
+        if upload:
+            self._upload_masks(masks)
         self.overlap.zero_()
         wp.launch(kk.silhouette_overlap, dim=(masks.shape[0], len(self.cameras), self.size[1]),
                   inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
@@ -753,11 +760,11 @@ class Tracker(_IcpState):
         pts[:] = lp.numpy()[:, 0]
         cnt[:] = lc.numpy()[:, 0]
 
-    def _silhouette_iou(self, masks):
+    def _silhouette_iou(self, masks, upload: bool = True):
         """(C,) agreement (:meth:`_agreement`) of the image masks (C, H, W) and the model at
         the current device pose; counted on the device, only the counts are read back."""
         self._pose_and_render()
-        return self._rendered_agreement(masks[None])[0]
+        return self._rendered_agreement(masks[None], upload)[0]
 
     def _segment(self, images, refine: bool = False):
         """Image silhouettes by the level set, initialised from (and pulled towards) the
@@ -1019,7 +1026,7 @@ class Tracker(_IcpState):
     def track_frame(self, M_pred, theta_pred, *, images=None, masks=None, contours=None):
         """Track one frame from the predicted pose. Returns (M, theta, info dict).
         ``contours``: the first round's contour levels of ``masks`` when already made
-        (:meth:`_read_frame`)."""
+        (:meth:`_read_frame`; the masks are then taken as prepared by it)."""
         cfg = self.config
         t0 = time.perf_counter()
         self._upload_pose(M_pred, theta_pred)
@@ -1028,7 +1035,8 @@ class Tracker(_IcpState):
         w, h = self.size
         info = {"sampled": False}
         if masks is not None:
-            masks = self._frame_masks(masks)
+            if contours is None:
+                masks = self._frame_masks(masks)
             rounds = 1
         else:
             if images is None:
@@ -1038,11 +1046,15 @@ class Tracker(_IcpState):
             rounds = max(1, cfg.segmentation_rounds)
         # camera plausibility against the prediction (paper Fig. 33)
         iou_pred = self._silhouette_iou(masks)
+        on_device = masks  # what img_mask holds
         used = self._plausible_cameras(iou_pred)
         self.cam_weight.assign(wp.array(used[None].astype(np.float32), dtype=wp.float32, device=self.device))
         iters = 0
         for r in range(rounds):
             n_iter = cfg.iterations if r == 0 else max(5, cfg.iterations // 2)
+            if masks is not on_device:  # re-segmented: the rim rule reads the new silhouettes
+                self._upload_masks(masks[None])
+                on_device = masks
             iters += self._icp(masks, n_iter, contours if r == 0 else None)
             if r + 1 < rounds:
                 # Fig. 24: re-segment from the new pose; stop alternating once the
@@ -1054,7 +1066,7 @@ class Tracker(_IcpState):
                 if np.all(change < cfg.segmentation_tol):
                     break
         M, theta = self._download_pose()
-        iou = self._silhouette_iou(masks)
+        iou = self._silhouette_iou(masks, upload=masks is not on_device)
         centres = self.poser.out.centres.numpy()[0].astype(np.float64)  # posed by that render
         M, theta, iou, sampled, extra = self._sampling_step(masks, M, theta, iou, used, theta_pred)
         if images is not None:
