@@ -97,7 +97,8 @@ class TrackerConfig:
         max_image_size: images (and cameras) are scaled down so that their longer side
             is at most this many pixels (the contours need no more).
         clip_to_model: for a partial model, drop the image contour of the parts it lacks
-            (see ``Tracker._clip_to_model``).
+            (kernels ``faces_beyond_cut``, ``clip_to_cut`` and ``compact_clipped``, the first
+            launches of the frame's graph; :func:`clip_contours_reference` states the rules).
         cut_margin: metres beyond the partial model's cut plane that image contour is kept
             (negative: contour up to that far inside the cut goes too). Measured at -0.1
             over five CMU motions with upper_torso: mean joint error 29.1 -> 24.6 mm and
