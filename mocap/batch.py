@@ -118,6 +118,8 @@ class BatchTracker(_IcpState):
         self.overlap = z(B, C, 3, dtype=wp.int32)
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
+        self._clip_scratch = None  # the partial model's clipping scratch (_clip_buffers)
+        self._pool = None  # threads decoding the slots' frames (_reader_pool)
         self._bg = None  # BackgroundModel of slots x cameras, when segmenting
 
     def _icp(self, masks, n_iter, active):
@@ -204,7 +206,7 @@ class BatchTracker(_IcpState):
 
     # ----------------------------------------------------------------------------------
     def _reader_pool(self):
-        if getattr(self, "_pool", None) is None:
+        if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(max_workers=min(8, self.slots), thread_name_prefix="mocap-batch-read")

@@ -491,8 +491,9 @@ class _IcpState:
     ``config``, ``device``, ``cameras``, ``size``, ``partial``, ``pivot_rest`` and the
     buffers: ``poser``, ``nb``, ``rim``, ``solver``, ``dcams``, ``faces``,
     ``vertex_segment``, the poses ``M_R``, ``M_t``, ``theta`` and their priors,
-    ``cam_weight``, ``img_pts``, ``img_count``, ``img_mask``, ``overlap``, and ``_graph``,
-    ``_schedule`` (None)."""
+    ``cam_weight``, ``img_pts``, ``img_count``, ``img_mask``, ``overlap``, ``cut`` (a
+    partial model's cut plane, or None), and ``_graph``, ``_schedule``, ``_clip_scratch``
+    (None)."""
 
     def _upload_poses(self, Ms, thetas):
         """Device poses from (B, 4, 4) root motions and (B, J) joint angles."""
@@ -549,7 +550,7 @@ class _IcpState:
 
     def _clip_buffers(self, B, C):
         """Scratch of the clipping (made outside any graph capture)."""
-        if getattr(self, "_clip_scratch", None) is None or self._clip_scratch[0].shape != (B, len(self.faces)):
+        if self._clip_scratch is None or self._clip_scratch[0].shape != (B, len(self.faces)):
             self._clip_scratch = (wp.zeros((B, len(self.faces)), dtype=wp.uint8, device=self.device),
                                   wp.zeros((B, C), dtype=wp.int32, device=self.device))
         return self._clip_scratch
@@ -714,6 +715,7 @@ class Tracker(_IcpState):
         self._limb_tables = None  # limbs, limb per face, left/right twin per joint (_limbs)
         self._graph = None
         self._schedule = None  # the frame's ICP as one CUDA graph (schedule_graph)
+        self._clip_scratch = None  # faces beyond the cut, far-point counts (_clip_buffers)
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
 
     # ----------------------------------------------------------------------------------
