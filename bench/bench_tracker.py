@@ -116,6 +116,101 @@ def _batch_case(devices, seq_dir, model_name, rows, slots=16):
                      **time_call(bt.iterate, device=dev)})
 
 
+def _variant_rows(tr, masks, size, dev):
+    """The frame's device kernels against what they replaced, on one tracked frame
+    (bench/NOTES.md section 8): the partial model's contour clipping (kernels against the
+    NumPy reference with the face-id read-back it needs), the damped solve (tiled Cholesky
+    against one thread per problem) and the pair search (chunked against one thread per
+    pair). Every variant of a stage runs on the same buffers."""
+    import warp as wp
+
+    from mocap.kernels import constraints as kc
+    from mocap.kernels import correspond as kk
+    from mocap.tracker import clip_contours_reference
+
+    rows = []
+    sched, levels, pts0, cnt0 = tr._contour_levels(tr._frame_masks(masks), tr.config.iterations)
+    src_p = wp.array(pts0[:, None], dtype=wp.vec2, device=dev)
+    src_c = wp.array(cnt0[:, None], dtype=wp.int32, device=dev)
+    work_p, work_c = wp.empty_like(src_p), wp.empty_like(src_c)
+    keep = wp.empty(work_p.shape, dtype=wp.int32, device=dev)
+    lsize = {**size, "levels": len(levels)}
+
+    def clip_device():
+        wp.copy(work_p, src_p)
+        wp.copy(work_c, src_c)
+        tr._clip_levels(work_p, work_c, keep)
+
+    def clip_numpy():
+        out = tr._pose_and_render()
+        V, fid = out.vertices.numpy()[0], tr.nb.face_id.numpy()
+        M = tr._download_pose()[0]
+        clip_contours_reference(tr.cameras, pts0.copy(), cnt0.copy(), M, tr.cut, tr.config, V, fid,
+                                np.asarray(tr.model.faces))
+
+    if tr.cut is not None:
+        rows.append({"case": "stage: partial-model contour clipping (render + clip, all levels)",
+                     "impl": "warp kernels", "device": dev, "size": lsize, **time_call(clip_device, device=dev)})
+        rows.append({"case": "stage: partial-model contour clipping (render + clip, all levels)",
+                     "impl": "numpy reference + read-back", "device": dev, "size": lsize,
+                     **time_call(clip_numpy, device=dev, repeats=10)})
+    sv, o = tr.solver, tr.solver.options
+    B, C, NI, NR = sv.shape
+    T = int(kc.TILE_DOFS)
+    A_t = wp.zeros((B, T, T), dtype=wp.float32, device=dev)
+    g_t = wp.zeros((B, T), dtype=wp.float32, device=dev)
+    d_t = wp.zeros((B, T), dtype=wp.float32, device=dev)
+    root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
+    piv = wp.vec3(*tr.pivot_rest)
+
+    def solve_one_thread():
+        wp.launch(kc.solve_damped, dim=B, inputs=[sv.H, sv.n_used, tr.theta, tr.theta_prior, sv.prior_weight,
+                                                   float(o.damping), float(o.damping_abs), float(o.max_step), tr.M_R,
+                                                   tr.M_t, tr.M_R_prior, tr.M_t_prior, piv, root_w],
+                  outputs=[sv.L, sv.delta], device=dev)
+
+    def solve_tiled():
+        wp.launch(kc.assemble_damped, dim=(B, T), inputs=[sv.H, sv.n_used, tr.theta, tr.theta_prior, sv.prior_weight,
+                                                           float(o.damping), float(o.damping_abs), tr.M_R, tr.M_t,
+                                                           tr.M_R_prior, tr.M_t_prior, piv, root_w],
+                  outputs=[A_t, g_t], device=dev)
+        wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[A_t, g_t, float(o.max_step)], outputs=[d_t], block_dim=T,
+                        device=dev)
+
+    for impl, fn in (("one thread per problem (solve_damped)", solve_one_thread),
+                     ("tiled Cholesky (assemble_damped + solve_tiled)", solve_tiled)):
+        rows.append({"case": "stage: damped normal-equation solve", "impl": impl, "device": dev, "size": size,
+                     **time_call(fn, device=dev)})
+    out = tr._pose_and_render()
+    rim, dc = tr.rim, tr.dcams
+    keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
+    rule = [rim.batched["uv"], sv.img_mask, sv.unmodelled, int(o.rim_inside_px), tr.M_R, tr.M_t, sv.cut]
+    outs = [sv.pair_rim, sv.pair_n, sv.pair_m, sv.pair_dist, sv.hist]
+
+    def pairs_loop():
+        sv.hist.zero_()
+        wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
+                  inputs=[sv.img_n, sv.img_m, tr.img_count, rim.batched["points"], rim.batched["count"], dc["R"],
+                          dc["t"], dc["focal"], int(o.two_sided), *rule], outputs=outs, device=dev)
+
+    def pairs_chunked(ch=128):
+        sv.hist.zero_()
+        keys.fill_(kk.NO_KEY)
+        wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
+                  inputs=[sv.img_n, sv.img_m, tr.img_count, rim.batched["points"], rim.batched["count"],
+                          int(o.two_sided), *rule, ch], outputs=[keys], device=dev)
+        wp.launch(kk.match_finish, dim=(B, C, NI + NR),
+                  inputs=[keys, sv.img_n, sv.img_m, rim.batched["points"], dc["R"], dc["t"], dc["focal"]],
+                  outputs=outs, device=dev)
+
+    del out
+    for impl, fn in (("one thread per pair (match_pairs)", pairs_loop),
+                     ("chunks of 128 partners (match_partial + match_finish)", pairs_chunked)):
+        rows.append({"case": "stage: contour pairs (both directions)", "impl": impl, "device": dev, "size": size,
+                     **time_call(fn, device=dev)})
+    return rows
+
+
 def _stage_rows(devices, seq_dir, rows):
     import mocap
     from mocap.lowpass import contour_levels
@@ -143,6 +238,7 @@ def _stage_rows(devices, seq_dir, rows):
         for name, fn in stages.items():
             rows.append({"case": f"stage: {name}", "impl": "warp", "device": dev, "size": size,
                          **time_call(fn, device=dev)})
+        rows += _variant_rows(tr, masks, size, dev)
     sched = list(dict.fromkeys(TrackerConfig().schedule()))
     rows.append({"case": "stage: contour tracing + Fourier low-pass (per frame, all levels)",
                  "impl": "numpy+cv2", "device": "host", "size": {**size, "levels": len(sched)},
