@@ -82,7 +82,7 @@ def _rim_pulls(
     image silhouette: a hand against the thigh the model does not have has a model rim there
     but no image contour, and its pull would go to whichever contour is nearest. Far from
     the cut (legs crossing, an arm before the chest) the pull stays."""
-    if unmodelled[b, c] == 0:
+    if unmodelled[b, c] == 0 or inside_px <= 0:
         return True
     R = M_R[b]
     up = wp.vec3(R[0, 2], R[1, 2], R[2, 2])

@@ -121,6 +121,12 @@ def test_match_pairs_equals_reference(device, rng):
         got = outs3[0].numpy()[0]
         np.testing.assert_array_equal(got[:, NI:] >= 0, ref2[0][:, NI:] >= 0)
         np.testing.assert_array_equal(got[0], outs[0].numpy()[0, 0])
+    # rim_inside_px = 0 turns the rule off, as documented (and as the reference does)
+    rule[3] = 0
+    off = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+    wp.launch(kk.match_pairs, dim=(1, C, NP), inputs=[img_n, img_m, wp_icount, Xw, rc, dc["R"], dc["t"], dc["focal"], 1,
+                                                      *rule], outputs=off + [wp.zeros_like(hist)], device=device)
+    np.testing.assert_array_equal(off[0].numpy(), outs[0].numpy())
 
 
 def test_threshold_is_floored_median(device, rng):
