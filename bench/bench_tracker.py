@@ -124,8 +124,6 @@ def _variant_rows(tr, masks, size, dev):
     pair). Every variant of a stage runs on the same buffers."""
     import warp as wp
 
-    from mocap.kernels import constraints as kc
-    from mocap.kernels import correspond as kk
     from mocap.tracker import clip_contours_reference
 
     rows = []
@@ -154,60 +152,29 @@ def _variant_rows(tr, masks, size, dev):
         rows.append({"case": "stage: partial-model contour clipping (render + clip, all levels)",
                      "impl": "numpy reference + read-back", "device": dev, "size": lsize,
                      **time_call(clip_numpy, device=dev, repeats=10)})
-    sv, o = tr.solver, tr.solver.options
-    B, C, NI, NR = sv.shape
-    T = int(kc.TILE_DOFS)
-    A_t = wp.zeros((B, T, T), dtype=wp.float32, device=dev)
-    g_t = wp.zeros((B, T), dtype=wp.float32, device=dev)
-    d_t = wp.zeros((B, T), dtype=wp.float32, device=dev)
-    root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
-    piv = wp.vec3(*tr.pivot_rest)
+    sv = tr.solver
+    tiled, chunk = sv.tiled, sv.match_chunk
 
-    def solve_one_thread():
-        wp.launch(kc.solve_damped, dim=B, inputs=[sv.H, sv.n_used, tr.theta, tr.theta_prior, sv.prior_weight,
-                                                   float(o.damping), float(o.damping_abs), float(o.max_step), tr.M_R,
-                                                   tr.M_t, tr.M_R_prior, tr.M_t_prior, piv, root_w],
-                  outputs=[sv.L, sv.delta], device=dev)
+    def solve(mode):
+        sv.tiled = mode
+        sv.solve(tr.theta, tr.theta_prior, tr.M_R, tr.M_t, tr.M_R_prior, tr.M_t_prior, tr.pivot_rest)
 
-    def solve_tiled():
-        wp.launch(kc.assemble_damped, dim=(B, T), inputs=[sv.H, sv.n_used, tr.theta, tr.theta_prior, sv.prior_weight,
-                                                           float(o.damping), float(o.damping_abs), tr.M_R, tr.M_t,
-                                                           tr.M_R_prior, tr.M_t_prior, piv, root_w],
-                  outputs=[A_t, g_t], device=dev)
-        wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[A_t, g_t, float(o.max_step)], outputs=[d_t], block_dim=T,
-                        device=dev)
+    def pairs(ch):
+        sv.match_chunk = ch
+        sv.hist.zero_()
+        sv.match(tr.dcams, tr.img_count, tr.rim.batched["points"], tr.rim.batched["count"], tr.rim.batched["uv"],
+                 tr.M_R, tr.M_t)
 
-    for impl, fn in (("one thread per problem (solve_damped)", solve_one_thread),
-                     ("tiled Cholesky (assemble_damped + solve_tiled)", solve_tiled)):
+    for impl, mode in (("one thread per problem (solve_damped)", False),
+                       ("tiled Cholesky (assemble_damped + solve_tiled)", True)):
         rows.append({"case": "stage: damped normal-equation solve", "impl": impl, "device": dev, "size": size,
-                     **time_call(fn, device=dev)})
-    out = tr._pose_and_render()
-    rim, dc = tr.rim, tr.dcams
-    keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
-    rule = [rim.batched["uv"], sv.img_mask, sv.unmodelled, int(o.rim_inside_px), tr.M_R, tr.M_t, sv.cut]
-    outs = [sv.pair_rim, sv.pair_n, sv.pair_m, sv.pair_dist, sv.hist]
-
-    def pairs_loop():
-        sv.hist.zero_()
-        wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
-                  inputs=[sv.img_n, sv.img_m, tr.img_count, rim.batched["points"], rim.batched["count"], dc["R"],
-                          dc["t"], dc["focal"], int(o.two_sided), *rule], outputs=outs, device=dev)
-
-    def pairs_chunked(ch=128):
-        sv.hist.zero_()
-        keys.fill_(kk.NO_KEY)
-        wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
-                  inputs=[sv.img_n, sv.img_m, tr.img_count, rim.batched["points"], rim.batched["count"],
-                          int(o.two_sided), *rule, ch], outputs=[keys], device=dev)
-        wp.launch(kk.match_finish, dim=(B, C, NI + NR),
-                  inputs=[keys, sv.img_n, sv.img_m, rim.batched["points"], dc["R"], dc["t"], dc["focal"]],
-                  outputs=outs, device=dev)
-
-    del out
-    for impl, fn in (("one thread per pair (match_pairs)", pairs_loop),
-                     ("chunks of 128 partners (match_partial + match_finish)", pairs_chunked)):
+                     **time_call(lambda m=mode: solve(m), device=dev)})
+    tr._pose_and_render()
+    for impl, ch in (("one thread per pair (match_pairs)", 0),
+                     ("chunks of 128 partners (match_partial + match_finish)", 128)):
         rows.append({"case": "stage: contour pairs (both directions)", "impl": impl, "device": dev, "size": size,
-                     **time_call(fn, device=dev)})
+                     **time_call(lambda c=ch: pairs(c), device=dev)})
+    sv.tiled, sv.match_chunk = tiled, chunk
     return rows
 
 

@@ -61,20 +61,22 @@ def contour_rays(
     img_m[b, c, i] = wp.cross(center[c], n)
 
 
+@wp.struct
+class RimRule:
+    """What ``_rim_pulls`` reads: the rim points' pixels, the image silhouettes, the cameras
+    that show parts the (partial) model lacks, and the model's root pose and cut plane."""
+
+    uv: wp.array3d(dtype=wp.vec2)  # (B, C, NR) pixels of the rim points
+    mask: wp.array4d(dtype=wp.uint8)  # (B, C, H, W) image silhouettes
+    unmodelled: wp.array2d(dtype=wp.int32)  # (B, C) 1: the image shows parts the model lacks
+    inside_px: int  # 0: the rule is off
+    M_R: wp.array(dtype=wp.mat33)  # (B,) root rotation (model frame of the cut)
+    M_t: wp.array(dtype=wp.vec3)  # (B,)
+    cut: wp.vec3  # (z_cut, side, reach)
+
+
 @wp.func
-def _rim_pulls(
-    b: int,
-    c: int,
-    j: int,
-    rim_uv: wp.array3d(dtype=wp.vec2),
-    rim_point: wp.array3d(dtype=wp.vec3),
-    img_mask: wp.array4d(dtype=wp.uint8),
-    unmodelled: wp.array2d(dtype=wp.int32),
-    inside_px: int,
-    M_R: wp.array(dtype=wp.mat33),
-    M_t: wp.array(dtype=wp.vec3),
-    cut: wp.vec3,
-) -> bool:
+def _rim_pulls(b: int, c: int, j: int, rule: RimRule, rim_point: wp.array3d(dtype=wp.vec3)) -> bool:
     """Whether rim point ``j`` gets a rim -> image pair. Not where the image shows parts the
     (partial) model lacks (``unmodelled[b, c]``, set by the contour clipping), the rim point
     lies beyond or near the model's cut plane (``cut`` = (z_cut, side, reach): model-frame
@@ -82,15 +84,18 @@ def _rim_pulls(
     image silhouette: a hand against the thigh the model does not have has a model rim there
     but no image contour, and its pull would go to whichever contour is nearest. Far from
     the cut (legs crossing, an arm before the chest) the pull stays."""
-    if unmodelled[b, c] == 0 or inside_px <= 0:
+    inside_px = rule.inside_px
+    if rule.unmodelled[b, c] == 0 or inside_px <= 0:
         return True
-    R = M_R[b]
+    R = rule.M_R[b]
     up = wp.vec3(R[0, 2], R[1, 2], R[2, 2])
-    if cut[1] * (wp.dot(rim_point[b, c, j] - M_t[b], up) - cut[0]) >= cut[2]:
+    cut = rule.cut
+    if cut[1] * (wp.dot(rim_point[b, c, j] - rule.M_t[b], up) - cut[0]) >= cut[2]:
         return True
+    img_mask = rule.mask
     H = img_mask.shape[2]
     W = img_mask.shape[3]
-    uv = rim_uv[b, c, j]
+    uv = rule.uv[b, c, j]
     x = int(wp.round(uv[0]))
     y = int(wp.round(uv[1]))
     if x - inside_px < 0 or x + inside_px >= W or y - inside_px < 0 or y + inside_px >= H:
@@ -113,13 +118,7 @@ def match_pairs(
     t: wp.array(dtype=wp.vec3),  # (C,)
     focal: wp.array(dtype=wp.float32),  # (C,) mean focal length, pixels
     two_sided: int,  # 1: also rim -> image pairs
-    rim_uv: wp.array3d(dtype=wp.vec2),  # (B, C, NR) pixels of the rim points
-    img_mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) image silhouettes (for _rim_pulls)
-    unmodelled: wp.array2d(dtype=wp.int32),  # (B, C) 1: the image shows parts the model lacks
-    inside_px: int,
-    M_R: wp.array(dtype=wp.mat33),  # (B,) root pose (model frame of the cut)
-    M_t: wp.array(dtype=wp.vec3),  # (B,)
-    cut: wp.vec3,  # (z_cut, side, reach) of _rim_pulls
+    rule: RimRule,  # which rim points get a rim -> image pair (_rim_pulls)
     # outputs
     pair_rim: wp.array3d(dtype=wp.int32),  # (B, C, NI + NR) rim index, -1 = no pair
     pair_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI + NR)
@@ -148,7 +147,7 @@ def match_pairs(
                     best = j
     else:
         j = p - ni
-        if two_sided != 0 and j < nr_count and _rim_pulls(b, c, j, rim_uv, rim_point, img_mask, unmodelled, inside_px, M_R, M_t, cut):
+        if two_sided != 0 and j < nr_count and _rim_pulls(b, c, j, rule, rim_point):
             X = rim_point[b, c, j]
             best_k = int(-1)
             for k in range(ni_count):
@@ -188,13 +187,7 @@ def match_partial(
     rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR)
     rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
     two_sided: int,
-    rim_uv: wp.array3d(dtype=wp.vec2),  # as match_pairs
-    img_mask: wp.array4d(dtype=wp.uint8),
-    unmodelled: wp.array2d(dtype=wp.int32),
-    inside_px: int,
-    M_R: wp.array(dtype=wp.mat33),
-    M_t: wp.array(dtype=wp.vec3),
-    cut: wp.vec3,
+    rule: RimRule,  # as match_pairs
     chunk: int,  # partners per thread
     # outputs
     keys: wp.array3d(dtype=wp.uint64),  # (B, C, NI + NR) distance bits << 32 | partner; NO_KEY cleared
@@ -223,7 +216,7 @@ def match_partial(
         j = p - ni
         if two_sided == 0 or j >= rim_count[b, c]:
             return
-        if not _rim_pulls(b, c, j, rim_uv, rim_point, img_mask, unmodelled, inside_px, M_R, M_t, cut):
+        if not _rim_pulls(b, c, j, rule, rim_point):
             return
         hi = wp.min(lo + chunk, img_count[b, c])
         X = rim_point[b, c, j]

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState, _resize_mask,
+from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState,
                       failed_frame_info, predict_pose)
 
 __all__ = ["BatchTracker"]
@@ -215,7 +215,7 @@ class BatchTracker(_IcpState):
     def _read(self, slot, f):
         """Masks (C, H, W) or images (C, H, W[, 3]) of one slot's frame at tracking size."""
         if slot.use_masks:
-            return np.stack([_resize_mask(m, self.size) for m in np.asarray(slot.sequence.masks(f))])
+            return self.one._frame_masks(slot.sequence.masks(f))
         return self.one._prepare_images(slot.sequence.frame(f))
 
     def _frame(self, slots):

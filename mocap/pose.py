@@ -142,29 +142,27 @@ class ChainSolver:
         # problem (solve_tiled); the single-thread solve_damped took 152 us of a 0.7 ms ICP
         # iteration on an H100 (bench/NOTES.md section 8). The CPU keeps solve_damped.
         self.tiled = bool(self.device.is_cuda and n <= kc.TILE_DOFS) if tiled is None else bool(tiled)
-        if self.tiled:
-            T = int(kc.TILE_DOFS)
-            self.A_tile = wp.zeros((B, T, T), dtype=wp.float32, device=dev)
-            self.g_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
-            self.delta_tile = wp.zeros((B, T), dtype=wp.float32, device=dev)
+        self._tile = None  # (A, g, delta) of the tiled solve, made on first use
         self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
-        # the image silhouettes and the cameras that show unmodelled parts (_rim_pulls);
-        # the tracker points img_mask at its masks and the clipping writes unmodelled
+        # which rim points get a rim -> image pair (correspond._rim_pulls): the tracker points
+        # the mask at its image silhouettes and the contour clipping writes ``unmodelled``
         self.unmodelled = wp.zeros((B, C), dtype=wp.int32, device=dev)
-        self.img_mask = wp.zeros((B, C, 1, 1), dtype=wp.uint8, device=dev)
-        self.cut = wp.vec3(0.0, 1.0, 0.0)
+        self.rule = kk.RimRule()
+        self.rule.mask = wp.zeros((B, C, 1, 1), dtype=wp.uint8, device=dev)
+        self.rule.unmodelled = self.unmodelled
+        self.rule.inside_px = int(self.options.rim_inside_px)
+        self.rule.cut = wp.vec3(0.0, 1.0, 0.0)
         # CUDA: pairs by match_partial / match_finish in chunks of this many partners
         self.match_chunk = int(match_chunk if match_chunk is not None else (128 if self.device.is_cuda else 0))
-        if self.match_chunk:
-            self.match_keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
+        self._keys = None  # (B, C, NI + NR) keys of match_partial, made on first use
 
     def set_silhouettes(self, img_mask, cut=None):
         """The image silhouettes (B, C, H, W) uint8 the rim -> image rule reads (a device
         array updated in place per frame; see ``SolverOptions.rim_inside_px``) and the
         partial model's cut plane ``(z_cut, side)`` (model frame)."""
-        self.img_mask = img_mask
+        self.rule.mask = img_mask
         if cut is not None:
-            self.cut = wp.vec3(float(cut[0]), float(cut[1]), float(self.options.rim_inside_reach))
+            self.rule.cut = wp.vec3(float(cut[0]), float(cut[1]), float(self.options.rim_inside_reach))
 
     def set_image_points(self, cams, img_pts, img_count):
         """Rays of the sampled image contours (B, C, NI) for the coming steps (3.1.1)."""
@@ -184,24 +182,7 @@ class ChainSolver:
         self.hist.zero_()
         self.n_used.zero_()
         self.H.zero_()
-        if self.match_chunk:
-            # CUDA: the partner loops split into chunks, merged by an atomic minimum
-            ch = self.match_chunk
-            self.match_keys.fill_(kk.NO_KEY)
-            wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
-                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided),
-                              rim_uv, self.img_mask, self.unmodelled, int(o.rim_inside_px), M_R, M_t, self.cut, ch],
-                      outputs=[self.match_keys], device=dev)
-            wp.launch(kk.match_finish, dim=(B, C, NI + NR),
-                      inputs=[self.match_keys, self.img_n, self.img_m, rim_point, cams["R"], cams["t"], cams["focal"]],
-                      outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist], device=dev)
-        else:
-            wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
-                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count,
-                              cams["R"], cams["t"], cams["focal"], int(o.two_sided),
-                              rim_uv, self.img_mask, self.unmodelled, int(o.rim_inside_px), M_R, M_t, self.cut],
-                      outputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist],
-                      device=dev)
+        self.match(cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t)
         wp.launch(kk.pair_thresholds, dim=(B, C),
                   inputs=[self.hist, float(o.k_median), float(o.floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
@@ -217,28 +198,62 @@ class ChainSolver:
         else:
             wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                       inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
-        root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
-        if self.tiled:
-            T = int(kc.TILE_DOFS)
-            wp.launch(kc.assemble_damped, dim=(B, T),
-                      inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
-                              float(o.damping_abs), M_R, M_t, prior_R, prior_t, wp.vec3(*pivot_rest), root_w],
-                      outputs=[self.A_tile, self.g_tile], device=dev)
-            wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[self.A_tile, self.g_tile, float(o.max_step)],
-                            outputs=[self.delta_tile], block_dim=T, device=dev)
-            delta = self.delta_tile
-        else:
-            wp.launch(kc.solve_damped, dim=B,
-                      inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight,
-                              float(o.damping), float(o.damping_abs), float(o.max_step),
-                              M_R, M_t, prior_R, prior_t, wp.vec3(*pivot_rest), root_w],
-                      outputs=[self.L, self.delta], device=dev)
-            delta = self.delta
+        delta = self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest)
         wp.launch(kc.update_pose, dim=B,
                   inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
                           self.joint_limits],
                   outputs=[M_R, M_t, theta, self.step_norm], device=dev)
 
+    def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
+        """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram
+        (accumulated into ``hist``): one thread per pair, or with ``match_chunk`` the
+        partner loops split into chunks merged by an atomic minimum (the same pairs)."""
+        B, C, NI, NR = self.shape
+        o, dev = self.options, self.device
+        rule = self.rule
+        rule.uv, rule.M_R, rule.M_t = rim_uv, M_R, M_t
+        outs = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist]
+        if not self.match_chunk:
+            wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
+                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, cams["R"], cams["t"],
+                              cams["focal"], int(o.two_sided), rule], outputs=outs, device=dev)
+            return
+        ch = self.match_chunk
+        if self._keys is None:
+            self._keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
+        self._keys.fill_(kk.NO_KEY)
+        wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
+                  inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided), rule, ch],
+                  outputs=[self._keys], device=dev)
+        wp.launch(kk.match_finish, dim=(B, C, NI + NR),
+                  inputs=[self._keys, self.img_n, self.img_m, rim_point, cams["R"], cams["t"], cams["focal"]],
+                  outputs=outs, device=dev)
+
+    def solve(self, theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest) -> wp.array:
+        """The damped normal equations ``H`` with the temporal and root priors, solved on the
+        device (one thread per problem, or with ``tiled`` one block per problem). Returns the
+        (B, n) or (B, TILE_DOFS) update (zero padding), bounded by ``max_step``."""
+        B = self.shape[0]
+        o, dev = self.options, self.device
+        root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
+        piv = wp.vec3(*pivot_rest)
+        if not self.tiled:
+            wp.launch(kc.solve_damped, dim=B,
+                      inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
+                              float(o.damping_abs), float(o.max_step), M_R, M_t, prior_R, prior_t, piv, root_w],
+                      outputs=[self.L, self.delta], device=dev)
+            return self.delta
+        T = int(kc.TILE_DOFS)
+        if self._tile is None:
+            self._tile = tuple(wp.zeros(shape, dtype=wp.float32, device=dev) for shape in ((B, T, T), (B, T), (B, T)))
+        A, g, delta = self._tile
+        wp.launch(kc.assemble_damped, dim=(B, T),
+                  inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
+                          float(o.damping_abs), M_R, M_t, prior_R, prior_t, piv, root_w],
+                  outputs=[A, g], device=dev)
+        wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta], block_dim=T,
+                        device=dev)
+        return delta
 
 # ------------------------------------------------------------------------------------
 # NumPy references

@@ -448,9 +448,11 @@ class ScheduleGraph:
         """The launches of the schedule (what the graph holds). Eager runs may pass
         ``stop(iteration, cut_off)``, asked after each iteration; returns iterations run."""
         o = self.owner
-        if o.cut is not None:
+        rendered = o.cut is not None
+        if rendered:
             # a partial model drops the contour of the parts it lacks, for the frame's
-            # starting pose, on the device (part of the graph)
+            # starting pose, on the device (part of the graph); its render serves the
+            # first iteration
             o._clip_levels(self.pts, self.count, self.keep)
         current, it = None, 0
         for it, h in enumerate(sched, start=1):
@@ -460,7 +462,8 @@ class ScheduleGraph:
                 wp.copy(o.img_count, self.count[li])
                 o.solver.set_image_points(o.dcams, o.img_pts, o.img_count)
                 current = li
-            o._iteration()
+            o._iteration(render=not rendered)
+            rendered = False
             if stop is not None and stop(it, h):
                 break
         return it
@@ -580,9 +583,10 @@ class _IcpState:
         wp.launch(kk.compact_clipped, dim=(L, B, C), inputs=[keep, n_far, float(cfg.cut_absent_share)],
                   outputs=[pts, count, self.solver.unmodelled], device=self.device)
 
-    def _iteration(self):
-        """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync."""
-        out = self._pose_and_render()
+    def _iteration(self, render: bool = True):
+        """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync.
+        ``render=False``: the poser and the node buffer already hold the device pose's."""
+        out = self._pose_and_render() if render else self.poser.out
         rim = self.rim
         self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
                          self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,

@@ -52,16 +52,20 @@ def test_match_pairs_equals_reference(device, rng):
     # it and everything below may lose their pull
     M = np.eye(4)
     cut = (1.0, 1.0, 0.15)
-    rule_pose = [wp.array(M[None, :3, :3].astype(np.float32), dtype=wp.mat33, device=device),
-                 wp.array(M[None, :3, 3].astype(np.float32), dtype=wp.vec3, device=device), wp.vec3(*cut)]
-    rule = [wp.array(rim_uv[None], dtype=wp.vec2, device=device), wp.array(sil, dtype=wp.uint8, device=device),
-            wp.array(unmod, dtype=wp.int32, device=device), 3, *rule_pose]
+    rule = kk.RimRule()
+    rule.uv = wp.array(rim_uv[None], dtype=wp.vec2, device=device)
+    rule.mask = wp.array(sil, dtype=wp.uint8, device=device)
+    rule.unmodelled = wp.array(unmod, dtype=wp.int32, device=device)
+    rule.inside_px = 3
+    rule.M_R = wp.array(M[None, :3, :3].astype(np.float32), dtype=wp.mat33, device=device)
+    rule.M_t = wp.array(M[None, :3, 3].astype(np.float32), dtype=wp.vec3, device=device)
+    rule.cut = wp.vec3(*cut)
     outs = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
     hist = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
     wp.launch(kk.match_pairs, dim=(1, C, NP),
               inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
                       wp.array(rim_count, dtype=wp.int32, device=device), dc["R"], dc["t"], dc["focal"], 1,
-                      *rule],
+                      rule],
               outputs=outs + [hist], device=device)
     rim, n, m, d = (o.numpy()[0] for o in outs)
     ref = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X, rim_count[0],
@@ -83,7 +87,7 @@ def test_match_pairs_equals_reference(device, rng):
         hist2 = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
         wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
                   inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
-                          wp.array(rim_count, dtype=wp.int32, device=device), 1, *rule, chunk],
+                          wp.array(rim_count, dtype=wp.int32, device=device), 1, rule, chunk],
                   outputs=[keys], device=device)
         wp.launch(kk.match_finish, dim=(1, C, NP),
                   inputs=[keys, img_n, img_m, wp.array(X[None], dtype=wp.vec3, device=device), dc["R"], dc["t"],
@@ -95,7 +99,7 @@ def test_match_pairs_equals_reference(device, rng):
     # camera 1 shows parts the model lacks: its rim points well inside the silhouette pull
     # no more (both searches), the others keep their pairs; the reference agrees
     unmod[0, 1] = 1
-    rule[2] = wp.array(unmod, dtype=wp.int32, device=device)
+    rule.unmodelled = wp.array(unmod, dtype=wp.int32, device=device)
     ref2 = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X, rim_count[0],
                              np.stack([c.R for c in cams]), np.stack([c.t for c in cams]), dc["focal"].numpy(),
                              rim_uv=rim_uv, img_mask=sil[0], unmodelled=unmod[0], inside_px=3, M=M, cut=cut)
@@ -112,20 +116,20 @@ def test_match_pairs_equals_reference(device, rng):
         rc = wp.array(rim_count, dtype=wp.int32, device=device)
         if chunk == 0:
             wp.launch(kk.match_pairs, dim=(1, C, NP), inputs=[img_n, img_m, wp_icount, Xw, rc, dc["R"], dc["t"],
-                                                              dc["focal"], 1, *rule], outputs=outs3 + [h3], device=device)
+                                                              dc["focal"], 1, rule], outputs=outs3 + [h3], device=device)
         else:
             wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
-                      inputs=[img_n, img_m, wp_icount, Xw, rc, 1, *rule, chunk], outputs=[keys], device=device)
+                      inputs=[img_n, img_m, wp_icount, Xw, rc, 1, rule, chunk], outputs=[keys], device=device)
             wp.launch(kk.match_finish, dim=(1, C, NP), inputs=[keys, img_n, img_m, Xw, dc["R"], dc["t"], dc["focal"]],
                       outputs=outs3 + [h3], device=device)
         got = outs3[0].numpy()[0]
         np.testing.assert_array_equal(got[:, NI:] >= 0, ref2[0][:, NI:] >= 0)
         np.testing.assert_array_equal(got[0], outs[0].numpy()[0, 0])
     # rim_inside_px = 0 turns the rule off, as documented (and as the reference does)
-    rule[3] = 0
+    rule.inside_px = 0
     off = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
     wp.launch(kk.match_pairs, dim=(1, C, NP), inputs=[img_n, img_m, wp_icount, Xw, rc, dc["R"], dc["t"], dc["focal"], 1,
-                                                      *rule], outputs=off + [wp.zeros_like(hist)], device=device)
+                                                      rule], outputs=off + [wp.zeros_like(hist)], device=device)
     np.testing.assert_array_equal(off[0].numpy(), outs[0].numpy())
 
 
