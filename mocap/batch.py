@@ -86,10 +86,11 @@ class BatchTracker(_IcpState):
             raise TrackerError(f"slots must be >= 1, got {slots}")
         # the single-sequence tracker: checks the cameras, holds the model's cut plane,
         # fits first poses and runs the sampling step of one sequence
-        # (one model serves every slot: the template's size, no per-sequence scale fit)
+        # (one model serves every slot: the template's size and build, no per-sequence scale or
+        # build fit)
         import dataclasses
 
-        self.one = Tracker(model, cameras, config=dataclasses.replace(config or TrackerConfig(), fit_scale=False),
+        self.one = Tracker(model, cameras, config=dataclasses.replace(config or TrackerConfig(), fit_scale=False, fit_build=False),
                            device=device)
         one = self.one
         self.config, self.model, self.device = one.config, model, one.device

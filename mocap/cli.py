@@ -149,7 +149,7 @@ def synth(
 
 def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_joints,
            init_pose, init_from_truth, iterations, skinning, quiet, facing=None, background_model=True,
-           learn_background=False):
+           learn_background=False, fit_build=True):
     from . import open_sequence
     from .model import load_model
     from .tracker import Tracker, TrackerConfig
@@ -159,7 +159,7 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     model = load_model(model_name, skinning=skinning)
     init = _load_init(init_joints, init_pose, init_from_truth, seq, model)
     config = TrackerConfig(iterations=iterations, background_model=background_model,
-                           background_learn=learn_background)
+                           background_learn=learn_background, fit_build=fit_build)
     tracker = Tracker(model, seq.cameras, config=config, device=device)
     if isinstance(init, str):
         init = tracker.auto_initial_pose(seq, facing=facing)
@@ -174,6 +174,10 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     t0 = time.perf_counter()
     res = tracker.track(seq, init=init, out=out, progress=_progress(quiet, seq.n_frames, "track"))
     dt = time.perf_counter() - t0
+    if res.build:
+        parts = [f"{kind} {seg} x{f:.2f}" for kind, fs in res.build.items() for seg, f in fs.items()
+                 if f != 1.0 and not seg.startswith("r_")]
+        log.info("subject's build (left and right alike): " + ", ".join(parts))
     log.info(f"tracked {len(res.frames)} frames in {dt:.1f} s ({len(res.frames) / dt:.2f} frames/s); "
              f"results in {out}")
     return seq, model, res
@@ -206,6 +210,9 @@ def track(
                                          "first frame (silhouettes barely tell front from back)."),
     background_model: bool = _BACKGROUND_MODEL,
     learn_background: bool = _LEARN_BACKGROUND,
+    fit_build: bool = typer.Option(True, "--fit-build/--template-build",
+                                   help="Fit the subject's girth and limb lengths to the first frame's silhouettes "
+                                        "(written to summary.json), or track with the template's build."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars or log on the terminal."),
 ):
     """Track a sequence and write joints.csv, angles.csv, pose.npz, motion files and summary.json.
@@ -215,7 +222,7 @@ def track(
     try:
         _, _, res = _track(seq, out, model, device, frames, cameras, use_masks, init_joints,
                            init_pose, init_from_truth, iterations, skinning, quiet, facing, background_model,
-                           learn_background)
+                           learn_background, fit_build)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     if np.any(res.diagnostics["failed"]):

@@ -129,6 +129,19 @@ class TrackerConfig:
             between them and track the model scaled by it, so subjects taller or shorter
             than the template keep their joint centres (``TrackResult.body_scale``).
         scale_tolerance: ... scales within this of 1 keep the template.
+        fit_build: fit the subject's build to the first frame's silhouettes before tracking
+            (:meth:`Tracker.fit_build`): girth factors (trunk, arms, legs) and length
+            factors (torso, arms, legs) of the (scaled) template, left and right alike, by
+            a line search that re-fits the pose for every trial; kept only when the
+            silhouette agreement improves (``TrackResult.build``). A heavier subject tracked
+            with the template's build is otherwise pulled off (jumping jacks, girth x1.08 to
+            x1.18: 10.7 mm mean joint error with the template, 1.1 mm with the true build).
+        build_range: ... the (lowest, highest) factor searched.
+        build_band_px: ... for a partial model, image-silhouette pixels farther than this
+            from the model's silhouette do not count (the legs an upper-body model lacks).
+        build_iterations: ... ICP iterations re-fitting the pose for each trial build.
+        build_prior: ... agreement given up per segment group for a factor 10 % off 1
+            (factors the silhouettes barely see stay near 1).
         cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
             (``ScheduleGraph``) and replay it per frame.
         seed: random seed of the sampling step.
@@ -168,6 +181,11 @@ class TrackerConfig:
     cuda_graph: bool = True
     fit_scale: bool = True
     scale_tolerance: float = 0.01
+    fit_build: bool = True
+    build_range: tuple = (0.8, 1.25)
+    build_band_px: float = 12.0
+    build_iterations: int = 10
+    build_prior: float = 0.001
     seed: int = 0
 
     def schedule(self) -> list:
@@ -199,6 +217,9 @@ class TrackResult:
         camera_names: names of the C cameras.
         model: the ``BodyModel`` tracked (not saved; needed for ``motion.bvh``).
         body_scale: the uniform scale of the template fitted to the subject (``fit_scale``).
+        build: the subject's build fitted on top of that scale (``fit_build``):
+            ``{"girth": {segment: factor}, "length": {segment: factor}}``, empty when the
+            template's build was kept.
     """
 
     frames: np.ndarray
@@ -213,9 +234,11 @@ class TrackResult:
     camera_names: list
     model: object = None
     body_scale: float = 1.0
+    build: dict = field(default_factory=dict)
 
     @classmethod
-    def from_records(cls, model, rec: dict, diag: dict, *, fps, camera_names, body_scale: float = 1.0) -> "TrackResult":
+    def from_records(cls, model, rec: dict, diag: dict, *, fps, camera_names, body_scale: float = 1.0,
+                     build=None) -> "TrackResult":
         """Build from per-frame lists: ``rec`` {frames, M, theta, centres}, ``diag`` {name: [...]}."""
         return cls(
             frames=np.array(rec["frames"], int), M=np.array(rec["M"]).reshape(-1, 4, 4),
@@ -223,7 +246,8 @@ class TrackResult:
             centres=np.array(rec["centres"]).reshape(-1, len(model.centre_names), 3),
             centre_names=list(model.centre_names), dof_names=list(model.joint_names), model_name=model.name,
             fps=float(fps or 30.0), diagnostics={k: np.array(v) for k, v in diag.items()},
-            camera_names=list(camera_names), model=model, body_scale=float(body_scale))
+            camera_names=list(camera_names), model=model, body_scale=float(body_scale),
+            build=dict(build or {}))
 
     @classmethod
     def load(cls, out) -> "TrackResult":
@@ -238,7 +262,8 @@ class TrackResult:
                    dof_names=[str(x) for x in z["dof_names"]], model_name=str(z["model"]),
                    fps=float(z["fps"]), diagnostics=diag,
                    camera_names=[str(x) for x in z["camera_names"]],
-                   body_scale=float(z["body_scale"]) if "body_scale" in z.files else 1.0)
+                   body_scale=float(z["body_scale"]) if "body_scale" in z.files else 1.0,
+                   build=json.loads(str(z["build"])) if "build" in z.files else {})
 
     def joints(self) -> dict:
         """Joint centres as ``{name: (F, 3)}``."""
@@ -250,6 +275,7 @@ class TrackResult:
         return {
             "model": self.model_name,
             "body_scale": float(self.body_scale),
+            "build": self.build,
             "frames": int(len(self.frames)),
             "fps_sequence": float(self.fps),
             "tracking_fps": float(len(secs) / secs.sum()) if secs.size and secs.sum() > 0 else None,
@@ -279,7 +305,7 @@ class TrackResult:
             out / "pose.npz", frames=self.frames, M=self.M, theta=self.theta, centres=self.centres,
             centre_names=np.array(self.centre_names), dof_names=np.array(self.dof_names),
             model=self.model_name, fps=self.fps, camera_names=np.array(self.camera_names),
-            body_scale=self.body_scale,
+            body_scale=self.body_scale, build=json.dumps(self.build),
             **{f"diag_{k}": np.asarray(v) for k, v in self.diagnostics.items()},
         )
         with open(out / "summary.json", "w") as fh:
@@ -685,16 +711,19 @@ class Tracker(_IcpState):
         self.background = None  # BackgroundModel of the cameras, learnt while segmenting
         self._rng = np.random.default_rng(cfg.seed)
         self.template = model  # the model as given (fit_scale scales copies of it)
+        self._unbuilt = None  # (model, scale) before fit_build reshaped it
         self.set_model(model)
 
-    def set_model(self, model, body_scale: float = 1.0):
+    def set_model(self, model, body_scale: float = 1.0, build=None):
         """Track ``model`` from now on (rebuilds its device buffers; the cameras stay).
-        ``body_scale`` records how it was scaled from the template (``fit_scale``)."""
+        ``body_scale`` records how it was scaled from the template (``fit_scale``), ``build``
+        how it was reshaped after that (:meth:`fit_build`)."""
         from .model import Poser
 
         dev, cfg, C = self.device, self.config, len(self.cameras)
         self.model = model
         self.body_scale = float(body_scale)
+        self.build = dict(build or {})
         self.poser = Poser(model, device=dev)
         self.solver = ChainSolver(self.poser, n_problems=1, n_cameras=C, image_capacity=cfg.image_capacity,
                                   rim_capacity=self.rim.capacity, options=cfg.solver)
@@ -1164,7 +1193,12 @@ class Tracker(_IcpState):
             use_masks = has_masks
         if use_masks and not has_masks:
             raise TrackerError("use_masks=True but the sequence has no masks/ folder")
+        if self._unbuilt is not None:  # an earlier sequence's subject: back to its scaled template
+            self.set_model(*self._unbuilt)
+            self._unbuilt = None
         M, theta = self.initial_pose(sequence, init, frames[0])
+        if self.config.fit_build:
+            M, theta = self._fit_build_first_frame(sequence, frames[0], use_masks, M, theta)
         if background is None and not use_masks and self.config.background_model:
             empty = getattr(sequence, "background_images", lambda: None)()
             if empty is not None:
@@ -1179,7 +1213,7 @@ class Tracker(_IcpState):
         def result():
             return TrackResult.from_records(model, rec, diag, fps=getattr(sequence, "fps", 30.0),
                                             camera_names=[c.name for c in self.full_cameras],
-                                            body_scale=self.body_scale)
+                                            body_scale=self.body_scale, build=self.build)
 
         C = len(self.cameras)
         # frame f + 1 is read (and its contours made) on a thread while frame f is tracked:
@@ -1387,6 +1421,126 @@ class Tracker(_IcpState):
             if score > best[0]:
                 best = (score, float(s))
         return best[1]
+
+    # segment groups of the build fit: (what, segments sharing one factor)
+    BUILD_GROUPS = (
+        ("girth", ("pelvis", "torso")),
+        ("girth", ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm")),
+        ("girth", ("l_thigh", "r_thigh", "l_shank", "r_shank")),
+        ("length", ("torso",)),
+        ("length", ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm")),
+        ("length", ("l_thigh", "r_thigh", "l_shank", "r_shank")),
+    )
+    BUILD_STEPS = (0.06, 0.03)  # the line search's steps, coarse to fine
+
+    def _fit_build_first_frame(self, sequence, f0, use_masks, M, theta):
+        """:meth:`fit_build` on frame ``f0``: its masks, or the silhouettes segmented from
+        its images at the start pose. A frame that cannot be read keeps the template's build."""
+        try:
+            if use_masks:
+                masks = self._frame_masks(sequence.masks(f0))
+            else:
+                M, theta, info = self.track_frame(M, theta, images=sequence.frame(f0))
+                masks = info["silhouettes"]
+        except (OSError, ValueError) as exc:
+            warnings.warn(f"frame {f0}: {exc}; tracking with the template's build")
+            return M, theta
+        M, theta = self.fit_build(masks, M, theta)
+        self.history = FrameHistory()  # the fits of the start are not a history of this sequence
+        return M, theta
+
+    def _build_model(self, base, factors):
+        from .model.ik import reshape_model
+
+        lengths = {sg: f for (kind, segs), f in factors.items() if kind == "length" for sg in segs}
+        girth = {sg: f for (kind, segs), f in factors.items() if kind == "girth" for sg in segs}
+        return reshape_model(base, lengths=lengths, girth=girth)
+
+    def _build_score(self, model, M, theta, inside, factors) -> float:
+        """Mean silhouette IoU over the cameras of ``model`` posed at (``M``, ``theta``) with
+        the image silhouettes ``inside`` (C, H, W) bool, less the build prior."""
+        from .model import pose as pose_numpy
+
+        V = pose_numpy(model, M, theta).vertices
+        self.nb.rasterize(np.asarray(V, np.float32), self.faces)
+        R = self.nb.batched["face_id"].numpy()[0] >= 0
+        ious = []
+        r = int(round(self.config.build_band_px))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if self.partial else None
+        for c in range(len(R)):
+            img = inside[c]
+            if self.partial:  # the parts the model lacks are no evidence against its build
+                img = img & (cv2.dilate(R[c].astype(np.uint8), kernel) > 0)
+            union = np.count_nonzero(R[c] | img)
+            ious.append(np.count_nonzero(R[c] & img) / union if union else 0.0)
+        prior = self.config.build_prior * sum(((f - 1.0) / 0.1) ** 2 for f in factors.values())
+        return float(np.mean(ious)) - prior
+
+    def fit_build(self, masks, M, theta):
+        """Fit the subject's build to one frame's silhouettes ``masks`` (C, H, W), starting
+        from the pose (``M``, ``theta``); returns the pose to track from.
+
+        The factors of :attr:`BUILD_GROUPS` (girth about and length along each segment's
+        bone axis, :func:`mocap.model.ik.reshape_model`, of the current, possibly scaled,
+        model) are changed one at a time by a line search (steps :attr:`BUILD_STEPS`); each
+        trial re-fits the pose by ``build_iterations`` ICP iterations and is scored by the
+        mean silhouette IoU (for a partial model the image silhouette counts only within
+        ``build_band_px`` of the model's) less ``build_prior`` per group for each 10 % off 1.
+        The pose must be re-fitted: at the pose fitted with the template's build the
+        template is a local optimum of its own (a heavier trunk is explained by the pose:
+        torso girth x1.1 lowered that pose's IoU 0.913 -> 0.908, raised the true pose's
+        0.876 -> 0.890). The tracker switches to the reshaped model (:attr:`build`) only when
+        a trial beat the current build re-fitted the same way."""
+        cfg = self.config
+        masks = self._frame_masks(masks)
+        inside = masks > 0
+        base, scale = self.model, self.body_scale
+        groups = [(kind, tuple(sg for sg in segs if sg in base.segment_names)) for kind, segs in self.BUILD_GROUPS]
+        groups = [g for g in groups if g[1]]
+        if not groups:
+            return M, theta
+        lo, hi = cfg.build_range
+        n_it = max(1, int(cfg.build_iterations))
+        M0, th0, _ = self.track_frame(M, theta, masks=masks)  # uploads the masks, sets the camera weights
+        contours = self._contour_levels(masks, n_it)
+
+        def refit(factors, M, th):
+            self.set_model(self._build_model(base, factors), scale)
+            self._upload_pose(M, th)
+            self._icp(masks, n_it, contours)
+            M2, th2 = self._download_pose()
+            return self._build_score(self.model, M2, th2, inside, factors), M2, th2
+
+        factors = {g: 1.0 for g in groups}
+        best = refit(factors, M0, th0)
+        improved = False
+        for step in self.BUILD_STEPS:
+            for g in groups:
+                for direction in (1.0, -1.0):
+                    moved = False
+                    for _ in range(4):
+                        v = float(np.clip(round(factors[g] + direction * step, 4), lo, hi))
+                        if v == factors[g]:
+                            break
+                        trial = {**factors, g: v}
+                        sc, M2, th2 = refit(trial, best[1], best[2])
+                        if sc <= best[0] + 1e-4:
+                            break
+                        factors, best, moved = trial, (sc, M2, th2), True
+                    if moved:
+                        improved = True
+                        break
+        if improved and any(f != 1.0 for f in factors.values()):
+            self.set_model(self._build_model(base, factors), scale)
+            build = {"girth": {}, "length": {}}
+            for (kind, segs), f in factors.items():
+                for sg in segs:
+                    build[kind][sg] = round(float(f), 4)
+            self.build = build
+            self._unbuilt = (base, scale)
+            return best[1], best[2]
+        self.set_model(base, scale)
+        return M0, th0
 
     def _refine_scale(self, masks, best, step: float = 0.02):
         """Refine the fitted body scale by first-frame fits one ``step`` either side of it

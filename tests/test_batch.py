@@ -11,7 +11,7 @@ from mocap.batch import BatchTracker
 from mocap.tracker import Tracker, TrackerConfig, TrackerError, TrackResult
 
 BVH = mocap.__file__.replace("__init__.py", "data/cmu_14_14_jumping_jacks.bvh")
-CFG = TrackerConfig(iterations=12)
+CFG = TrackerConfig(iterations=12, fit_build=False)  # the batch keeps the template's build
 
 
 @pytest.fixture(scope="module")

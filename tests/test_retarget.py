@@ -13,7 +13,8 @@ from _paths import SHARED_DATA
 from mocap.geometry import exp_twist
 from mocap.io.bvh import read_bvh, write_bvh
 from mocap.model import apply_update, load_model, pose
-from mocap.model.ik import Guide, IKError, _Problem, _skeleton, fit_joint_centres, rigid_align
+from mocap.model.ik import (Guide, IKError, _Problem, _skeleton, fit_joint_centres, reshape_model, rigid_align,
+                            segment_frames)
 from mocap.model.retarget import (
     STANDARD_CENTRES,
     RetargetError,
@@ -176,6 +177,46 @@ def test_scale_fit_ignores_one_centre_defined_differently(full_body, rng):
     with pytest.warns(UserWarning, match="implausible"):
         assert fit_joint_centres(full_body, names, 1000 * target[None], scale=True, max_iter=1,
                                  first_max_iter=1).scale == 1.0
+
+
+def _centre(model, name):
+    return np.asarray(model.centre_rest[model.centre_names.index(name)], np.float64)
+
+
+def test_reshape_model_lengths_and_girth(full_body, rng):
+    same = reshape_model(full_body)
+    np.testing.assert_allclose(same.rest_vertices, full_body.rest_vertices, atol=1e-6)
+    np.testing.assert_allclose(same.joint_point, full_body.joint_point, atol=1e-6)
+    parent, base, axis = segment_frames(full_body)
+    seg = full_body.segment_names
+    assert seg[parent[seg.index("l_hand")]] == "l_forearm" and seg[parent[seg.index("l_foot")]] == "l_shank"
+    # the forearm's supination joint sits at the elbow: the hand's base is the wrist
+    np.testing.assert_allclose(base[seg.index("l_hand")], _centre(full_body, "l_wrist"), atol=1e-6)
+
+    out = reshape_model(full_body, lengths={"l_forearm": 1.1, "r_thigh": 0.9}, girth={"torso": 1.2})
+    for (a, b), f in ((("l_elbow", "l_wrist"), 1.1), (("r_hip", "r_knee"), 0.9), (("r_elbow", "r_wrist"), 1.0),
+                      (("l_knee", "l_ankle"), 1.0)):
+        ratio = np.linalg.norm(_centre(out, a) - _centre(out, b)) / np.linalg.norm(_centre(full_body, a) - _centre(full_body, b))
+        assert ratio == pytest.approx(f, abs=1e-5), (a, b)
+    # the hand moved with the longer forearm, rigidly
+    hand = full_body.vertex_segment == seg.index("l_hand")
+    shift = out.rest_vertices[hand] - full_body.rest_vertices[hand]
+    np.testing.assert_allclose(shift, shift.mean(axis=0) + 0 * shift, atol=2e-3)
+    # the chest is wider, its joint centres stay on the axis; the lowest vertex keeps its height
+    t = full_body.vertex_segment == seg.index("torso")
+    assert np.ptp(out.rest_vertices[t, 0]) > 1.1 * np.ptp(full_body.rest_vertices[t, 0])
+    assert out.rest_vertices[:, 2].min() == pytest.approx(float(full_body.rest_vertices[:, 2].min()), abs=1e-6)
+    # posed, the bones keep their new lengths (the joints stay connected)
+    M, th = _random_pose(full_body, rng, spread=0.4)
+    posed, rest = pose(out, M, th), pose(full_body, M, th)
+    names = list(full_body.centre_names)
+    d = lambda p, a, b: np.linalg.norm(p.centres[names.index(a)] - p.centres[names.index(b)])  # noqa: E731
+    assert d(posed, "l_elbow", "l_wrist") == pytest.approx(1.1 * d(rest, "l_elbow", "l_wrist"), rel=1e-4)
+    assert np.all(np.isfinite(posed.vertices))
+    with pytest.raises(IKError, match="not a segment"):
+        reshape_model(full_body, girth={"tail": 1.1})
+    with pytest.raises(IKError, match="finite"):
+        reshape_model(full_body, lengths={"l_forearm": float("nan")})
 
 
 def test_rigid_align(rng):

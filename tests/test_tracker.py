@@ -325,7 +325,9 @@ def test_subject_of_another_build_is_tracked_at_its_scale(tmp_path):
     model = mocap.load_model("full_body")
     errs = {}
     for fit in (True, False):
-        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15, fit_scale=fit), device="cpu")
+        # the uniform scale alone (the build fit would make up some of the template's error)
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15, fit_scale=fit, fit_build=False),
+                     device="cpu")
         res = tr.track(seq, out=tmp_path / f"out{fit}")
         errs[fit] = _errors_mm(res, seq).mean()
         if fit:
@@ -337,10 +339,43 @@ def test_subject_of_another_build_is_tracked_at_its_scale(tmp_path):
             assert tr.model is model and tr.body_scale == 1.0
     assert errs[True] < 12.0
     assert errs[False] > 2 * errs[True]
-    # without joint centres the automatic start finds the build from the silhouettes
+    # without joint centres the automatic start finds the scale from the silhouettes
     tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15), device="cpu")
     tr.auto_initial_pose(seq)
     assert tr.body_scale == pytest.approx(0.9, abs=0.03)
+
+
+def test_subject_of_a_heavier_build_is_fitted(tmp_path):
+    """A subject 15 % wider than the template about every bone: the first frame's silhouettes
+    give its girth (lengths stay), and the reshaped model keeps the joint centres that the
+    template's build misses; the build is saved and a template-built subject keeps the template."""
+    import json
+
+    from mocap.model.ik import reshape_model
+
+    heavy = reshape_model(mocap.load_model("full_body", resolution="paper"), girth=1.15)
+    mocap.synthesize(tmp_path / "h", bvh=BVH, model=heavy, frames=2, size=(328, 245), resolution="paper", seed=4)
+    seq = mocap.open_sequence(tmp_path / "h", use_masks=True)
+    model = mocap.load_model("full_body")
+    errs = {}
+    for fit in (True, False):
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15, fit_build=fit), device="cpu")
+        res = tr.track(seq, out=tmp_path / f"o{fit}")
+        errs[fit] = _errors_mm(res, seq).mean()
+        if fit:
+            for sg in ("torso", "l_upperarm", "r_thigh"):
+                assert res.build["girth"][sg] == pytest.approx(1.15, abs=0.07), res.build
+            for sg in ("torso", "l_forearm", "l_shank"):
+                assert res.build["length"][sg] == pytest.approx(1.0, abs=0.04), res.build
+            assert json.loads((tmp_path / "oTrue" / "summary.json").read_text())["build"] == res.build
+            assert TrackResult.load(tmp_path / "oTrue").build == res.build
+            # the next sequence starts from the template again, and its template-built
+            # subject keeps it (or nearly)
+            res_t = tr.track(mocap.open_sequence(seq_dir_template(tmp_path), use_masks=True))
+            assert all(abs(f - 1.0) < 0.035 for kind in res_t.build.values() for f in kind.values()), res_t.build
+        else:
+            assert res.build == {}
+    assert errs[True] < 0.75 * errs[False], errs  # measured 10.9 against 17.7 mm
 
 
 def seq_dir_template(tmp_path):

@@ -31,7 +31,8 @@ import numpy as np
 from mocap.geometry import hat
 from mocap.model.body import BodyModel, Morph, apply_update, pose
 
-__all__ = ["IKError", "IKResult", "Guide", "fit_joint_centres", "scale_model", "rigid_align"]
+__all__ = ["IKError", "IKResult", "Guide", "fit_joint_centres", "scale_model", "reshape_model",
+           "segment_frames", "rigid_align"]
 
 _DEFAULT_PRIOR = 1e-6  # m^2 per rad^2: one radian away from the previous frame costs as 1 mm
 _TORSO = ("pelvis", "spine", "neck", "l_hip", "r_hip", "l_shoulder", "r_shoulder")
@@ -82,6 +83,143 @@ def scale_model(model: BodyModel, s: float) -> BodyModel:
         joint_point=(model.joint_point * s).astype(np.float32),
         centre_rest=(model.centre_rest * s).astype(np.float32), morphs=morphs,
     )
+
+
+def segment_frames(model: BodyModel):
+    """Per segment: its parent segment (-1 for the root), base point and unit bone axis.
+
+    The base is the point of the joint that moves the segment, or, where that point is the
+    parent's base too (the forearm's supination axis runs through the elbow), the parent's
+    tip; the root's base is the pelvis centre (else its vertex centroid). The tip is the
+    joint centre the segment carries farthest from its base (the forearm carries the wrist),
+    else the centroid of the vertices it dominates; the root's axis is vertical. Returns
+    (parent (S,), base (S, 3), axis (S, 3)), rest pose, metres."""
+    S = model.n_segments
+    seg_of_joint = {int(model.segment_joint[s]): s for s in range(S) if model.segment_joint[s] >= 0}
+    roots = [s for s in range(S) if model.segment_joint[s] < 0]
+    root = roots[0] if roots else -1
+    V = np.asarray(model.rest_vertices, np.float64)
+    C = np.asarray(model.centre_rest, np.float64)
+    parent = np.full(S, -1, np.int64)
+    for s in range(S):
+        j = int(model.segment_joint[s])
+        if j < 0:
+            continue
+        pj = int(model.joint_parent[j])
+        while pj >= 0 and seg_of_joint.get(pj, s) == s:  # up the chain to the parent's joint
+            pj = int(model.joint_parent[pj])
+        parent[s] = seg_of_joint[pj] if pj >= 0 else root
+
+    def centroid(s):
+        sel = model.vertex_segment == s
+        return V[sel].mean(axis=0) if np.any(sel) else None
+
+    base = np.zeros((S, 3))
+    axis = np.zeros((S, 3))
+    tip = np.zeros((S, 3))
+    order = _parents_first(parent)
+    for s in order:
+        if parent[s] < 0:
+            if "pelvis" in model.centre_names:
+                base[s] = C[model.centre_names.index("pelvis")]
+            elif centroid(s) is not None:
+                base[s] = centroid(s)
+        else:
+            q = np.asarray(model.joint_point[model.segment_joint[s]], np.float64)
+            base[s] = tip[parent[s]] if np.linalg.norm(q - base[parent[s]]) < 1e-4 else q
+        own = [C[i] for i in range(len(C)) if model.centre_segment[i] == s
+               and np.linalg.norm(C[i] - base[s]) > 1e-2]
+        if own:
+            tip[s] = max(own, key=lambda c: np.linalg.norm(c - base[s]))
+        elif centroid(s) is not None:
+            tip[s] = centroid(s)
+        else:
+            tip[s] = base[s] + np.array([0.0, 0.0, 0.1])
+        d = np.array([0.0, 0.0, 1.0]) if parent[s] < 0 else tip[s] - base[s]
+        n = np.linalg.norm(d)
+        axis[s] = d / n if n > 1e-9 else np.array([0.0, 0.0, 1.0])
+    return parent, base, axis
+
+
+def _parents_first(parent) -> list:
+    order, seen = [], set()
+    while len(order) < len(parent):
+        added = False
+        for s in range(len(parent)):
+            if s not in seen and (parent[s] < 0 or parent[s] in seen):
+                order.append(s)
+                seen.add(s)
+                added = True
+        if not added:
+            raise IKError("the segments' parents form a cycle")
+    return order
+
+
+def _per_segment(model: BodyModel, values, what: str) -> np.ndarray:
+    out = np.ones(model.n_segments)
+    if values is None:
+        return out
+    if np.isscalar(values):
+        values = {n: float(values) for n in model.segment_names}
+    for name, v in dict(values).items():
+        if name not in model.segment_names:
+            raise IKError(f"{what}: {name!r} is not a segment of model {model.name!r} "
+                          f"(segments: {', '.join(model.segment_names)})")
+        if not (np.isfinite(v) and 0.2 < v < 5.0):
+            raise IKError(f"{what}[{name!r}] = {v}: a factor must be finite and within 0.2 .. 5")
+        out[model.segment_names.index(name)] = float(v)
+    return out
+
+
+def reshape_model(model: BodyModel, lengths=None, girth=None) -> BodyModel:
+    """A copy of ``model`` of another build: each segment stretched along its bone axis by
+    ``lengths[segment]`` and about that axis by ``girth[segment]`` (dicts of segment name to
+    factor, or one factor for every segment; 1 = unchanged; :func:`segment_frames` defines
+    bases and axes). Each segment's rest geometry goes through the affine map
+    ``A_s(x) = o'_s + (f_s a a^T + g_s (I - a a^T)) (x - o_s)``; a child's origin moves with
+    its parent's map, so the joints stay connected; vertices blend their segments' maps with
+    their skin weights, joint centres follow the segment that carries them. Morph offsets
+    are kept. The whole model is then shifted so that its lowest vertex keeps its height
+    (the feet stay on the floor)."""
+    f = _per_segment(model, lengths, "lengths")
+    g = _per_segment(model, girth, "girth")
+    parent, origin, axis = segment_frames(model)
+    S = model.n_segments
+    L = np.array([f[s] * np.outer(axis[s], axis[s]) + g[s] * (np.eye(3) - np.outer(axis[s], axis[s]))
+                  for s in range(S)])
+    new_origin = origin.copy()
+    order = _parents_first(parent)
+
+    def A(s, X):
+        return new_origin[s] + (X - origin[s]) @ L[s].T
+
+    for s in order:
+        if parent[s] >= 0:
+            new_origin[s] = A(parent[s], origin[s])
+    # joint points: a joint moving segment s (and not its parent) lies at s's origin, which
+    # moves with the parent's map
+    jp = np.asarray(model.joint_point, np.float64).copy()
+    for s in order:
+        if parent[s] < 0:
+            continue
+        own = set(int(j) for j in model.chain[s] if j >= 0) - set(int(j) for j in model.chain[parent[s]] if j >= 0)
+        for j in own:
+            jp[j] = A(parent[s], model.joint_point[j])
+    V = np.asarray(model.rest_vertices, np.float64)
+    idx, w = model.effective_skin()
+    newV = np.zeros_like(V)
+    for k in range(idx.shape[1]):
+        for s in np.unique(idx[:, k]):
+            sel = (idx[:, k] == s) & (w[:, k] > 0)
+            if np.any(sel):
+                newV[sel] += w[sel, k, None] * A(int(s), V[sel])
+    C = np.asarray(model.centre_rest, np.float64)
+    newC = np.array([A(int(model.centre_segment[i]), C[i]) for i in range(len(C))]).reshape(C.shape)
+    if len(V):  # the lowest vertex keeps its height (the feet stay on the floor)
+        drop = np.array([0.0, 0.0, newV[:, 2].min() - V[:, 2].min()])
+        newV, jp, newC = newV - drop, jp - drop, newC - drop
+    return dataclasses.replace(model, rest_vertices=newV.astype(np.float32), joint_point=jp.astype(np.float32),
+                               centre_rest=newC.astype(np.float32))
 
 
 def _skeleton(model: BodyModel) -> BodyModel:
