@@ -131,6 +131,9 @@ def synth(
     empty_frames: int = typer.Option(0, help="Also write this many images of the empty scene per camera "
                                      "(background/<cam>/), as a lab records before a session."),
     seed: int = typer.Option(0, help="Random seed (the sequence is reproducible from it)."),
+    scale: float = typer.Option(1.0, help="Subject of another build: the model scaled uniformly by this."),
+    girth: float = typer.Option(1.0, help="... every segment this much thicker about its bone axis."),
+    limb_length: float = typer.Option(1.0, help="... arms and legs (upper and lower) this much longer."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress output."),
 ):
     """Write a synthetic sequence with ground truth from a BVH motion."""
@@ -138,6 +141,16 @@ def synth(
 
     _setup_logging(out, quiet)
     try:
+        if not 0.2 < scale < 5.0:
+            raise ValueError(f"--scale {scale}: a body scale must be within 0.2 .. 5")
+        if (scale, girth, limb_length) != (1.0, 1.0, 1.0):
+            from .model import load_model
+            from .model.ik import reshape_model, scale_model
+
+            body = load_model(model, resolution=resolution)
+            limbs = {s: limb_length for s in body.segment_names
+                     if s.split("_", 1)[-1] in ("upperarm", "forearm", "thigh", "shank")}
+            model = scale_model(reshape_model(body, lengths=limbs, girth=girth), scale)
         res = synthesize(out, bvh=bvh, model=model, resolution=resolution, n_cameras=cameras,
                          radius=radius, size=(width, height), fps=fps, frames=frames,
                          background=background, noise=noise, blur=blur, flicker=flicker,

@@ -1482,7 +1482,8 @@ class Tracker(_IcpState):
 
         The factors of :attr:`BUILD_GROUPS` (girth about and length along each segment's
         bone axis, :func:`mocap.model.ik.reshape_model`, of the current, possibly scaled,
-        model) are changed one at a time by a line search (steps :attr:`BUILD_STEPS`); each
+        model) are changed one at a time, and the torso's length against the legs', by a line
+        search (steps :attr:`BUILD_STEPS`); each
         trial re-fits the pose by ``build_iterations`` ICP iterations and is scored by the
         mean silhouette IoU (for a partial model the image silhouette counts only within
         ``build_band_px`` of the model's) less ``build_prior`` per group for each 10 % off 1.
@@ -1513,16 +1514,23 @@ class Tracker(_IcpState):
 
         factors = {g: 1.0 for g in groups}
         best = refit(factors, M0, th0)
+        # one group at a time, and the torso against the legs: a subject with shorter legs
+        # and a longer torso is as tall as the template, and coordinate steps alone stall
+        # in that valley (legs x0.95, torso x1.04 were found as x1.00 and x0.97)
+        directions = [{g: 1.0} for g in groups]
+        torso, legs = ("length", ("torso",)), next((g for g in groups if g[0] == "length" and "l_thigh" in g[1]), None)
+        if torso in factors and legs is not None:
+            directions.append({torso: 1.0, legs: -1.0})
         improved = False
         for step in self.BUILD_STEPS:
-            for g in groups:
-                for direction in (1.0, -1.0):
+            for d in directions:
+                for sign in (1.0, -1.0):
                     moved = False
                     for _ in range(4):
-                        v = float(np.clip(round(factors[g] + direction * step, 4), lo, hi))
-                        if v == factors[g]:
+                        trial = {**factors, **{g: float(np.clip(round(factors[g] + sign * c * step, 4), lo, hi))
+                                               for g, c in d.items()}}
+                        if trial == factors:
                             break
-                        trial = {**factors, g: v}
                         sc, M2, th2 = refit(trial, best[1], best[2])
                         if sc <= best[0] + 1e-4:
                             break

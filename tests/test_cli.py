@@ -50,6 +50,28 @@ def test_synth_track_eval_render(tiny_seq, tmp_path):
     assert read_bvh(out / "motion.bvh").motion.shape[0] == 3
 
 
+def test_synth_subject_of_another_build(tiny_seq, tmp_path):
+    """--girth and --limb-length reshape the rendered subject; a bad --scale exits with a message."""
+    import cv2
+
+    seq = tmp_path / "wide"
+    r = runner.invoke(app, ["synth", BVH, "--out", str(seq), "--frames", "1", "--width", "328", "--height", "245",
+                            "--girth", "1.2", "--limb-length", "1.05", "--quiet"])
+    assert r.exit_code == 0, r.output
+
+    def stoutness(d):  # silhouette area over its height squared (the rig's focal fits the subject;
+        # measured 0.165 against 0.147)
+        m = cv2.imread(str(d / "masks" / "cam_01" / "000000.png"), 0) > 0
+        rows = np.flatnonzero(m.any(axis=1))
+        return m.sum() / float(rows[-1] - rows[0] + 1) ** 2
+
+    assert stoutness(seq) > 1.08 * stoutness(tiny_seq), (stoutness(seq), stoutness(tiny_seq))
+    wrist = lambda d: mocap.open_sequence(d).ground_truth_joints["l_wrist"][0]  # noqa: E731
+    assert np.linalg.norm(wrist(seq) - wrist(tiny_seq)) > 0.01  # longer arms move the wrists
+    r = runner.invoke(app, ["synth", BVH, "--out", str(tmp_path / "bad"), "--frames", "1", "--scale", "-1", "--quiet"])
+    assert r.exit_code == EXIT_BAD_INPUT and "--scale" in r.output
+
+
 def test_batch_tracks_sequences_of_one_rig(tiny_seq, tmp_path):
     root = tmp_path / "batch"
     r = runner.invoke(app, ["batch", str(tiny_seq), str(tiny_seq), "--out-root", str(root), "--use-masks",
