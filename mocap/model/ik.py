@@ -179,8 +179,8 @@ def reshape_model(model: BodyModel, lengths=None, girth=None) -> BodyModel:
     ``A_s(x) = o'_s + (f_s a a^T + g_s (I - a a^T)) (x - o_s)``; a child's origin moves with
     its parent's map, so the joints stay connected; vertices blend their segments' maps with
     their skin weights, joint centres follow the segment that carries them. Morph offsets
-    are kept. The whole model is then shifted so that its lowest vertex keeps its height
-    (the feet stay on the floor)."""
+    are kept. A model with feet is then shifted so that its lowest foot vertex keeps its
+    height (the feet stay on the floor); one without (``upper_torso``) keeps its root in place."""
     f = _per_segment(model, lengths, "lengths")
     g = _per_segment(model, girth, "girth")
     parent, origin, axis = segment_frames(model)
@@ -215,8 +215,9 @@ def reshape_model(model: BodyModel, lengths=None, girth=None) -> BodyModel:
                 newV[sel] += w[sel, k, None] * A(int(s), V[sel])
     C = np.asarray(model.centre_rest, np.float64)
     newC = np.array([A(int(model.centre_segment[i]), C[i]) for i in range(len(C))]).reshape(C.shape)
-    if len(V):  # the lowest vertex keeps its height (the feet stay on the floor)
-        drop = np.array([0.0, 0.0, newV[:, 2].min() - V[:, 2].min()])
+    feet = np.isin(model.vertex_segment, [i for i, n in enumerate(model.segment_names) if n.endswith("foot")])
+    if np.any(feet):  # the lowest foot vertex keeps its height (the feet stay on the floor)
+        drop = np.array([0.0, 0.0, newV[feet, 2].min() - V[feet, 2].min()])
         newV, jp, newC = newV - drop, jp - drop, newC - drop
     return dataclasses.replace(model, rest_vertices=newV.astype(np.float32), joint_point=jp.astype(np.float32),
                                centre_rest=newC.astype(np.float32))
