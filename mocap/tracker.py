@@ -140,6 +140,8 @@ class TrackerConfig:
         build_band_px: ... for a partial model, image-silhouette pixels farther than this
             from the model's silhouette do not count (the legs an upper-body model lacks).
         build_iterations: ... ICP iterations re-fitting the pose for each trial build.
+        build_rounds: ... with segmentation, at most this many alternations of segmenting
+            the first frame from the current build and fitting the build to it.
         build_prior: ... agreement given up per segment group for a factor 10 % off 1
             (factors the silhouettes barely see stay near 1).
         cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
@@ -185,6 +187,7 @@ class TrackerConfig:
     build_range: tuple = (0.8, 1.25)
     build_band_px: float = 12.0
     build_iterations: int = 10
+    build_rounds: int = 3
     build_prior: float = 0.001
     seed: int = 0
 
@@ -1434,18 +1437,27 @@ class Tracker(_IcpState):
     BUILD_STEPS = (0.06, 0.03)  # the line search's steps, coarse to fine
 
     def _fit_build_first_frame(self, sequence, f0, use_masks, M, theta):
-        """:meth:`fit_build` on frame ``f0``: its masks, or the silhouettes segmented from
-        its images at the start pose. A frame that cannot be read keeps the template's build."""
+        """:meth:`fit_build` on frame ``f0``: its masks; or the silhouettes segmented from its
+        images at the start pose, segmented again from the reshaped model and fitted again
+        while the build changes (the level set starts from, and is pulled towards, the
+        model's silhouettes: a heavier subject segmented from the template's looks less
+        heavy), at most ``build_rounds`` times. A frame that cannot be read keeps the
+        template's build."""
         try:
             if use_masks:
-                masks = self._frame_masks(sequence.masks(f0))
+                M, theta = self.fit_build(self._frame_masks(sequence.masks(f0)), M, theta)
             else:
-                M, theta, info = self.track_frame(M, theta, images=sequence.frame(f0))
-                masks = info["silhouettes"]
+                images = self._prepare_images(sequence.frame(f0))
+                for _ in range(max(1, int(self.config.build_rounds))):
+                    before = dict(self.build)
+                    M, theta, _ = self.track_frame(M, theta, images=images)
+                    # segmented again at the fitted pose with the first round's weak shape
+                    # pull: the later rounds' strong pull keeps the model's build
+                    M, theta = self.fit_build(self._segment(images), M, theta)
+                    if self.build == before:
+                        break
         except (OSError, ValueError) as exc:
-            warnings.warn(f"frame {f0}: {exc}; tracking with the template's build")
-            return M, theta
-        M, theta = self.fit_build(masks, M, theta)
+            warnings.warn(f"frame {f0}: {exc}; tracking with the build found so far")
         self.history = FrameHistory()  # the fits of the start are not a history of this sequence
         return M, theta
 
@@ -1495,9 +1507,16 @@ class Tracker(_IcpState):
         cfg = self.config
         masks = self._frame_masks(masks)
         inside = masks > 0
-        base, scale = self.model, self.body_scale
+        # factors apply to the model before any build fit; a second fit goes on from the first
+        current, current_build = self.model, dict(self.build)
+        base, scale = self._unbuilt if self._unbuilt is not None else (self.model, self.body_scale)
         groups = [(kind, tuple(sg for sg in segs if sg in base.segment_names)) for kind, segs in self.BUILD_GROUPS]
         groups = [g for g in groups if g[1]]
+        if self.partial:
+            # the torso's length moves an upper-body model's cut along the legs it lacks: no
+            # silhouette tells it (segmented, noisy jumping jacks of the template's build:
+            # fitted x1.18, 36 mm mean joint error)
+            groups = [g for g in groups if g != ("length", ("torso",))]
         if not groups:
             return M, theta
         lo, hi = cfg.build_range
@@ -1512,7 +1531,7 @@ class Tracker(_IcpState):
             M2, th2 = self._download_pose()
             return self._build_score(self.model, M2, th2, inside, factors), M2, th2
 
-        factors = {g: 1.0 for g in groups}
+        factors = {g: float(current_build.get(g[0], {}).get(g[1][0], 1.0)) for g in groups}
         best = refit(factors, M0, th0)
         # one group at a time, and the torso against the legs: a subject with shorter legs
         # and a longer torso is as tall as the template, and coordinate steps alone stall
@@ -1538,17 +1557,20 @@ class Tracker(_IcpState):
                     if moved:
                         improved = True
                         break
-        if improved and any(f != 1.0 for f in factors.values()):
-            self.set_model(self._build_model(base, factors), scale)
-            build = {"girth": {}, "length": {}}
-            for (kind, segs), f in factors.items():
-                for sg in segs:
-                    build[kind][sg] = round(float(f), 4)
-            self.build = build
-            self._unbuilt = (base, scale)
+        if not improved:
+            self.set_model(current, scale, current_build)
+            return M0, th0
+        if all(f == 1.0 for f in factors.values()):
+            self.set_model(base, scale)
+            self._unbuilt = None
             return best[1], best[2]
-        self.set_model(base, scale)
-        return M0, th0
+        build = {"girth": {}, "length": {}}
+        for (kind, segs), f in factors.items():
+            for sg in segs:
+                build[kind][sg] = round(float(f), 4)
+        self.set_model(self._build_model(base, factors), scale, build)
+        self._unbuilt = (base, scale)
+        return best[1], best[2]
 
     def _refine_scale(self, masks, best, step: float = 0.02):
         """Refine the fitted body scale by first-frame fits one ``step`` either side of it
