@@ -1453,7 +1453,7 @@ class Tracker(_IcpState):
                     M, theta, _ = self.track_frame(M, theta, images=images)
                     # segmented again at the fitted pose with the first round's weak shape
                     # pull: the later rounds' strong pull keeps the model's build
-                    M, theta = self.fit_build(self._segment(images), M, theta)
+                    M, theta = self.fit_build(self._segment(images), M, theta, segmented=True)
                     if self.build == before:
                         break
         except (OSError, ValueError) as exc:
@@ -1488,9 +1488,10 @@ class Tracker(_IcpState):
         prior = self.config.build_prior * sum(((f - 1.0) / 0.1) ** 2 for f in factors.values())
         return float(np.mean(ious)) - prior
 
-    def fit_build(self, masks, M, theta):
+    def fit_build(self, masks, M, theta, segmented: bool = False):
         """Fit the subject's build to one frame's silhouettes ``masks`` (C, H, W), starting
-        from the pose (``M``, ``theta``); returns the pose to track from.
+        from the pose (``M``, ``theta``); returns the pose to track from. ``segmented``: the
+        masks come from the level set (a partial model then keeps its torso's length).
 
         The factors of :attr:`BUILD_GROUPS` (girth about and length along each segment's
         bone axis, :func:`mocap.model.ik.reshape_model`, of the current, possibly scaled,
@@ -1512,10 +1513,13 @@ class Tracker(_IcpState):
         base, scale = self._unbuilt if self._unbuilt is not None else (self.model, self.body_scale)
         groups = [(kind, tuple(sg for sg in segs if sg in base.segment_names)) for kind, segs in self.BUILD_GROUPS]
         groups = [g for g in groups if g[1]]
-        if self.partial:
-            # the torso's length moves an upper-body model's cut along the legs it lacks: no
-            # silhouette tells it (segmented, noisy jumping jacks of the template's build:
-            # fitted x1.18, 36 mm mean joint error)
+        if self.partial and segmented:
+            # the torso's length slides an upper-body model's cut along the legs it lacks; a
+            # level set started from that model's silhouette leaves a stub of the legs below
+            # the cut, which a longer torso fills (noisy jumping jacks of the template's build:
+            # x1.18, 36 mm mean joint error; without this group 4.2 mm). Given whole masks the
+            # group stays: it also corrects a uniform scale fitted to the limbs' bones
+            # (slimmer subject with shorter arms: 4.9 mm with it, 15.5 mm without)
             groups = [g for g in groups if g != ("length", ("torso",))]
         if not groups:
             return M, theta
