@@ -1468,9 +1468,10 @@ class Tracker(_IcpState):
         girth = {sg: f for (kind, segs), f in factors.items() if kind == "girth" for sg in segs}
         return reshape_model(base, lengths=lengths, girth=girth)
 
-    def _build_score(self, model, M, theta, inside, factors) -> float:
-        """Mean silhouette IoU over the cameras of ``model`` posed at (``M``, ``theta``) with
-        the image silhouettes ``inside`` (C, H, W) bool, less the build prior."""
+    def _build_score(self, model, M, theta, inside, factors, used=None) -> float:
+        """Mean silhouette IoU over the cameras ``used`` (C,) bool (default all) of ``model``
+        posed at (``M``, ``theta``) with the image silhouettes ``inside`` (C, H, W) bool, less
+        the build prior."""
         from .model import pose as pose_numpy
 
         V = pose_numpy(model, M, theta).vertices
@@ -1480,13 +1481,15 @@ class Tracker(_IcpState):
         r = int(round(self.config.build_band_px))
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if self.partial else None
         for c in range(len(R)):
+            if used is not None and not used[c]:
+                continue
             img = inside[c]
             if self.partial:  # the parts the model lacks are no evidence against its build
                 img = img & (cv2.dilate(R[c].astype(np.uint8), kernel) > 0)
             union = np.count_nonzero(R[c] | img)
             ious.append(np.count_nonzero(R[c] & img) / union if union else 0.0)
         prior = self.config.build_prior * sum(((f - 1.0) / 0.1) ** 2 for f in factors.values())
-        return float(np.mean(ious)) - prior
+        return float(np.mean(ious)) - prior if ious else -prior
 
     def fit_build(self, masks, M, theta, segmented: bool = False):
         """Fit the subject's build to one frame's silhouettes ``masks`` (C, H, W), starting
@@ -1525,7 +1528,10 @@ class Tracker(_IcpState):
             return M, theta
         lo, hi = cfg.build_range
         n_it = max(1, int(cfg.build_iterations))
-        M0, th0, _ = self.track_frame(M, theta, masks=masks)  # uploads the masks, sets the camera weights
+        # uploads the masks and sets the camera weights; a camera whose silhouette the check
+        # finds implausible (corrupted) is not fitted to
+        M0, th0, info = self.track_frame(M, theta, masks=masks)
+        used = np.asarray(info["cameras_used"], bool)
         contours = self._contour_levels(masks, n_it)
 
         def refit(factors, M, th):
@@ -1533,7 +1539,7 @@ class Tracker(_IcpState):
             self._upload_pose(M, th)
             self._icp(masks, n_it, contours)
             M2, th2 = self._download_pose()
-            return self._build_score(self.model, M2, th2, inside, factors), M2, th2
+            return self._build_score(self.model, M2, th2, inside, factors, used), M2, th2
 
         factors = {g: float(current_build.get(g[0], {}).get(g[1][0], 1.0)) for g in groups}
         best = refit(factors, M0, th0)
