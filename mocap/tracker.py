@@ -1461,6 +1461,44 @@ class Tracker(_IcpState):
         self.history = FrameHistory()  # the fits of the start are not a history of this sequence
         return M, theta
 
+    # the bones whose summed lengths give a limb group's length factor (left and right)
+    LIMB_BONES = {
+        ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm"): (("shoulder", "elbow"), ("elbow", "wrist")),
+        ("l_thigh", "r_thigh", "l_shank", "r_shank"): (("hip", "knee"), ("knee", "ankle")),
+    }
+
+    def _limb_lengths_from_joints(self, centres: dict):
+        """Start the build's arm and leg lengths from first-frame joint centres ``centres``
+        ({name: (3,)}): the ratio of their summed bone lengths (shoulder-elbow-wrist,
+        hip-knee-ankle, both sides) to the current model's. The silhouettes' line search
+        (:meth:`fit_build`) goes on from there; another system's joint centres, defined
+        otherwise, only move its start. Only the limbs: a neck or spine centre differs too
+        much between systems to set the torso's length."""
+        model = self.model
+        rest = {n: np.asarray(model.centre_rest[i], np.float64) for i, n in enumerate(model.centre_names)}
+        factors = {}
+        for segs, bones in self.LIMB_BONES.items():
+            group = ("length", tuple(sg for sg in segs if sg in model.segment_names))
+            if group not in [(k, tuple(sg for sg in ss if sg in model.segment_names)) for k, ss in self.BUILD_GROUPS]:
+                continue
+            target = have = 0.0
+            for side in ("l_", "r_"):
+                names = [(side + a, side + b) for a, b in bones]
+                if all(a in centres and b in centres and a in rest and b in rest for a, b in names):
+                    target += sum(np.linalg.norm(np.asarray(centres[a]) - np.asarray(centres[b])) for a, b in names)
+                    have += sum(np.linalg.norm(rest[a] - rest[b]) for a, b in names)
+            if have > 0 and np.isfinite(target):
+                lo, hi = self.config.build_range
+                f = float(np.clip(round(target / have, 3), lo, hi))
+                if abs(f - 1.0) > 0.01:
+                    factors[group] = f
+        if not factors:
+            return
+        build = {"girth": {}, "length": {sg: f for (kind, segs), f in factors.items() for sg in segs}}
+        base, scale = model, self.body_scale
+        self.set_model(self._build_model(base, factors), scale, build)
+        self._unbuilt = (base, scale)
+
     def _build_model(self, base, factors):
         from .model.ik import reshape_model
 
@@ -1623,9 +1661,11 @@ class Tracker(_IcpState):
                 ik = fit_joint_centres(self.template, names, targets, scale=True)
                 if abs(ik.scale - 1.0) > self.config.scale_tolerance:
                     self.set_model(ik.model, ik.scale)
-                    return ik.M[0], ik.theta[0]
-                if self.model is not self.template:
+                elif self.model is not self.template:
                     self.set_model(self.template)
+                self._unbuilt = None
+            if self.config.fit_build:
+                self._limb_lengths_from_joints(dict(zip(names, targets[0])))
             ik = fit_joint_centres(self.model, names, targets)
             return ik.M[0], ik.theta[0]
         M, theta = init

@@ -378,6 +378,31 @@ def test_subject_of_a_heavier_build_is_fitted(tmp_path):
     assert errs[True] < 0.75 * errs[False], errs  # measured 10.9 against 17.7 mm
 
 
+def test_limb_lengths_start_from_joint_centres(tmp_path):
+    """Started from joint centres, the arms' and legs' lengths come from their bones (the
+    silhouettes' search goes on from there); without the build fit they stay the template's."""
+    from mocap.model.ik import reshape_model
+
+    limbs = {"l_upperarm": 1.08, "r_upperarm": 1.08, "l_forearm": 1.08, "r_forearm": 1.08,
+             "l_thigh": 0.94, "r_thigh": 0.94, "l_shank": 0.94, "r_shank": 0.94}
+    body = reshape_model(mocap.load_model("full_body", resolution="paper"), lengths=limbs)
+    mocap.synthesize(tmp_path / "l", bvh=BVH, model=body, frames=1, size=(328, 245), resolution="paper", seed=4)
+    seq = mocap.open_sequence(tmp_path / "l", use_masks=True)
+    model = mocap.load_model("full_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10), device="cpu")
+    M, th = tr.initial_pose(seq, None, 0)
+    # relative to the uniform scale fitted first
+    s = tr.body_scale
+    assert tr.build["length"]["l_forearm"] * s == pytest.approx(1.08, abs=0.01), (s, tr.build)
+    assert tr.build["length"]["r_shank"] * s == pytest.approx(0.94, abs=0.01), (s, tr.build)
+    centres = pose(tr.model, M, th).centres
+    wrist = tr.model.centre_names.index("l_wrist")
+    assert 1000 * np.linalg.norm(centres[wrist] - seq.ground_truth_joints["l_wrist"][0]) < 10.0
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10, fit_build=False), device="cpu")
+    tr.initial_pose(seq, None, 0)
+    assert tr.build == {}
+
+
 def seq_dir_template(tmp_path):
     out = tmp_path / "t"
     if not (out / "meta.json").is_file():
