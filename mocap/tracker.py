@@ -130,7 +130,7 @@ class TrackerConfig:
             than the template keep their joint centres (``TrackResult.body_scale``).
         scale_tolerance: ... scales within this of 1 keep the template.
         fit_build: fit the subject's build to the first frame's silhouettes before tracking
-            (:meth:`Tracker.fit_build`): girth factors (trunk, arms, legs) and length
+            (:meth:`Tracker.fit_build`): girth factors (trunk, arms, legs, head) and length
             factors (torso, arms, legs) of the (scaled) template, left and right alike, by
             a line search that re-fits the pose for every trial; kept only when the
             silhouette agreement improves (``TrackResult.build``). A heavier subject tracked
@@ -1428,8 +1428,11 @@ class Tracker(_IcpState):
     # segment groups of the build fit: (what, segments sharing one factor)
     BUILD_GROUPS = (
         ("girth", ("pelvis", "torso")),
-        ("girth", ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm")),
-        ("girth", ("l_thigh", "r_thigh", "l_shank", "r_shank")),
+        ("girth", ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm", "l_hand", "r_hand")),
+        ("girth", ("l_thigh", "r_thigh", "l_shank", "r_shank", "l_foot", "r_foot")),
+        # a bigger head the model cannot widen is explained by a longer torso (walking,
+        # every segment x1.12 thicker: torso x1.12 long, elbow flexion biased 3.5 / 5.6 deg)
+        ("girth", ("head",)),
         ("length", ("torso",)),
         ("length", ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm")),
         ("length", ("l_thigh", "r_thigh", "l_shank", "r_shank")),
