@@ -565,10 +565,14 @@ class _IcpState:
         ``upload=False``: ``img_mask`` already holds these masks."""
         if upload:
             self._upload_masks(masks)
+        return self._agreement(self._overlap_counts(masks.shape[0]))
+
+    def _overlap_counts(self, batch: int = 1) -> np.ndarray:
+        """(B, C, 3) ``silhouette_overlap`` counts of ``img_mask`` against the node buffer."""
         self.overlap.zero_()
-        wp.launch(kk.silhouette_overlap, dim=(masks.shape[0], len(self.cameras), self.size[1]),
+        wp.launch(kk.silhouette_overlap, dim=(batch, len(self.cameras), self.size[1]),
                   inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
-        return self._agreement(self.overlap.numpy())
+        return self.overlap.numpy()
 
     def _agreement(self, counts: np.ndarray) -> np.ndarray:
         """Silhouette agreement from ``silhouette_overlap`` counts (..., 3): the IoU for a
@@ -1480,9 +1484,9 @@ class Tracker(_IcpState):
         model = self.model
         rest = {n: np.asarray(model.centre_rest[i], np.float64) for i, n in enumerate(model.centre_names)}
         factors = {}
-        for segs, bones in self.LIMB_BONES.items():
-            group = ("length", tuple(sg for sg in segs if sg in model.segment_names))
-            if group not in [(k, tuple(sg for sg in ss if sg in model.segment_names)) for k, ss in self.BUILD_GROUPS]:
+        for (kind, segs), group in zip(self.BUILD_GROUPS, self._build_groups(model)):
+            bones = self.LIMB_BONES.get(segs) if kind == "length" else None
+            if bones is None or not group[1]:
                 continue
             target = have = 0.0
             for side in ("l_", "r_"):
@@ -1497,10 +1501,22 @@ class Tracker(_IcpState):
                     factors[group] = f
         if not factors:
             return
-        build = {"girth": {}, "length": {sg: f for (kind, segs), f in factors.items() for sg in segs}}
         base, scale = model, self.body_scale
-        self.set_model(self._build_model(base, factors), scale, build)
+        self.set_model(self._build_model(base, factors), scale, self._build_dict(factors))
         self._unbuilt = (base, scale)
+
+    def _build_groups(self, model) -> list:
+        """:attr:`BUILD_GROUPS` with the segments ``model`` has (a group may end up empty)."""
+        return [(kind, tuple(sg for sg in segs if sg in model.segment_names)) for kind, segs in self.BUILD_GROUPS]
+
+    @staticmethod
+    def _build_dict(factors) -> dict:
+        """{group: factor} as :attr:`build` holds it: {"girth": {segment: f}, "length": {...}}."""
+        build = {"girth": {}, "length": {}}
+        for (kind, segs), f in factors.items():
+            for sg in segs:
+                build[kind][sg] = round(float(f), 4)
+        return build
 
     def _build_model(self, base, factors):
         from .model.ik import reshape_model
@@ -1509,28 +1525,25 @@ class Tracker(_IcpState):
         girth = {sg: f for (kind, segs), f in factors.items() if kind == "girth" for sg in segs}
         return reshape_model(base, lengths=lengths, girth=girth)
 
-    def _build_score(self, model, M, theta, inside, factors, used=None) -> float:
-        """Mean silhouette IoU over the cameras ``used`` (C,) bool (default all) of ``model``
-        posed at (``M``, ``theta``) with the image silhouettes ``inside`` (C, H, W) bool, less
-        the build prior."""
-        from .model import pose as pose_numpy
-
-        V = pose_numpy(model, M, theta).vertices
-        self.nb.rasterize(np.asarray(V, np.float32), self.faces)
-        R = self.nb.batched["face_id"].numpy()[0] >= 0
-        ious = []
-        r = int(round(self.config.build_band_px))
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if self.partial else None
-        for c in range(len(R)):
-            if used is not None and not used[c]:
-                continue
-            img = inside[c]
-            if self.partial:  # the parts the model lacks are no evidence against its build
-                img = img & (cv2.dilate(R[c].astype(np.uint8), kernel) > 0)
-            union = np.count_nonzero(R[c] | img)
-            ious.append(np.count_nonzero(R[c] & img) / union if union else 0.0)
+    def _build_score(self, inside, factors, used) -> float:
+        """Mean silhouette IoU over the cameras ``used`` (C,) bool of the model at the device
+        pose with the image silhouettes (``img_mask``; ``inside`` (C, H, W) bool the same on
+        the host), less the build prior. A whole model's IoU comes from the device's overlap
+        counts; a partial model's needs the band around its silhouette, made on the host."""
+        self._pose_and_render()
+        if not self.partial:
+            ious = self._agreement(self._overlap_counts())[0][used]
+        else:  # the parts the model lacks are no evidence against its build
+            R = self.nb.face_id.numpy() >= 0
+            r = int(round(self.config.build_band_px))
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            ious = []
+            for c in np.flatnonzero(used):
+                img = inside[c] & (cv2.dilate(R[c].astype(np.uint8), kernel) > 0)
+                union = np.count_nonzero(R[c] | img)
+                ious.append(np.count_nonzero(R[c] & img) / union if union else 0.0)
         prior = self.config.build_prior * sum(((f - 1.0) / 0.1) ** 2 for f in factors.values())
-        return float(np.mean(ious)) - prior if ious else -prior
+        return float(np.mean(ious)) - prior if len(ious) else -prior
 
     def fit_build(self, masks, M, theta, segmented: bool = False):
         """Fit the subject's build to one frame's silhouettes ``masks`` (C, H, W), starting
@@ -1555,8 +1568,7 @@ class Tracker(_IcpState):
         # factors apply to the model before any build fit; a second fit goes on from the first
         current, current_build = self.model, dict(self.build)
         base, scale = self._unbuilt if self._unbuilt is not None else (self.model, self.body_scale)
-        groups = [(kind, tuple(sg for sg in segs if sg in base.segment_names)) for kind, segs in self.BUILD_GROUPS]
-        groups = [g for g in groups if g[1]]
+        groups = [g for g in self._build_groups(base) if g[1]]
         if self.partial and segmented:
             # the torso's length slides an upper-body model's cut along the legs it lacks; a
             # level set started from that model's silhouette leaves a stub of the legs below
@@ -1580,7 +1592,7 @@ class Tracker(_IcpState):
             self._upload_pose(M, th)
             self._icp(masks, n_it, contours)
             M2, th2 = self._download_pose()
-            return self._build_score(self.model, M2, th2, inside, factors, used), M2, th2
+            return self._build_score(inside, factors, used), M2, th2
 
         factors = {g: float(current_build.get(g[0], {}).get(g[1][0], 1.0)) for g in groups}
         best = refit(factors, M0, th0)
@@ -1615,11 +1627,7 @@ class Tracker(_IcpState):
             self.set_model(base, scale)
             self._unbuilt = None
             return best[1], best[2]
-        build = {"girth": {}, "length": {}}
-        for (kind, segs), f in factors.items():
-            for sg in segs:
-                build[kind][sg] = round(float(f), 4)
-        self.set_model(self._build_model(base, factors), scale, build)
+        self.set_model(self._build_model(base, factors), scale, self._build_dict(factors))
         self._unbuilt = (base, scale)
         return best[1], best[2]
 
