@@ -176,28 +176,28 @@ def reshape_model(model: BodyModel, lengths=None, girth=None) -> BodyModel:
     ``lengths[segment]`` and about that axis by ``girth[segment]`` (dicts of segment name to
     factor, or one factor for every segment; 1 = unchanged; :func:`segment_frames` defines
     bases and axes). Each segment's rest geometry goes through the affine map
-    ``A_s(x) = o'_s + (f_s a a^T + g_s (I - a a^T)) (x - o_s)``; a child's origin moves with
+    ``A_s(x) = b'_s + (f_s a a^T + g_s (I - a a^T)) (x - b_s)`` (base ``b``); a child's base moves with
     its parent's map, so the joints stay connected; vertices blend their segments' maps with
     their skin weights, joint centres follow the segment that carries them. Morph offsets
     are kept. A model with feet is then shifted so that its lowest foot vertex keeps its
     height (the feet stay on the floor); one without (``upper_torso``) keeps its root in place."""
     f = _per_segment(model, lengths, "lengths")
     g = _per_segment(model, girth, "girth")
-    parent, origin, axis = segment_frames(model)
+    parent, base, axis = segment_frames(model)
     S = model.n_segments
     L = np.array([f[s] * np.outer(axis[s], axis[s]) + g[s] * (np.eye(3) - np.outer(axis[s], axis[s]))
                   for s in range(S)])
-    new_origin = origin.copy()
+    new_base = base.copy()
     order = _parents_first(parent)
 
     def A(s, X):
-        return new_origin[s] + (X - origin[s]) @ L[s].T
+        return new_base[s] + (X - base[s]) @ L[s].T
 
     for s in order:
         if parent[s] >= 0:
-            new_origin[s] = A(parent[s], origin[s])
-    # joint points: a joint moving segment s (and not its parent) lies at s's origin, which
-    # moves with the parent's map
+            new_base[s] = A(parent[s], base[s])
+    # joint points: a joint that moves segment s and not its parent sits on the parent (at s's
+    # base, or at the elbow for the hand's supination), so it moves with the parent's map
     jp = np.asarray(model.joint_point, np.float64).copy()
     for s in order:
         if parent[s] < 0:
