@@ -1286,7 +1286,9 @@ class Tracker(_IcpState):
         rest pose, on the floor (z = 0) below it. ``n_headings`` headings are scored by
         silhouette agreement; the two best and their opposites (silhouettes barely tell front
         from back) are refined by a first-frame fit (to the masks, or with the level-set
-        segmentation), and the fit that agrees best with those silhouettes is returned.
+        segmentation), then each arm is searched globally (:meth:`_search_arms`: a hand at
+        the face, an arm folded behind a slim trunk), and the fit that agrees best with
+        those silhouettes is returned.
 
         ``facing``: the name of a camera the subject faces in that frame. Silhouettes alone
         often cannot tell front from back (measured on the Pose2Sim footage: the fit facing
@@ -1295,8 +1297,9 @@ class Tracker(_IcpState):
 
         Limits: the person must move over the sequence (or the background must be free of
         them in most frames) for the median background; the floor must be the world plane
-        z = 0 as in lab calibrations; the start is the rest pose (arms lowered), so a
-        subject far from it (arms overhead) needs --init-joints instead. It works with
+        z = 0 as in lab calibrations, and the subject standing on it (a first frame in
+        mid-air, jumping jacks at their top, lost the fit: 381 mm); the legs start at rest.
+        It works with
         ``full_body``; a partial model's agreement (the share of its silhouette inside the
         image's) ranks poses poorly: measured on a synthetic sequence, full_body started
         within 4 mm, upper_torso 44 mm.
@@ -1375,38 +1378,87 @@ class Tracker(_IcpState):
                 score = float(np.mean(self._silhouette_iou(masks)))
             if score > best[0]:
                 best = (score, M, th)
-        best = self._try_arm_presets(masks, best, images)
+        best = self._search_arms(masks, best, images)
         if self.config.fit_scale and given:
             best = self._refine_scale(masks, best)
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
 
-    # arm starts tried besides the rest pose (both shoulders abducted by this many rad): the
-    # first fit from arms lowered can fold an arm that is held out (walking, 6 cameras:
-    # the right arm folded, 140 deg of elbow error), and the sampling step's hypotheses do
-    # not reach a pose that far (its limb search from the folded arm found another fold)
-    ARM_PRESETS = (0.8, 1.6)
+    # the automatic start's search of each arm (radians): shoulder flexion x abduction x
+    # elbow flexion, every other joint of the arm at rest. The first fit from arms lowered
+    # can leave an arm where no ICP pull reaches it: a hand at the face fitted as an arm
+    # held out along two cameras' line of sight, whose pairs the outlier rule then drops
+    # (CMU 01_01, first frame: wrists 394 / 368 mm off), or an arm hanging along a slim
+    # trunk folded behind it (r wrist 249 mm); the sampling step's local search does not
+    # reach a pose that far, nor did the two presets alone (arms held out at 0.8 / 1.6 rad)
+    ARM_GRID = ((-0.6, 0.0, 0.7, 1.4, 2.1, 2.8), (-0.8, -0.3, 0.3, 1.0, 1.7, 2.4), (0.0, 0.9, 1.7))
+    ARM_KEEP = 3  # configurations of each arm carried into the combined ranking
+    ARM_REFITS = 2  # best combinations refitted by a first-frame fit
+    ARM_PRESETS = (0.8, 1.6)  # ... and both arms straight, abducted by this much
 
-    def _try_arm_presets(self, masks, best, images=None):
-        """First-frame fits from ``best`` with both arms abducted (:attr:`ARM_PRESETS`); the
-        fit that agrees best with ``masks`` wins. Returns the best (score, M, theta)."""
+    def _search_arms(self, masks, best, images=None):
+        """Global search of the arms from the first-frame fit ``best`` (score, M, theta):
+        each arm over :attr:`ARM_GRID` (the other arm as fitted), scored by silhouette
+        agreement in batches of rendered hypotheses (:meth:`score_hypotheses`); the
+        :attr:`ARM_KEEP` best of each arm are combined, the combinations ranked the same
+        way, and the :attr:`ARM_REFITS` best, and both arms straight at each of
+        :attr:`ARM_PRESETS`, refitted by a first-frame fit (to ``masks``, or with the
+        segmentation of ``images`` judged against ``masks``). The rendered ranking only
+        proposes; a refit is kept when its full-size agreement beats the fit given.
+        Returns the best (score, M, theta) of the fit given and the refits."""
         names = list(self.model.joint_names)
-        arm = [names.index(n) for n in ("l_shoulder_abd", "r_shoulder_abd") if n in names]
-        if not arm:
+        sides = []
+        for side in ("l_", "r_"):
+            dofs = [side + n for n in ("shoulder_flex", "shoulder_abd", "elbow_flex")]
+            if all(d in names for d in dofs):
+                sides.append([names.index(d) for d in dofs])
+        if not sides:
             return best
         lim = np.asarray(self.model.joint_limits, np.float64)
         limbs, _, _ = self._limbs()
-        arm_joints = [j for limb in limbs if set(arm) & set(limb) for j in limb]
-        cand = best
+        M0, th0 = best[1], np.asarray(best[2], np.float64)
+        grid = np.array(np.meshgrid(*self.ARM_GRID, indexing="ij")).reshape(3, -1).T
+        H = self.config.n_hypotheses
+
+        def scored(thetas):
+            thetas = np.clip(np.asarray(thetas), lim[:, 0], lim[:, 1])
+            out = []
+            for k in range(0, len(thetas), H):
+                chunk = thetas[k:k + H]
+                pad = np.concatenate([chunk, np.repeat(chunk[-1:], H - len(chunk), axis=0)])
+                out.append(self.score_hypotheses(masks, np.repeat(M0[None], H, axis=0), pad)[:len(chunk)])
+            return thetas, np.concatenate(out)
+
+        kept = []
+        for dofs in sides:
+            arm = sorted({j for limb in limbs if set(dofs) & set(limb) for j in limb})
+            ths = np.repeat(th0[None], len(grid) + 1, axis=0)  # row 0: the arm as fitted
+            ths[1:, arm] = 0.0
+            ths[1:, dofs] = grid
+            ths, sc = scored(ths)
+            kept.append((arm, [ths[k][arm] for k in np.argsort(-sc)[:self.ARM_KEEP]]))
+        combos = [th0.copy()]
+        for choice in np.ndindex(*[len(v) for _, v in kept]):
+            th = th0.copy()
+            for (arm, vals), k in zip(kept, choice):
+                th[arm] = vals[k]
+            combos.append(th)
+        combos, sc = scored(combos)
+        refits = [combos[int(k)] for k in np.argsort(-sc) if k != 0][:self.ARM_REFITS]
+        # and both arms straight, abducted alike (arms held out: a T pose, jumping jacks)
+        both = [j for dofs in sides for j in dofs]
         for a in self.ARM_PRESETS:
-            th0 = np.asarray(best[2], np.float64).copy()
-            th0[arm_joints] = np.clip(0.0, lim[arm_joints, 0], lim[arm_joints, 1])  # the arms straight
-            th0[arm] = np.clip(a, lim[arm, 0], lim[arm, 1])
+            th = th0.copy()
+            th[[j for arm, _ in kept for j in arm]] = 0.0
+            th[both[1::3]] = a
+            refits.append(np.clip(th, lim[:, 0], lim[:, 1]))
+        cand = best
+        for th_start in refits:
             if images is None:
-                M, th, info = self.track_frame(best[1], th0, masks=masks)
+                M, th, info = self.track_frame(M0, th_start, masks=masks)
                 score = float(np.mean(info["iou"]))
             else:
-                M, th, _ = self.track_frame(best[1], th0, images=images)
+                M, th, _ = self.track_frame(M0, th_start, images=images)
                 self._upload_pose(M, th)
                 score = float(np.mean(self._silhouette_iou(masks)))
             if score > cand[0]:

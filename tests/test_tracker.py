@@ -277,6 +277,29 @@ def test_automatic_start_honours_the_facing_camera(seq_dir):
         tr.auto_initial_pose(seq, facing="cam_99")
 
 
+def test_automatic_start_searches_the_arms(seq_dir, tmp_path):
+    """A hand at the face (the first frame of CMU 01_01): the fit from arms lowered holds
+    that arm out along two cameras' line of sight, where the outlier rule drops its pairs,
+    and neither arm preset reaches it; the search over each arm's shoulder and elbow does."""
+    model = mocap.load_model("full_body", resolution="paper")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    theta = gt["theta"][:1].copy()
+    for n, deg in (("l_clav_elev", 16), ("l_shoulder_flex", 46), ("l_shoulder_abd", -9),
+                   ("l_shoulder_rot", 11), ("l_elbow_flex", 91)):
+        theta[0, model.joint_names.index(n)] = np.radians(deg)
+    mocap.synthesize(tmp_path, motion=(gt["M"][:1], theta), model=model, size=(328, 245), seed=3)
+    seq = mocap.open_sequence(tmp_path, use_masks=True)
+    wrist = model.centre_names.index("l_wrist")
+    errs = {}
+    for refits in (0, Tracker.ARM_REFITS):  # 0: the two presets alone
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
+        tr.ARM_REFITS = refits
+        M, th = tr.auto_initial_pose(seq)
+        errs[refits] = 1000 * np.linalg.norm(pose(tr.model, M, th).centres[wrist] - seq.ground_truth_joints["l_wrist"][0])
+    assert errs[0] > 100.0, errs  # the case is hard without the search
+    assert errs[Tracker.ARM_REFITS] < 30.0, errs
+
+
 def test_limbs_split_the_model_at_its_branchings(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     for name in ("upper_torso", "full_body"):
