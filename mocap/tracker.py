@@ -349,14 +349,20 @@ def failed_frame_info(n_cameras: int) -> dict:
             "seconds": 0.0}
 
 
-def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0):
-    """(C, H, W) uint8 foreground of ``frame``: pixels whose colour differs from the
-    per-pixel median over ``n_samples`` frames spread over the sequence by more than
-    ``threshold`` grey levels, cleaned by a morphological opening/closing and kept to the
-    largest connected blob per camera. A static-camera heuristic for real footage."""
+def median_background(sequence, n_samples: int = 25) -> np.ndarray:
+    """(C, H, W, 3) per-pixel median of ``n_samples`` frames spread over the sequence."""
     idx = np.unique(np.linspace(0, sequence.n_frames - 1, min(n_samples, sequence.n_frames)).astype(int))
     stack = np.stack([sequence.frame(int(i)) for i in idx]).astype(np.int16)  # (S, C, H, W, 3)
-    bg = np.median(stack, axis=0)
+    return np.median(stack, axis=0)
+
+
+def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0, background=None):
+    """(C, H, W) uint8 foreground of ``frame``: pixels whose colour differs from the
+    per-pixel median over ``n_samples`` frames spread over the sequence (or ``background``,
+    from :func:`median_background`) by more than ``threshold`` grey levels, cleaned by a
+    morphological opening/closing and kept to the largest connected blob per camera. A
+    static-camera heuristic for real footage."""
+    bg = median_background(sequence, n_samples) if background is None else background
     img = np.asarray(sequence.frame(frame), np.int16)
     diff = np.abs(img - bg).max(axis=-1)
     out = np.zeros(diff.shape, np.uint8)
@@ -1290,7 +1296,9 @@ class Tracker(_IcpState):
         the face, an arm folded behind a slim trunk), and the fit that agrees best with
         those silhouettes is returned.
 
-        ``facing``: the name of a camera the subject faces in that frame. Silhouettes alone
+        ``facing``: the name of a camera the subject faces in that frame. Without it, a subject
+        who moves over the floor is taken to face where they go (:meth:`_travel_direction`).
+        Silhouettes alone
         often cannot tell front from back (measured on the Pose2Sim footage: the fit facing
         away agreed better with the median-background silhouettes); with it only headings
         within 60 degrees of that camera are tried.
@@ -1305,24 +1313,18 @@ class Tracker(_IcpState):
         within 4 mm, upper_torso 44 mm.
         """
         given = getattr(sequence, "has_masks", False)
-        masks = sequence.masks(frame) if given else median_foreground(sequence, frame)
-        w, h = self.size
-        masks = np.stack([_resize_mask(m, (w, h)) for m in masks])
-        # centroid rays -> least-squares point (3.1.1: Plücker lines of the centroid pixels)
-        A = np.zeros((3, 3))
-        b = np.zeros(3)
-        for cam, m in zip(self.cameras, masks):
-            ys, xs = np.nonzero(m)
-            if len(xs) < 50:
-                continue
-            n, mm = cam.pixel_rays(np.array([[xs.mean(), ys.mean()]]))
-            P = np.eye(3) - np.outer(n[0], n[0])
-            A += P
-            b += P @ cam.center
-        if np.linalg.matrix_rank(A) < 3:
+        bg = None if given else median_background(sequence)
+
+        def silhouettes(f):
+            m = sequence.masks(f) if given else median_foreground(sequence, f, background=bg)
+            return np.stack([_resize_mask(x, self.size) for x in m])
+
+        masks = silhouettes(frame)
+        centre = self._centroid_point(masks)
+        if centre is None:
             raise TrackerError("automatic start: fewer than two cameras see a silhouette in the "
                                "first frame; pass --init-joints or --init-pose")
-        centre = np.linalg.solve(A, b)
+        travel = None if facing is not None else self._travel_direction(sequence, frame, centre, silhouettes)
         if self.config.fit_scale and self.model is not self.template:
             self.set_model(self.template)
         theta = np.zeros(self.model.n_joints)
@@ -1363,6 +1365,11 @@ class Tracker(_IcpState):
         # their opposites by a first-frame fit and keep the one that fits best
         opposite = [(k + n_headings // 2) % n_headings for k in top]
         cands = list(dict.fromkeys(top + [k for k in opposite if allowed[k]]))
+        if travel is not None:
+            # a subject who walks faces where they go: drop the candidates that would walk
+            # backwards (a sidestep, with both of a pair across the way, drops neither)
+            ahead = [k for k in cands if np.sin(headings[k]) * travel[0] - np.cos(headings[k]) * travel[1] > -0.5]
+            cands = ahead or cands
         best = (-1.0, None, None)
         images = None if given else sequence.frame(frame)
         for k in cands:
@@ -1383,6 +1390,52 @@ class Tracker(_IcpState):
             best = self._refine_scale(masks, best)
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
+
+    def _centroid_point(self, masks):
+        """The least-squares intersection of the rays through the silhouettes' centroids
+        (3.1.1: Plücker lines of the centroid pixels) of the cameras that see one; None
+        when fewer than two do."""
+        A = np.zeros((3, 3))
+        b = np.zeros(3)
+        for cam, m in zip(self.cameras, masks):
+            ys, xs = np.nonzero(m)
+            if len(xs) < 50:
+                continue
+            n, _ = cam.pixel_rays(np.array([[xs.mean(), ys.mean()]]))
+            P = np.eye(3) - np.outer(n[0], n[0])
+            A += P
+            b += P @ cam.center
+        if np.linalg.matrix_rank(A) < 3:
+            return None
+        return np.linalg.solve(A, b)
+
+    # the automatic start's travel cue: the silhouettes' centroid point this long after the
+    # first frame (seconds; 15 frames when the frame rate is unknown) must have moved this
+    # far over the floor (metres) to tell which way the subject walks
+    TRAVEL_SECONDS = 0.5
+    TRAVEL_MIN = 0.15
+
+    def _travel_direction(self, sequence, frame, centre, silhouettes):
+        """Unit (x, y) direction over the floor in which the subject moves after ``frame``
+        (the centroid point of :meth:`_centroid_point` ``TRAVEL_SECONDS`` later against
+        ``centre``), or None when it moves less than ``TRAVEL_MIN`` or the sequence is too
+        short. Silhouettes barely tell front from back, but people walk forwards: on the
+        Pose2Sim footage the median-background silhouettes agreed better with the fit
+        facing away, and the subject walks towards cam_02."""
+        fps = getattr(sequence, "fps", None)
+        step = int(round(self.TRAVEL_SECONDS * fps)) if fps else 15
+        later = min(frame + max(step, 1), sequence.n_frames - 1)
+        if later - frame < 3:
+            return None
+        try:
+            c2 = self._centroid_point(silhouettes(later))
+        except (OSError, ValueError):
+            return None
+        if c2 is None:
+            return None
+        d = (c2 - centre)[:2]
+        dist = float(np.linalg.norm(d))
+        return d / dist if dist >= self.TRAVEL_MIN else None
 
     # the automatic start's search of each arm (radians): shoulder flexion x abduction x
     # elbow flexion, every other joint of the arm at rest. The first fit from arms lowered

@@ -300,6 +300,40 @@ def test_automatic_start_searches_the_arms(seq_dir, tmp_path):
     assert errs[Tracker.ARM_REFITS] < 30.0, errs
 
 
+def test_automatic_start_faces_the_way_the_subject_walks(seq_dir, tmp_path):
+    """The same first frame, then moving 1 m/s forwards or backwards: the travel cue keeps
+    the candidate headings that face where the subject goes (so a backwards walker is
+    turned round: the cue, not the first frame's silhouettes, decides), and a subject
+    standing still gives no cue."""
+    model = mocap.load_model("full_body", resolution="paper")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    M0, th0 = gt["M"][0], gt["theta"][0]
+    fwd = M0[:3, :3] @ [0.0, -1.0, 0.0]  # the model faces -Y at rest
+    fwd[2] = 0.0
+    fwd /= np.linalg.norm(fwd)
+    T = 16
+    facing = {}
+    for speed in (1.0, -1.0, 0.0):
+        Ms = np.repeat(M0[None], T, axis=0)
+        Ms[:, :3, 3] += speed * np.arange(T)[:, None] / 30.0 * fwd
+        d = tmp_path / f"v{speed}"
+        mocap.synthesize(d, motion=(Ms, np.repeat(th0[None], T, axis=0)), model=model, size=(328, 245),
+                         fps=30.0, seed=3)
+        seq = mocap.open_sequence(d, use_masks=True)
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10), device="cpu")
+        masks = np.stack([cv2.resize(m, tr.size, interpolation=cv2.INTER_NEAREST) for m in seq.masks(0)])
+        centre = tr._centroid_point(masks)
+        travel = tr._travel_direction(seq, 0, centre, lambda f: np.stack(
+            [cv2.resize(m, tr.size, interpolation=cv2.INTER_NEAREST) for m in seq.masks(f)]))
+        if speed == 0.0:
+            assert travel is None
+            continue
+        assert travel @ (np.sign(speed) * fwd[:2]) > 0.95, travel
+        M, _ = tr.auto_initial_pose(seq)
+        facing[speed] = float((M[:3, :3] @ [0.0, -1.0, 0.0])[:2] @ fwd[:2])
+    assert facing[1.0] > 0.8 and facing[-1.0] < -0.8, facing
+
+
 def test_limbs_split_the_model_at_its_branchings(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     for name in ("upper_torso", "full_body"):
