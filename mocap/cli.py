@@ -179,9 +179,11 @@ def _track(seq_path, out, model_name, device, frames, cameras, use_masks, init_j
     how = "given masks" if use_masks else "segmentation"
     if not use_masks and background_model:
         empty = seq.background_images(max_images=1) is not None
-        if empty or learn_background:
+        sampled = not empty and config.background_from_frames
+        if empty or learn_background or sampled:
             how += ", background model from " + " and ".join(
-                (["background/"] if empty else []) + (["the frames"] if learn_background else []))
+                (["background/"] if empty else []) + (["frames sampled over the sequence"] if sampled else [])
+                + (["the tracked frames"] if learn_background else []))
     log.info(f"tracking {seq.n_frames} frames of {len(seq.cameras)} cameras with {model.name} "
              f"({model.n_dofs} DOF) on {device}, {how}")
     t0 = time.perf_counter()

@@ -124,6 +124,13 @@ class TrackerConfig:
             towards the person).
         background_margin_px: ... pixels around the segmented and the model's silhouettes
             that are not learnt (tracking-resolution pixels).
+        background_from_frames: when segmenting a sequence without images of the empty scene,
+            learn the background from frames sampled over the sequence itself
+            (:meth:`Tracker.background_from_frames`): a walking subject's surroundings are
+            learnt from the frames they are elsewhere (Pose2Sim footage, 30 frames: the
+            model no longer stays behind the walking subject; README, real footage); a
+            subject who stays in place leaves the pixels next to them unlearnt (synthetic
+            jumping jacks in front of a lab photo: the same errors with and without it).
         fit_scale: starting from joint centres (ground truth, ``--init-joints``, another
             system's output), also fit the subject's uniform body scale to the bone lengths
             between them and track the model scaled by it, so subjects taller or shorter
@@ -180,6 +187,7 @@ class TrackerConfig:
     background_model: bool = True
     background_learn: bool = False
     background_margin_px: float = 15.0
+    background_from_frames: bool = True
     cuda_graph: bool = True
     fit_scale: bool = True
     scale_tolerance: float = 0.01
@@ -844,6 +852,35 @@ class Tracker(_IcpState):
             bgm.add_empty(self._prepare_images(im))
         return bgm
 
+    def background_from_frames(self, sequence, M, theta, *, n_samples: int = 25, threshold: float = 30.0):
+        """A :class:`mocap.background.BackgroundModel` learnt from ``n_samples`` frames spread
+        over ``sequence`` itself, for static cameras without images of the empty scene:
+        in each sample, every pixel within ``threshold`` grey levels of the samples'
+        per-pixel median (and away, by the model's margin, from those that are not and from
+        the model's silhouette at the start pose ``M``, ``theta``) is learnt. Where the
+        subject walks through, the floor and clutter behind them are learnt from the
+        frames they are elsewhere; where they stay (the start pose's silhouette) nothing
+        is, so a subject standing still is never learnt as background."""
+        from .background import BackgroundModel
+
+        idx = np.unique(np.linspace(0, sequence.n_frames - 1, min(n_samples, sequence.n_frames)).astype(int))
+        try:
+            stack = np.stack([self._prepare_images(sequence.frame(int(i))) for i in idx])
+        except (OSError, ValueError):
+            return None
+        if stack.ndim != 5 or len(idx) < 3:
+            return None
+        med = np.median(stack, axis=0)
+        self._upload_pose(M, theta)
+        self._pose_and_render()
+        start = self.nb.face_id.numpy() >= 0
+        C, h, w = stack.shape[1:4]
+        bgm = BackgroundModel(C, h, w, 3, margin_px=self.config.background_margin_px, device=self.device)
+        for img in stack:
+            moving = np.abs(img.astype(np.int16) - med).max(axis=-1) > threshold
+            bgm.update(img, moving | start)
+        return bgm
+
     def _learn_background(self, images, masks, used, render: bool = True):
         """Update :attr:`background` from a tracked frame: every pixel away from both the
         segmented silhouettes and the model's at the device pose, in the cameras used.
@@ -1216,6 +1253,8 @@ class Tracker(_IcpState):
             empty = getattr(sequence, "background_images", lambda: None)()
             if empty is not None:
                 background = self.background_model(empty)
+            elif self.config.background_from_frames:
+                background = self.background_from_frames(sequence, M, theta)
         self.background = background  # learnt further from this sequence's frames
         model = self.model
         rec = {k: [] for k in ("frames", "M", "theta", "centres")}

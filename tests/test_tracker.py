@@ -487,3 +487,32 @@ def test_background_model_from_empty_frames_and_tracked_frames(tmp_path):
     far = np.stack([cv2.dilate(p.astype(np.uint8), np.ones((61, 61), np.uint8)) == 0 for p in person])
     assert np.all(count[far] == 5)
     assert np.all(np.abs(tr.background.sigma - 4.0) < 1.5), tr.background.sigma
+
+
+def test_background_from_frames_learns_where_the_subject_walks_through(seq_dir, tmp_path):
+    """No images of the empty scene: a subject walking 1 m/s across the rig. The background
+    sampled from the sequence's own frames is learnt where they pass (and equals the empty
+    scene there), not where they stand at the start."""
+    model = mocap.load_model("full_body", resolution="paper")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    M0, th0 = gt["M"][0], gt["theta"][0]
+    T = 24
+    Ms = np.repeat(M0[None], T, axis=0)
+    Ms[:, 0, 3] += np.linspace(-0.6, 0.6, T)
+    mocap.synthesize(tmp_path, motion=(Ms, np.repeat(th0[None], T, axis=0)), model=model, size=(328, 245),
+                     background="noise", noise=4.0, empty_frames=1, seed=5)
+    seq = mocap.open_sequence(tmp_path, use_masks=False)
+    empty = seq.background_images()[0].astype(float)
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=8), device="cpu")
+    bgm = tr.background_from_frames(seq, Ms[0], th0)
+    learnt = bgm.learnt
+    person = [mocap.open_sequence(tmp_path, use_masks=True).masks(f) > 0 for f in (0, T // 2)]
+    assert not learnt[person[0]].any()  # where the subject starts: never learnt
+    # where they pass later, away from the start (by the margin): learnt from the other frames
+    k = np.ones((2 * 15 + 3,) * 2, np.uint8)
+    later = person[1] & ~np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in person[0]])
+    # (a camera that the subject walks towards sees them over the same pixels throughout)
+    share = [learnt[c][later[c]].mean() for c in range(len(later)) if later[c].sum() > 500]
+    assert len(share) >= 2 and max(share) > 0.95, share
+    err = np.abs(bgm.mean.numpy() - empty).max(axis=-1)
+    assert np.median(err[learnt]) < 6.0 and np.percentile(err[later & learnt], 95) < 20.0
