@@ -26,6 +26,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import warp as wp
 
@@ -175,7 +176,17 @@ class BatchTracker(_IcpState):
             if s is not None and s.fresh_background:
                 s.fresh_background = False
                 fresh[b] = getattr(s.sequence, "background_images", lambda: None)()
-        if self._bg is None and not cfg.background_learn and all(e is None for e in fresh.values()):
+        sampled = {}
+        if cfg.background_from_frames and any(e is None for e in fresh.values()):
+            # without empty-scene images: frames sampled over the sequence, as Tracker does;
+            # the device poses are the slots' predictions, a fresh slot's its start pose
+            self._pose_and_render()
+            start = self.nb.batched["face_id"].numpy() >= 0
+            for b, e in fresh.items():
+                if e is None:
+                    sampled[b] = self.one._background_samples(slots[b].sequence, start[b])
+        if (self._bg is None and not cfg.background_learn and all(e is None for e in fresh.values())
+                and all(v is None for v in sampled.values())):
             return  # nothing to learn from (a model made later starts from nothing anyway)
         B, C = self.slots, len(self.cameras)
         _, _, h, w = images.shape[:4]
@@ -185,14 +196,20 @@ class BatchTracker(_IcpState):
                                        device=self.device)
         for b, empty in fresh.items():
             self._bg.reset(range(b * C, (b + 1) * C))
-            if empty is None:
-                continue
             others = np.ones((B, C, h, w), bool)
             others[b] = False  # only slot b's cameras learn
-            for im in empty:
+            for im in (empty if empty is not None else []):
                 frame = np.zeros_like(images)
                 frame[b] = self.one._prepare_images(im)
                 self._bg.update(frame.reshape(B * C, *images.shape[2:]), others.reshape(B * C, h, w), margin=False)
+            for img, person in (sampled.get(b) or []):
+                r = max(int(np.ceil(self._bg.margin_px)), 0)
+                k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                keep = others.copy()
+                keep[b] = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in person])
+                frame = np.zeros_like(images)
+                frame[b] = img
+                self._bg.update(frame.reshape(B * C, *images.shape[2:]), keep.reshape(B * C, h, w), margin=False)
 
     def _learn_background(self, images, masks, used, live):
         """Learn every live slot's used cameras from the frame, away from the person (the

@@ -863,6 +863,21 @@ class Tracker(_IcpState):
         is, so a subject standing still is never learnt as background."""
         from .background import BackgroundModel
 
+        self._upload_pose(M, theta)
+        self._pose_and_render()
+        samples = self._background_samples(sequence, self.nb.face_id.numpy() >= 0, n_samples, threshold)
+        if samples is None:
+            return None
+        C, h, w = samples[0][1].shape
+        bgm = BackgroundModel(C, h, w, 3, margin_px=self.config.background_margin_px, device=self.device)
+        for img, person in samples:
+            bgm.update(img, person)
+        return bgm
+
+    def _background_samples(self, sequence, start, n_samples: int = 25, threshold: float = 30.0):
+        """[(image, not-to-learn mask)] of :meth:`background_from_frames` at the tracking
+        resolution (``start``: (C, h, w) bool, the model's silhouette at the start pose), or
+        None when the frames cannot be read or are too few (or grey)."""
         idx = np.unique(np.linspace(0, sequence.n_frames - 1, min(n_samples, sequence.n_frames)).astype(int))
         try:
             stack = np.stack([self._prepare_images(sequence.frame(int(i))) for i in idx])
@@ -871,15 +886,7 @@ class Tracker(_IcpState):
         if stack.ndim != 5 or len(idx) < 3:
             return None
         med = np.median(stack, axis=0)
-        self._upload_pose(M, theta)
-        self._pose_and_render()
-        start = self.nb.face_id.numpy() >= 0
-        C, h, w = stack.shape[1:4]
-        bgm = BackgroundModel(C, h, w, 3, margin_px=self.config.background_margin_px, device=self.device)
-        for img in stack:
-            moving = np.abs(img.astype(np.int16) - med).max(axis=-1) > threshold
-            bgm.update(img, moving | start)
-        return bgm
+        return [(img, (np.abs(img.astype(np.int16) - med).max(axis=-1) > threshold) | start) for img in stack]
 
     def _learn_background(self, images, masks, used, render: bool = True):
         """Update :attr:`background` from a tracked frame: every pixel away from both the

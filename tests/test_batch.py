@@ -141,3 +141,32 @@ def test_batched_segmentation_equals_one_by_one(seq_dir):
     np.testing.assert_array_equal(counts[0], trackers[2].background.count.numpy())
     np.testing.assert_array_equal(counts[1], trackers[1].background.count.numpy())
     assert counts.max() == 5
+
+
+def test_batch_learns_the_background_from_sampled_frames_as_one_by_one(tmp_path):
+    """No images of the empty scene, a subject walking across the rig: each slot's cameras
+    learn the background from frames sampled over its sequence exactly as its sequence's
+    own tracker does (Tracker.background_from_frames), and track alike."""
+    model = mocap.load_model("full_body", resolution="paper")
+    src = tmp_path / "src"
+    mocap.synthesize(src, bvh=BVH, frames=1, size=(328, 245), resolution="paper", seed=5)
+    gt = np.load(src / "ground_truth" / "pose.npz")
+    T = 12
+    Ms = np.repeat(gt["M"][:1], T, axis=0)
+    Ms[:, 0, 3] += np.linspace(-0.4, 0.4, T)
+    out = tmp_path / "walk"
+    mocap.synthesize(out, motion=(Ms, np.repeat(gt["theta"][:1], T, axis=0)), model=model, size=(328, 245),
+                     background="noise", noise=4.0, seed=5)
+    seq = mocap.open_sequence(out, use_masks=False)
+    cfg = dataclasses.replace(CFG, segment_iterations=20, segmentation_rounds=1)
+    windows = [[0, 1], [4, 5]]
+    trackers = [Tracker(model, seq.cameras, config=cfg) for _ in windows]
+    one = [t.track(seq, frames=w, use_masks=False) for t, w in zip(trackers, windows)]
+    bt = BatchTracker(model, seq.cameras, slots=2, config=cfg)
+    res = bt.track([seq, seq], frames=windows, use_masks=False)
+    for a, b in zip(one, res):
+        _close(a, b, seq)
+    counts = bt._bg.count.numpy().reshape(2, len(seq.cameras), *bt._bg.shape[1:])
+    for k in range(2):
+        np.testing.assert_array_equal(counts[k], trackers[k].background.count.numpy())
+    assert 0 < (counts >= 3).mean() < 1  # learnt, but not where the subjects start
