@@ -26,7 +26,6 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 import warp as wp
 
@@ -198,18 +197,16 @@ class BatchTracker(_IcpState):
             self._bg.reset(range(b * C, (b + 1) * C))
             others = np.ones((B, C, h, w), bool)
             others[b] = False  # only slot b's cameras learn
-            for im in (empty if empty is not None else []):
+            for im in (() if empty is None else empty):
                 frame = np.zeros_like(images)
                 frame[b] = self.one._prepare_images(im)
                 self._bg.update(frame.reshape(B * C, *images.shape[2:]), others.reshape(B * C, h, w), margin=False)
             for img, person in (sampled.get(b) or []):
-                r = max(int(np.ceil(self._bg.margin_px)), 0)
-                k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
                 keep = others.copy()
-                keep[b] = np.stack([cv2.dilate(m.astype(np.uint8), k) > 0 for m in person])
+                keep[b] = person  # grown by the model's margin (the others' stay all-excluded)
                 frame = np.zeros_like(images)
                 frame[b] = img
-                self._bg.update(frame.reshape(B * C, *images.shape[2:]), keep.reshape(B * C, h, w), margin=False)
+                self._bg.update(frame.reshape(B * C, *images.shape[2:]), keep.reshape(B * C, h, w))
 
     def _learn_background(self, images, masks, used, live):
         """Learn every live slot's used cameras from the frame, away from the person (the

@@ -357,10 +357,15 @@ def failed_frame_info(n_cameras: int) -> dict:
             "seconds": 0.0}
 
 
+def spread_frames(sequence, n_samples: int = 25) -> list[int]:
+    """Indices of up to ``n_samples`` frames spread evenly over the sequence."""
+    return [int(i) for i in np.unique(np.linspace(0, sequence.n_frames - 1,
+                                                  min(n_samples, sequence.n_frames)).astype(int))]
+
+
 def median_background(sequence, n_samples: int = 25) -> np.ndarray:
     """(C, H, W, 3) per-pixel median of ``n_samples`` frames spread over the sequence."""
-    idx = np.unique(np.linspace(0, sequence.n_frames - 1, min(n_samples, sequence.n_frames)).astype(int))
-    stack = np.stack([sequence.frame(int(i)) for i in idx]).astype(np.int16)  # (S, C, H, W, 3)
+    stack = np.stack([sequence.frame(i) for i in spread_frames(sequence, n_samples)]).astype(np.int16)
     return np.median(stack, axis=0)
 
 
@@ -878,9 +883,9 @@ class Tracker(_IcpState):
         """[(image, not-to-learn mask)] of :meth:`background_from_frames` at the tracking
         resolution (``start``: (C, h, w) bool, the model's silhouette at the start pose), or
         None when the frames cannot be read or are too few (or grey)."""
-        idx = np.unique(np.linspace(0, sequence.n_frames - 1, min(n_samples, sequence.n_frames)).astype(int))
+        idx = spread_frames(sequence, n_samples)
         try:
-            stack = np.stack([self._prepare_images(sequence.frame(int(i))) for i in idx])
+            stack = np.stack([self._prepare_images(sequence.frame(i)) for i in idx])
         except (OSError, ValueError):
             return None
         if stack.ndim != 5 or len(idx) < 3:
@@ -1342,19 +1347,17 @@ class Tracker(_IcpState):
         the face, an arm folded behind a slim trunk), and the fit that agrees best with
         those silhouettes is returned.
 
-        ``facing``: the name of a camera the subject faces in that frame. Without it, a subject
-        who moves over the floor is taken to face where they go (:meth:`_travel_direction`).
-        Silhouettes alone
+        ``facing``: the name of a camera the subject faces in that frame. Silhouettes alone
         often cannot tell front from back (measured on the Pose2Sim footage: the fit facing
         away agreed better with the median-background silhouettes); with it only headings
-        within 60 degrees of that camera are tried.
+        within 60 degrees of that camera are tried. Without it, a subject who moves over the
+        floor is taken to face where they go (:meth:`_travel_direction`).
 
         Limits: the person must move over the sequence (or the background must be free of
         them in most frames) for the median background; the floor must be the world plane
         z = 0 as in lab calibrations, and the subject standing on it (a first frame in
         mid-air, jumping jacks at their top, lost the fit: 381 mm); the legs start at rest.
-        It works with
-        ``full_body``; a partial model's agreement (the share of its silhouette inside the
+        It works with ``full_body``; a partial model's agreement (the share of its silhouette inside the
         image's) ranks poses poorly: measured on a synthetic sequence, full_body started
         within 4 mm, upper_torso 44 mm.
         """
@@ -1545,11 +1548,10 @@ class Tracker(_IcpState):
         combos, sc = scored(combos)
         refits = [combos[int(k)] for k in np.argsort(-sc) if k != 0][:self.ARM_REFITS]
         # and both arms straight, abducted alike (arms held out: a T pose, jumping jacks)
-        both = [j for dofs in sides for j in dofs]
         for a in self.ARM_PRESETS:
             th = th0.copy()
             th[[j for arm, _ in kept for j in arm]] = 0.0
-            th[both[1::3]] = a
+            th[[dofs[1] for dofs in sides]] = a  # the abductions
             refits.append(np.clip(th, lim[:, 0], lim[:, 1]))
         cand = best
         for th_start in refits:
