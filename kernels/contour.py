@@ -56,6 +56,8 @@ def is_boundary(mask: wp.array4d(dtype=wp.uint8), batch: int, cam: int, row: int
 @wp.kernel
 def count_boundary_runs(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) foreground where != 0
+    bounds: wp.array3d(dtype=wp.int32),  # (B, C, >= 4) rows [0, 1], columns [2, 3] holding all foreground
+    use_bounds: int,  # 1: runs outside that box have no boundary pixel (kernels.raster.model_bounds)
     # outputs
     run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) boundary pixels per run, R = ceil(W / RUN)
 ):
@@ -63,7 +65,13 @@ def count_boundary_runs(
     batch, cam, row, run = wp.tid()
     n = int(0)
     col0 = run * RUN
-    for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
+    col1 = wp.min(col0 + RUN, mask.shape[3])
+    if use_bounds != 0:
+        if row < bounds[batch, cam, 0] or row > bounds[batch, cam, 1]:
+            col1 = col0
+        col0 = wp.max(col0, bounds[batch, cam, 2])
+        col1 = wp.min(col1, bounds[batch, cam, 3] + 1)
+    for col in range(col0, col1):
         if is_boundary(mask, batch, cam, row, col):
             n += 1
     run_count[batch, cam, row, run] = n
@@ -98,14 +106,17 @@ def finish_boundary_scan(
 @wp.kernel
 def write_boundary(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W)
+    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
     run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
     base: wp.array2d(dtype=wp.int32),  # (B, C)
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
     # outputs
     uv: wp.array3d(dtype=wp.vec2),  # (B, C, cap) pixel centres (u, v) = (col, row)
 ):
-    """One thread per (batch, camera, row, run)."""
+    """One thread per (batch, camera, row, run); runs without boundary pixels return at once."""
     batch, cam, row, run = wp.tid()
+    if run_count[batch, cam, row, run] == 0:
+        return
     rank = run_offset[batch, cam, row, run] - base[batch, cam]
     s = stride[batch, cam]
     col0 = run * RUN
@@ -119,6 +130,7 @@ def write_boundary(
 @wp.kernel
 def write_rim(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) model silhouette (NodeBuffer.mask)
+    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
     run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
     base: wp.array2d(dtype=wp.int32),  # (B, C)
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
@@ -134,8 +146,10 @@ def write_rim(
     node: wp.array3d(dtype=wp.int32),  # (B, C, cap) node (vertex) of each rim pixel
     segment: wp.array3d(dtype=wp.int32),  # (B, C, cap) segment of each rim point
 ):
-    """One thread per (batch, camera, row, run)."""
+    """One thread per (batch, camera, row, run); runs without boundary pixels return at once."""
     batch, cam, row, run = wp.tid()
+    if run_count[batch, cam, row, run] == 0:
+        return
     rank = run_offset[batch, cam, row, run] - base[batch, cam]
     s = stride[batch, cam]
     col0 = run * RUN

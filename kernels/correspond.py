@@ -127,7 +127,8 @@ def match_pairs(
     hist: wp.array3d(dtype=wp.int32),  # (B, C, HIST_BINS) histogram of pair_dist (accumulated)
 ):
     """Nearest-neighbour pairs by point-line distance (3.4), brute force over the camera's
-    other contour. One thread per (problem, camera, pair slot)."""
+    other contour, ranked by the squared distance (``wp.length`` takes a double-precision
+    square root per pair on the CPU backend). One thread per (problem, camera, pair slot)."""
     b, c, p = wp.tid()
     ni = img_n.shape[2]
     nr_count = rim_count[b, c]
@@ -141,7 +142,7 @@ def match_pairs(
             n = img_n[b, c, p]
             m = img_m[b, c, p]
             for j in range(nr_count):
-                d = wp.length(wp.cross(rim_point[b, c, j], n) - m)
+                d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
                 if d < best_d:
                     best_d = d
                     best = j
@@ -151,7 +152,7 @@ def match_pairs(
             X = rim_point[b, c, j]
             best_k = int(-1)
             for k in range(ni_count):
-                d = wp.length(wp.cross(X, img_n[b, c, k]) - img_m[b, c, k])
+                d = wp.length_sq(wp.cross(X, img_n[b, c, k]) - img_m[b, c, k])
                 if d < best_d:
                     best_d = d
                     best_k = k
@@ -167,7 +168,7 @@ def match_pairs(
         return
     X = rim_point[b, c, best]
     z = (R[c] @ X + t[c])[2]
-    d_px = best_d * focal[c] / wp.max(z, 1.0e-3)
+    d_px = wp.sqrt(best_d) * focal[c] / wp.max(z, 1.0e-3)
     pair_rim[b, c, p] = best
     pair_n[b, c, p] = n
     pair_m[b, c, p] = m

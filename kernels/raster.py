@@ -14,6 +14,13 @@ Three kernels, launched by ``mocap.render.NodeBuffer``:
    the winning face's perspective-correct barycentrics and depth with the same function the
    raster pass used (so the depth is bit-identical to the one that won), and picks the node.
 
+On the CPU backend, where one thread runs the whole grid and the per-pixel passes are bound
+by memory traffic (the body covers a fifth of a lab camera's image), ``model_bounds`` first
+finds each view's box of projected vertices; ``resolve`` then only visits the union of that
+box and the previous one (outside both every buffer already holds background) and hands the
+keys it read back as empty, so no full-image clear is needed before the next raster pass.
+The buffers are the same as with the full-image passes.
+
 Conventions:
 - Pixel (row, col) is sampled at its centre, (u, v) = (col, row) — OpenCV's convention and
   ``Camera``'s, i.e. the "+0.5" of an area grid whose pixel corners are integers.
@@ -93,6 +100,57 @@ def project_vertices(
 
 
 @wp.kernel
+def model_bounds(
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
+    width: int,
+    height: int,
+    near: float,  # vertices nearer than this belong to skipped triangles
+    # in and out
+    bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8): rows [0, 1] and columns [2, 3] of the
+    # current box (inclusive; empty: row0 > row1), [4:8] the previous box
+):
+    """One thread per (hypothesis, camera): move the box to the previous slots, then the
+    pixel box that raster_faces can write for this projection (the clamped extent of every
+    vertex at depth >= near, as raster_faces clamps a triangle's; the whole image when a
+    projection is not finite)."""
+    hyp, cam = wp.tid()
+    for k in range(4):
+        bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
+    wf = float(width)
+    hf = float(height)
+    umin = float(1.0e30)
+    umax = float(-1.0e30)
+    vmin = float(1.0e30)
+    vmax = float(-1.0e30)
+    finite = bool(True)
+    for i in range(uvz.shape[2]):
+        p = uvz[hyp, cam, i]
+        if p[2] < near:
+            continue
+        if wp.isnan(p[0]) or wp.isnan(p[1]) or wp.isnan(p[2]):
+            finite = False
+        umin = wp.min(umin, wp.clamp(p[0], -1.0, wf))
+        umax = wp.max(umax, wp.clamp(p[0], -1.0, wf))
+        vmin = wp.min(vmin, wp.clamp(p[1], -1.0, hf))
+        vmax = wp.max(vmax, wp.clamp(p[1], -1.0, hf))
+    if not finite:
+        bounds[hyp, cam, 0] = 0
+        bounds[hyp, cam, 1] = height - 1
+        bounds[hyp, cam, 2] = 0
+        bounds[hyp, cam, 3] = width - 1
+    elif umin > umax:
+        bounds[hyp, cam, 0] = height
+        bounds[hyp, cam, 1] = -1
+        bounds[hyp, cam, 2] = width
+        bounds[hyp, cam, 3] = -1
+    else:
+        bounds[hyp, cam, 0] = wp.max(int(wp.ceil(vmin)), 0)
+        bounds[hyp, cam, 1] = wp.min(int(wp.floor(vmax)), height - 1)
+        bounds[hyp, cam, 2] = wp.max(int(wp.ceil(umin)), 0)
+        bounds[hyp, cam, 3] = wp.min(int(wp.floor(umax)), width - 1)
+
+
+@wp.kernel
 def raster_faces(
     uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
     faces: wp.array(dtype=wp.vec3i),  # (F,) vertex indices
@@ -138,6 +196,8 @@ def resolve(
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
     faces: wp.array(dtype=wp.vec3i),  # (F,)
     run: int,  # columns per thread
+    bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) from model_bounds
+    use_bounds: int,  # 1: visit only the union of the current and previous box, emptying keys
     # outputs
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) front-most face, -1 = background
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2); (0, 0) on background
@@ -147,12 +207,20 @@ def resolve(
 ):
     """One thread per (hypothesis, camera, row, run of ``run`` columns): 1 on CUDA; on the
     CPU backend, where a thread costs tens of nanoseconds and most pixels are background,
-    a row segment per thread."""
+    a row segment per thread, and only inside the boxes of ``model_bounds`` (module
+    docstring)."""
     hyp, cam, row, chunk = wp.tid()
     c0 = chunk * run
     c1 = wp.min(c0 + run, keys.shape[3])
+    if use_bounds != 0:
+        if row < wp.min(bounds[hyp, cam, 0], bounds[hyp, cam, 4]) or row > wp.max(bounds[hyp, cam, 1], bounds[hyp, cam, 5]):
+            return
+        c0 = wp.max(c0, wp.min(bounds[hyp, cam, 2], bounds[hyp, cam, 6]))
+        c1 = wp.min(c1, wp.max(bounds[hyp, cam, 3], bounds[hyp, cam, 7]) + 1)
     for col in range(c0, c1):
         key = keys[hyp, cam, row, col]
+        if use_bounds != 0:
+            keys[hyp, cam, row, col] = EMPTY_KEY
         if key == EMPTY_KEY:
             face_id[hyp, cam, row, col] = -1
             bary[hyp, cam, row, col] = wp.vec2(0.0, 0.0)

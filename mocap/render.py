@@ -144,6 +144,15 @@ class NodeBuffer:
         self._depth = wp.zeros(shape, dtype=wp.float32, device=dev)
         self._node_id = wp.zeros(shape, dtype=wp.int32, device=dev)
         self._mask = wp.zeros(shape, dtype=wp.uint8, device=dev)
+        # CPU backend: per-view pixel boxes of the model (kernels.raster.model_bounds), the
+        # current one and the last; both start as the whole image so that the first resolve
+        # writes every pixel. Keys start empty and resolve empties the ones it reads.
+        self.use_bounds = not dev.is_cuda
+        box = np.array([0, self.height - 1, 0, self.width - 1] * 2, np.int32)
+        self._bounds = wp.array(np.broadcast_to(box, (self.batch, self.n_cameras, 8)).copy(), dtype=wp.int32,
+                                device=dev)
+        if self.use_bounds:
+            self._keys.fill_(0xFFFFFFFFFFFFFFFF)
         self._uvz = None  # (B, C, V) vec3, allocated on the first rasterize
         self.vertices4 = None  # (B, V) vec3 view of the last vertices rasterised
         self.faces = None  # (F,) vec3i of the last faces rasterised
@@ -230,15 +239,19 @@ class NodeBuffer:
         self.faces = faces
         B, C, H, W = self.batch, self.n_cameras, self.height, self.width
         dev = self.device
-        self._keys.fill_(0xFFFFFFFFFFFFFFFF)
+        if not self.use_bounds:
+            self._keys.fill_(0xFFFFFFFFFFFFFFFF)
         wp.launch(raster.project_vertices, dim=(B, C, n_vert),
                   inputs=[verts, self.K, self.dist, self.R, self.t], outputs=[self._uvz], device=dev)
+        if self.use_bounds:
+            wp.launch(raster.model_bounds, dim=(B, C), inputs=[self._uvz, W, H, self.near],
+                      outputs=[self._bounds], device=dev)
         if faces.shape[0] > 0:
             wp.launch(raster.raster_faces, dim=(B, C, faces.shape[0]),
                       inputs=[self._uvz, faces, W, H, self.near], outputs=[self._keys], device=dev)
         run = 1 if dev.is_cuda else 32  # columns per thread (see kernels.raster.resolve)
         wp.launch(raster.resolve, dim=(B, C, H, (W + run - 1) // run),
-                  inputs=[self._keys, self._uvz, verts, faces, run],
+                  inputs=[self._keys, self._uvz, verts, faces, run, self._bounds, int(self.use_bounds)],
                   outputs=[self._face_id, self._bary, self._depth, self._node_id, self._mask],
                   device=dev)
         return self
@@ -277,10 +290,19 @@ class _BoundaryScan:
         self._total = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._count = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
+        self._no_bounds = None
 
-    def scan(self, mask4: wp.array):
+    def scan(self, mask4: wp.array, bounds: wp.array | None = None):
+        """``bounds``: (B, C, >= 4) boxes holding all of the mask's foreground (a node
+        buffer's on the CPU backend), or None to scan the whole image."""
         contour = _contour_module()
-        wp.launch(contour.count_boundary_runs, dim=self._run_count.shape, inputs=[mask4],
+        if bounds is None:
+            if self._no_bounds is None:
+                self._no_bounds = wp.zeros((1, 1, 4), dtype=wp.int32, device=self.device)
+            bounds, use = self._no_bounds, 0
+        else:
+            use = 1
+        wp.launch(contour.count_boundary_runs, dim=self._run_count.shape, inputs=[mask4, bounds, use],
                   outputs=[self._run_count], device=self.device)
         wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
         wp.launch(contour.finish_boundary_scan, dim=self._base.shape,
@@ -288,7 +310,7 @@ class _BoundaryScan:
                   outputs=[self._base, self._total, self._stride, self._count], device=self.device)
 
     def offsets(self) -> list:
-        return [self._run_offset, self._base, self._stride]
+        return [self._run_count, self._run_offset, self._base, self._stride]
 
 
 class RimBuffer:
@@ -349,7 +371,7 @@ class RimBuffer:
             )
         contour = _contour_module()
         bufs = nb.batched
-        self._scan.scan(bufs["mask"])
+        self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
         wp.launch(contour.write_rim, dim=self._scan._run_count.shape,
                   inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"],
                           bufs["bary"], bufs["node_id"], nb.vertices4, nb.faces, vertex_segment],

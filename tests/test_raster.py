@@ -128,6 +128,44 @@ def test_batch_axis_equals_separate_launches(device, rng):
         assert np.array_equal(out.depth[b], one.depth)
 
 
+def test_reused_buffer_equals_fresh_and_whole_image_passes(device, rng):
+    """A buffer rasterising a moving scene again and again (the tracker's ICP) holds what a
+    fresh buffer holds, and what the whole-image passes give (the CPU backend visits only the
+    boxes of the model, kernels.raster.model_bounds): moving, shrinking, leaving the images
+    and coming back, and a batch whose hypotheses move differently."""
+    from mocap.render import RimBuffer
+
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=2)
+    seg = wp.array(np.arange(len(V), dtype=np.int32) % 5, dtype=wp.int32, device=device)
+    moves = [np.zeros(3), [0.3, -0.2, 0.1], [0.0, 0.0, 0.0], [0.0, 0.0, 40.0], [-0.2, 0.3, -0.1]]
+    scales = [1.0, 1.0, 0.4, 1.0, 1.2]
+    for batch in (1, 3):
+        reused = NodeBuffer(cams, batch=batch, device=device)
+        whole = NodeBuffer(cams, batch=batch, device=device)
+        whole.use_bounds = False  # the full-image passes, as on CUDA
+        rim_r, rim_w = RimBuffer(reused, capacity=200), RimBuffer(whole, capacity=200)
+        seen = []
+        for k, (move, scale) in enumerate(zip(moves, scales)):
+            shift = np.asarray(move) + 0.05 * np.arange(batch)[:, None] * (k % 2)
+            verts = ((V[None] - V.mean(0)) * scale + V.mean(0) + shift[:, None]).astype(np.float32)
+            verts = verts[0] if batch == 1 else verts
+            a = reused.rasterize(verts, F).to_numpy()
+            b = NodeBuffer(cams, batch=batch, device=device).rasterize(verts, F).to_numpy()
+            c = whole.rasterize(verts, F).to_numpy()
+            seen.append(int((c.face_id >= 0).sum()))
+            for x in (b, c):
+                for name in ("face_id", "node_id", "depth", "bary"):
+                    assert np.array_equal(getattr(a, name), getattr(x, name)), (batch, k, name)
+            assert np.array_equal(reused.silhouette.numpy(), whole.silhouette.numpy())
+            ra, rw = rim_r.extract(seg).to_numpy(), rim_w.extract(seg).to_numpy()
+            for p, q in zip(ra, rw):
+                for name in ("uv", "points", "node", "segment"):
+                    assert np.array_equal(p[name], q[name]), (batch, k, name)
+        # the scene was seen, shrank, left every image (40 m up) and came back
+        assert seen[0] > seen[2] > 0 and seen[3] == 0 and seen[4] > 0, seen
+
+
 def test_faces_as_int32_pairs_equal_vec3i(device, rng):
     V, F = _scene(rng)
     cams = _cameras(rng, n=1)
