@@ -11,9 +11,14 @@ pixels of one row, so that every stage is parallel over (batch, camera, row, run
 2. An exclusive prefix sum over all runs of all cameras (``wp.utils.array_scan``, a device
    scan that CUDA graphs can capture).
 3. ``finish_boundary_scan`` — one thread per (batch, camera): the camera's base offset, its
-   total, and a stride ``s = ceil(total / cap)`` (1 when everything fits). The kept pixels are
-   those whose row-major rank r has r % s == 0, at slot r / s: a uniform subsample of the
-   contour instead of an arbitrary truncation; ``count = ceil(total / s) <= cap``.
+   total, and a stride ``s = ceil(total / cap)`` (1 when everything fits). The ranks are cut
+   into blocks of s (the last one may be shorter) and block k keeps one pixel, at slot k: the
+   one at offset ``block_pick(k) % len`` within it, a fixed hash of k (``keep_slot``); so
+   ``count = ceil(total / s) <= cap``. Not the block's first pixel: a row crossed by one limb
+   holds two boundary pixels (its left and right edge) and by two limbs four, so with s = 2
+   the first pixel of every block was the left edge of every span and the right edges went
+   unsampled (measured on a walking body: 139 left-edge and 610 right-edge rim points kept of
+   748 each), which biased the pose by millimetres.
 4. ``write_boundary`` (image silhouettes: pixel positions) or ``write_rim`` (model silhouette:
    pixel positions, the 3D surface point, its node and segment), walking each run from its
    offset.
@@ -32,6 +37,23 @@ import warp as wp
 
 # pixels of one row handled by one thread
 RUN = wp.constant(32)
+
+
+@wp.func
+def block_pick(k: int) -> int:
+    """A fixed hash of block index k (Knuth's multiplicative hash, the high 16 bits)."""
+    return int((wp.uint32(k) * wp.uint32(2654435761)) >> wp.uint32(16))
+
+
+@wp.func
+def keep_slot(rank: int, total: int, s: int) -> int:
+    """The slot of the boundary pixel of row-major rank ``rank`` (of ``total``, stride ``s``)
+    when the subsample keeps it, else -1 (module docstring)."""
+    k = rank / s
+    n = wp.min(s, total - k * s)
+    if rank - k * s == block_pick(k) % n:
+        return k
+    return -1
 
 
 @wp.func
@@ -109,6 +131,7 @@ def write_boundary(
     run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
     run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
     base: wp.array2d(dtype=wp.int32),  # (B, C)
+    total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels before subsampling
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
     # outputs
     uv: wp.array3d(dtype=wp.vec2),  # (B, C, cap) pixel centres (u, v) = (col, row)
@@ -119,11 +142,13 @@ def write_boundary(
         return
     rank = run_offset[batch, cam, row, run] - base[batch, cam]
     s = stride[batch, cam]
+    n_total = total[batch, cam]
     col0 = run * RUN
     for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
         if is_boundary(mask, batch, cam, row, col):
-            if rank % s == 0:
-                uv[batch, cam, rank / s] = wp.vec2(float(col), float(row))
+            slot = keep_slot(rank, n_total, s)
+            if slot >= 0:
+                uv[batch, cam, slot] = wp.vec2(float(col), float(row))
             rank += 1
 
 
@@ -133,6 +158,7 @@ def write_rim(
     run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
     run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
     base: wp.array2d(dtype=wp.int32),  # (B, C)
+    total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels before subsampling
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) from kernels.raster.resolve
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2)
@@ -152,11 +178,12 @@ def write_rim(
         return
     rank = run_offset[batch, cam, row, run] - base[batch, cam]
     s = stride[batch, cam]
+    n_total = total[batch, cam]
     col0 = run * RUN
     for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
         if is_boundary(mask, batch, cam, row, col):
-            if rank % s == 0:
-                slot = rank / s
+            slot = keep_slot(rank, n_total, s)
+            if slot >= 0:
                 f = faces[face_id[batch, cam, row, col]]
                 b = bary[batch, cam, row, col]
                 X = (

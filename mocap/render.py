@@ -310,7 +310,7 @@ class _BoundaryScan:
                   outputs=[self._base, self._total, self._stride, self._count], device=self.device)
 
     def offsets(self) -> list:
-        return [self._run_count, self._run_offset, self._base, self._stride]
+        return [self._run_count, self._run_offset, self._base, self._total, self._stride]
 
 
 class RimBuffer:
@@ -498,9 +498,19 @@ def _barycentric(X: np.ndarray, tri: np.ndarray) -> np.ndarray:
     return np.stack([1.0 - b1 - b2, b1, b2], axis=-1)
 
 
+def kept_ranks(total: int, capacity: int) -> np.ndarray:
+    """NumPy twin of the subsample of ``kernels.contour`` (``keep_slot``): the row-major
+    ranks of the boundary pixels kept, one per block of ``ceil(total / capacity)``."""
+    s = max(1, -(-int(total) // int(capacity)))
+    k = np.arange(-(-int(total) // s), dtype=np.int64)
+    n = np.minimum(s, total - k * s)
+    pick = ((k.astype(np.uint64) * np.uint64(2654435761)) % np.uint64(2**32)) >> np.uint64(16)
+    return k * s + (pick.astype(np.int64) % n)
+
+
 def boundary_reference(mask, capacity: int) -> list[np.ndarray]:
     """NumPy twin of ``ContourBuffer``: per camera the (count, 2) (u, v) boundary pixels of a
-    (C, H, W) mask, row-major, every ``ceil(total / capacity)``-th kept."""
+    (C, H, W) mask, row-major, one of every ``ceil(total / capacity)`` kept (:func:`kept_ranks`)."""
     m = np.asarray(mask) != 0
     padded = np.pad(m, ((0, 0), (1, 1), (1, 1)), constant_values=False)
     interior = (padded[:, :-2, 1:-1] & padded[:, 2:, 1:-1] & padded[:, 1:-1, :-2] & padded[:, 1:-1, 2:])
@@ -508,8 +518,7 @@ def boundary_reference(mask, capacity: int) -> list[np.ndarray]:
     out = []
     for c in range(m.shape[0]):
         rows, cols = np.nonzero(boundary[c])
-        stride = max(1, -(-rows.size // capacity))
-        out.append(np.stack([cols, rows], axis=-1)[::stride].astype(np.float32))
+        out.append(np.stack([cols, rows], axis=-1)[kept_ranks(rows.size, capacity)].astype(np.float32))
     return out
 
 

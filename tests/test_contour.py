@@ -46,11 +46,33 @@ def test_mask_boundary_matches_reference(device, rng, capacity):
     for c in range(len(masks)):
         assert np.array_equal(got[c], ref[c])
         assert len(got[c]) <= capacity
-        # stride ceil(total / cap) keeps ceil(total / stride) points
+        # stride ceil(total / cap) keeps one point of each of ceil(total / stride) blocks
         stride = max(1, -(-total[c] // capacity))
         assert len(got[c]) == -(-total[c] // stride)
     if capacity < 100:
         assert (total > capacity).all()  # the subsampling path did run
+
+
+@pytest.mark.parametrize("stride", [2, 3, 4])
+def test_subsample_keeps_both_edges_of_every_span(device, stride):
+    """Rows crossed by limbs hold two boundary pixels per limb (left and right edge). The
+    subsample must not keep one side only: a fixed first-of-every-block rule kept every left
+    edge and no right edge of such rows, which biased the fitted pose."""
+    h, w = 120, 90
+    masks = np.zeros((1, h, w), np.uint8)
+    for c0 in (10, 40, 70):  # three upright bars ("limbs"), rows 5..114
+        masks[0, 5:115, c0:c0 + 12] = 255
+    total = ContourBuffer(1, h, w, capacity=10**6).extract(masks).total.numpy()[0]
+    cb = ContourBuffer(1, h, w, capacity=-(-int(total) // stride), device=device)
+    uv = cb.extract(wp.array(masks, dtype=wp.uint8, device=device)).to_numpy()[0].astype(int)
+    assert cb.total.numpy()[0] == total and len(uv) == -(-int(total) // stride)
+    cols, rows = uv[:, 0], uv[:, 1]
+    inner = (rows > 5) & (rows < 114)  # the side edges, not the bars' top and bottom rows
+    left = np.isin(cols[inner], (10, 40, 70)).sum()
+    right = np.isin(cols[inner], (21, 51, 81)).sum()
+    assert left + right == inner.sum()
+    assert abs(left - right) < 0.2 * (left + right), (left, right)
+    assert np.array_equal(uv, boundary_reference(masks, cb.capacity)[0].astype(int))
 
 
 def test_mask_boundary_definition(rng):
