@@ -191,12 +191,12 @@ def match_partial(
     rule: RimRule,  # as match_pairs
     chunk: int,  # partners per thread
     # outputs
-    keys: wp.array3d(dtype=wp.uint64),  # (B, C, NI + NR) distance bits << 32 | partner; NO_KEY cleared
+    keys: wp.array3d(dtype=wp.uint64),  # (B, C, NI + NR) squared-distance bits << 32 | partner; NO_KEY cleared
 ):
     """``match_pairs`` split over the partners: one thread per (problem, camera, pair slot,
     chunk of ``chunk`` partners) finds the nearest in its chunk and merges it by an atomic
-    minimum of (distance, index), so the pair is the one the single loop finds (nearest,
-    then first). The GPU path: ``match_pairs`` gives ~8,000 threads 600-1,500 serial steps."""
+    minimum of (squared distance, index), so the pair is the one the single loop finds
+    (nearest by the same squared distance, then first). The GPU path: ``match_pairs`` gives ~8,000 threads 600-1,500 serial steps."""
     b, c, p, k = wp.tid()
     ni = img_n.shape[2]
     lo = k * chunk
@@ -209,7 +209,7 @@ def match_partial(
         n = img_n[b, c, p]
         m = img_m[b, c, p]
         for j in range(lo, hi):
-            d = wp.length(wp.cross(rim_point[b, c, j], n) - m)
+            d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
             if d < best_d:
                 best_d = d
                 best = j
@@ -222,7 +222,7 @@ def match_partial(
         hi = wp.min(lo + chunk, img_count[b, c])
         X = rim_point[b, c, j]
         for q in range(lo, hi):
-            d = wp.length(wp.cross(X, img_n[b, c, q]) - img_m[b, c, q])
+            d = wp.length_sq(wp.cross(X, img_n[b, c, q]) - img_m[b, c, q])
             if d < best_d:
                 best_d = d
                 best = q
@@ -266,7 +266,7 @@ def match_finish(
         q = idx
     X = rim_point[b, c, best]
     z = (R[c] @ X + t[c])[2]
-    d_px = best_d * focal[c] / wp.max(z, 1.0e-3)
+    d_px = wp.sqrt(best_d) * focal[c] / wp.max(z, 1.0e-3)
     pair_rim[b, c, p] = best
     pair_n[b, c, p] = img_n[b, c, q]
     pair_m[b, c, p] = img_m[b, c, q]

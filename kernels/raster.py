@@ -213,7 +213,10 @@ def resolve(
     c0 = chunk * run
     c1 = wp.min(c0 + run, keys.shape[3])
     if use_bounds != 0:
-        if row < wp.min(bounds[hyp, cam, 0], bounds[hyp, cam, 4]) or row > wp.max(bounds[hyp, cam, 1], bounds[hyp, cam, 5]):
+        # the union of the current and the previous box
+        r0 = wp.min(bounds[hyp, cam, 0], bounds[hyp, cam, 4])
+        r1 = wp.max(bounds[hyp, cam, 1], bounds[hyp, cam, 5])
+        if row < r0 or row > r1:
             return
         c0 = wp.max(c0, wp.min(bounds[hyp, cam, 2], bounds[hyp, cam, 6]))
         c1 = wp.min(c1, wp.max(bounds[hyp, cam, 3], bounds[hyp, cam, 7]) + 1)

@@ -290,19 +290,15 @@ class _BoundaryScan:
         self._total = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._count = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
-        self._no_bounds = None
+        self._no_bounds = wp.zeros((1, 1, 4), dtype=wp.int32, device=dev)  # unused when scanning all
 
     def scan(self, mask4: wp.array, bounds: wp.array | None = None):
         """``bounds``: (B, C, >= 4) boxes holding all of the mask's foreground (a node
         buffer's on the CPU backend), or None to scan the whole image."""
         contour = _contour_module()
-        if bounds is None:
-            if self._no_bounds is None:
-                self._no_bounds = wp.zeros((1, 1, 4), dtype=wp.int32, device=self.device)
-            bounds, use = self._no_bounds, 0
-        else:
-            use = 1
-        wp.launch(contour.count_boundary_runs, dim=self._run_count.shape, inputs=[mask4, bounds, use],
+        use = int(bounds is not None)
+        wp.launch(contour.count_boundary_runs, dim=self._run_count.shape,
+                  inputs=[mask4, bounds if use else self._no_bounds, use],
                   outputs=[self._run_count], device=self.device)
         wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
         wp.launch(contour.finish_boundary_scan, dim=self._base.shape,
@@ -504,7 +500,8 @@ def kept_ranks(total: int, capacity: int) -> np.ndarray:
     s = max(1, -(-int(total) // int(capacity)))
     k = np.arange(-(-int(total) // s), dtype=np.int64)
     n = np.minimum(s, total - k * s)
-    pick = ((k.astype(np.uint64) * np.uint64(2654435761)) % np.uint64(2**32)) >> np.uint64(16)
+    mult = np.uint64(_contour_module().PICK_MULTIPLIER)
+    pick = ((k.astype(np.uint64) * mult) % np.uint64(2**32)) >> np.uint64(16)
     return k * s + (pick.astype(np.int64) % n)
 
 
