@@ -151,6 +151,12 @@ class TrackerConfig:
             the first frame from the current build and fitting the build to it.
         build_prior: ... agreement given up per segment group for a factor 10 % off 1
             (factors the silhouettes barely see stay near 1).
+        build_min_gain: ... with segmentation, the mean IoU a trial build must gain to be
+            taken (given masks: 1e-4). Level-set silhouettes are noisier than the build
+            makes a difference: the template's build on a lab photo, first frame, segmented
+            silhouettes agreed 0.9311 with the torso x0.97 and x1.00 alike (given masks
+            0.9811 against 0.9913), and took x0.97 (neck 15 mm off); a heavier trunk
+            (girth x1.12) gains ~0.013 per 0.06 step on segmented silhouettes.
         cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
             (``ScheduleGraph``) and replay it per frame.
         seed: random seed of the sampling step.
@@ -197,6 +203,7 @@ class TrackerConfig:
     build_iterations: int = 10
     build_rounds: int = 3
     build_prior: float = 0.001
+    build_min_gain: float = 0.002
     seed: int = 0
 
     def schedule(self) -> list:
@@ -1713,8 +1720,10 @@ class Tracker(_IcpState):
         The pose must be re-fitted: at the pose fitted with the template's build the
         template is a local optimum of its own (a heavier trunk is explained by the pose:
         torso girth x1.1 lowered that pose's IoU 0.913 -> 0.908, raised the true pose's
-        0.876 -> 0.890). The tracker switches to the reshaped model (:attr:`build`) only when
-        a trial beat the current build re-fitted the same way."""
+        0.876 -> 0.890). A trial is taken when it beats the best so far by 1e-4, on
+        ``segmented`` silhouettes by ``build_min_gain``. The tracker switches to the reshaped
+        model (:attr:`build`) only when a trial beat the current build re-fitted the same
+        way."""
         cfg = self.config
         masks = self._frame_masks(masks)
         inside = masks > 0
@@ -1734,6 +1743,7 @@ class Tracker(_IcpState):
             return M, theta
         lo, hi = cfg.build_range
         n_it = max(1, int(cfg.build_iterations))
+        gain = float(cfg.build_min_gain) if segmented else 1e-4
         # uploads the masks and sets the camera weights; a camera whose silhouette the check
         # finds implausible (corrupted) is not fitted to
         M0, th0, info = self.track_frame(M, theta, masks=masks)
@@ -1767,7 +1777,7 @@ class Tracker(_IcpState):
                         if trial == factors:
                             break
                         sc, M2, th2 = refit(trial, best[1], best[2])
-                        if sc <= best[0] + 1e-4:
+                        if sc <= best[0] + gain:
                             break
                         factors, best, moved = trial, (sc, M2, th2), True
                     if moved:

@@ -433,6 +433,12 @@ def test_subject_of_a_heavier_build_is_fitted(tmp_path):
         else:
             assert res.build == {}
     assert errs[True] < 0.75 * errs[False], errs  # measured 10.9 against 17.7 mm
+    # silhouettes taken as segmented need a clear gain per step (build_min_gain): a trunk
+    # 15 % heavier gains far more than that
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15), device="cpu")
+    M, th = tr.initial_pose(seq, None, 0)
+    tr.fit_build(seq.masks(0), M, th, segmented=True)
+    assert tr.build["girth"]["torso"] == pytest.approx(1.15, abs=0.07), tr.build
 
 
 def test_limb_lengths_start_from_joint_centres(tmp_path):
