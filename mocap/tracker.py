@@ -81,8 +81,17 @@ class TrackerConfig:
             deg), full_body 3.3 -> 3.1 mm (2.67 / 0.86 -> 1.63 / 0.82 deg); a lab photo
             background, full_body 12.1 -> 9.8 mm (8.2 / 10.0 -> 6.8 / 7.7 deg), upper_torso
             7.0 -> 5.9 mm (0.31 / 6.51 -> 0.45 / 4.93 deg); 3.0 no better.
+        segment_hist_margin: ... the level set's ``hist_margin`` when ``segment`` is None:
+            pixels this close to the contour weigh less in the region histograms. The
+            segmenter's default (8 px) guards an initial mask dilated by 10 px; the tracker
+            starts from the predicted pose, a few pixels off, and at 8 px a forearm (~12 px
+            wide) barely entered p1: its lit side went to a pastel background. Measured
+            (full_body, noisy images; README): bundled jumping jacks, 8 frames, 8 -> 2 px:
+            2.21 -> 1.77 mm, left elbow RMS 3.06 -> 1.95 deg (0 px: 1.54 mm); girth x1.12,
+            20 frames: 3.11 -> 2.41 mm; walking in front of a lab photo, 12 frames: 6.47 ->
+            6.10 mm (3 px 6.12, 0 px 6.19).
         segment: a ``SegmentConfig`` for the level set (None: its defaults with
-            ``segment_iterations``).
+            ``segment_iterations`` and ``segment_hist_margin``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
             silhouette less than this is skipped for the frame (corrupted frame).
         camera_drop: ... and so is one whose agreement fell this much more than the other
@@ -175,6 +184,7 @@ class TrackerConfig:
     segmentation_tol: float = 0.002
     segment_iterations: int = 40
     segment_refine_lambda: float = 1.0
+    segment_hist_margin: float = 2.0
     segment: object = None
     camera_min_iou: float = 0.35
     camera_drop: float = 0.08
@@ -932,7 +942,8 @@ class Tracker(_IcpState):
             if base is None:
                 # initialised from the predicted pose the contour starts a few pixels from
                 # the silhouette: far fewer steps than a cold start need
-                base = SegmentConfig(iterations=self.config.segment_iterations)
+                base = SegmentConfig(iterations=self.config.segment_iterations,
+                                     hist_margin=self.config.segment_hist_margin)
             strong = dataclasses.replace(base, shape_lambda=max(base.shape_lambda, self.config.segment_refine_lambda))
             self._segmenter = (Segmenter(base, device=self.device), Segmenter(strong, device=self.device))
         return self._segmenter

@@ -522,3 +522,19 @@ def test_background_from_frames_learns_where_the_subject_walks_through(seq_dir, 
     assert len(share) >= 2 and max(share) > 0.95, share
     err = np.abs(bgm.mean.numpy() - empty).max(axis=-1)
     assert np.median(err[learnt]) < 6.0 and np.percentile(err[later & learnt], 95) < 20.0
+
+
+def test_tracker_segmenters_take_the_tracker_histogram_margin(seq_dir):
+    """Both level-set rounds of the tracker use ``segment_hist_margin`` (the segmenter's own
+    default guards a far looser start); a given ``segment`` config is used as it is."""
+    from mocap.segment import SegmentConfig
+
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso", resolution="paper")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(segment_hist_margin=1.5), device="cpu")
+    first, refine = tr.segmenters()
+    assert first.config.hist_margin == refine.config.hist_margin == 1.5
+    assert refine.config.shape_lambda == tr.config.segment_refine_lambda
+    own = SegmentConfig(iterations=12)
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(segment=own), device="cpu")
+    assert tr.segmenters()[0].config == own and own.hist_margin == SegmentConfig().hist_margin
