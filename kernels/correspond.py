@@ -196,7 +196,8 @@ def match_partial(
     """``match_pairs`` split over the partners: one thread per (problem, camera, pair slot,
     chunk of ``chunk`` partners) finds the nearest in its chunk and merges it by an atomic
     minimum of (squared distance, index), so the pair is the one the single loop finds
-    (nearest by the same squared distance, then first). The GPU path: ``match_pairs`` gives ~8,000 threads 600-1,500 serial steps."""
+    (nearest by the same squared distance, then first). The GPU path: ``match_pairs`` gives
+    ~8,000 threads 600-1,500 serial steps."""
     b, c, p, k = wp.tid()
     ni = img_n.shape[2]
     lo = k * chunk

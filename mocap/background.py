@@ -151,9 +151,7 @@ class BackgroundModel:
             if p.shape != self.shape:
                 raise BackgroundError(f"person masks of shape {p.shape}; expected {self.shape}")
             if margin:
-                r = max(int(math.ceil(self.margin_px)), 0)
-                k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-                p = np.stack([cv2.dilate(p[c].astype(np.uint8), k) > 0 for c in range(C)])
+                p = self.grown(p)
             free = (~p).astype(np.uint8)
         self._free.assign(wp.array(free, dtype=wp.uint8, device=self.device))
         dev = self.device
@@ -167,6 +165,13 @@ class BackgroundModel:
         wp.launch(K.background_update, dim=self.shape, inputs=[img, self._free, self.max_count],
                   outputs=[self.mean, self.count], device=dev)
         self._updates += 1
+
+    def grown(self, person) -> np.ndarray:
+        """``person`` ((N, H, W), nonzero = the person) grown by ``margin_px``: the pixels
+        :meth:`update` does not learn (for some of the cameras only, e.g. one batch slot's)."""
+        r = max(int(math.ceil(self.margin_px)), 0)
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return np.stack([cv2.dilate((np.asarray(m) != 0).astype(np.uint8), k) > 0 for m in person])
 
     def add_empty(self, images) -> None:
         """Learn from images of the empty scene (no person in view)."""

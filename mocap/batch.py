@@ -193,20 +193,20 @@ class BatchTracker(_IcpState):
         if self._bg is None:
             self._bg = BackgroundModel(B * C, h, w, channels, margin_px=cfg.background_margin_px,
                                        device=self.device)
+        def learn(b, img, exclude):
+            """Slot b's cameras learn ``img`` except ``exclude``; the other slots' learn nothing."""
+            frame = np.zeros_like(images)
+            frame[b] = img
+            keep = np.ones((B, C, h, w), bool)
+            keep[b] = exclude
+            self._bg.update(frame.reshape(B * C, *images.shape[2:]), keep.reshape(B * C, h, w), margin=False)
+
         for b, empty in fresh.items():
             self._bg.reset(range(b * C, (b + 1) * C))
-            others = np.ones((B, C, h, w), bool)
-            others[b] = False  # only slot b's cameras learn
             for im in (() if empty is None else empty):
-                frame = np.zeros_like(images)
-                frame[b] = self.one._prepare_images(im)
-                self._bg.update(frame.reshape(B * C, *images.shape[2:]), others.reshape(B * C, h, w), margin=False)
+                learn(b, self.one._prepare_images(im), False)
             for img, person in (sampled.get(b) or []):
-                keep = others.copy()
-                keep[b] = person  # grown by the model's margin (the others' stay all-excluded)
-                frame = np.zeros_like(images)
-                frame[b] = img
-                self._bg.update(frame.reshape(B * C, *images.shape[2:]), keep.reshape(B * C, h, w))
+                learn(b, img, self._bg.grown(person))  # the model's margin, as a single tracker's
 
     def _learn_background(self, images, masks, used, live):
         """Learn every live slot's used cameras from the frame, away from the person (the

@@ -161,7 +161,7 @@ class TrackerConfig:
         build_prior: ... agreement given up per segment group for a factor 10 % off 1
             (factors the silhouettes barely see stay near 1).
         build_min_gain: ... with segmentation, the mean IoU a trial build must gain to be
-            taken (given masks: 1e-4). Level-set silhouettes are noisier than the build
+            taken (given masks: ``Tracker.BUILD_MIN_GAIN_MASKS``, 1e-4). Level-set silhouettes are noisier than the build
             makes a difference: the template's build on a lab photo, first frame, segmented
             silhouettes agreed 0.9311 with the torso x0.97 and x1.00 alike (given masks
             0.9811 against 0.9913), and took x0.97 (neck 15 mm off); a heavier trunk
@@ -1613,6 +1613,7 @@ class Tracker(_IcpState):
         ("length", ("l_thigh", "r_thigh", "l_shank", "r_shank")),
     )
     BUILD_STEPS = (0.06, 0.03)  # the line search's steps, coarse to fine
+    BUILD_MIN_GAIN_MASKS = 1e-4  # a step's least gain in IoU on given masks (build_min_gain: segmented)
 
     def _fit_build_first_frame(self, sequence, f0, use_masks, M, theta):
         """:meth:`fit_build` on frame ``f0``: its masks; or the silhouettes segmented from its
@@ -1731,8 +1732,8 @@ class Tracker(_IcpState):
         The pose must be re-fitted: at the pose fitted with the template's build the
         template is a local optimum of its own (a heavier trunk is explained by the pose:
         torso girth x1.1 lowered that pose's IoU 0.913 -> 0.908, raised the true pose's
-        0.876 -> 0.890). A trial is taken when it beats the best so far by 1e-4, on
-        ``segmented`` silhouettes by ``build_min_gain``. The tracker switches to the reshaped
+        0.876 -> 0.890). A trial is taken when it beats the best so far by
+        :attr:`BUILD_MIN_GAIN_MASKS`, on ``segmented`` silhouettes by ``build_min_gain``. The tracker switches to the reshaped
         model (:attr:`build`) only when a trial beat the current build re-fitted the same
         way."""
         cfg = self.config
@@ -1754,7 +1755,7 @@ class Tracker(_IcpState):
             return M, theta
         lo, hi = cfg.build_range
         n_it = max(1, int(cfg.build_iterations))
-        gain = float(cfg.build_min_gain) if segmented else 1e-4
+        gain = float(cfg.build_min_gain) if segmented else self.BUILD_MIN_GAIN_MASKS
         # uploads the masks and sets the camera weights; a camera whose silhouette the check
         # finds implausible (corrupted) is not fitted to
         M0, th0, info = self.track_frame(M, theta, masks=masks)
