@@ -107,31 +107,25 @@ def image_bins_grey(
 @wp.kernel
 def mask_to_sign(
     mask: wp.array3d(dtype=wp.uint8),  # (C, H, W) nonzero = foreground
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W) +1 inside, -1 outside
 ):
     """Binary mask as a two-valued level set; :func:`jfa_seed` then puts the zero crossing
-    half-way between a foreground and a background pixel. One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    if mask[cam, row, col] != wp.uint8(0):
-        phi[cam, row, col] = 1.0
-    else:
-        phi[cam, row, col] = -1.0
+    half-way between a foreground and a background pixel. One thread per (camera, row, run of
+    ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+        if mask[cam, row, col] != wp.uint8(0):
+            phi[cam, row, col] = 1.0
+        else:
+            phi[cam, row, col] = -1.0
 
 
-@wp.kernel
-def jfa_seed(
-    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
-    # outputs
-    seed: wp.array3d(dtype=wp.vec2),  # (C, H, W) (row, col) of the nearest zero crossing, NO_SEED if none
-):
-    """Sub-pixel zero crossing next to each contour pixel. One thread per (camera, pixel).
-
-    A pixel whose 4-neighbour lies on the other side (inside = Phi > 0) finds the crossing
-    along each axis by linear interpolation (t in [0, 1]); with crossings along both axes the
-    seed is the foot of the perpendicular on the line through the two, which is the first-order
-    closest interface point also for slanted contours."""
-    cam, row, col = wp.tid()
+@wp.func
+def jfa_seed_at(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int) -> wp.vec2:
+    """The seed of one pixel (:func:`jfa_seed`)."""
     h = phi.shape[1]
     w = phi.shape[2]
     p = phi[cam, row, col]
@@ -174,9 +168,28 @@ def jfa_seed(
     else:
         found = False
     if found:
-        seed[cam, row, col] = wp.vec2(float(row), float(col)) + off
-    else:
-        seed[cam, row, col] = wp.vec2(NO_SEED, NO_SEED)
+        return wp.vec2(float(row), float(col)) + off
+    return wp.vec2(NO_SEED, NO_SEED)
+
+
+@wp.kernel
+def jfa_seed(
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
+    # outputs
+    seed: wp.array3d(dtype=wp.vec2),  # (C, H, W) (row, col) of the nearest zero crossing, NO_SEED if none
+):
+    """Sub-pixel zero crossing next to each contour pixel. One thread per (camera, row, run
+    of ``run`` columns).
+
+    A pixel whose 4-neighbour lies on the other side (inside = Phi > 0) finds the crossing
+    along each axis by linear interpolation (t in [0, 1]); with crossings along both axes the
+    seed is the foot of the perpendicular on the line through the two, which is the first-order
+    closest interface point also for slanted contours."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+        seed[cam, row, col] = jfa_seed_at(phi, cam, row, col)
 
 
 @wp.func
@@ -245,6 +258,7 @@ def hist_accumulate(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance, pixels
     margin: float,  # weight ramps from 0 at the contour to 1 at this distance, pixels (0: all 1)
     band: float,  # background pixels farther than this from the contour are left out, pixels (0: none)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) weighted counts, zeroed by the caller
 ):
@@ -252,19 +266,21 @@ def hist_accumulate(
     currently assigned to (Phi > 0: region 0), weighted by its confidence min(|Phi| / margin, 1):
     pixels next to the contour are the ones whose side is in doubt. With ``band`` > 0 the
     background density is that of the surroundings of the contour (the pixels a moving contour
-    can reach), not of the whole image. One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    p = phi[cam, row, col]
-    region = 1
-    if p > 0.0:
-        region = 0
-    w = float(1.0)
-    if margin > 0.0:
-        w = wp.min(wp.abs(p) / margin, 1.0)
-    if region == 1 and band > 0.0 and p < -band:
-        w = 0.0
-    if w > 0.0:
-        wp.atomic_add(hist, cam, region, bin_index[cam, row, col], w)
+    can reach), not of the whole image. One thread per (camera, row, run of ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+        p = phi[cam, row, col]
+        region = 1
+        if p > 0.0:
+            region = 0
+        w = float(1.0)
+        if margin > 0.0:
+            w = wp.min(wp.abs(p) / margin, 1.0)
+        if region == 1 and band > 0.0 and p < -band:
+            w = 0.0
+        if w > 0.0:
+            wp.atomic_add(hist, cam, region, bin_index[cam, row, col], w)
 
 
 @wp.kernel
@@ -409,7 +425,7 @@ def evolve_step(
 
 
 @wp.kernel
-def nucleate_holes(
+def force_map(
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
     log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
@@ -417,39 +433,77 @@ def nucleate_holes(
     use_bg: int,
     clip: float,
     shape_lambda: float,
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    radius: int,  # nucleate_holes' window radius
+    run: int,  # columns per thread, as in evolve_step
+    # outputs
+    force: wp.array3d(dtype=wp.float32),  # (C, H, W)
+):
+    """The data part of the force (:func:`region_force`) for :func:`nucleate_holes`, at
+    the pixels it reads: a run of columns is mapped only when an inside pixel (Phi > 0) lies
+    within ``radius`` of it (elsewhere ``force`` keeps what it held; no window reads it).
+    One thread per (camera, row, run of ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    h = phi.shape[1]
+    w = phi.shape[2]
+    c0 = chunk * run
+    c1 = wp.min(c0 + run, w)
+    near = int(0)
+    for r in range(wp.max(row - radius, 0), wp.min(row + radius + 1, h)):
+        for c in range(wp.max(c0 - radius, 0), wp.min(c1 + radius, w)):
+            if phi[cam, r, c] > 0.0:
+                near = 1
+                break
+        if near != 0:
+            break
+    if near == 0:
+        return
+    for col in range(c0, c1):
+        force[cam, row, col] = region_force(log_p, bg, use_bg, prior_phi, clip, shape_lambda, cam, row, col,
+                                            bin_index[cam, row, col])
+
+
+@wp.kernel
+def nucleate_holes(
+    force: wp.array3d(dtype=wp.float32),  # (C, H, W) from force_map
     threshold: float,  # nats: open a hole where the mean force is below -threshold
     radius: int,  # the mean is over the (2 radius + 1)^2 window (inside the image)
+    run: int,  # columns per thread, as in evolve_step
     # in and out
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
 ):
     """Open holes in the foreground where the data say background: an inside pixel
     (Phi > 0) whose window's mean force (the clipped log p1/p2 plus the shape term, as in
-    :func:`evolve_step`) is below ``-threshold`` is set to Phi = -1; the re-initialisation
-    that follows makes the new zero level a contour that then evolves. Phi far inside barely
-    moves under (4.20) (H'(Phi) ~ 1 / Phi^2), so without this a gap that the initial mask
-    closed (between an arm and the trunk, between the legs) stays foreground. The window's
-    mean is the topological derivative of (4.19) for flipping it; a window of radius r
-    outweighs its curvature cost 2 pi r nu when the mean exceeds 2 nu / r in magnitude.
-    One thread per (camera, pixel); reads Phi only at its own pixel, so in place."""
-    cam, row, col = wp.tid()
-    if phi[cam, row, col] <= 0.0:
-        return
+    :func:`evolve_step`, from :func:`force_map`) is below ``-threshold`` is set to Phi = -1;
+    the re-initialisation that follows makes the new zero level a contour that then evolves.
+    Phi far inside barely moves under (4.20) (H'(Phi) ~ 1 / Phi^2), so without this a gap
+    that the initial mask closed (between an arm and the trunk, between the legs) stays
+    foreground. The window's mean is the topological derivative of (4.19) for flipping it; a
+    window of radius r outweighs its curvature cost 2 pi r nu when the mean exceeds 2 nu / r
+    in magnitude. The force is mapped once per pixel first: each window overlaps
+    (2 radius + 1)^2 others, and the force's logarithm is most of a pixel's cost. One thread
+    per (camera, row, run of ``run`` columns); reads Phi only at its own pixel, so in place."""
+    cam, row, chunk = wp.tid()
     h = phi.shape[1]
     w = phi.shape[2]
-    total = float(0.0)
-    n = float(0.0)
-    for dy in range(-radius, radius + 1):
-        r = row + dy
-        if r < 0 or r >= h:
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, w)):
+        if phi[cam, row, col] <= 0.0:
             continue
-        for dx in range(-radius, radius + 1):
-            c = col + dx
-            if c < 0 or c >= w:
+        total = float(0.0)
+        n = float(0.0)
+        for dy in range(-radius, radius + 1):
+            r = row + dy
+            if r < 0 or r >= h:
                 continue
-            total += region_force(log_p, bg, use_bg, prior_phi, clip, shape_lambda, cam, r, c, bin_index[cam, r, c])
-            n += 1.0
-    if total < -threshold * n:
-        phi[cam, row, col] = -1.0
+            for dx in range(-radius, radius + 1):
+                c = col + dx
+                if c < 0 or c >= w:
+                    continue
+                total += force[cam, r, c]
+                n += 1.0
+        if total < -threshold * n:
+            phi[cam, row, col] = -1.0
 
 
 @wp.kernel
@@ -488,46 +542,59 @@ def energy_terms(
 @wp.kernel
 def phi_to_mask(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     mask: wp.array3d(dtype=wp.uint8),  # (C, H, W) 255 where Phi > 0, else 0
 ):
-    """The silhouette: Omega_1 = {Phi > 0}. One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    if phi[cam, row, col] > 0.0:
-        mask[cam, row, col] = wp.uint8(255)
-    else:
-        mask[cam, row, col] = wp.uint8(0)
+    """The silhouette: Omega_1 = {Phi > 0}. One thread per (camera, row, run of ``run``
+    columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+        if phi[cam, row, col] > 0.0:
+            mask[cam, row, col] = wp.uint8(255)
+        else:
+            mask[cam, row, col] = wp.uint8(0)
 
 
 @wp.kernel
 def label_changes(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     labels: wp.array3d(dtype=wp.uint8),  # (C, H, W) labels of the last check, updated in place
     counts: wp.array2d(dtype=wp.int32),  # (C, 2) [changed pixels, contour pixels], zeroed by the caller
 ):
     """Stopping rule: pixels whose side changed since the last check, and the contour length
     (pixels with a 4-neighbour on the other side) to compare them with. One thread per
-    (camera, pixel)."""
-    cam, row, col = wp.tid()
+    (camera, row, run of ``run`` columns); one atomic add per count and thread."""
+    cam, row, chunk = wp.tid()
     h = phi.shape[1]
     w = phi.shape[2]
-    inside = phi[cam, row, col] > 0.0
-    lab = wp.uint8(0)
-    if inside:
-        lab = wp.uint8(1)
-    if labels[cam, row, col] != lab:
-        wp.atomic_add(counts, cam, 0, 1)
-    labels[cam, row, col] = lab
-    edge = bool(False)
-    if col + 1 < w:
-        if (phi[cam, row, col + 1] > 0.0) != inside:
-            edge = True
-    if row + 1 < h:
-        if (phi[cam, row + 1, col] > 0.0) != inside:
-            edge = True
-    if edge:
-        wp.atomic_add(counts, cam, 1, 1)
+    changed = int(0)
+    edges = int(0)
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, w)):
+        inside = phi[cam, row, col] > 0.0
+        lab = wp.uint8(0)
+        if inside:
+            lab = wp.uint8(1)
+        if labels[cam, row, col] != lab:
+            changed += 1
+        labels[cam, row, col] = lab
+        edge = bool(False)
+        if col + 1 < w:
+            if (phi[cam, row, col + 1] > 0.0) != inside:
+                edge = True
+        if row + 1 < h:
+            if (phi[cam, row + 1, col] > 0.0) != inside:
+                edge = True
+        if edge:
+            edges += 1
+    if changed > 0:
+        wp.atomic_add(counts, cam, 0, changed)
+    if edges > 0:
+        wp.atomic_add(counts, cam, 1, edges)
 
 
 # -- per-pixel background model of static cameras (mocap.background) ------------------------

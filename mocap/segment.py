@@ -308,11 +308,12 @@ class SegmentState:
         """Phi = signed distance of ``mask`` ((C, H, W) uint8, nonzero = inside); the mask is
         also the shape prior until :meth:`set_prior`. Resets the iteration counter."""
         self._check_mask(mask)
-        wp.launch(K.mask_to_sign, dim=self.shape, inputs=[mask], outputs=[self.phi], device=self.device)
+        wp.launch(K.mask_to_sign, dim=self._run_dim, inputs=[mask, self._run], outputs=[self.phi], device=self.device)
         self.reinitialise()
         wp.copy(self.prior_phi, self.phi)
-        wp.launch(K.phi_to_mask, dim=self.shape, inputs=[self.phi], outputs=[self.mask], device=self.device)
-        wp.launch(K.label_changes, dim=self.shape, inputs=[self.phi], outputs=[self._labels, self.counts],
+        wp.launch(K.phi_to_mask, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self.mask],
+                  device=self.device)
+        wp.launch(K.label_changes, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self._labels, self.counts],
                   device=self.device)
         self.energy.zero_()
         self.iteration = 0
@@ -333,7 +334,8 @@ class SegmentState:
     def set_prior(self, mask: wp.array):
         """Shape prior of the shape term: the signed distance of ``mask`` ((C, H, W) uint8)."""
         self._check_mask(mask)
-        wp.launch(K.mask_to_sign, dim=self.shape, inputs=[mask], outputs=[self.prior_phi], device=self.device)
+        wp.launch(K.mask_to_sign, dim=self._run_dim, inputs=[mask, self._run], outputs=[self.prior_phi],
+                  device=self.device)
         self._signed_distance(self.prior_phi)
 
     def _check_mask(self, mask):
@@ -343,7 +345,7 @@ class SegmentState:
     # -- stages --------------------------------------------------------------------------
     def _signed_distance(self, phi: wp.array):
         C, H, W = self.shape
-        wp.launch(K.jfa_seed, dim=self.shape, inputs=[phi], outputs=[self._seed[0]], device=self.device)
+        wp.launch(K.jfa_seed, dim=self._run_dim, inputs=[phi, self._run], outputs=[self._seed[0]], device=self.device)
         if self.distance == "edt":
             self._signed_distance_host(phi)
             return
@@ -426,9 +428,13 @@ class SegmentState:
         cfg = self.config
         if cfg.hole_threshold <= 0.0:
             return
-        wp.launch(K.nucleate_holes, dim=self.shape,
+        # the force map reuses the evolution's scratch Phi (free between steps)
+        wp.launch(K.force_map, dim=self._run_dim,
                   inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.clip,
-                          cfg.shape_lambda, cfg.hole_threshold, int(cfg.hole_radius)],
+                          cfg.shape_lambda, self.phi, int(cfg.hole_radius), self._run], outputs=[self._phi_tmp],
+                  device=self.device)
+        wp.launch(K.nucleate_holes, dim=self._run_dim,
+                  inputs=[self._phi_tmp, cfg.hole_threshold, int(cfg.hole_radius), self._run],
                   outputs=[self.phi], device=self.device)
 
     def update_histograms(self):
@@ -438,8 +444,8 @@ class SegmentState:
         h_cur, h_other = self._hist
         h_cur.zero_()
         cfg = self.config
-        wp.launch(K.hist_accumulate, dim=self.shape,
-                  inputs=[self.bin_index, self.phi, cfg.hist_margin, cfg.bg_band], outputs=[h_cur],
+        wp.launch(K.hist_accumulate, dim=self._run_dim,
+                  inputs=[self.bin_index, self.phi, cfg.hist_margin, cfg.bg_band, self._run], outputs=[h_cur],
                   device=self.device)
         if self._taps is not None:
             radius = (self._taps.shape[0] - 1) // 2
@@ -499,13 +505,14 @@ class SegmentState:
             # keep Phi in the same buffer across calls so captured graphs and later calls agree
             wp.copy(self._phi_tmp, self.phi)
             self.phi, self._phi_tmp = self._phi_tmp, self.phi
-        wp.launch(K.phi_to_mask, dim=self.shape, inputs=[self.phi], outputs=[self.mask], device=self.device)
+        wp.launch(K.phi_to_mask, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self.mask],
+                  device=self.device)
 
     def check_launch(self):
         """Count the pixels that changed side since the last check, and the contour length,
         into :attr:`counts` (device only)."""
         self.counts.zero_()
-        wp.launch(K.label_changes, dim=self.shape, inputs=[self.phi], outputs=[self._labels, self.counts],
+        wp.launch(K.label_changes, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self._labels, self.counts],
                   device=self.device)
 
 

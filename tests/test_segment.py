@@ -298,11 +298,17 @@ def test_nucleate_holes_matches_numpy(device, rng):
         opened = (phi > 0) & (ref < 0)
         assert 0 < opened.sum() < (phi > 0).sum()  # the case opens some holes, not all
         out = wp.array(phi, device=device)
-        wp.launch(K.nucleate_holes, dim=(C, H, W),
+        # pixels the map skips keep garbage that no window may read
+        force = wp.array(np.full((C, H, W), np.nan, np.float32), device=device)
+        run = 8  # a run of columns per thread that does not divide W = 31
+        dim = (C, H, (W + run - 1) // run)
+        wp.launch(K.force_map, dim=dim,
                   inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
                           wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, clip, lam,
-                          threshold, radius],
-                  outputs=[out], device=device)
+                          out, radius, run],
+                  outputs=[force], device=device)
+        assert np.isnan(force.numpy()).any()  # some run was far from every inside pixel
+        wp.launch(K.nucleate_holes, dim=dim, inputs=[force, threshold, radius, run], outputs=[out], device=device)
         np.testing.assert_array_equal(out.numpy(), ref.astype(np.float32))
 
 
