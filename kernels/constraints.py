@@ -255,10 +255,20 @@ def normal_equations_sparse(
     and skipping zero entries: a correspondence's row is non-zero only for the root and the
     joints of its chain (about half the columns), and the rows of rejected or absent pairs
     are all zero. For the CPU backend, where threads run one after another and the dense kernel's
-    per-(i, j) loops over all rows cost ~4x more; CUDA keeps the parallel kernel."""
+    per-(i, j) loops over all rows cost ~4x more; CUDA keeps the parallel kernel.
+
+    A row is skipped at once when its root-translation entries are zero: every column of a
+    correspondence's row r is row r of W [n]x applied to some vector (:func:`chain_rows`),
+    and its translation entries are that row itself, so they vanish only when the whole row
+    does (a rejected or absent pair). The sums are the same, bit for bit (summing the rows
+    three at a time, one read-modify-write of H per correspondence, was 1.5-1.8x faster but
+    changed float32 rounding enough to flip the build fit's greedy search on a test subject:
+    arms x1.06 long instead of x1.00)."""
     b = wp.tid()
     n = A.shape[2]
     for r in range(A.shape[1]):
+        if A[b, r, 3] == 0.0 and A[b, r, 4] == 0.0 and A[b, r, 5] == 0.0:
+            continue
         rr = rhs[b, r]
         for i in range(n):
             ai = A[b, r, i]
