@@ -74,6 +74,14 @@ class TrackerConfig:
         segmentation_tol: ... stopped early once no camera's silhouette changes by more
             than this share (1 - IoU of two consecutive segmentations).
         segment_iterations: level-set iterations per segmentation when ``segment`` is None.
+            Each round starts from the model projected at the round's pose, which is close
+            (the prediction, then the fitted pose); further iterations drift into background
+            of the person's colours more than they correct the model. Measured (2026-12-18,
+            segmentation, noisy renders, mean joint error), 40 -> 15: bundled jumping jacks
+            upper_torso 8 frames 2.84 -> 2.05 mm; full_body walking in front of a lab photo
+            6.10 -> 4.71 mm (left elbow RMS 6.47 -> 3.63 deg); walking, girth 1.1, limbs
+            1.05, 5.44 -> 4.86 mm; jumping jacks, girth 1.12, 2.67 -> 2.83 mm (elbow RMS
+            0.97 / 1.33 -> 1.12 / 1.53 deg), within the run-to-run spread of ~0.3 mm.
         segment_refine_lambda: shape-term weight of the later segmentation rounds, whose
             prior (the fitted pose) is close: it keeps low-contrast parts. Measured (level
             set from the images, jumping jacks, 2026-12-15), 0.3 -> 1.0: noise background and
@@ -182,7 +190,7 @@ class TrackerConfig:
     tol: float = 2e-4
     segmentation_rounds: int = 3
     segmentation_tol: float = 0.002
-    segment_iterations: int = 40
+    segment_iterations: int = 15
     segment_refine_lambda: float = 1.0
     segment_hist_margin: float = 2.0
     segment: object = None
