@@ -143,15 +143,13 @@ def chain_rows(
     rhs: wp.array2d(dtype=wp.float32),  # (B, 3 * C * NP) -(X x n - m)
     n_used: wp.array(dtype=wp.int32),  # (B,) correspondences used (accumulated)
 ):
-    """Three constraint rows per correspondence. One thread per (problem, camera, pair)."""
+    """Three constraint rows per correspondence. One thread per (problem, camera, pair).
+    ``A`` and ``rhs`` must be zeroed by the caller (one memset: a thread zeroing its own
+    3 x n entries wrote 312-byte strided blocks, the kernel's largest cost on CUDA); the rows
+    of a rejected or absent pair stay zero."""
     b, c, p = wp.tid()
     n_pairs = pair_rim.shape[2]
-    n_dofs = A.shape[2]
     row = (c * n_pairs + p) * 3
-    for r in range(3):
-        rhs[b, row + r] = 0.0
-        for d in range(n_dofs):
-            A[b, row + r, d] = 0.0
     j = pair_rim[b, c, p]
     if j < 0:
         return

@@ -182,6 +182,8 @@ class ChainSolver:
         self.hist.zero_()
         self.n_used.zero_()
         self.H.zero_()
+        self.A.zero_()  # chain_rows writes only the rows of used pairs
+        self.rhs.zero_()
         self.match(cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t)
         wp.launch(kk.pair_thresholds, dim=(B, C),
                   inputs=[self.hist, float(o.k_median), float(o.floor_px)],
