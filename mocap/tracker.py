@@ -69,7 +69,13 @@ class TrackerConfig:
         rim_capacity: rim points per camera.
         solver: options of the linear step (outlier threshold, damping, prior).
         tol: stop the ICP of a frame once every update is below this (rad / m); checked on
-            the CPU device only, CUDA runs the fixed count (graph-capturable).
+            the CPU device only, CUDA runs the fixed count (graph-capturable). The updates
+            of a converged frame do not vanish: pairs change between iterations, and the
+            largest component keeps jittering at 1e-3 to 1e-2. Measured (2026-12-18, bundled
+            jumping jacks, CPU), 2e-4 -> 2e-3: upper_torso given masks 40 -> 21-36 iterations
+            a frame, 1.15 -> 1.16 mm (elbow RMS 0.10 / 0.60 -> 0.13 / 0.63 deg); with
+            segmentation 60-80 -> 18-44, 2.05 -> 2.07 mm; full_body unchanged (it never
+            stops: more joints, more jitter); 4e-3 cost 0.1 mm.
         segmentation_rounds: most alternations of segmentation and ICP (Fig. 24) when no masks.
         segmentation_tol: ... stopped early once no camera's silhouette changes by more
             than this share (1 - IoU of two consecutive segmentations).
@@ -187,7 +193,7 @@ class TrackerConfig:
     image_capacity: int = 600
     rim_capacity: int = 1500
     solver: SolverOptions = field(default_factory=SolverOptions)
-    tol: float = 2e-4
+    tol: float = 2e-3
     segmentation_rounds: int = 3
     segmentation_tol: float = 0.002
     segment_iterations: int = 15
