@@ -71,7 +71,9 @@ def _track_case(devices, seq_dir, model_name, use_masks, rows, label, n_frames):
             "size": {"cameras": len(seq.cameras), "width": 656, "height": 490, "frames": len(frames),
                      "iterations": tr.config.iterations, "dofs": model.n_dofs},
             "median_ms": float(np.median(secs) * 1000), "min_ms": float(secs.min() * 1000),
-            "repeats": len(frames), "fps": len(frames) / dt,
+            # fps: wall clock of Tracker.track (the start, the first frame's build fit and the
+            # background sampling included); fps_frames: frames over their track_frame time
+            "repeats": len(frames), "fps": len(frames) / dt, "fps_frames": len(frames) / float(secs.sum()),
             "camera_frames_per_s": len(frames) * len(seq.cameras) / dt, **_accuracy(res, seq),
             "reference_ms": 500.0, "note": "paper: 2 frames/s, 21 DOF, 4 cameras (2005)",
         })
