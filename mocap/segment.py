@@ -308,13 +308,12 @@ class SegmentState:
         """Phi = signed distance of ``mask`` ((C, H, W) uint8, nonzero = inside); the mask is
         also the shape prior until :meth:`set_prior`. Resets the iteration counter."""
         self._check_mask(mask)
-        wp.launch(K.mask_to_sign, dim=self._run_dim, inputs=[mask, self._run], outputs=[self.phi], device=self.device)
+        wp.launch(K.mask_to_sign, dim=self._run_dim, inputs=[mask, self._run], outputs=[self.phi],
+                  device=self.device)
         self.reinitialise()
         wp.copy(self.prior_phi, self.phi)
-        wp.launch(K.phi_to_mask, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self.mask],
-                  device=self.device)
-        wp.launch(K.label_changes, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self._labels, self.counts],
-                  device=self.device)
+        self._write_mask()
+        self.check_launch()  # the labels the first check compares with
         self.energy.zero_()
         self.iteration = 0
 
@@ -345,7 +344,8 @@ class SegmentState:
     # -- stages --------------------------------------------------------------------------
     def _signed_distance(self, phi: wp.array):
         C, H, W = self.shape
-        wp.launch(K.jfa_seed, dim=self._run_dim, inputs=[phi, self._run], outputs=[self._seed[0]], device=self.device)
+        wp.launch(K.jfa_seed, dim=self._run_dim, inputs=[phi, self._run], outputs=[self._seed[0]],
+                  device=self.device)
         if self.distance == "edt":
             self._signed_distance_host(phi)
             return
@@ -505,6 +505,9 @@ class SegmentState:
             # keep Phi in the same buffer across calls so captured graphs and later calls agree
             wp.copy(self._phi_tmp, self.phi)
             self.phi, self._phi_tmp = self._phi_tmp, self.phi
+        self._write_mask()
+
+    def _write_mask(self):
         wp.launch(K.phi_to_mask, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self.mask],
                   device=self.device)
 
@@ -512,8 +515,8 @@ class SegmentState:
         """Count the pixels that changed side since the last check, and the contour length,
         into :attr:`counts` (device only)."""
         self.counts.zero_()
-        wp.launch(K.label_changes, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self._labels, self.counts],
-                  device=self.device)
+        wp.launch(K.label_changes, dim=self._run_dim, inputs=[self.phi, self._run],
+                  outputs=[self._labels, self.counts], device=self.device)
 
 
 class Segmenter:

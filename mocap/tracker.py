@@ -175,8 +175,9 @@ class TrackerConfig:
         build_prior: ... agreement given up per segment group for a factor 10 % off 1
             (factors the silhouettes barely see stay near 1).
         build_min_gain: ... with segmentation, the mean IoU a trial build must gain to be
-            taken (given masks: ``Tracker.BUILD_MIN_GAIN_MASKS``, 1e-4). Level-set silhouettes are noisier than the build
-            makes a difference: the template's build on a lab photo, first frame, segmented
+            taken (given masks: ``Tracker.BUILD_MIN_GAIN_MASKS``, 1e-4). Level-set
+            silhouettes are noisier than the build makes a difference: the template's
+            build on a lab photo, first frame, segmented
             silhouettes agreed 0.9311 with the torso x0.97 and x1.00 alike (given masks
             0.9811 against 0.9913), and took x0.97 (neck 15 mm off); a heavier trunk
             (girth x1.12) gains ~0.013 per 0.06 step on segmented silhouettes.
@@ -1747,9 +1748,9 @@ class Tracker(_IcpState):
         template is a local optimum of its own (a heavier trunk is explained by the pose:
         torso girth x1.1 lowered that pose's IoU 0.913 -> 0.908, raised the true pose's
         0.876 -> 0.890). A trial is taken when it beats the best so far by
-        :attr:`BUILD_MIN_GAIN_MASKS`, on ``segmented`` silhouettes by ``build_min_gain``. The tracker switches to the reshaped
-        model (:attr:`build`) only when a trial beat the current build re-fitted the same
-        way."""
+        :attr:`BUILD_MIN_GAIN_MASKS`, on ``segmented`` silhouettes by ``build_min_gain``.
+        The tracker switches to the reshaped model (:attr:`build`) only when a trial beat
+        the current build re-fitted the same way."""
         cfg = self.config
         masks = self._frame_masks(masks)
         inside = masks > 0
