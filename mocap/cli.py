@@ -336,7 +336,6 @@ def render(
     silhouettes it was fitted to (green: given masks, or the segmentation that 'mocap track'
     saved), and angle plots."""
     from . import open_sequence
-    from .model import load_model
     from .tracker import TrackResult
     from .viz import overlay_contact_sheet, overlay_images, plot_angles
 
@@ -344,7 +343,7 @@ def render(
     try:
         res = TrackResult.load(out)
         s = open_sequence(seq, cameras=res.camera_names)
-        model = load_model(res.model_name)
+        model = res.subject_model()
     except (ValueError, OSError, KeyError) as exc:
         _fail(str(exc))
     sil = out / "silhouettes" if (out / "silhouettes").is_dir() else None

@@ -308,6 +308,24 @@ class TrackResult:
                    body_scale=float(z["body_scale"]) if "body_scale" in z.files else 1.0,
                    build=json.loads(str(z["build"])) if "build" in z.files else {})
 
+    def subject_model(self, template=None):
+        """The body model that was tracked: ``template`` (default: the built-in model named
+        ``model_name``) scaled by ``body_scale`` and reshaped by ``build``, as the tracker
+        made it. The template alone is the wrong shape for a subject whose build was
+        fitted (overlays drawn with it show a slimmer or shorter body than was tracked)."""
+        if self.model is not None and template is None:
+            return self.model
+        from .model import load_model
+        from .model.ik import reshape_model, scale_model
+
+        model = template if template is not None else load_model(self.model_name)
+        if abs(self.body_scale - 1.0) > 1e-9:
+            model = scale_model(model, self.body_scale)
+        if self.build and (self.build.get("length") or self.build.get("girth")):
+            model = reshape_model(model, lengths=self.build.get("length") or None,
+                                  girth=self.build.get("girth") or None)
+        return model
+
     def joints(self) -> dict:
         """Joint centres as ``{name: (F, 3)}``."""
         return {n: self.centres[:, i] for i, n in enumerate(self.centre_names)}

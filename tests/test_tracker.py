@@ -425,7 +425,12 @@ def test_subject_of_a_heavier_build_is_fitted(tmp_path):
             for sg in ("torso", "l_forearm", "l_shank"):
                 assert res.build["length"][sg] == pytest.approx(1.0, abs=0.04), res.build
             assert json.loads((tmp_path / "oTrue" / "summary.json").read_text())["build"] == res.build
-            assert TrackResult.load(tmp_path / "oTrue").build == res.build
+            back = TrackResult.load(tmp_path / "oTrue")
+            assert back.build == res.build
+            # the loaded result rebuilds the model that was tracked (overlays, exports)
+            sub = back.subject_model()
+            assert np.abs(sub.rest_vertices - res.model.rest_vertices).max() < 1e-5
+            assert np.abs(pose(sub, back.M[0], back.theta[0]).centres - back.centres[0]).max() < 1e-4
             # the next sequence starts from the template again, and its template-built
             # subject keeps it (or nearly)
             res_t = tr.track(mocap.open_sequence(seq_dir_template(tmp_path), use_masks=True))
