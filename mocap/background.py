@@ -173,6 +173,32 @@ class BackgroundModel:
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         return np.stack([cv2.dilate((np.asarray(m) != 0).astype(np.uint8), k) > 0 for m in person])
 
+    def foreground(self, images, *, k: float = 4.0, min_diff: float = 25.0,
+                   shadow: tuple = (0.45, 0.95), shadow_chroma: float = 0.1) -> np.ndarray:
+        """(C, H, W) bool, on the host: the learnt pixels of ``images`` that are clearly not
+        their background, i.e. whose colour is more than ``k`` camera-noise sigmas and
+        ``min_diff`` grey levels (the largest channel difference) from it, and that are not
+        a shadow cast on it. A shadow darkens the background without changing its hue:
+        its colour is ``a B`` with ``a`` in ``shadow`` and a chromatic distortion
+        ``|I - a B| / |a B|`` below ``shadow_chroma`` (the brightness-distortion test of
+        classic background subtraction; RGB only). Pixels not learnt are False (unknown)."""
+        img = np.asarray(images)
+        C, H, W = self.shape
+        want = (C, H, W, 3) if self.channels == 3 else (C, H, W)
+        if img.shape != want:
+            raise BackgroundError(f"images of shape {img.shape}; this background model holds {want}")
+        I = img.reshape(C, H, W, self.channels).astype(np.float32)
+        B = self.mean.numpy()
+        sig = self.sigma_device.numpy().astype(np.float32)[:, None, None]
+        diff = np.abs(I - B).max(axis=-1)
+        fg = (self.count.numpy() >= self.min_count) & (diff > np.maximum(k * sig, min_diff))
+        if self.channels == 3:
+            bb = np.maximum((B * B).sum(-1), 1.0)
+            a = (I * B).sum(-1) / bb
+            chroma = np.linalg.norm(I - a[..., None] * B, axis=-1) / np.sqrt(np.maximum(a * a * bb, 1.0))
+            fg &= ~((a >= shadow[0]) & (a <= shadow[1]) & (chroma < shadow_chroma))
+        return fg
+
     def add_empty(self, images) -> None:
         """Learn from images of the empty scene (no person in view)."""
         self.update(images, None)

@@ -139,6 +139,60 @@ def test_the_person_is_never_learnt(rng):
     assert np.median(terms[ok, 0] - worse[ok, 0]) > 20.0
 
 
+def test_foreground_finds_the_person_but_not_a_shadow(rng):
+    truth, image = _camouflage_scene(rng)
+    C, H, W = truth.shape
+    model = BackgroundModel(C, H, W)
+    empty = [image(with_person=False) for _ in range(4)]
+    for e in empty:
+        model.add_empty(e)
+    img = image()
+    # a shadow: the background darkened to 70 % beside the person, same hue
+    shadow = np.zeros((C, H, W), bool)
+    shadow[:, 60:75, 5:30] = True
+    dark = img.copy()
+    dark[shadow] = np.clip(np.asarray(empty[-1], np.float32)[shadow] * 0.7, 0, 255).astype(np.uint8)
+    fg = model.foreground(dark)
+    assert fg.shape == (C, H, W) and fg.dtype == bool
+    # the person wears one of the background's two colours: where the background behind
+    # is the other one, the person is foreground; where it is the same, nothing tells
+    other = np.linalg.norm(model.mean.numpy() - [200.0, 190.0, 60.0], axis=-1) < 60.0
+    inner = ndimage.binary_erosion(truth, structure=np.ones((1, 3, 3), bool))
+    assert fg[inner & other].mean() > 0.95
+    assert fg[~truth & ~shadow].mean() < 0.01
+    assert fg[shadow].mean() < 0.1
+    # nothing learnt: nothing is known to be foreground
+    fresh = BackgroundModel(C, H, W)
+    assert not fresh.foreground(img).any()
+    with pytest.raises(BackgroundError, match="shape"):
+        model.foreground(img[:, :-1])
+
+
+def test_model_silhouette_grows_into_connected_foreground():
+    from mocap.tracker import TrackerError, grow_into_foreground
+
+    H, W = 120, 160
+    yy, xx = np.mgrid[:H, :W]
+    body = ((yy - 60) / 40.0) ** 2 + ((xx - 60) / 15.0) ** 2 < 1  # the model's silhouette
+    arm = (np.abs(yy - 40) < 4) & (xx >= 70) & (xx < 110)  # a raised arm the model missed
+    far = (np.abs(yy - 100) < 6) & (np.abs(xx - 140) < 6)  # a bystander, away from the model
+    fg = np.stack([arm | far | body, far])
+    fg[0, 10, 10] = True  # speckle
+    init = np.stack([body, body]).astype(np.uint8) * 255
+    out = grow_into_foreground(init, fg, radius=60)
+    assert out.dtype == np.uint8 and set(np.unique(out)) <= {0, 255}
+    inner_arm = ndimage.binary_erosion(arm, structure=np.ones((3, 3), bool))
+    assert np.all(out[0][inner_arm | body] == 255) and out[0][arm].mean() > 0.95 * 255
+    assert not out[0][far].any() and out[0, 10, 10] == 0
+    np.testing.assert_array_equal(out[1], init[1])  # nothing connected: the model alone
+    # a radius shorter than the arm keeps only its part near the model
+    short = grow_into_foreground(init, fg, radius=15)
+    assert short[0][inner_arm & (xx < 80)].all() and not short[0][arm & (xx > 95)].any()
+    np.testing.assert_array_equal(grow_into_foreground(init, fg, radius=0), init)
+    with pytest.raises(TrackerError, match="shape"):
+        grow_into_foreground(init, fg[:, :-1], radius=10)
+
+
 def test_grey_images_and_bad_inputs(rng):
     truth, image = _camouflage_scene(rng)
     C, H, W = truth.shape
