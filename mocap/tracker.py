@@ -21,6 +21,7 @@ The loop state lives in Warp arrays; the host reads the pose once per ICP round.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 import warnings
@@ -88,13 +89,23 @@ class TrackerConfig:
             6.10 -> 4.71 mm (left elbow RMS 6.47 -> 3.63 deg); walking, girth 1.1, limbs
             1.05, 5.44 -> 4.86 mm; jumping jacks, girth 1.12, 2.67 -> 2.83 mm (elbow RMS
             0.97 / 1.33 -> 1.12 / 1.53 deg), within the run-to-run spread of ~0.3 mm.
-        segment_refine_lambda: shape-term weight of the later segmentation rounds, whose
-            prior (the fitted pose) is close: it keeps low-contrast parts. Measured (level
-            set from the images, jumping jacks, 2026-12-15), 0.3 -> 1.0: noise background and
-            pixel noise, upper_torso 4.9 -> 3.9 mm (elbow RMS 1.16 / 0.70 -> 0.86 / 0.58
-            deg), full_body 3.3 -> 3.1 mm (2.67 / 0.86 -> 1.63 / 0.82 deg); a lab photo
-            background, full_body 12.1 -> 9.8 mm (8.2 / 10.0 -> 6.8 / 7.7 deg), upper_torso
-            7.0 -> 5.9 mm (0.31 / 6.51 -> 0.45 / 4.93 deg); 3.0 no better.
+        segment_refine_lambda: shape-term weight of the later segmentation rounds (the
+            first round's is the segmenter's, 0.05). At 1.0 (the default until 2026-12-18)
+            the pull reaches the data term's clip 4 px from the model's contour: those
+            rounds returned the model's own silhouette, and ICP fitted the model to
+            itself. On the Pose2Sim footage the legs, lost against the black walkway,
+            were never found again: by frame 10 of 30 the model stood on its head (ankles
+            at 1.1-1.5 m, neck 0.6 m), with a model/silhouette agreement of 0.93 (the
+            silhouettes followed the model). Measured 2026-12-18 (CPU; Pose2Sim, 30
+            frames, frames with the neck 0.3 m above the pelvis / a foot below 0.2 m):
+            `mocap track`, 1.0: 8 / 8 of 30; 0.05: 30 / 15 (the feet 0.37-0.43 m up
+            from frame 16, legs bent under a trunk that the build fit made x1.09 long);
+            from a given start pose at the template's size, 1.0: 7 / 7 of 12; 0.05:
+            30 / 30 of 30 (the arms followed, too). The price on synthetic renders (level set,
+            full_body): bundled noisy jumping jacks, 8 frames, 1.49 -> 2.03 mm (elbow
+            RMS 1.67 / 0.39 -> 2.25 / 0.63 deg); walking with arm swing in front of a lab
+            photo, 12 frames, 4.71 -> 6.20 mm (3.63 / 3.39 -> 4.53 / 4.01 deg). 0.3 lay
+            between (1.80 and 5.80 mm) and still lost the Pose2Sim legs in one run of two.
         segment_hist_margin: ... the level set's ``hist_margin`` when ``segment`` is None:
             pixels this close to the contour weigh less in the region histograms. The
             segmenter's default (8 px) guards an initial mask dilated by 10 px; the tracker
@@ -154,6 +165,27 @@ class TrackerConfig:
             model no longer stays behind the walking subject; README, real footage); a
             subject who stays in place leaves the pixels next to them unlearnt (synthetic
             jumping jacks in front of a lab photo: the same errors with and without it).
+        segment_grow_px: where a background model is known (``background_model``), the
+            level set starts from (and is pulled towards) the model's silhouette grown by
+            the pixels that are clearly not background (:meth:`BackgroundModel.foreground`)
+            within this many pixels of it and connected to it (0: the model's silhouette
+            alone). A limb the prediction lost (an arm raised quickly) is then inside the
+            initial mask; from the model's silhouette alone the contour moves ~10 pixels a
+            round and never reaches it (Pose2Sim footage, the raised arm of frames 19-29).
+            Measured 2026-12-18: where the background behind the person is learnt, the
+            raised arms of the Pose2Sim footage are outlined (frame 29, cam_03 and cam_04);
+            a subject who stays in place leaves nothing learnt next to them and nothing
+            changes (walking with arm swing in front of a lab photo: the same 6.20 mm with
+            and without it; bundled jumping jacks 1.44 -> 1.49 mm with the 1.0 shape pull).
+        max_joint_speed: a frame whose fit moves any joint centre faster than this (m/s,
+            from the last frame fitted within it, at the sequence's fps) is implausible: it is
+            fitted again from the previous frame's pose (no velocity), and if that moves as
+            fast the previous pose is held (``TrackResult.diagnostics["gated"]``). 0: off.
+            A fast wrist or foot (throws, kicks) reaches ~20 m/s; the level set's failures
+            on real footage jump farther (Pose2Sim, 60 fps: an ankle 0.8 m up in one frame,
+            48 m/s, after which the model stood on its head).
+        max_body_speed: ... the same for the median of the centres' speeds (the whole body
+            moving: sprinting is ~10 m/s).
         fit_scale: starting from joint centres (ground truth, ``--init-joints``, another
             system's output), also fit the subject's uniform body scale to the bone lengths
             between them and track the model scaled by it, so subjects taller or shorter
@@ -198,7 +230,7 @@ class TrackerConfig:
     segmentation_rounds: int = 3
     segmentation_tol: float = 0.002
     segment_iterations: int = 15
-    segment_refine_lambda: float = 1.0
+    segment_refine_lambda: float = 0.05
     segment_hist_margin: float = 2.0
     segment: object = None
     camera_min_iou: float = 0.35
@@ -219,6 +251,9 @@ class TrackerConfig:
     background_learn: bool = False
     background_margin_px: float = 15.0
     background_from_frames: bool = True
+    segment_grow_px: float = 60.0
+    max_joint_speed: float = 25.0
+    max_body_speed: float = 12.0
     cuda_graph: bool = True
     fit_scale: bool = True
     scale_tolerance: float = 0.01
@@ -256,7 +291,8 @@ class TrackResult:
             a partial model the share of the model silhouette inside the image's), pairs (F, C), cameras_used (F, C),
             prediction_iou (F, C) the same for the predicted pose (camera plausibility),
             iterations (F,), step (F,) last update size, sampled (F,) bool, failed (F,)
-            bool, seconds (F,).
+            bool, gated (F,) bool (the fit moved implausibly fast and the previous pose was
+            held, ``TrackerConfig.max_joint_speed``), seconds (F,).
         camera_names: names of the C cameras.
         model: the ``BodyModel`` tracked (not saved; needed for ``motion.bvh``).
         body_scale: the uniform scale of the template fitted to the subject (``fit_scale``).
@@ -343,6 +379,7 @@ class TrackResult:
             "mean_iou": float(np.nanmean(d["iou"])) if len(self.frames) else None,
             "frames_sampled": [int(f) for f, s in zip(self.frames, d["sampled"]) if s],
             "frames_failed": [int(f) for f, s in zip(self.frames, d["failed"]) if s],
+            "frames_gated": [int(f) for f, s in zip(self.frames, d.get("gated", [])) if s],
             "frames_with_skipped_cameras": [
                 int(f) for f, u in zip(self.frames, d["cameras_used"]) if not np.all(u)
             ],
@@ -411,6 +448,31 @@ def spread_frames(sequence, n_samples: int = 25) -> list[int]:
     """Indices of up to ``n_samples`` frames spread evenly over the sequence."""
     return [int(i) for i in np.unique(np.linspace(0, sequence.n_frames - 1,
                                                   min(n_samples, sequence.n_frames)).astype(int))]
+
+
+def grow_into_foreground(init, foreground, radius: float) -> np.ndarray:
+    """``init`` ((C, H, W), nonzero inside: the model's silhouettes) grown by the pixels of
+    ``foreground`` ((C, H, W) bool) within ``radius`` pixels of it and connected to it
+    (8-connected, after removing single-pixel speckle from ``foreground``); (C, H, W) uint8,
+    255 inside. Foreground away from the model (a bystander, a moved chair) stays out."""
+    init = np.asarray(init)
+    fg = np.asarray(foreground, bool)
+    if fg.shape != init.shape:
+        raise TrackerError(f"foreground of shape {fg.shape} for silhouettes of shape {init.shape}")
+    k3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+    out = np.where(init > 0, 255, 0).astype(np.uint8)
+    for c in range(init.shape[0]):
+        model = init[c] > 0
+        if not model.any() or radius <= 0:
+            continue
+        f = cv2.morphologyEx(fg[c].astype(np.uint8), cv2.MORPH_OPEN, k3) > 0
+        near = cv2.distanceTransform((~model).astype(np.uint8), cv2.DIST_L2, 3) <= float(radius)
+        n, lab = cv2.connectedComponents(((f & near) | model).astype(np.uint8), connectivity=8)
+        keep = np.zeros(n, bool)
+        keep[np.unique(lab[model])] = True
+        keep[0] = False
+        out[c][keep[lab]] = 255
+    return out
 
 
 def median_background(sequence, n_samples: int = 25) -> np.ndarray:
@@ -885,9 +947,16 @@ class Tracker(_IcpState):
         shape pull so that low-contrast parts (dark clothes on a dark floor) are kept."""
         self._pose_and_render()
         init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
+        if self.background is not None and self.config.segment_grow_px > 0:
+            init = self._grown_init(images, init)
         res = self.segmenters()[1 if refine else 0].segment(images, init, prior_masks=init,
                                                             background=self.background)
         return res.masks
+
+    def _grown_init(self, images, init):
+        """``init`` (C, H, W) uint8, the model's silhouettes, grown into what the background
+        model finds clearly not background in ``images`` (:func:`grow_into_foreground`)."""
+        return grow_into_foreground(init, self.background.foreground(images), self.config.segment_grow_px)
 
     def background_model(self, empty_images):
         """A :class:`mocap.background.BackgroundModel` at the tracking resolution, learnt
@@ -1263,6 +1332,26 @@ class Tracker(_IcpState):
         return bool(cfg.sampling and len(self.cameras) >= 2
                     and (mean_iou < cfg.sampling_iou or mean_iou < recent - cfg.sampling_drop))
 
+    def _too_fast(self, model, info, M, theta, trusted, frame, fps) -> bool:
+        """Whether the fit (``M``, ``theta``; ``info`` from :meth:`track_frame`) of
+        ``frame`` moved from the last trusted fit (``trusted`` = (frame, centres)) faster
+        than the config's ``max_joint_speed`` (any centre) or ``max_body_speed`` (their
+        median). Held frames are not trusted: the time since the last fit that was grows,
+        so a subject who moved on while poses were held is caught up with."""
+        from .model import pose as pose_numpy
+
+        cfg = self.config
+        if cfg.max_joint_speed <= 0 and cfg.max_body_speed <= 0:
+            return False
+        c = info.get("centres")
+        c = pose_numpy(model, M, theta).centres if c is None else np.asarray(c)
+        dt = max(abs(int(frame) - int(trusted[0])), 1) / fps
+        speed = np.linalg.norm(c - trusted[1], axis=-1) / dt
+        if not np.all(np.isfinite(speed)):
+            return True
+        return bool((cfg.max_joint_speed > 0 and speed.max() > cfg.max_joint_speed)
+                    or (cfg.max_body_speed > 0 and np.median(speed) > cfg.max_body_speed))
+
     def _remember(self, iou_pred, iou, used, theta):
         """Record a tracked frame in :attr:`history` (frames with every camera plausible
         only feed the camera check and the sampling trigger)."""
@@ -1310,6 +1399,12 @@ class Tracker(_IcpState):
             self.set_model(*self._unbuilt)
             self._unbuilt = None
         M, theta = self.initial_pose(sequence, init, frames[0])
+        # the build fit segments the first frame without a background model: not the
+        # previous sequence's (another scene, maybe another size), and not this one's
+        # either, which is sampled around the start pose of the template's build (tried:
+        # on the Pose2Sim footage the build fit then lengthened the trunk x1.06 and the
+        # tracking lost the legs from frame 7; without it x1.00, and they stayed)
+        self.background = None
         if self.config.fit_build:
             M, theta = self._fit_build_first_frame(sequence, frames[0], use_masks, M, theta)
         if background is None and not use_masks and self.config.background_model:
@@ -1322,7 +1417,7 @@ class Tracker(_IcpState):
         model = self.model
         rec = {k: [] for k in ("frames", "M", "theta", "centres")}
         diag = {k: [] for k in ("iou", "prediction_iou", "pairs", "cameras_used", "iterations",
-                                "step", "sampled", "failed", "seconds")}
+                                "step", "sampled", "failed", "gated", "seconds")}
         hist = []
 
         def result():
@@ -1331,6 +1426,8 @@ class Tracker(_IcpState):
                                             body_scale=self.body_scale, build=self.build)
 
         C = len(self.cameras)
+        fps = float(getattr(sequence, "fps", 30.0) or 30.0)
+        trusted = None  # (frame, centres) of the last frame fitted at a plausible speed
         # frame f + 1 is read (and its contours made) on a thread while frame f is tracked:
         # decoding and the host's contour work overlap the device's ICP
         reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mocap-read")
@@ -1344,10 +1441,25 @@ class Tracker(_IcpState):
                     ahead = reader.submit(self._read_frame, sequence, frames[i + 1], use_masks)
                 try:
                     data = current.result()
-                    if use_masks:
-                        Mf, thf, info = self.track_frame(M_pred, th_pred, masks=data["masks"], contours=data["contours"])
-                    else:
-                        Mf, thf, info = self.track_frame(M_pred, th_pred, images=data["images"])
+
+                    def fit(M0, th0):
+                        if use_masks:
+                            return self.track_frame(M0, th0, masks=data["masks"], contours=data["contours"])
+                        return self.track_frame(M0, th0, images=data["images"])
+
+                    remembered = copy.deepcopy(self.history)
+                    Mf, thf, info = fit(M_pred, th_pred)
+                    if trusted is not None and self._too_fast(model, info, Mf, thf, trusted, f, fps):
+                        # implausibly fast: again from the last pose, without its velocity
+                        self.history = copy.deepcopy(remembered)
+                        Mf, thf, info = fit(*hist[-1])
+                        if self._too_fast(model, info, Mf, thf, trusted, f, fps):
+                            Mf, thf = hist[-1]
+                            self.history = remembered
+                            self.history.theta_prev = np.asarray(thf, np.float64).copy()
+                            info["gated"], info["centres"] = True, None
+                            warnings.warn(f"frame {f}: the fit moved joints implausibly fast; "
+                                          "holding the previous pose")
                 except (OSError, ValueError) as exc:
                     # one unreadable frame must not lose the run: hold the prediction
                     warnings.warn(f"frame {f}: {exc}; holding the predicted pose")
@@ -1363,12 +1475,14 @@ class Tracker(_IcpState):
                 centres = info.get("centres")
                 if centres is None:
                     centres = pose_numpy(model, Mf, thf).centres
+                if not failed and not info.get("gated", False):
+                    trusted = (f, np.asarray(centres, np.float64))
                 rec["frames"].append(f)
                 rec["M"].append(Mf)
                 rec["theta"].append(thf)
                 rec["centres"].append(centres)
                 for k in diag:
-                    diag[k].append(failed if k == "failed" else info[k])
+                    diag[k].append(failed if k == "failed" else info.get(k, False) if k == "gated" else info[k])
                 if progress is not None:
                     progress(i + 1, len(frames))
                 if out is not None and (i + 1) % save_every == 0:

@@ -1,5 +1,7 @@
 """The tracking loop on a small synthetic sequence (given masks)."""
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -228,6 +230,51 @@ def test_unreadable_frame_is_held_and_the_run_goes_on(seq_dir, tmp_path):
         res = tr.track(UnreadableMasks(seq, 1, "cannot read masks/cam_02/000001.png"), out=tmp_path / "out")
     assert res.diagnostics["failed"].tolist() == [False, True, False, False]
     assert res.summary()["frames_failed"] == [1]
+
+
+def test_implausibly_fast_fit_is_refitted_then_held(seq_dir, tmp_path):
+    """A fit that moves the body 0.5 m in one frame (15 m/s at 30 fps) is tried again from
+    the previous pose; a retry that jumps as well is replaced by the previous pose, flagged
+    as gated, and the run goes on. A retry that stays is taken."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=5, sampling=False, fit_build=False,
+                                                          fit_scale=False), device="cpu")
+    init = {k: v[0] for k, v in seq.ground_truth_joints.items()}  # inverse kinematics only
+    real = tr.track_frame
+    calls = []
+
+    def jumpy(jumps):
+        def track_frame(M, theta, **kw):
+            M2, th2, info = real(M, theta, **kw)
+            calls.append(len(calls))
+            if len(calls) in jumps:
+                M2 = M2.copy()
+                M2[:3, 3] += [0.5, 0.0, 0.0]
+                info["centres"] = None
+            return M2, th2, info
+        return track_frame
+
+    tr.track_frame = jumpy({3, 4})  # frame 2 and its retry jump
+    with pytest.warns(UserWarning, match="frame 2: .*implausibly fast"):
+        res = tr.track(seq, init=init, out=tmp_path / "held")
+    assert res.diagnostics["gated"].tolist() == [False, False, True, False]
+    assert res.summary()["frames_gated"] == [2]
+    np.testing.assert_array_equal(res.M[2], res.M[1])
+    np.testing.assert_array_equal(res.theta[2], res.theta[1])
+    assert np.abs(res.M[3][:3, 3] - res.M[1][:3, 3]).max() < 0.1  # tracking went on
+    assert TrackResult.load(tmp_path / "held").diagnostics["gated"].tolist() == [False, False, True, False]
+
+    calls.clear()
+    tr.track_frame = jumpy({3})  # only the first try of frame 2 jumps: the retry is kept
+    res = tr.track(seq, init=init)
+    assert not res.diagnostics["gated"].any() and len(calls) == 5
+    assert np.abs(res.M[2][:3, 3] - res.M[1][:3, 3]).max() < 0.1
+    # off: the jump is kept
+    calls.clear()
+    tr.config = dataclasses.replace(tr.config, max_joint_speed=0.0, max_body_speed=0.0)
+    res = tr.track(seq, init=init)
+    assert len(calls) == 4 and np.abs(res.M[2][0, 3] - res.M[1][0, 3]) > 0.4
 
 
 def test_hypotheses_scored_in_one_batch_rank_the_true_pose_first(seq_dir):
