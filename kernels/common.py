@@ -97,8 +97,11 @@ def distort(xn: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.vec
 
 @wp.func
 def undistort(xd: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.vec2:
-    """Inverse of :func:`distort` by fixed-point iteration (as OpenCV's undistortPoints);
-    20 iterations reach float32 precision for the lens distortions of lab cameras."""
+    """Inverse of :func:`distort`: fixed-point iteration (as OpenCV's undistortPoints), then
+    three Newton steps on ``distort(x) = xd``. The fixed point converges linearly, slowly
+    where the distortion is strong (barrel distortion near an image corner, close to where
+    the model folds: 2e-3 off after 20 iterations, and OpenCV's 50 were 1e-4 off, seen in a
+    random test); Newton's steps from there reach float32 precision."""
     k1 = dist[cam, 0]
     k2 = dist[cam, 1]
     p1 = dist[cam, 2]
@@ -113,6 +116,19 @@ def undistort(xd: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.v
         dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
         x = (xd[0] - dx) * icdist
         y = (xd[1] - dy) * icdist
+    for _it in range(3):
+        r2 = x * x + y * y
+        c = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dc = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)  # d c / d(r2) times 2
+        ex = x * c + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd[0]
+        ey = y * c + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - xd[1]
+        a = c + dc * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+        b = dc * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+        d = c + dc * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+        det = a * d - b * b
+        if wp.abs(det) > 1.0e-6:
+            x = x - (d * ex - b * ey) / det
+            y = y - (a * ey - b * ex) / det
     return wp.vec2(x, y)
 
 

@@ -164,8 +164,38 @@ class Camera:
         pts = cv2.undistortPoints(
             uv.reshape(-1, 1, 2), self.K, self.dist, None, None,
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12),
-        )
+        ).reshape(-1, 2)
+        if not self.fisheye and np.any(np.asarray(self.dist) != 0):
+            pts = self._newton_undistort(uv.reshape(-1, 2), pts)
         return pts.reshape(shape)
+
+    def _newton_undistort(self, uv, x0, steps: int = 3) -> np.ndarray:
+        """Newton steps on ``distort(x) = xd`` from OpenCV's fixed-point inverse ``x0``
+        (N, 2): that iteration converges slowly where a strong barrel distortion nears its
+        fold (1e-4 off after 50 iterations near an image corner); the device's
+        ``kernels.common.undistort`` takes the same steps."""
+        d = np.zeros(5)
+        d[:len(self.dist)] = self.dist[:5]
+        k1, k2, p1, p2, k3 = d
+        K = self.K
+        yd = (uv[:, 1] - K[1, 2]) / K[1, 1]
+        xd = (uv[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
+        x, y = x0[:, 0].astype(np.float64), x0[:, 1].astype(np.float64)
+        for _ in range(steps):
+            r2 = x * x + y * y
+            c = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dc = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
+            ex = x * c + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+            ey = y * c + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            a = c + dc * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+            b = dc * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+            e = c + dc * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+            det = a * e - b * b
+            ok = np.abs(det) > 1e-12
+            safe = np.where(ok, det, 1.0)
+            x = np.where(ok, x - (e * ex - b * ey) / safe, x)
+            y = np.where(ok, y - (a * ey - b * ex) / safe, y)
+        return np.stack([x, y], axis=-1)
 
     def pixel_rays(self, uv) -> tuple[np.ndarray, np.ndarray]:
         """Plücker lines ``(n, m)`` in world coordinates of pixels (..., 2) (3.1.1):
