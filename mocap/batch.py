@@ -30,12 +30,12 @@ import numpy as np
 import warp as wp
 
 from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState,
-                      failed_frame_info, predict_pose)
+                      failed_frame_info, grow_into_foreground, predict_pose)
 
 __all__ = ["BatchTracker"]
 
 _DIAG_KEYS = ("iou", "prediction_iou", "pairs", "cameras_used", "iterations", "step", "sampled",
-              "failed", "seconds")
+              "failed", "gated", "seconds")
 
 
 @dataclass
@@ -55,6 +55,7 @@ class _Slot:
     start: tuple = None  # the first frame's pose
     rng: object = None  # the sampling step's random numbers, as a single tracker's
     fresh_background: bool = True  # its cameras' background model is still the previous sequence's
+    trusted: tuple = None  # (frame, centres) of its last frame fitted at a plausible speed
 
     @property
     def done(self) -> bool:
@@ -147,8 +148,12 @@ class BatchTracker(_IcpState):
         failed = np.zeros(B, bool)
         try:
             flat = init.reshape(B * C, *init.shape[2:])
-            res = seg.segment(images.reshape(B * C, *images.shape[2:]), flat, prior_masks=flat,
-                              background=self._bg)
+            flat_images = images.reshape(B * C, *images.shape[2:])
+            if self._bg is not None and self.config.segment_grow_px > 0:
+                # as Tracker._segment: the model grown into what is clearly not background
+                flat = grow_into_foreground(flat, self._bg.foreground(flat_images), self.config.segment_grow_px)
+                init = flat.reshape(init.shape)
+            res = seg.segment(flat_images, flat, prior_masks=flat, background=self._bg)
             return res.masks.reshape(init.shape), failed
         except SegmentError:
             masks = np.zeros_like(init)
@@ -321,7 +326,7 @@ class BatchTracker(_IcpState):
             f = s.frames[s.pos]
             if failed[b]:
                 Mf, thf = preds[b]
-                info = failed_frame_info(C)
+                info = dict(failed_frame_info(C), gated=False)
                 cf = pose_numpy(model, Mf, thf).centres
             else:
                 Mf, thf, sampled, extra = M[b], theta[b], False, 0
@@ -337,10 +342,23 @@ class BatchTracker(_IcpState):
                     Mf, thf, iou[b], sampled, extra = one._sampling_step(masks[b], Mf, thf, iou[b], used[b], thp[b])
                     if sampled:
                         cf = pose_numpy(model, Mf, thf).centres
+                gated = False
+                fps = float(getattr(s.sequence, "fps", 30.0) or 30.0)
+                if s.trusted is not None and s.poses and one._too_fast(model, {"centres": cf}, Mf, thf,
+                                                                       s.trusted, f, fps):
+                    # implausibly fast (TrackerConfig.max_joint_speed): unlike Tracker.track,
+                    # which fits such a frame again from the last pose first, the batch holds
+                    # the last pose (a refit would cost every slot another ICP round)
+                    warnings.warn(f"sequence {s.index}, frame {f}: the fit moved joints implausibly fast; "
+                                  "holding the previous pose")
+                    Mf, thf = s.poses[-1]
+                    cf, gated = pose_numpy(model, Mf, thf).centres, True
+                else:
+                    s.trusted = (f, np.asarray(cf, np.float64))
                 one._remember(iou_pred[b], iou[b], used[b], thf)
                 info = {"iou": iou[b].copy(), "prediction_iou": iou_pred[b].copy(), "pairs": pairs[b].copy(),
                         "cameras_used": used[b].copy(), "iterations": iters + extra, "step": float(steps[b]),
-                        "sampled": sampled, "seconds": seconds}
+                        "sampled": sampled, "gated": gated, "seconds": seconds}
             s.poses.append((Mf, thf))
             del s.poses[:-2]
             s.rec["frames"].append(f)

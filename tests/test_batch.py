@@ -170,3 +170,31 @@ def test_batch_learns_the_background_from_sampled_frames_as_one_by_one(tmp_path)
     for k in range(2):
         np.testing.assert_array_equal(counts[k], trackers[k].background.count.numpy())
     assert 0 < (counts >= 3).mean() < 1  # learnt, but not where the subjects start
+
+
+def test_batch_holds_an_implausibly_fast_frame(seq_dir):
+    """A slot whose fit jumps 0.5 m in one frame (15 m/s at 30 fps) keeps its previous pose
+    for that frame (flagged as gated); the other slot and the later frames go on."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    bt = BatchTracker(model, seq.cameras, slots=2, config=dataclasses.replace(CFG, sampling=False), device="cpu")
+    real = bt._download_poses
+    calls = []
+
+    def jumpy():
+        M, theta = real()
+        calls.append(1)
+        if len(calls) == 3:  # frame 2 of both slots: slot 0 jumps (on the device, too)
+            M = M.copy()
+            M[0, :3, 3] += [0.5, 0.0, 0.0]
+            bt._upload_poses(M, theta)
+        return M, theta
+
+    bt._download_poses = jumpy
+    with pytest.warns(UserWarning, match="sequence 0, frame 2: .*implausibly fast"):
+        a, b = bt.track([seq, seq], frames=[[0, 1, 2, 3], [0, 1, 2, 3]])
+    assert a.diagnostics["gated"].tolist() == [False, False, True, False]
+    assert not b.diagnostics["gated"].any()
+    np.testing.assert_array_equal(a.M[2], a.M[1])
+    assert np.abs(a.M[3][:3, 3] - a.M[1][:3, 3]).max() < 0.1
+    assert np.abs(b.M[2][:3, 3] - b.M[1][:3, 3]).max() < 0.1
