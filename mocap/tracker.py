@@ -77,10 +77,6 @@ class TrackerConfig:
             a frame, 1.15 -> 1.16 mm (elbow RMS 0.10 / 0.60 -> 0.13 / 0.63 deg); with
             segmentation 60-80 -> 18-44, 2.05 -> 2.07 mm; full_body unchanged (it never
             stops: more joints, more jitter); 4e-3 cost 0.1 mm.
-        tol_centres: ... or once no joint centre moved more than this (m, any axis) over the
-            last three iterations (CPU only; 0: off): the largest update component of a
-            model with many joints keeps jittering (axial rotations of the wrists and
-            ankles that move no centre), so full_body never met ``tol``.
         segmentation_rounds: most alternations of segmentation and ICP (Fig. 24) when no masks.
         segmentation_tol: ... stopped early once no camera's silhouette changes by more
             than this share (1 - IoU of two consecutive segmentations).
@@ -231,7 +227,6 @@ class TrackerConfig:
     rim_capacity: int = 1500
     solver: SolverOptions = field(default_factory=SolverOptions)
     tol: float = 2e-3
-    tol_centres: float = 5e-4
     segmentation_rounds: int = 3
     segmentation_tol: float = 0.002
     segment_iterations: int = 15
@@ -799,20 +794,11 @@ class _IcpState:
             g.run(sched, levels, pts, cnt)
             return len(sched)
         g.upload(pts, cnt)
-        last, tol, ctol = sched[-1], self.config.tol, self.config.tol_centres
-        seen = {}
+        last, tol = sched[-1], self.config.tol
 
         def converged(it, h):
-            if not (self.device.is_cpu and h == last and it % 3 == 0):
-                return False
-            if float(self.solver.step_norm.numpy()[active].max()) < tol:
-                return True
-            if ctol <= 0:
-                return False
-            # the joint centres have stopped moving (posed at this iteration's start)
-            c = self.poser.out.centres.numpy()[active]
-            before, seen["c"] = seen.get("c"), c
-            return before is not None and float(np.abs(c - before).max()) < ctol
+            return (self.device.is_cpu and h == last and it % 3 == 0
+                    and float(self.solver.step_norm.numpy()[active].max()) < tol)
 
         return g.ops(sched, levels, converged)
 
