@@ -98,8 +98,8 @@ class TrackerConfig:
             at 1.1-1.5 m, neck 0.6 m), with a model/silhouette agreement of 0.93 (the
             silhouettes followed the model). Measured 2026-12-18 (CPU; Pose2Sim, 30
             frames, frames with the neck 0.3 m above the pelvis / a foot below 0.2 m):
-            `mocap track`, 1.0: 8 / 8 of 30; 0.05: 30 / 15 (the feet 0.37-0.43 m up
-            from frame 16, legs bent under a trunk that the build fit made x1.09 long);
+            `mocap track`, 1.0: 8 / 8 of 30; 0.05: 30 / 15 and 27 / 16 in two runs (the
+            feet up to 0.4 m up, legs bent under a trunk the build fit made x1.06-1.09 long);
             from a given start pose at the template's size, 1.0: 7 / 7 of 12; 0.05:
             30 / 30 of 30 (the arms followed, too). The price on synthetic renders (level set,
             full_body): bundled noisy jumping jacks, 8 frames, 1.49 -> 2.03 mm (elbow
