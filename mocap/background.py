@@ -96,6 +96,7 @@ class BackgroundModel:
         self._image = wp.zeros((C, H, W, self.channels), dtype=wp.uint8, device=dev)
         self._free = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self._updates = 0  # no pixel can reach min_count before that many updates (no device read)
+        self._host = None  # (mean, learnt, sigma) on the host for foreground(), until the next update
 
     # -- inputs --------------------------------------------------------------------------
     def _upload(self, images) -> wp.array:
@@ -136,6 +137,7 @@ class BackgroundModel:
         sigma[idx] = 8.0
         self.count.assign(wp.array(count, dtype=wp.int32, device=self.device))
         self.sigma_device.assign(wp.array(sigma, dtype=wp.float32, device=self.device))
+        self._host = None
 
     def update(self, images, person=None, *, margin: bool = True) -> None:
         """Learn from ``images`` ((C, H, W, 3) or (C, H, W) uint8, NumPy or Warp) every pixel
@@ -165,6 +167,7 @@ class BackgroundModel:
         wp.launch(K.background_update, dim=self.shape, inputs=[img, self._free, self.max_count],
                   outputs=[self.mean, self.count], device=dev)
         self._updates += 1
+        self._host = None
 
     def grown(self, person) -> np.ndarray:
         """``person`` ((N, H, W), nonzero = the person) grown by ``margin_px``: the pixels
@@ -187,11 +190,12 @@ class BackgroundModel:
         want = (C, H, W, 3) if self.channels == 3 else (C, H, W)
         if img.shape != want:
             raise BackgroundError(f"images of shape {img.shape}; this background model holds {want}")
+        if self._host is None:  # the model changes only by update(): read it once per update
+            self._host = (self.mean.numpy(), self.learnt, self.sigma[:, None, None])
+        B, learnt, sig = self._host
         I = img.reshape(C, H, W, self.channels).astype(np.float32)
-        B = self.mean.numpy()
-        sig = self.sigma_device.numpy().astype(np.float32)[:, None, None]
         diff = np.abs(I - B).max(axis=-1)
-        fg = (self.count.numpy() >= self.min_count) & (diff > np.maximum(k * sig, min_diff))
+        fg = learnt & (diff > np.maximum(k * sig, min_diff))
         if self.channels == 3:
             bb = np.maximum((B * B).sum(-1), 1.0)
             a = (I * B).sum(-1) / bb

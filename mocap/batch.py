@@ -326,7 +326,7 @@ class BatchTracker(_IcpState):
             f = s.frames[s.pos]
             if failed[b]:
                 Mf, thf = preds[b]
-                info = dict(failed_frame_info(C), gated=False)
+                info = failed_frame_info(C)
                 cf = pose_numpy(model, Mf, thf).centres
             else:
                 Mf, thf, sampled, extra = M[b], theta[b], False, 0
@@ -344,8 +344,7 @@ class BatchTracker(_IcpState):
                         cf = pose_numpy(model, Mf, thf).centres
                 gated = False
                 fps = float(getattr(s.sequence, "fps", 30.0) or 30.0)
-                if s.trusted is not None and s.poses and one._too_fast(model, {"centres": cf}, Mf, thf,
-                                                                       s.trusted, f, fps):
+                if s.trusted is not None and s.poses and one._too_fast(cf, s.trusted, f, fps):
                     # implausibly fast (TrackerConfig.max_joint_speed): unlike Tracker.track,
                     # which fits such a frame again from the last pose first, the batch holds
                     # the last pose (a refit would cost every slot another ICP round)

@@ -174,28 +174,26 @@ class Camera:
         (N, 2): that iteration converges slowly where a strong barrel distortion nears its
         fold (1e-4 off after 50 iterations near an image corner); the device's
         ``kernels.common.undistort`` takes the same steps."""
-        d = np.zeros(5)
-        d[:len(self.dist)] = self.dist[:5]
-        k1, k2, p1, p2, k3 = d
+        k1, k2, p1, p2, k3 = self.dist
         K = self.K
         yd = (uv[:, 1] - K[1, 2]) / K[1, 1]
-        xd = (uv[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0]
-        x, y = x0[:, 0].astype(np.float64), x0[:, 1].astype(np.float64)
+        target = np.stack([(uv[:, 0] - K[0, 2] - K[0, 1] * yd) / K[0, 0], yd], axis=-1)
+        xn = np.asarray(x0, np.float64)
         for _ in range(steps):
+            x, y = xn[:, 0], xn[:, 1]
             r2 = x * x + y * y
             c = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
             dc = 2.0 * k1 + r2 * (4.0 * k2 + 6.0 * k3 * r2)
-            ex = x * c + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-            ey = y * c + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            ex, ey = (self.distort(xn) - target).T
             a = c + dc * x * x + 2.0 * p1 * y + 6.0 * p2 * x
             b = dc * x * y + 2.0 * p1 * x + 2.0 * p2 * y
             e = c + dc * y * y + 6.0 * p1 * y + 2.0 * p2 * x
             det = a * e - b * b
             ok = np.abs(det) > 1e-12
             safe = np.where(ok, det, 1.0)
-            x = np.where(ok, x - (e * ex - b * ey) / safe, x)
-            y = np.where(ok, y - (a * ey - b * ex) / safe, y)
-        return np.stack([x, y], axis=-1)
+            step = np.stack([(e * ex - b * ey) / safe, (a * ey - b * ex) / safe], axis=-1)
+            xn = np.where(ok[:, None], xn - step, xn)
+        return xn
 
     def pixel_rays(self, uv) -> tuple[np.ndarray, np.ndarray]:
         """Plücker lines ``(n, m)`` in world coordinates of pixels (..., 2) (3.1.1):

@@ -357,7 +357,7 @@ class TrackResult:
         model = template if template is not None else load_model(self.model_name)
         if abs(self.body_scale - 1.0) > 1e-9:
             model = scale_model(model, self.body_scale)
-        if self.build and (self.build.get("length") or self.build.get("girth")):
+        if self.build:
             model = reshape_model(model, lengths=self.build.get("length") or None,
                                   girth=self.build.get("girth") or None)
         return model
@@ -440,7 +440,7 @@ def failed_frame_info(n_cameras: int) -> dict:
     """Diagnostics of a frame that could not be read (its predicted pose is held)."""
     C = n_cameras
     return {"iou": np.full(C, np.nan), "prediction_iou": np.full(C, np.nan), "pairs": np.zeros(C, int),
-            "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan, "sampled": False,
+            "cameras_used": np.zeros(C, bool), "iterations": 0, "step": np.nan, "sampled": False, "gated": False,
             "seconds": 0.0}
 
 
@@ -948,15 +948,11 @@ class Tracker(_IcpState):
         self._pose_and_render()
         init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
         if self.background is not None and self.config.segment_grow_px > 0:
-            init = self._grown_init(images, init)
+            # a limb the prediction lost is inside the start where the background is known
+            init = grow_into_foreground(init, self.background.foreground(images), self.config.segment_grow_px)
         res = self.segmenters()[1 if refine else 0].segment(images, init, prior_masks=init,
                                                             background=self.background)
         return res.masks
-
-    def _grown_init(self, images, init):
-        """``init`` (C, H, W) uint8, the model's silhouettes, grown into what the background
-        model finds clearly not background in ``images`` (:func:`grow_into_foreground`)."""
-        return grow_into_foreground(init, self.background.foreground(images), self.config.segment_grow_px)
 
     def background_model(self, empty_images):
         """A :class:`mocap.background.BackgroundModel` at the tracking resolution, learnt
@@ -1251,7 +1247,7 @@ class Tracker(_IcpState):
         self._set_prediction()
         C = len(self.cameras)
         w, h = self.size
-        info = {"sampled": False}
+        info = {"sampled": False, "gated": False}
         if masks is not None:
             if contours is None:
                 masks = self._frame_masks(masks)
@@ -1332,21 +1328,17 @@ class Tracker(_IcpState):
         return bool(cfg.sampling and len(self.cameras) >= 2
                     and (mean_iou < cfg.sampling_iou or mean_iou < recent - cfg.sampling_drop))
 
-    def _too_fast(self, model, info, M, theta, trusted, frame, fps) -> bool:
-        """Whether the fit (``M``, ``theta``; ``info`` from :meth:`track_frame`) of
-        ``frame`` moved from the last trusted fit (``trusted`` = (frame, centres)) faster
-        than the config's ``max_joint_speed`` (any centre) or ``max_body_speed`` (their
-        median). Held frames are not trusted: the time since the last fit that was grows,
-        so a subject who moved on while poses were held is caught up with."""
-        from .model import pose as pose_numpy
-
+    def _too_fast(self, centres, trusted, frame, fps) -> bool:
+        """Whether the fit of ``frame`` (its joint ``centres`` (N, 3)) moved from the last
+        trusted fit (``trusted`` = (frame, centres)) faster than the config's
+        ``max_joint_speed`` (any centre) or ``max_body_speed`` (their median). Held frames
+        are not trusted: the time since the last fit that was grows, so a subject who moved
+        on while poses were held is caught up with."""
         cfg = self.config
         if cfg.max_joint_speed <= 0 and cfg.max_body_speed <= 0:
             return False
-        c = info.get("centres")
-        c = pose_numpy(model, M, theta).centres if c is None else np.asarray(c)
         dt = max(abs(int(frame) - int(trusted[0])), 1) / fps
-        speed = np.linalg.norm(c - trusted[1], axis=-1) / dt
+        speed = np.linalg.norm(np.asarray(centres) - trusted[1], axis=-1) / dt
         if not np.all(np.isfinite(speed)):
             return True
         return bool((cfg.max_joint_speed > 0 and speed.max() > cfg.max_joint_speed)
@@ -1444,20 +1436,24 @@ class Tracker(_IcpState):
 
                     def fit(M0, th0):
                         if use_masks:
-                            return self.track_frame(M0, th0, masks=data["masks"], contours=data["contours"])
-                        return self.track_frame(M0, th0, images=data["images"])
+                            Mf, thf, info = self.track_frame(M0, th0, masks=data["masks"], contours=data["contours"])
+                        else:
+                            Mf, thf, info = self.track_frame(M0, th0, images=data["images"])
+                        if info["centres"] is None:  # the sampling step moved the pose
+                            info["centres"] = pose_numpy(model, Mf, thf).centres
+                        return Mf, thf, info
 
                     remembered = copy.deepcopy(self.history)
                     Mf, thf, info = fit(M_pred, th_pred)
-                    if trusted is not None and self._too_fast(model, info, Mf, thf, trusted, f, fps):
+                    if trusted is not None and self._too_fast(info["centres"], trusted, f, fps):
                         # implausibly fast: again from the last pose, without its velocity
                         self.history = copy.deepcopy(remembered)
                         Mf, thf, info = fit(*hist[-1])
-                        if self._too_fast(model, info, Mf, thf, trusted, f, fps):
+                        if self._too_fast(info["centres"], trusted, f, fps):
                             Mf, thf = hist[-1]
                             self.history = remembered
                             self.history.theta_prev = np.asarray(thf, np.float64).copy()
-                            info["gated"], info["centres"] = True, None
+                            info["gated"], info["centres"] = True, rec["centres"][-1]
                             warnings.warn(f"frame {f}: the fit moved joints implausibly fast; "
                                           "holding the previous pose")
                 except (OSError, ValueError) as exc:
@@ -1482,7 +1478,7 @@ class Tracker(_IcpState):
                 rec["theta"].append(thf)
                 rec["centres"].append(centres)
                 for k in diag:
-                    diag[k].append(failed if k == "failed" else info.get(k, False) if k == "gated" else info[k])
+                    diag[k].append(failed if k == "failed" else info[k])
                 if progress is not None:
                     progress(i + 1, len(frames))
                 if out is not None and (i + 1) % save_every == 0:
