@@ -386,25 +386,32 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
         phi = state.phi.numpy()
         band = cfg.band
         inside = float(np.mean(np.abs(phi) <= band)) if band > 0 else 1.0
-        per_set = 4 * C * H * W * 4  # phi, bin, prior, out (float32/int32)
+        local_on = state.local.weight > 0.0
+        # phi, bin, prior, out (float32/int32) and with the local statistics the colour (vec3)
+        per_set = (16 + (12 if local_on else 0)) * C * H * W
         n_sets = max(1, int(math.ceil(rotate_mb * 1e6 / per_set))) if cuda else 1
         sets = []
         for _ in range(n_sets):
+            local = K.LocalStats()
+            local.colour = wp.clone(state.colour)
+            local.mean, local.inv, local.norm = state.local.mean, state.local.inv, state.local.norm
+            local.block, local.weight = state.local.block, state.local.weight
             sets.append((wp.clone(state.phi), wp.clone(state.bin_index), wp.clone(state.prior_phi),
-                         wp.zeros_like(state.phi)))
+                         wp.zeros_like(state.phi), local))
         run_len = 1 if cuda else 32
         for label, bnd, frac in (("full image", 0.0, 1.0), (f"narrow band {band:.0f} px", band, inside)):
             k = [0]
 
             def step(bnd=bnd):
-                p, bi, pr, out = sets[k[0] % n_sets]
+                p, bi, pr, out, local = sets[k[0] % n_sets]
                 k[0] += 1
                 wp.launch(K.evolve_step, dim=(C, H, (W + run_len - 1) // run_len),
-                          inputs=[p, bi, state.log_p, pr, state.bg, 0, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
+                          inputs=[p, bi, state.log_p, pr, state.bg, 0, local, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
                                   cfg.shape_lambda, bnd, run_len], outputs=[out], device=d)
 
             t = time_call(step, device=d, repeats=50 if cuda else 10)
-            nbytes = C * H * W * (24 * frac + 8 * (1 - frac))
+            # the local statistics' blocks (a few kB per camera) stay in the cache
+            nbytes = C * H * W * ((24 + (12 if local_on else 0)) * frac + 8 * (1 - frac))
             gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
             rows.append(dict(case=f"level-set step ({label})", impl="warp evolve_step", device=d,
                              size=dict(cameras=C, width=W, height=H, band_fraction=frac, rotating_sets=n_sets,

@@ -11,6 +11,14 @@ RGB bin ``(r * bins + g) * bins + b`` with ``r = R * bins // 256``; for grey ima
 The per-pixel bin index is computed once per image (:func:`image_bins_rgb`,
 :func:`image_bins_grey`) so that every later kernel is the same for colour and grey.
 
+Local region statistics (``LocalStats``): per camera, block of ``block`` x ``block`` pixels
+and region, the weighted count, colour sum and colour products (:func:`local_accumulate`,
+(C, GH, GW, 20)); per block the Gaussian of the window of blocks around it
+(:func:`local_density`: mean, inverse Cholesky factor, -log det / 2); at a pixel the log
+densities interpolated between the four nearest block centres (:func:`local_log_densities`),
+pooled with the histograms' ratio in :func:`data_ratio`, the one place every force and the
+energy take log p1/p2 from.
+
 Regularised Heaviside (Chan-Vese): ``H(s) = 1/2 + atan(s / eps) / pi`` and
 ``H'(s) = eps / (pi (eps^2 + s^2))``. Its long tail lets pixels a few eps away from the
 contour still move, which makes the evolution less sensitive to the initial placement
@@ -83,13 +91,15 @@ def image_bins_rgb(
     bins: int,  # histogram bins per channel
     # outputs
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W) joint RGB bin in [0, bins**3)
+    colour: wp.array3d(dtype=wp.vec3),  # (C, H, W) RGB - 128, grey levels (the local statistics')
 ):
-    """Joint colour bin of each pixel. One thread per (camera, pixel)."""
+    """Joint colour bin and centred colour of each pixel. One thread per (camera, pixel)."""
     cam, row, col = wp.tid()
-    r = int(image[cam, row, col, 0]) * bins // 256
-    g = int(image[cam, row, col, 1]) * bins // 256
-    b = int(image[cam, row, col, 2]) * bins // 256
-    bin_index[cam, row, col] = (r * bins + g) * bins + b
+    ri = int(image[cam, row, col, 0])
+    gi = int(image[cam, row, col, 1])
+    bi = int(image[cam, row, col, 2])
+    bin_index[cam, row, col] = ((ri * bins // 256) * bins + gi * bins // 256) * bins + bi * bins // 256
+    colour[cam, row, col] = wp.vec3(float(ri) - 128.0, float(gi) - 128.0, float(bi) - 128.0)
 
 
 @wp.kernel
@@ -98,10 +108,15 @@ def image_bins_grey(
     bins: int,  # histogram bins
     # outputs
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W) grey bin in [0, bins)
+    colour: wp.array3d(dtype=wp.vec3),  # (C, H, W) (grey - 128, 0, 0)
 ):
-    """Grey-value bin of each pixel. One thread per (camera, pixel)."""
+    """Grey-value bin and centred grey value of each pixel (in the first channel; the other
+    two are 0, so that a local Gaussian is the grey value's times N(0; 0, reg)^2, a constant
+    that ``LocalStats.log_bin`` takes out). One thread per (camera, pixel)."""
     cam, row, col = wp.tid()
-    bin_index[cam, row, col] = int(image[cam, row, col]) * bins // 256
+    v = int(image[cam, row, col])
+    bin_index[cam, row, col] = v * bins // 256
+    colour[cam, row, col] = wp.vec3(float(v) - 128.0, 0.0, 0.0)
 
 
 @wp.kernel
@@ -336,6 +351,15 @@ def hist_log_density(
 
 
 @wp.func
+def mix_background(lp2: float, t: wp.vec2) -> float:
+    """``log(exp(t.x) + exp(t.y + lp2))``: the per-pixel background model's terms ``t`` (see
+    :func:`log_p2`) mixed into a region density ``lp2``, without overflow."""
+    h = lp2 + t[1]
+    m = wp.max(t[0], h)
+    return m + wp.log(wp.exp(t[0] - m) + wp.exp(h - m))
+
+
+@wp.func
 def log_p2(
     log_p: wp.array3d(dtype=wp.float32),
     bg: wp.array3d(dtype=wp.vec2),
@@ -351,11 +375,218 @@ def log_p2(
     log of the histogram's share (0 where the model has no estimate: the histogram alone)."""
     lp2 = log_p[cam, 1, b]
     if use_bg != 0:
-        t = bg[cam, row, col]
-        h = lp2 + t[1]
-        m = wp.max(t[0], h)
-        lp2 = m + wp.log(wp.exp(t[0] - m) + wp.exp(h - m))
+        lp2 = mix_background(lp2, bg[cam, row, col])
     return lp2
+
+
+# norm of a block whose window holds too little of a region for a local density
+NO_LOCAL = wp.constant(-1.0e30)
+
+
+@wp.struct
+class LocalStats:
+    """Local region statistics (a Gaussian per region and block of pixels, see
+    :func:`local_density`) and how much they weigh in the force. ``weight`` 0: unused."""
+
+    colour: wp.array3d(dtype=wp.vec3)  # (C, H, W) centred colour of each pixel
+    mean: wp.array4d(dtype=wp.vec3)  # (C, GH, GW, 2) local mean colour of each region
+    inv: wp.array4d(dtype=wp.mat33)  # (C, GH, GW, 2) inverse of the local covariance's Cholesky factor
+    norm: wp.array4d(dtype=wp.float32)  # (C, GH, GW, 2) -log det(cov) / 2, or NO_LOCAL
+    block: int  # block side, pixels
+    weight: float  # share of the local log ratio in the data force, [0, 1]
+    log_bin: float  # log of a histogram bin's volume in the local densities' units (see data_ratio)
+    background: int  # 1: the per-pixel background model (where on) is mixed into q2 as well
+
+
+@wp.kernel
+def local_accumulate(
+    colour: wp.array3d(dtype=wp.vec3),  # (C, H, W)
+    phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    margin: float,  # weight ramps from 0 at the contour to 1 at this distance, pixels (0: all 1)
+    band: float,  # as hist_accumulate
+    block: int,  # block side, pixels
+    # outputs
+    stats: wp.array4d(dtype=wp.float32),  # (C, GH, GW, 20): per region w, sum w x (3), sum w x x^T (6)
+):
+    """E-step of the local statistics: per block of ``block`` x ``block`` pixels and region,
+    the weighted count, colour sum and sum of colour products, with the weights of
+    :func:`hist_accumulate`. One thread per (camera, block row, block column); no atomics."""
+    cam, by, bx = wp.tid()
+    h = phi.shape[1]
+    w = phi.shape[2]
+    n0 = float(0.0)
+    n1 = float(0.0)
+    s0 = wp.vec3(0.0)
+    s1 = wp.vec3(0.0)
+    d0 = wp.vec3(0.0)  # xx, yy, zz
+    d1 = wp.vec3(0.0)
+    o0 = wp.vec3(0.0)  # xy, xz, yz
+    o1 = wp.vec3(0.0)
+    for row in range(by * block, wp.min((by + 1) * block, h)):
+        for col in range(bx * block, wp.min((bx + 1) * block, w)):
+            p = phi[cam, row, col]
+            wt = float(1.0)
+            if margin > 0.0:
+                wt = wp.min(wp.abs(p) / margin, 1.0)
+            if p <= 0.0 and band > 0.0 and p < -band:
+                wt = 0.0
+            if wt > 0.0:
+                x = colour[cam, row, col]
+                d = wp.cw_mul(x, x)
+                o = wp.vec3(x[0] * x[1], x[0] * x[2], x[1] * x[2])
+                if p > 0.0:
+                    n0 += wt
+                    s0 += wt * x
+                    d0 += wt * d
+                    o0 += wt * o
+                else:
+                    n1 += wt
+                    s1 += wt * x
+                    d1 += wt * d
+                    o1 += wt * o
+    stats[cam, by, bx, 0] = n0
+    stats[cam, by, bx, 10] = n1
+    for k in range(3):
+        stats[cam, by, bx, 1 + k] = s0[k]
+        stats[cam, by, bx, 4 + k] = d0[k]
+        stats[cam, by, bx, 7 + k] = o0[k]
+        stats[cam, by, bx, 11 + k] = s1[k]
+        stats[cam, by, bx, 14 + k] = d1[k]
+        stats[cam, by, bx, 17 + k] = o1[k]
+
+
+@wp.kernel
+def local_density(
+    stats: wp.array4d(dtype=wp.float32),  # (C, GH, GW, 20) from local_accumulate
+    radius: int,  # the window is (2 radius + 1)^2 blocks around the block
+    reg: float,  # variance floor added to the covariance's diagonal, grey levels^2
+    min_weight: float,  # a region with less weight in the window gets no local density
+    # outputs
+    mean: wp.array4d(dtype=wp.vec3),  # (C, GH, GW, 2)
+    inv: wp.array4d(dtype=wp.mat33),  # (C, GH, GW, 2)
+    norm: wp.array4d(dtype=wp.float32),  # (C, GH, GW, 2)
+):
+    """M-step of the local statistics: the Gaussian of each region's colours in the window
+    of blocks around a block (mean; of the covariance + ``reg`` I, the inverse L^-1 of its
+    Cholesky factor, so that the Mahalanobis term is |L^-1 (x - mean)|^2, and -log det / 2
+    = -sum log L_ii). Camera colour channels are strongly correlated (a grey image's are
+    equal), so the covariance is near-singular but for ``reg``: the cofactor determinant and
+    inverse lose ~3 digits to cancellation in float32, the factorisation does not.
+    One thread per (camera, block row, block column, region)."""
+    cam, by, bx, region = wp.tid()
+    gh = stats.shape[1]
+    gw = stats.shape[2]
+    o = region * 10
+    n = float(0.0)
+    s = wp.vec3(0.0)
+    d = wp.vec3(0.0)
+    q = wp.vec3(0.0)
+    for yy in range(wp.max(by - radius, 0), wp.min(by + radius + 1, gh)):
+        for xx in range(wp.max(bx - radius, 0), wp.min(bx + radius + 1, gw)):
+            n += stats[cam, yy, xx, o]
+            s += wp.vec3(stats[cam, yy, xx, o + 1], stats[cam, yy, xx, o + 2], stats[cam, yy, xx, o + 3])
+            d += wp.vec3(stats[cam, yy, xx, o + 4], stats[cam, yy, xx, o + 5], stats[cam, yy, xx, o + 6])
+            q += wp.vec3(stats[cam, yy, xx, o + 7], stats[cam, yy, xx, o + 8], stats[cam, yy, xx, o + 9])
+    if n < wp.max(min_weight, 1.0e-6):
+        mean[cam, by, bx, region] = wp.vec3(0.0)
+        inv[cam, by, bx, region] = wp.identity(n=3, dtype=float)
+        norm[cam, by, bx, region] = NO_LOCAL
+        return
+    mu = s / n
+    a00 = d[0] / n - mu[0] * mu[0] + reg
+    a11 = d[1] / n - mu[1] * mu[1] + reg
+    a22 = d[2] / n - mu[2] * mu[2] + reg
+    a10 = q[0] / n - mu[0] * mu[1]
+    a20 = q[1] / n - mu[0] * mu[2]
+    a21 = q[2] / n - mu[1] * mu[2]
+    # Cholesky factor L (the floor keeps each pivot >= reg / 2 against rounding)
+    l00 = wp.sqrt(wp.max(a00, 0.5 * reg))
+    l10 = a10 / l00
+    l20 = a20 / l00
+    l11 = wp.sqrt(wp.max(a11 - l10 * l10, 0.5 * reg))
+    l21 = (a21 - l20 * l10) / l11
+    l22 = wp.sqrt(wp.max(a22 - l20 * l20 - l21 * l21, 0.5 * reg))
+    m00 = 1.0 / l00
+    m11 = 1.0 / l11
+    m22 = 1.0 / l22
+    m10 = -l10 * m00 / l11
+    m21 = -l21 * m11 / l22
+    m20 = -(l20 * m00 + l21 * m10) / l22
+    mean[cam, by, bx, region] = mu
+    inv[cam, by, bx, region] = wp.mat33(m00, 0.0, 0.0, m10, m11, 0.0, m20, m21, m22)
+    norm[cam, by, bx, region] = -(wp.log(l00) + wp.log(l11) + wp.log(l22))
+
+
+@wp.func
+def local_log_densities(local: LocalStats, cam: int, row: int, col: int) -> wp.vec3:
+    """(log q1, log q2, the share known) of the local Gaussians at a pixel (without the
+    -3/2 log 2 pi): bilinear over the four nearest block centres, each with both regions'
+    densities; a centre where a region has none is left out and its share is missing from
+    the third value (the first two are the known centres' weighted sums)."""
+    gh = local.norm.shape[1]
+    gw = local.norm.shape[2]
+    fb = float(local.block)
+    fy = (float(row) + 0.5) / fb - 0.5
+    fx = (float(col) + 0.5) / fb - 0.5
+    y0 = int(wp.floor(fy))
+    x0 = int(wp.floor(fx))
+    ty = fy - float(y0)
+    tx = fx - float(x0)
+    x = local.colour[cam, row, col]
+    acc1 = float(0.0)
+    acc2 = float(0.0)
+    known = float(0.0)
+    for dy in range(2):
+        by = wp.clamp(y0 + dy, 0, gh - 1)
+        wy = 1.0 - ty
+        if dy == 1:
+            wy = ty
+        for dx in range(2):
+            bx = wp.clamp(x0 + dx, 0, gw - 1)
+            wx = 1.0 - tx
+            if dx == 1:
+                wx = tx
+            c1 = local.norm[cam, by, bx, 0]
+            c2 = local.norm[cam, by, bx, 1]
+            wgt = wy * wx
+            if c1 > NO_LOCAL and c2 > NO_LOCAL and wgt > 0.0:
+                e1 = x - local.mean[cam, by, bx, 0]
+                e2 = x - local.mean[cam, by, bx, 1]
+                acc1 += wgt * (c1 - 0.5 * wp.length_sq(local.inv[cam, by, bx, 0] @ e1))
+                acc2 += wgt * (c2 - 0.5 * wp.length_sq(local.inv[cam, by, bx, 1] @ e2))
+                known += wgt
+    return wp.vec3(acc1, acc2, known)
+
+
+@wp.func
+def data_ratio(
+    log_p: wp.array3d(dtype=wp.float32),
+    bg: wp.array3d(dtype=wp.vec2),
+    use_bg: int,
+    local: LocalStats,
+    clip: float,
+    cam: int,
+    row: int,
+    col: int,
+    b: int,
+) -> float:
+    """log p1/p2 of a pixel of colour bin ``b``: the histograms' (with the background model,
+    :func:`log_p2`) clipped to +-``clip``; with local statistics, the log-linear pool
+    ``(1 - a) hist + a local`` of the two clipped log ratios, ``a = weight * known share``.
+    The local ratio mixes the background model into q2 as :func:`log_p2` does into the
+    histogram's p2, with q1, q2 turned into a bin's probability (``log_bin``: the model's
+    terms are per histogram bin)."""
+    f = wp.clamp(log_p[cam, 0, b] - log_p2(log_p, bg, use_bg, cam, row, col, b), -clip, clip)
+    if local.weight > 0.0:
+        lq = local_log_densities(local, cam, row, col)
+        if lq[2] > 0.0:
+            a = local.weight * lq[2]
+            lq1 = lq[0] / lq[2] + local.log_bin
+            lq2 = lq[1] / lq[2] + local.log_bin
+            if use_bg != 0 and local.background != 0:
+                lq2 = mix_background(lq2, bg[cam, row, col])
+            f = (1.0 - a) * f + a * wp.clamp(lq1 - lq2, -clip, clip)
+    return f
 
 
 @wp.func
@@ -363,6 +594,7 @@ def region_force(
     log_p: wp.array3d(dtype=wp.float32),
     bg: wp.array3d(dtype=wp.vec2),
     use_bg: int,
+    local: LocalStats,
     prior_phi: wp.array3d(dtype=wp.float32),
     clip: float,
     shape_lambda: float,
@@ -372,9 +604,9 @@ def region_force(
     b: int,
 ) -> float:
     """The data part of the force of (4.20) at a pixel of colour bin ``b``: log p1/p2
-    clipped to +-``clip``, plus the shape term ``clamp(lambda Phi_prior, -clip, clip)`` when
+    (:func:`data_ratio`), plus the shape term ``clamp(lambda Phi_prior, -clip, clip)`` when
     ``shape_lambda`` > 0."""
-    f = wp.clamp(log_p[cam, 0, b] - log_p2(log_p, bg, use_bg, cam, row, col, b), -clip, clip)
+    f = data_ratio(log_p, bg, use_bg, local, clip, cam, row, col, b)
     if shape_lambda > 0.0:
         f += wp.clamp(shape_lambda * prior_phi[cam, row, col], -clip, clip)
     return f
@@ -388,6 +620,7 @@ def evolve_step(
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance of the prior mask
     bg: wp.array3d(dtype=wp.vec2),  # (C, H, W) per-pixel background model terms (see log_p2)
     use_bg: int,  # 1: p2 mixes in the per-pixel background model
+    local: LocalStats,  # local region statistics (weight 0: none)
     dt: float,  # time step
     nu: float,  # curvature weight of (4.19)
     eps: float,  # Heaviside width, pixels
@@ -419,7 +652,7 @@ def evolve_step(
             phi_out[cam, row, col] = p
             continue
         b = bin_index[cam, row, col]
-        force = region_force(log_p, bg, use_bg, prior_phi, clip, shape_lambda, cam, row, col, b)
+        force = region_force(log_p, bg, use_bg, local, prior_phi, clip, shape_lambda, cam, row, col, b)
         force += nu * curvature(phi, cam, row, col, 1.0)
         phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
 
@@ -431,6 +664,7 @@ def force_map(
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
     bg: wp.array3d(dtype=wp.vec2),  # (C, H, W), as in evolve_step
     use_bg: int,
+    local: LocalStats,
     clip: float,
     shape_lambda: float,
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
@@ -459,7 +693,7 @@ def force_map(
     if near == 0:
         return
     for col in range(c0, c1):
-        force[cam, row, col] = region_force(log_p, bg, use_bg, prior_phi, clip, shape_lambda, cam, row, col,
+        force[cam, row, col] = region_force(log_p, bg, use_bg, local, prior_phi, clip, shape_lambda, cam, row, col,
                                             bin_index[cam, row, col])
 
 
@@ -514,6 +748,7 @@ def energy_terms(
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
     bg: wp.array3d(dtype=wp.vec2),  # (C, H, W), as in evolve_step
     use_bg: int,
+    local: LocalStats,
     nu: float,
     eps: float,
     clip: float,
@@ -528,7 +763,7 @@ def energy_terms(
     p = phi[cam, row, col]
     b = bin_index[cam, row, col]
     lp2 = log_p2(log_p, bg, use_bg, cam, row, col, b)
-    ratio = wp.clamp(log_p[cam, 0, b] - lp2, -clip, clip)
+    ratio = data_ratio(log_p, bg, use_bg, local, clip, cam, row, col, b)
     hp = heaviside(p, eps)
     fx = 0.5 * (clamp_phi(phi, cam, row, col + 1) - clamp_phi(phi, cam, row, col - 1))
     fy = 0.5 * (clamp_phi(phi, cam, row + 1, col) - clamp_phi(phi, cam, row - 1, col))

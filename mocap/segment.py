@@ -48,6 +48,22 @@ Additions to the paper:
   ``dt * clip / (pi * eps)`` pixels;
 - a stopping rule: every ``check_every`` iterations, stop once at most ``tol`` times the
   contour length of pixels changed side in every camera;
+- local region statistics (``local_weight``, by default half the data force where they are
+  known; the tracker's level set, started from the prediction, uses them alone): each region's colours in a window of 5 x 5 blocks of 8 px around each block are
+  modelled by a Gaussian (mean and covariance, with a variance floor of 16 grey levels^2),
+  and log p1/p2 at a pixel is that of the two local Gaussians, interpolated bilinearly
+  between block centres. A global histogram gives a colour that the person and the room
+  share (a blue shirt, blue mats by the feet; dark trousers, a black treadmill) one ratio
+  everywhere; next to any part of the contour the two sides still differ. This is the
+  local-statistics extension of the region-based level set (Brox, Rosenhahn and others,
+  after the paper); the histograms remain where a window holds too little of one region.
+  Pixels within ``local_margin`` (5 px) of the contour weigh less in the windows: a few
+  pixels of the wrong side shift a local estimate far more than a global one, and a
+  tracker's prediction is a few pixels off (with the histograms' 2 px margin the local
+  densities learnt the prediction's errors and the Pose2Sim model lost its legs by frame 3;
+  5 and 8 px kept it upright with a foot down in all of frames 0-29, and 8 px took the
+  darker edges of a thin limb for background more often: a right-elbow bias of 2.9 against
+  2.3 deg on the bundled noisy jumping jacks).
 - optionally a per-pixel background model of the static cameras mixed into p2
   (:mod:`mocap.background`, ``segment(..., background=)``): learnt from images of the empty
   scene or, while tracking, from the pixels away from the person. Measured on a lab photo
@@ -116,6 +132,31 @@ class SegmentConfig:
         the mean force over a window is below -hole_threshold nats (0: off; see
         ``mocap.kernels.levelset.nucleate_holes``).
     hole_radius: ... the window's radius, pixels.
+    local_weight: share of the local region statistics in the data force, in [0, 1] (0: the
+        histograms alone). Each region's colours are also modelled by a Gaussian in a window
+        around each block of pixels (``local_block`` pixels square; the window is
+        2 ``local_radius`` + 1 blocks wide), and the force is the log-linear pool
+        ``(1 - local_weight) log p1/p2 + local_weight log q1/q2`` of the histograms' and these
+        local densities' ratios (each clipped): a person's colour that the room has somewhere
+        (a blue shirt, blue mats by the feet) is told apart by what lies next to it.
+    local_block: ... side of a block, pixels.
+    local_radius: ... the window's radius, blocks.
+    local_reg: ... variance added to each local covariance's diagonal, grey levels^2 (image
+        noise and the colours a window has not seen).
+    local_min_weight: ... a region with less (weighted) pixels in the window has no local
+        density there (the histograms alone).
+    local_background: mix the per-pixel background model into the local q2 as into the
+        histograms' p2, when the model has learnt images of the empty scene
+        (``BackgroundModel.empty_scene``). A model learnt only from the tracked frames (the
+        tracker's ``background_from_frames``, ``background_learn``) may hold what of the
+        subject stood still; near the contour, where the local densities decide, it is left
+        out (on the Pose2Sim footage mixing it in let the feet drift up: 16 and 22 of 30 frames
+        with a foot down against 30 and 30, frames 0-29 and 40-69).
+    local_margin: ... a pixel's weight in the local statistics ramps from 0 at the contour
+        to 1 at this distance, pixels (as ``hist_margin``; 0: every pixel weighs 1). A window
+        sees few pixels, so those whose side is in doubt would shift its estimate: where a
+        tracker's prediction is a few pixels off, a small margin lets the local densities
+        learn the error and hold it.
     narrow_band: evolve only the pixels that could reach the zero level before the next
         re-initialisation (:attr:`band`); the others keep their distance. Same masks,
         a fraction of the work (the band is a few per cent of an image).
@@ -143,6 +184,13 @@ class SegmentConfig:
     bg_band: float = 50.0
     hole_threshold: float = 2.0
     hole_radius: int = 2
+    local_weight: float = 0.5
+    local_block: int = 8
+    local_radius: int = 2
+    local_reg: float = 16.0
+    local_min_weight: float = 32.0
+    local_margin: float = 5.0
+    local_background: bool = True
     narrow_band: bool = True
     distance: str = "auto"
 
@@ -168,9 +216,19 @@ class SegmentConfig:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v > 0.0):
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number > 0")
+        if not 0.0 <= float(self.local_weight) <= 1.0:
+            raise SegmentError(f"SegmentConfig.local_weight = {self.local_weight}; it must lie in [0, 1]")
+        if int(self.local_block) < 1 or int(self.local_radius) < 0:
+            raise SegmentError(f"SegmentConfig.local_block = {self.local_block}, local_radius = "
+                               f"{self.local_radius}; they must be >= 1 and >= 0")
+        for name in ("local_reg", "local_min_weight"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v > 0.0):
+                raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number > 0")
         if int(self.hole_radius) < 0:
             raise SegmentError(f"SegmentConfig.hole_radius = {self.hole_radius}; it must be >= 0")
-        for name in ("nu", "hist_sigma", "shape_lambda", "tol", "hist_margin", "bg_band", "hole_threshold"):
+        for name in ("nu", "hist_sigma", "shape_lambda", "tol", "hist_margin", "bg_band", "hole_threshold",
+                     "local_margin"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0.0):
                 raise SegmentError(f"SegmentConfig.{name} = {v}; it must be a finite number >= 0")
@@ -275,6 +333,24 @@ class SegmentState:
         self.counts = wp.zeros((C, 2), dtype=wp.int32, device=dev)
         self.bg = wp.zeros(self.shape, dtype=wp.vec2, device=dev)
         self.use_background = 0
+        self.colour = wp.zeros(self.shape, dtype=wp.vec3, device=dev)
+        blk = int(config.local_block)
+        self._grid_blocks = (C, (H + blk - 1) // blk, (W + blk - 1) // blk)
+        gb = self._grid_blocks
+        self._local_stats = wp.zeros(gb + (20,), dtype=wp.float32, device=dev)
+        self.local = K.LocalStats()
+        self.local.colour = self.colour
+        self.local.mean = wp.zeros(gb + (2,), dtype=wp.vec3, device=dev)
+        self.local.inv = wp.zeros(gb + (2,), dtype=wp.mat33, device=dev)
+        self.local.norm = wp.full(gb + (2,), -1.0e30, dtype=wp.float32, device=dev)
+        self.local.block = blk
+        self.local.weight = float(config.local_weight)
+        self.local.background = 1 if config.local_background else 0
+        # a bin's volume in the local densities' units, with their -3/2 log 2 pi; grey: the
+        # first channel's bin, less the two zero channels' N(0; 0, reg) factors
+        width = math.log(256.0 / config.bins)
+        self.local.log_bin = -1.5 * math.log(2.0 * math.pi) + (
+            3.0 * width if channels == 3 else width + math.log(2.0 * math.pi * config.local_reg))
         self.energy = wp.zeros((config.iterations, C), dtype=wp.float32, device=dev)
         self._taps = None
         if config.hist_sigma > 0.0:
@@ -301,8 +377,8 @@ class SegmentState:
             )
         wp.copy(self.image, images)
         kernel = K.image_bins_rgb if self.channels == 3 else K.image_bins_grey
-        wp.launch(kernel, dim=self.shape, inputs=[self.image, self.config.bins], outputs=[self.bin_index],
-                  device=self.device)
+        wp.launch(kernel, dim=self.shape, inputs=[self.image, self.config.bins],
+                  outputs=[self.bin_index, self.colour], device=self.device)
 
     def init_from_mask(self, mask: wp.array):
         """Phi = signed distance of ``mask`` ((C, H, W) uint8, nonzero = inside); the mask is
@@ -430,8 +506,9 @@ class SegmentState:
             return
         # the force map reuses the evolution's scratch Phi (free between steps)
         wp.launch(K.force_map, dim=self._run_dim,
-                  inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.clip,
-                          cfg.shape_lambda, self.phi, int(cfg.hole_radius), self._run], outputs=[self._phi_tmp],
+                  inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
+                          cfg.clip, cfg.shape_lambda, self.phi, int(cfg.hole_radius), self._run],
+                  outputs=[self._phi_tmp],
                   device=self.device)
         wp.launch(K.nucleate_holes, dim=self._run_dim,
                   inputs=[self._phi_tmp, cfg.hole_threshold, int(cfg.hole_radius), self._run],
@@ -457,6 +534,14 @@ class SegmentState:
         wp.launch(K.hist_total, dim=(C, 2, nb), inputs=[h_cur], outputs=[self._total], device=self.device)
         wp.launch(K.hist_log_density, dim=(C, 2, nb), inputs=[h_cur, self._total, self.config.floor],
                   outputs=[self.log_p], device=self.device)
+        if self.local.weight > 0.0:
+            wp.launch(K.local_accumulate, dim=self._grid_blocks,
+                      inputs=[self.colour, self.phi, float(cfg.local_margin), cfg.bg_band, self.local.block],
+                      outputs=[self._local_stats], device=self.device)
+            wp.launch(K.local_density, dim=self._grid_blocks + (2,),
+                      inputs=[self._local_stats, int(cfg.local_radius), float(cfg.local_reg),
+                              float(cfg.local_min_weight)],
+                      outputs=[self.local.mean, self.local.inv, self.local.norm], device=self.device)
 
     def step(self):
         """One step of (4.20) (Phi -> Phi), without the schedule of :meth:`run`."""
@@ -464,8 +549,8 @@ class SegmentState:
         wp.launch(
             K.evolve_step,
             dim=self._run_dim,
-            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.dt,
-                    cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda, self.band, self._run],
+            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
+                    cfg.dt, cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda, self.band, self._run],
             outputs=[self._phi_tmp],
             device=self.device,
         )
@@ -476,8 +561,8 @@ class SegmentState:
         wp.launch(
             K.energy_terms,
             dim=self.shape,
-            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, cfg.nu,
-                    cfg.eps, cfg.clip, cfg.shape_lambda, row],
+            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
+                    cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda, row],
             outputs=[self.energy],
             device=self.device,
         )
@@ -585,6 +670,8 @@ class Segmenter:
                                    "model on the segmenter's device")
             terms = background.terms(state.image, cfg.bins)
         state.set_background(terms)
+        state.local.background = int(bool(cfg.local_background and background is not None
+                                          and getattr(background, "empty_scene", True)))
         done = 0
         converged = False
         while done < cfg.iterations:

@@ -115,8 +115,16 @@ class TrackerConfig:
             2.21 -> 1.77 mm, left elbow RMS 3.06 -> 1.95 deg (0 px: 1.54 mm); girth x1.12,
             20 frames: 3.11 -> 2.41 mm; walking in front of a lab photo, 12 frames: 6.47 ->
             6.10 mm (3 px 6.12, 0 px 6.19).
+        segment_local_weight: ... the level set's ``local_weight`` when ``segment`` is None:
+            the share of the local region statistics in its data force (the segmenter's
+            default, 0.5, is for starts from a rough mask; the tracker's start is the
+            prediction). Measured (full_body, level set of the noisy images, 0 -> 1; README):
+            walking in front of a lab photo, 12 frames, 6.20 -> 1.20 mm (left elbow RMS 4.53
+            -> 0.20 deg); bundled jumping jacks, 8 frames, 2.03 -> 1.08 mm; the Pose2Sim
+            footage, `mocap track`, trunk upright and a foot down in 27 and 16 of frames 0-29
+            -> 30 and 30, 18 and 4 of frames 40-69 -> 30 and 30.
         segment: a ``SegmentConfig`` for the level set (None: its defaults with
-            ``segment_iterations`` and ``segment_hist_margin``).
+            ``segment_iterations``, ``segment_hist_margin`` and ``segment_local_weight``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
             silhouette less than this is skipped for the frame (corrupted frame).
         camera_drop: ... and so is one whose agreement fell this much more than the other
@@ -232,6 +240,7 @@ class TrackerConfig:
     segment_iterations: int = 15
     segment_refine_lambda: float = 0.05
     segment_hist_margin: float = 2.0
+    segment_local_weight: float = 1.0
     segment: object = None
     camera_min_iou: float = 0.35
     camera_drop: float = 0.08
@@ -1041,7 +1050,8 @@ class Tracker(_IcpState):
                 # initialised from the predicted pose the contour starts a few pixels from
                 # the silhouette: far fewer steps than a cold start need
                 base = SegmentConfig(iterations=self.config.segment_iterations,
-                                     hist_margin=self.config.segment_hist_margin)
+                                     hist_margin=self.config.segment_hist_margin,
+                                     local_weight=self.config.segment_local_weight)
             strong = dataclasses.replace(base, shape_lambda=max(base.shape_lambda, self.config.segment_refine_lambda))
             self._segmenter = (Segmenter(base, device=self.device), Segmenter(strong, device=self.device))
         return self._segmenter

@@ -100,7 +100,10 @@ def test_learnt_background_separates_a_camouflaged_person(rng):
     img = image()
     plain = seg.segment(img, init).masks
     model = BackgroundModel(C, H, W)
+    assert not model.empty_scene
     model.add_empty(image(with_person=False))
+    # images of the empty scene: the level set's local densities mix the model in too
+    assert model.empty_scene
     assert model.terms(img, 16) is None  # one observation: nothing learnt yet (min_count 3)
     for _ in range(2):
         model.add_empty(image(with_person=False))
@@ -109,9 +112,17 @@ def test_learnt_background_separates_a_camouflaged_person(rng):
     model.add_empty(image(with_person=False))
     assert np.all(np.abs(model.sigma - 6.0) < 1.5), model.sigma
     learnt = seg.segment(img, init, background=model).masks
+    # the same kind of observations through update(): not known to be of the empty scene, so
+    # near the contour, where the local densities decide, the model is left out
+    frames_model = BackgroundModel(C, H, W)
+    for _ in range(4):
+        frames_model.update(image(with_person=False), None)
+    assert not frames_model.empty_scene
+    unmixed = seg.segment(img, init, background=frames_model).masks
     for c in range(C):
         assert _iou(learnt[c], truth[c]) > 0.95, (_iou(learnt[c], truth[c]), _iou(plain[c], truth[c]))
         assert _iou(learnt[c], truth[c]) > _iou(plain[c], truth[c]) + 0.03
+        assert _iou(learnt[c], truth[c]) > _iou(unmixed[c], truth[c]) + 0.03
 
 
 def test_the_person_is_never_learnt(rng):
@@ -120,6 +131,7 @@ def test_the_person_is_never_learnt(rng):
     model = BackgroundModel(C, H, W, margin_px=4)
     for _ in range(5):
         model.update(image(), truth)
+    assert not model.empty_scene  # learnt from frames with the person in view only
     # within the 4 px margin of the person: never learnt; beyond it: always
     dist = np.stack([ndimage.distance_transform_edt(~t) for t in truth])
     assert not model.learnt[dist <= 3.5].any()

@@ -3,6 +3,7 @@ then the Segmenter on small synthetic scenes and degenerate inputs."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -91,11 +92,93 @@ def ref_log_p2(log_p, bin_index, bg):
     return np.logaddexp(bg[..., 0].astype(np.float64), lp2 + bg[..., 1])
 
 
-def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, band=0.0, bg=None):
+def ref_local_stats(colour, phi, margin, band, block, radius, reg, min_weight):
+    """Local Gaussians per block and region (levelset.local_accumulate + local_density):
+    mean (C, GH, GW, 2, 3), the inverse of the covariance's Cholesky factor (..., 3, 3),
+    -log det / 2 (NO_LOCAL where the window holds too little of the region)."""
+    C, H, W = phi.shape
+    GH, GW = -(-H // block), -(-W // block)
+    w = np.minimum(np.abs(phi.astype(np.float64)) / margin, 1.0) if margin > 0 else np.ones(phi.shape)
+    if band > 0:
+        w = np.where(phi < -band, 0.0, w)
+    x = colour.astype(np.float64)
+    k = 2 * radius + 1
+    mean = np.zeros((C, GH, GW, 2, 3))
+    inv = np.tile(np.eye(3), (C, GH, GW, 2, 1, 1))
+    norm = np.full((C, GH, GW, 2), -1.0e30)
+    for region, side in enumerate((phi > 0, phi <= 0)):
+        wr = np.where(side, w, 0.0)
+        terms = [wr] + [wr * x[..., i] for i in range(3)] + [wr * x[..., i] * x[..., j] for i in range(3)
+                                                               for j in range(3)]
+        sums = []
+        for t in terms:
+            pad = np.zeros((C, GH * block, GW * block))
+            pad[:, :H, :W] = t
+            blocks = pad.reshape(C, GH, block, GW, block).sum(axis=(2, 4))
+            sums.append(ndimage.convolve(blocks, np.ones((1, k, k)), mode="constant", cval=0.0))
+        n = sums[0]
+        ok = n >= max(min_weight, 1e-6)
+        mu = np.stack(sums[1:4], -1) / np.maximum(n, 1e-30)[..., None]
+        cov = np.stack(sums[4:], -1).reshape(C, GH, GW, 3, 3) / np.maximum(n, 1e-30)[..., None, None]
+        cov = cov - mu[..., :, None] * mu[..., None, :] + reg * np.eye(3)
+        mean[..., region, :] = np.where(ok[..., None], mu, 0.0)
+        chol = np.linalg.cholesky(np.where(ok[..., None, None], cov, np.eye(3)))
+        inv[..., region, :, :] = np.where(ok[..., None, None], np.linalg.inv(chol), np.eye(3))
+        norm[..., region] = np.where(ok, -0.5 * np.log(np.linalg.det(np.where(ok[..., None, None], cov, np.eye(3)))),
+                                     -1.0e30)
+    return mean, inv, norm
+
+
+def ref_local_densities(colour, mean, inv, norm, block):
+    """(C, H, W) bilinear local log q1, log q2 (known centres' weighted sums) and the share
+    known (levelset.local_log_densities)."""
+    C, H, W = colour.shape[:3]
+    GH, GW = norm.shape[1:3]
+    fy = (np.arange(H) + 0.5) / block - 0.5
+    fx = (np.arange(W) + 0.5) / block - 0.5
+    y0, x0 = np.floor(fy).astype(int), np.floor(fx).astype(int)
+    ty, tx = fy - y0, fx - x0
+    x = colour.astype(np.float64)
+    acc = np.zeros((2, C, H, W))
+    known = np.zeros((C, H, W))
+    cam = np.arange(C)[:, None, None]
+    for dy in (0, 1):
+        by = np.clip(y0 + dy, 0, GH - 1)[None, :, None]
+        wy = (ty if dy else 1 - ty)[None, :, None]
+        for dx in (0, 1):
+            bx = np.clip(x0 + dx, 0, GW - 1)[None, None, :]
+            wgt = wy * (tx if dx else 1 - tx)[None, None, :] * np.ones((C, 1, 1))
+            ok = (norm[cam, by, bx, 0] > -1.0e30) & (norm[cam, by, bx, 1] > -1.0e30) & (wgt > 0)
+            for region in (0, 1):
+                e = x - mean[cam, by, bx, region]
+                q = (np.einsum("...ij,...j->...i", inv[cam, by, bx, region], e) ** 2).sum(-1)
+                acc[region] += np.where(ok, wgt * (norm[cam, by, bx, region] - 0.5 * q), 0.0)
+            known += np.where(ok, wgt, 0.0)
+    return acc[0], acc[1], known
+
+
+def ref_data_ratio(log_p, bin_index, bg, clip, local=None):
+    """Clipped log p1/p2 of the histograms (and background model), pooled with the local
+    ratio (the background model mixed into q2) when ``local`` = (colour, mean, inv, norm,
+    block, weight, log_bin) is given."""
+    C = bin_index.shape[0]
+    cam = np.arange(C)[:, None, None]
+    f = np.clip(log_p[cam, 0, bin_index] - ref_log_p2(log_p, bin_index, bg), -clip, clip)
+    if local is not None and local[5] > 0:
+        a1, a2, known = ref_local_densities(*local[:5])
+        a = local[5] * known
+        k = np.maximum(known, 1e-30)
+        lq1, lq2 = a1 / k + local[6], a2 / k + local[6]
+        if bg is not None:
+            lq2 = np.logaddexp(bg[..., 0].astype(np.float64), lq2 + bg[..., 1])
+        f = np.where(known > 0, (1 - a) * f + a * np.clip(lq1 - lq2, -clip, clip), f)
+    return f
+
+
+def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, band=0.0, bg=None, local=None):
     phi64 = phi.astype(np.float64)
     C = phi.shape[0]
-    cam = np.arange(C)[:, None, None]
-    ratio = np.clip(log_p[cam, 0, bin_index] - ref_log_p2(log_p, bin_index, bg), -clip, clip)
+    ratio = ref_data_ratio(log_p, bin_index, bg, clip, local)
     force = ratio + nu * ref_curvature(phi)
     if lam > 0:
         force += np.clip(lam * prior_phi, -clip, clip)
@@ -103,12 +186,11 @@ def ref_evolve_step(phi, bin_index, log_p, prior_phi, dt, nu, eps, clip, lam, ba
     return np.where((band > 0) & (np.abs(phi64) > band), phi64, out)
 
 
-def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam, bg=None):
+def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam, bg=None, local=None):
     phi64 = phi.astype(np.float64)
     C = phi.shape[0]
-    cam = np.arange(C)[:, None, None]
     lp2 = ref_log_p2(log_p, bin_index, bg)
-    ratio = np.clip(log_p[cam, 0, bin_index] - lp2, -clip, clip)
+    ratio = ref_data_ratio(log_p, bin_index, bg, clip, local)
     p = _pad(phi64)
     fx = 0.5 * (p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
     fy = 0.5 * (p[:, 2:, 1:-1] - p[:, :-2, 1:-1])
@@ -119,10 +201,9 @@ def ref_energy(phi, bin_index, log_p, prior_phi, nu, eps, clip, lam, bg=None):
     return e.reshape(C, -1).sum(axis=1)
 
 
-def ref_nucleate_holes(phi, bin_index, log_p, prior_phi, bg, clip, lam, threshold, radius):
+def ref_nucleate_holes(phi, bin_index, log_p, prior_phi, bg, clip, lam, threshold, radius, local=None):
     C, H, W = phi.shape
-    cam = np.arange(C)[:, None, None]
-    force = np.clip(log_p[cam, 0, bin_index] - ref_log_p2(log_p, bin_index, bg), -clip, clip)
+    force = ref_data_ratio(log_p, bin_index, bg, clip, local)
     if lam > 0:
         force = force + np.clip(lam * prior_phi, -clip, clip)
     k = 2 * radius + 1
@@ -235,6 +316,39 @@ def _background_terms(rng, C, H, W):
     return bg
 
 
+def _local_case(rng, C, H, W, weight, block=4):
+    """Random centred colours and the local statistics of a random Phi (the reference's),
+    as (reference tuple for ref_data_ratio, Warp LocalStats on ``device`` made by _local_struct)."""
+    colour = rng.uniform(-128.0, 127.0, (C, H, W, 3)).astype(np.float32)
+    phi = _sdf(_blobs(rng, C, H, W))
+    mean, inv, norm = ref_local_stats(colour.astype(np.float64), phi, 2.0, 0.0, block, 1, 40.0, 5.0)
+    # camera 1: one region has no density in part of the grid (the left-out corners)
+    norm[1, :, : norm.shape[2] // 2, 1] = -1.0e30
+    mean, inv, norm = mean.astype(np.float32), inv.astype(np.float32), norm.astype(np.float32)
+    log_bin = -7.3  # a value away from 0, so that it matters where the background model mixes in
+    return (colour, mean.astype(np.float64), inv.astype(np.float64), norm.astype(np.float64), block, weight,
+            log_bin), (colour, mean, inv, norm, block, weight, log_bin)
+
+
+def _local_struct(device, colour, mean, inv, norm, block, weight, log_bin=0.0):
+    st = K.LocalStats()
+    st.colour = wp.array(colour, dtype=wp.vec3, device=device)
+    st.mean = wp.array(mean, dtype=wp.vec3, device=device)
+    st.inv = wp.array(inv, dtype=wp.mat33, device=device)
+    st.norm = wp.array(norm, dtype=wp.float32, device=device)
+    st.block = int(block)
+    st.weight = float(weight)
+    st.log_bin = float(log_bin)
+    st.background = 1
+    return st
+
+
+def _no_local(device, C, H, W):
+    return _local_struct(device, np.zeros((C, H, W, 3), np.float32), np.zeros((C, 1, 1, 2, 3), np.float32),
+                         np.tile(np.eye(3, dtype=np.float32), (C, 1, 1, 2, 1, 1)),
+                         np.full((C, 1, 1, 2), -1.0e30, np.float32), 8, 0.0)
+
+
 def _iou(a, b):
     a, b = a.astype(bool), b.astype(bool)
     return (a & b).sum() / max((a | b).sum(), 1)
@@ -255,12 +369,15 @@ def test_evolve_step_matches_numpy(device, rng):
     log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
     dt, nu, eps, clip, lam = 0.8, 0.7, 1.5, 3.0, 0.4
     bg = _background_terms(rng, C, H, W)
+    ref_local, local = _local_case(rng, C, H, W, 0.6)
+    none = _no_local(device, C, H, W)
     # one pixel per thread, and row segments per thread (8 does not divide W = 30); without
     # and with a narrow band (1.5 px leaves most pixels of the random blobs outside it);
-    # without and with a per-pixel background model in p2
-    for run, band, use_bg in ((1, 0.0, 0), (8, 0.0, 0), (1, 1.5, 0), (8, 1.5, 0), (1, 0.0, 1), (8, 1.5, 1)):
+    # without and with a per-pixel background model in p2; without and with local statistics
+    for run, band, use_bg, use_local in ((1, 0.0, 0, 0), (8, 0.0, 0, 0), (1, 1.5, 0, 0), (8, 1.5, 0, 0),
+                                         (1, 0.0, 1, 0), (8, 1.5, 1, 0), (1, 0.0, 0, 1), (8, 1.5, 1, 1)):
         ref = ref_evolve_step(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), dt, nu, eps,
-                              clip, lam, band, bg if use_bg else None)
+                              clip, lam, band, bg if use_bg else None, ref_local if use_local else None)
         if band:
             assert 0.2 < np.mean(np.abs(phi) > band) < 0.9
         out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
@@ -268,8 +385,8 @@ def test_evolve_step_matches_numpy(device, rng):
             K.evolve_step,
             dim=(C, H, (W + run - 1) // run),
             inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, dt, nu, eps,
-                    clip, lam, band, run],
+                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
+                    _local_struct(device, *local) if use_local else none, dt, nu, eps, clip, lam, band, run],
             outputs=[out],
             device=device,
         )
@@ -292,9 +409,11 @@ def test_nucleate_holes_matches_numpy(device, rng):
     log_p[0, 0, 0], log_p[0, 1, 0] = -8.0, -1.0
     prior[blk] = 0.0
     bg[blk] = (-1.0e4, 0.0)
-    for use_bg in (0, 1):
+    ref_local, local = _local_case(rng, C, H, W, 0.3)
+    for use_bg, use_local in ((0, 0), (1, 0), (1, 1)):
         ref = ref_nucleate_holes(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64),
-                                 bg if use_bg else None, clip, lam, threshold, radius)
+                                 bg if use_bg else None, clip, lam, threshold, radius,
+                                 ref_local if use_local else None)
         opened = (phi > 0) & (ref < 0)
         assert 0 < opened.sum() < (phi > 0).sum()  # the case opens some holes, not all
         out = wp.array(phi, device=device)
@@ -304,7 +423,8 @@ def test_nucleate_holes_matches_numpy(device, rng):
         dim = (C, H, (W + run - 1) // run)
         wp.launch(K.force_map, dim=dim,
                   inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                          wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, clip, lam,
+                          wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
+                          _local_struct(device, *local) if use_local else _no_local(device, C, H, W), clip, lam,
                           out, radius, run],
                   outputs=[force], device=device)
         assert np.isnan(force.numpy()).any()  # some run was far from every inside pixel
@@ -325,8 +445,10 @@ def test_holes_open_where_the_initial_mask_closed_a_gap(rng):
     img = np.clip(img, 0, 255).astype(np.uint8)
     init = ndimage.binary_dilation(truth, structure=np.ones((1, 21, 21), bool))
     gap = (np.abs(xx - 55) < 2) & (np.abs(yy - 40) < 15)
-    closed = Segmenter(SegmentConfig(iterations=150, tol=0.0, hole_threshold=0.0), device="cpu").segment(img, init)
-    opened = Segmenter(SegmentConfig(iterations=150, tol=0.0, hole_threshold=1.0), device="cpu").segment(img, init)
+    # the histograms alone (the local statistics' stronger ratio opens this gap by itself)
+    hist = SegmentConfig(iterations=150, tol=0.0, local_weight=0.0)
+    closed = Segmenter(dataclasses.replace(hist, hole_threshold=0.0), device="cpu").segment(img, init)
+    opened = Segmenter(dataclasses.replace(hist, hole_threshold=1.0), device="cpu").segment(img, init)
     assert closed.masks[0][gap].mean() > 0.9 * 255
     assert opened.masks[0][gap].mean() < 0.1 * 255
     assert _iou(opened.masks[0], truth[0]) > 0.95 > _iou(closed.masks[0], truth[0])
@@ -351,6 +473,61 @@ def test_histograms_match_numpy(device, rng, colour):
     np.testing.assert_allclose(state.log_p.numpy()[1, 0], -math.log(state.n_bins), rtol=_HIST_RTOL)
 
 
+@pytest.mark.parametrize("colour", [True, False])
+def test_local_statistics_match_numpy(device, rng, colour):
+    # 4 px blocks that do not divide 21 x 26, a window of 3 x 3 blocks, weights ramped over
+    # 2.5 px, the background cut 3 px from the contour, and a minimum weight that leaves
+    # some blocks without a density
+    C, H, W = 2, 21, 26
+    cfg = SegmentConfig(bins=8 if colour else 32, hist_margin=1.5, bg_band=3.0, local_block=4, local_radius=1,
+                        local_reg=20.0, local_min_weight=12.0, local_margin=2.5)
+    state = Segmenter(cfg, device=device).bind(C, H, W, channels=3 if colour else 1)
+    shape = (C, H, W, 3) if colour else (C, H, W)
+    image = rng.integers(0, 256, shape).astype(np.uint8)
+    phi = (_sdf(_blobs(rng, C, H, W)) + rng.normal(0, 0.3, (C, H, W))).astype(np.float32)
+    state.set_images(wp.array(image, dtype=wp.uint8, device=device))
+    if colour:
+        centred = image.astype(np.float64) - 128.0
+    else:
+        centred = np.zeros((C, H, W, 3))
+        centred[..., 0] = image - 128.0
+    np.testing.assert_array_equal(state.colour.numpy(), centred)
+    wp.copy(state.phi, wp.array(phi, device=device))
+    state.update_histograms()
+    mean, inv, norm = ref_local_stats(centred, phi, cfg.local_margin, cfg.bg_band, cfg.local_block, cfg.local_radius,
+                                      cfg.local_reg, cfg.local_min_weight)
+    known = norm > -1.0e30
+    assert 0.1 < known.mean() < 0.95
+    np.testing.assert_array_equal(state.local.norm.numpy() > -1.0e30, known)
+    np.testing.assert_allclose(state.local.norm.numpy()[known], norm[known], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(state.local.mean.numpy()[known], mean[known], rtol=1e-4, atol=1e-3)
+    # the inverse Cholesky factor of a covariance of ~(70 grey levels)^2 with a 20
+    # grey-level^2 floor: entries of 1e-3 to 0.2
+    np.testing.assert_allclose(state.local.inv.numpy()[known], inv[known], rtol=1e-3, atol=1e-6)
+
+
+def test_local_statistics_tell_apart_colours_the_room_shares(rng):
+    # the room is blue on the left and red on the right, the person red on the left and
+    # blue on the right: each colour is as common in the room as on the person, so the
+    # histograms cannot tell them apart, while next to each part of the contour the two
+    # sides differ
+    C, H, W = 1, 90, 120
+    yy, xx = np.mgrid[:H, :W]
+    truth = np.zeros((C, H, W), bool)
+    truth[0] = (np.abs(xx - 60) < 25) & (np.abs(yy - 45) < 30)
+    blue, red = np.array([40.0, 60.0, 200.0]), np.array([200.0, 50.0, 40.0])
+    left = (xx < 60)[..., None]
+    img = np.where(truth[..., None], np.where(left, red, blue), np.where(left, blue, red))
+    img = np.clip(img + rng.normal(0, 10, (C, H, W, 3)), 0, 255).astype(np.uint8)
+    init = ndimage.binary_dilation(truth, structure=np.ones((1, 13, 13), bool))
+    ious = {}
+    for weight in (0.0, 1.0):
+        cfg = SegmentConfig(iterations=150, local_weight=weight, local_block=6, local_radius=2)
+        ious[weight] = _iou(Segmenter(cfg, device="cpu").segment(img, init).masks[0], truth[0])
+    assert ious[1.0] > 0.95
+    assert ious[0.0] < ious[1.0] - 0.05
+
+
 def test_energy_matches_numpy(device, rng):
     C, H, W, nb = 2, 22, 28, 27
     phi = _sdf(_blobs(rng, C, H, W))
@@ -359,20 +536,22 @@ def test_energy_matches_numpy(device, rng):
     log_p = np.log(rng.dirichlet(np.ones(nb), size=(C, 2))).astype(np.float32)
     nu, eps, clip, lam = 0.9, 1.2, 2.5, 0.3
     bg = _background_terms(rng, C, H, W)
-    for use_bg in (0, 1):
+    ref_local, local = _local_case(rng, C, H, W, 0.8)
+    for use_bg, use_local in ((0, 0), (1, 0), (1, 1)):
         energy = wp.zeros((3, C), dtype=wp.float32, device=device)
         wp.launch(
             K.energy_terms,
             dim=(C, H, W),
             inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg, nu, eps, clip,
+                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
+                    _local_struct(device, *local) if use_local else _no_local(device, C, H, W), nu, eps, clip,
                     lam, 1],
             outputs=[energy],
             device=device,
         )
         e = energy.numpy()
         ref = ref_energy(phi, bin_index, log_p.astype(np.float64), prior.astype(np.float64), nu, eps, clip, lam,
-                         bg if use_bg else None)
+                         bg if use_bg else None, ref_local if use_local else None)
         np.testing.assert_allclose(e[1], ref, rtol=_ENERGY_RTOL)
         np.testing.assert_array_equal(e[[0, 2]], 0.0)
 
