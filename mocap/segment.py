@@ -85,7 +85,9 @@ those colours are then part of p1 and the shape term holds them, so the median-d
 "ghosts" stay segmented (the cabinet door beside the subject in cam01, the railing and chair in
 cam03), and the black shorts are lost in cam01 where they were missing from the initial mask
 and match the black treadmill; the silhouettes are good where the initial mask was
-(cam02, cam04 and the body in cam03).
+(cam04 and the body in cam03). The local statistics (``local_weight`` 0.5) hold the start's
+margin too (cam02 keeps the mask's 8 px of background; the histograms alone had shrunk it):
+a window's densities learn what a rough start got wrong.
 """
 
 from __future__ import annotations
