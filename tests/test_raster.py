@@ -61,7 +61,7 @@ def _edge_distance(uv, tri_uv):
     return best
 
 
-def _check_against_reference(nb_arrays, cams, V, F):
+def _check_against_reference(nb_arrays, cams, V, F, bary_atol=BARY_ATOL):
     checked = 0
     for c, cam in enumerate(cams):
         ref_face, ref_depth, ref_bary = raycast_reference(V, F, cam)
@@ -80,7 +80,7 @@ def _check_against_reference(nb_arrays, cams, V, F):
         same = (face == ref_face) & (face >= 0)
         checked += same.sum()
         np.testing.assert_allclose(nb_arrays.depth[c][same], ref_depth[same], rtol=DEPTH_RTOL)
-        np.testing.assert_allclose(nb_arrays.bary[c][same], ref_bary[same], atol=BARY_ATOL)
+        np.testing.assert_allclose(nb_arrays.bary[c][same], ref_bary[same], atol=bary_atol)
         assert np.all(nb_arrays.depth[c][face < 0] == -1.0)
     return checked
 
@@ -190,7 +190,10 @@ def test_near_plane_skips_crossing_triangles(device, rng):
         crossing = np.flatnonzero(np.any(z[F] < 0.01, axis=1))
         assert crossing.size > 0  # the scene does exercise the rule
         assert not np.isin(arrays.face_id[c], crossing).any()
-    _check_against_reference(arrays, cams, V, F)
+    # the box's walls seen from inside are triangles hundreds of pixels long at grazing
+    # angles: their float32 perspective-corrected barycentrics lose one digit more (the worst
+    # pixel over 60 seeds is 9.4e-4 off; a CI run's random camera failed 1e-4 at 2 of 6144)
+    _check_against_reference(arrays, cams, V, F, bary_atol=20 * BARY_ATOL)
 
 
 def test_distortion_projects_like_camera(device, rng):
