@@ -395,7 +395,7 @@ class LocalStats:
     block: int  # block side, pixels
     weight: float  # share of the local log ratio in the data force, [0, 1]
     log_bin: float  # log of a histogram bin's volume in the local densities' units (see data_ratio)
-    background: int  # 1: the per-pixel background model (where on) is mixed into q2 as well
+    background: wp.array(dtype=wp.int32)  # (C,) 1: the camera's background model (where on) is mixed into q2 too
 
 
 @wp.kernel
@@ -583,7 +583,7 @@ def data_ratio(
             a = local.weight * lq[2]
             lq1 = lq[0] / lq[2] + local.log_bin
             lq2 = lq[1] / lq[2] + local.log_bin
-            if use_bg != 0 and local.background != 0:
+            if use_bg != 0 and local.background[cam] != 0:
                 lq2 = mix_background(lq2, bg[cam, row, col])
             f = (1.0 - a) * f + a * wp.clamp(lq1 - lq2, -clip, clip)
     return f

@@ -97,9 +97,9 @@ class BackgroundModel:
         self._free = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self._updates = 0  # no pixel can reach min_count before that many updates (no device read)
         self._host = None  # (mean, learnt, sigma) on the host for foreground(), until the next update
-        # True once images of the empty scene were learnt (add_empty); a model learnt only from
-        # the tracked frames may hold a subject who stood still
-        self.empty_scene = False
+        # (C,) bool: the camera has learnt images of the empty scene (add_empty); a model learnt
+        # only from the tracked frames may hold a subject who stood still
+        self.empty_scene = np.zeros(C, bool)
 
     # -- inputs --------------------------------------------------------------------------
     def _upload(self, images) -> wp.array:
@@ -140,6 +140,7 @@ class BackgroundModel:
         sigma[idx] = 8.0
         self.count.assign(wp.array(count, dtype=wp.int32, device=self.device))
         self.sigma_device.assign(wp.array(sigma, dtype=wp.float32, device=self.device))
+        self.empty_scene[idx] = False
         self._host = None
 
     def update(self, images, person=None, *, margin: bool = True) -> None:
@@ -209,7 +210,7 @@ class BackgroundModel:
     def add_empty(self, images) -> None:
         """Learn from images of the empty scene (no person in view)."""
         self.update(images, None)
-        self.empty_scene = True
+        self.empty_scene[:] = True
 
     def terms(self, images, bins: int) -> wp.array | None:
         """(C, H, W) vec2 Warp array of the per-pixel terms of the level set's p2 for

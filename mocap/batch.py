@@ -210,6 +210,8 @@ class BatchTracker(_IcpState):
             self._bg.reset(range(b * C, (b + 1) * C))
             for im in (() if empty is None else empty):
                 learn(b, self.one._prepare_images(im), False)
+            if empty is not None and len(empty):
+                self._bg.empty_scene[b * C:(b + 1) * C] = True  # as add_empty marks a single tracker's
             for img, person in (sampled.get(b) or []):
                 learn(b, img, self._bg.grown(person))  # the model's margin, as a single tracker's
 

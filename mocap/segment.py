@@ -148,7 +148,7 @@ class SegmentConfig:
     local_min_weight: ... a region with less (weighted) pixels in the window has no local
         density there (the histograms alone).
     local_background: mix the per-pixel background model into the local q2 as into the
-        histograms' p2, when the model has learnt images of the empty scene
+        histograms' p2, in the cameras where the model has learnt images of the empty scene
         (``BackgroundModel.empty_scene``). A model learnt only from the tracked frames (the
         tracker's ``background_from_frames``, ``background_learn``) may hold what of the
         subject stood still; near the contour, where the local densities decide, it is left
@@ -347,7 +347,7 @@ class SegmentState:
         self.local.norm = wp.full(gb + (2,), -1.0e30, dtype=wp.float32, device=dev)
         self.local.block = blk
         self.local.weight = float(config.local_weight)
-        self.local.background = 1 if config.local_background else 0
+        self.local.background = wp.zeros(C, dtype=wp.int32, device=dev)  # see Segmenter.segment
         # a bin's volume in the local densities' units, with their -3/2 log 2 pi; grey: the
         # first channel's bin, less the two zero channels' N(0; 0, reg) factors
         width = math.log(256.0 / config.bins)
@@ -672,8 +672,10 @@ class Segmenter:
                                    "model on the segmenter's device")
             terms = background.terms(state.image, cfg.bins)
         state.set_background(terms)
-        state.local.background = int(bool(cfg.local_background and background is not None
-                                          and getattr(background, "empty_scene", True)))
+        mix = np.zeros(shape[0], np.int32)
+        if cfg.local_background and background is not None:
+            mix[:] = np.asarray(getattr(background, "empty_scene", True), bool)
+        state.local.background.assign(wp.array(mix, dtype=wp.int32, device=dev))
         done = 0
         converged = False
         while done < cfg.iterations:

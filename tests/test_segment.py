@@ -339,7 +339,7 @@ def _local_struct(device, colour, mean, inv, norm, block, weight, log_bin=0.0):
     st.block = int(block)
     st.weight = float(weight)
     st.log_bin = float(log_bin)
-    st.background = 1
+    st.background = wp.array(np.ones(colour.shape[0], np.int32), dtype=wp.int32, device=device)
     return st
 
 
