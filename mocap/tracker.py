@@ -1577,6 +1577,15 @@ class Tracker(_IcpState):
         if self.config.fit_scale:
             # the subject's build: the uniform scale whose rest-pose silhouettes agree best
             s0 = self._silhouette_scale(masks, placed(headings[top[0]]), theta)
+            if min(abs(s0 - self.SCALE_SEARCH[0]), abs(s0 - self.SCALE_SEARCH[-1])) < 1e-6:
+                # (the Pose2Sim footage started at frame 70, the subject bent over with the
+                # arms out: 0.80, and the model sat small inside the subject for 30 frames)
+                warnings.warn(
+                    f"automatic start at frame {frame}: the subject's scale came out at the bound of the "
+                    f"search ({s0:.2f} of the template's), so the start is probably wrong: the pose there is "
+                    "far from standing (bent over, arms out) or the silhouettes are poor. Start at another "
+                    "frame (--frames START:STOP), or give the first pose (--init-joints / --init-pose)",
+                    stacklevel=2)
             if abs(s0 - 1.0) > self.config.scale_tolerance:
                 from .model.ik import scale_model
 
@@ -1737,12 +1746,16 @@ class Tracker(_IcpState):
                 cand = (score, M, th)
         return cand
 
-    def _silhouette_scale(self, masks, M, theta, scales=np.arange(0.80, 1.2001, 0.02)) -> float:
-        """The uniform body scale (of the template) whose silhouettes, posed at ``M``,
-        ``theta``, agree best with ``masks``: scaling the model about its origin (between
-        the feet) is a similarity about ``M``'s translation, V_s = t + s (V - t)."""
+    SCALE_SEARCH = np.round(np.arange(0.80, 1.2001, 0.02), 2)  # the automatic start's body scales
+
+    def _silhouette_scale(self, masks, M, theta, scales=None) -> float:
+        """The uniform body scale (of the template, one of ``scales``, by default
+        :attr:`SCALE_SEARCH`) whose silhouettes, posed at ``M``, ``theta``, agree best with
+        ``masks``: scaling the model about its origin (between the feet) is a similarity
+        about ``M``'s translation, V_s = t + s (V - t)."""
         from .model import pose as pose_numpy
 
+        scales = self.SCALE_SEARCH if scales is None else scales
         V = pose_numpy(self.template, M, theta).vertices
         t = M[:3, 3]
         best = (-1.0, 1.0)

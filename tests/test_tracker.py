@@ -293,6 +293,14 @@ def test_hypotheses_scored_in_one_batch_rank_the_true_pose_first(seq_dir):
     assert scores[0] > 0.9
 
 
+def test_automatic_start_warns_when_the_scale_is_at_the_search_bound(seq_dir, monkeypatch):
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    tr = Tracker(mocap.load_model("full_body"), seq.cameras, config=TrackerConfig(iterations=2), device="cpu")
+    monkeypatch.setattr(Tracker, "_silhouette_scale", lambda self, *a, **k: float(Tracker.SCALE_SEARCH[0]))
+    with pytest.warns(UserWarning, match="bound of the search"):
+        tr.auto_initial_pose(seq, n_headings=4)
+
+
 def test_automatic_start_finds_the_subject_and_its_heading(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("full_body")
