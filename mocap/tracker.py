@@ -1583,9 +1583,11 @@ class Tracker(_IcpState):
                 warnings.warn(
                     f"automatic start at frame {frame}: the subject's scale came out at the bound of the "
                     f"search ({s0:.2f} of the template's), so the start is probably wrong: the pose there is "
-                    "far from standing (bent over, arms out) or the silhouettes are poor. Start at another "
-                    "frame (--frames START:STOP), or give the first pose (--init-joints / --init-pose)",
+                    "far from standing (bent over, arms out) or the silhouettes are poor; the template's "
+                    "size is kept. Start at another frame (--frames START:STOP), or give the first pose "
+                    "(--init-joints / --init-pose)",
                     stacklevel=2)
+                s0 = 1.0
             if abs(s0 - 1.0) > self.config.scale_tolerance:
                 from .model.ik import scale_model
 
