@@ -267,6 +267,19 @@ def jfa_finish(
         phi_out[cam, row, col] = -d
 
 
+@wp.func
+def region_weight(p: float, margin: float, band: float) -> float:
+    """A pixel's weight in its region's statistics (Phi = ``p``): min(|Phi| / margin, 1)
+    (``margin`` 0: 1), and 0 for background farther than ``band`` from the contour (``band``
+    0: none)."""
+    w = float(1.0)
+    if margin > 0.0:
+        w = wp.min(wp.abs(p) / margin, 1.0)
+    if band > 0.0 and p < -band:
+        w = 0.0
+    return w
+
+
 @wp.kernel
 def hist_accumulate(
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
@@ -289,11 +302,7 @@ def hist_accumulate(
         region = 1
         if p > 0.0:
             region = 0
-        w = float(1.0)
-        if margin > 0.0:
-            w = wp.min(wp.abs(p) / margin, 1.0)
-        if region == 1 and band > 0.0 and p < -band:
-            w = 0.0
+        w = region_weight(p, margin, band)
         if w > 0.0:
             wp.atomic_add(hist, cam, region, bin_index[cam, row, col], w)
 
@@ -402,15 +411,15 @@ class LocalStats:
 def local_accumulate(
     colour: wp.array3d(dtype=wp.vec3),  # (C, H, W)
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
-    margin: float,  # weight ramps from 0 at the contour to 1 at this distance, pixels (0: all 1)
-    band: float,  # as hist_accumulate
+    margin: float,  # region_weight's, pixels
+    band: float,  # region_weight's, pixels
     block: int,  # block side, pixels
     # outputs
     stats: wp.array4d(dtype=wp.float32),  # (C, GH, GW, 20): per region w, sum w x (3), sum w x x^T (6)
 ):
     """E-step of the local statistics: per block of ``block`` x ``block`` pixels and region,
-    the weighted count, colour sum and sum of colour products, with the weights of
-    :func:`hist_accumulate`. One thread per (camera, block row, block column); no atomics."""
+    the weighted count, colour sum and sum of colour products (weights: :func:`region_weight`).
+    One thread per (camera, block row, block column); no atomics."""
     cam, by, bx = wp.tid()
     h = phi.shape[1]
     w = phi.shape[2]
@@ -425,11 +434,7 @@ def local_accumulate(
     for row in range(by * block, wp.min((by + 1) * block, h)):
         for col in range(bx * block, wp.min((bx + 1) * block, w)):
             p = phi[cam, row, col]
-            wt = float(1.0)
-            if margin > 0.0:
-                wt = wp.min(wp.abs(p) / margin, 1.0)
-            if p <= 0.0 and band > 0.0 and p < -band:
-                wt = 0.0
+            wt = region_weight(p, margin, band)
             if wt > 0.0:
                 x = colour[cam, row, col]
                 d = wp.cw_mul(x, x)
@@ -488,9 +493,7 @@ def local_density(
             d += wp.vec3(stats[cam, yy, xx, o + 4], stats[cam, yy, xx, o + 5], stats[cam, yy, xx, o + 6])
             q += wp.vec3(stats[cam, yy, xx, o + 7], stats[cam, yy, xx, o + 8], stats[cam, yy, xx, o + 9])
     if n < wp.max(min_weight, 1.0e-6):
-        mean[cam, by, bx, region] = wp.vec3(0.0)
-        inv[cam, by, bx, region] = wp.identity(n=3, dtype=float)
-        norm[cam, by, bx, region] = NO_LOCAL
+        norm[cam, by, bx, region] = NO_LOCAL  # mean and inv are not read there
         return
     mu = s / n
     a00 = d[0] / n - mu[0] * mu[0] + reg
@@ -570,13 +573,30 @@ def data_ratio(
     col: int,
     b: int,
 ) -> float:
-    """log p1/p2 of a pixel of colour bin ``b``: the histograms' (with the background model,
-    :func:`log_p2`) clipped to +-``clip``; with local statistics, the log-linear pool
-    ``(1 - a) hist + a local`` of the two clipped log ratios, ``a = weight * known share``.
-    The local ratio mixes the background model into q2 as :func:`log_p2` does into the
-    histogram's p2, with q1, q2 turned into a bin's probability (``log_bin``: the model's
-    terms are per histogram bin)."""
-    f = wp.clamp(log_p[cam, 0, b] - log_p2(log_p, bg, use_bg, cam, row, col, b), -clip, clip)
+    """log p1/p2 of a pixel of colour bin ``b``: :func:`pooled_ratio` of the histograms'
+    log p1 and log p2 (with the background model, :func:`log_p2`)."""
+    return pooled_ratio(log_p[cam, 0, b], log_p2(log_p, bg, use_bg, cam, row, col, b), bg, use_bg, local, clip,
+                        cam, row, col)
+
+
+@wp.func
+def pooled_ratio(
+    lp1: float,
+    lp2: float,
+    bg: wp.array3d(dtype=wp.vec2),
+    use_bg: int,
+    local: LocalStats,
+    clip: float,
+    cam: int,
+    row: int,
+    col: int,
+) -> float:
+    """The histograms' log p1/p2 (``lp1 - lp2``) clipped to +-``clip``; with local
+    statistics, the log-linear pool ``(1 - a) hist + a local`` of the two clipped log ratios,
+    ``a = weight * known share``. The local ratio mixes the background model into q2 as
+    :func:`log_p2` does into the histogram's p2, with q1, q2 turned into a bin's probability
+    (``log_bin``: the model's terms are per histogram bin)."""
+    f = wp.clamp(lp1 - lp2, -clip, clip)
     if local.weight > 0.0:
         lq = local_log_densities(local, cam, row, col)
         if lq[2] > 0.0:
@@ -763,7 +783,7 @@ def energy_terms(
     p = phi[cam, row, col]
     b = bin_index[cam, row, col]
     lp2 = log_p2(log_p, bg, use_bg, cam, row, col, b)
-    ratio = data_ratio(log_p, bg, use_bg, local, clip, cam, row, col, b)
+    ratio = pooled_ratio(log_p[cam, 0, b], lp2, bg, use_bg, local, clip, cam, row, col)
     hp = heaviside(p, eps)
     fx = 0.5 * (clamp_phi(phi, cam, row, col + 1) - clamp_phi(phi, cam, row, col - 1))
     fy = 0.5 * (clamp_phi(phi, cam, row + 1, col) - clamp_phi(phi, cam, row - 1, col))

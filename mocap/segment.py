@@ -344,7 +344,7 @@ class SegmentState:
         self.local.colour = self.colour
         self.local.mean = wp.zeros(gb + (2,), dtype=wp.vec3, device=dev)
         self.local.inv = wp.zeros(gb + (2,), dtype=wp.mat33, device=dev)
-        self.local.norm = wp.full(gb + (2,), -1.0e30, dtype=wp.float32, device=dev)
+        self.local.norm = wp.full(gb + (2,), float(K.NO_LOCAL), dtype=wp.float32, device=dev)
         self.local.block = blk
         self.local.weight = float(config.local_weight)
         self.local.background = wp.zeros(C, dtype=wp.int32, device=dev)  # see Segmenter.segment
@@ -674,7 +674,7 @@ class Segmenter:
         state.set_background(terms)
         mix = np.zeros(shape[0], np.int32)
         if cfg.local_background and background is not None:
-            mix[:] = np.asarray(getattr(background, "empty_scene", True), bool)
+            mix[:] = background.empty_scene
         state.local.background.assign(wp.array(mix, dtype=wp.int32, device=dev))
         done = 0
         converged = False

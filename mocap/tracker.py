@@ -1750,18 +1750,17 @@ class Tracker(_IcpState):
 
     SCALE_SEARCH = np.round(np.arange(0.80, 1.2001, 0.02), 2)  # the automatic start's body scales
 
-    def _silhouette_scale(self, masks, M, theta, scales=None) -> float:
-        """The uniform body scale (of the template, one of ``scales``, by default
-        :attr:`SCALE_SEARCH`) whose silhouettes, posed at ``M``, ``theta``, agree best with
-        ``masks``: scaling the model about its origin (between the feet) is a similarity
-        about ``M``'s translation, V_s = t + s (V - t)."""
+    def _silhouette_scale(self, masks, M, theta) -> float:
+        """The uniform body scale (of the template, one of :attr:`SCALE_SEARCH`) whose
+        silhouettes, posed at ``M``, ``theta``, agree best with ``masks``: scaling the model
+        about its origin (between the feet) is a similarity about ``M``'s translation,
+        V_s = t + s (V - t)."""
         from .model import pose as pose_numpy
 
-        scales = self.SCALE_SEARCH if scales is None else scales
         V = pose_numpy(self.template, M, theta).vertices
         t = M[:3, 3]
         best = (-1.0, 1.0)
-        for s in scales:
+        for s in self.SCALE_SEARCH:
             self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.faces)
             score = float(np.mean(self._rendered_agreement(masks[None])[0]))
             if score > best[0]:
