@@ -221,6 +221,7 @@ class Sequence:
         fps_source: "meta.json", "video" or "default".
         meta: contents of meta.json ({} when absent).
         has_masks: True when masks are read (``use_masks`` and a masks/ folder).
+        n_recorded: frames of the whole recording, selected or not (:meth:`recorded_frame`).
     """
 
     path: Path
@@ -236,6 +237,7 @@ class Sequence:
     _fit_masks: list | None = field(repr=False)
     _gt_joints: tuple | None = field(default=None, repr=False)
     _gt_angles: tuple | None = field(default=None, repr=False)
+    n_recorded: int = 0
 
     @property
     def camera_names(self) -> list[str]:
@@ -262,6 +264,15 @@ class Sequence:
         """Images of selected frame ``k``: (C, H, W, 3) uint8 RGB."""
         n = self._check(k)
         return np.stack([_fit(src.read(n), fit) for src, fit in zip(self._sources, self._fit_images)])
+
+    def recorded_frame(self, n: int) -> np.ndarray:
+        """Images of folder frame number ``n`` of the whole recording (0..n_recorded - 1),
+        selected or not: (C, H, W, 3) uint8 RGB. For statistics of the static scene (the
+        median background of the automatic start and of ``background_from_frames``), which
+        a short selection in which the subject stays put would learn the subject into."""
+        if not isinstance(n, (int, np.integer)) or not 0 <= n < self.n_recorded:
+            raise SequenceError(f"frame number {n!r} outside the recording's {self.n_recorded} frames (0..{self.n_recorded - 1})")
+        return np.stack([_fit(src.read(int(n)), fit) for src, fit in zip(self._sources, self._fit_images)])
 
     def masks(self, k: int) -> np.ndarray | None:
         """Silhouettes of selected frame ``k``: (C, H, W) uint8 0 / 255, or None without masks."""
@@ -489,4 +500,5 @@ def open_sequence(path, *, cameras=None, frames=None, use_masks: bool = False) -
         _fit_masks=fit_masks,
         _gt_joints=gt_joints,
         _gt_angles=gt_angles,
+        n_recorded=int(total),
     )

@@ -167,7 +167,7 @@ class TrackerConfig:
         background_margin_px: ... pixels around the segmented and the model's silhouettes
             that are not learnt (tracking-resolution pixels).
         background_from_frames: when segmenting a sequence without images of the empty scene,
-            learn the background from frames sampled over the sequence itself
+            learn the background from frames sampled over the whole recording
             (:meth:`Tracker.background_from_frames`): a walking subject's surroundings are
             learnt from the frames they are elsewhere (Pose2Sim footage, 30 frames: the
             model no longer stays behind the walking subject; README, real footage); a
@@ -484,10 +484,25 @@ def grow_into_foreground(init, foreground, radius: float) -> np.ndarray:
     return out
 
 
+def scene_samples(sequence, n_samples: int = 25) -> list:
+    """Images (C, H, W, 3) of up to ``n_samples`` frames spread over the whole recording
+    (:meth:`mocap.sequence.Sequence.recorded_frame`, the frames outside a ``frames=``
+    selection included), or over the selected frames of a sequence that cannot read the
+    others. The static scene is learnt from them: within a short selection a subject who
+    stays in place is in most of the frames, and a median over them learns the subject
+    (Pose2Sim footage, frames 70-99: the median-background silhouettes lost the trunk).
+    The recording's frames only, not half of them from the selection: a median needs most
+    samples to show the background at a pixel."""
+    total = int(getattr(sequence, "n_recorded", 0) or 0)
+    if total <= sequence.n_frames or not hasattr(sequence, "recorded_frame"):
+        return [sequence.frame(i) for i in spread_frames(sequence, n_samples)]
+    numbers = np.unique(np.linspace(0, total - 1, min(n_samples, total)).astype(int))
+    return [sequence.recorded_frame(int(n)) for n in numbers]
+
+
 def median_background(sequence, n_samples: int = 25) -> np.ndarray:
-    """(C, H, W, 3) per-pixel median of ``n_samples`` frames spread over the sequence."""
-    stack = np.stack([sequence.frame(i) for i in spread_frames(sequence, n_samples)]).astype(np.int16)
-    return np.median(stack, axis=0)
+    """(C, H, W, 3) per-pixel median of the images of :func:`scene_samples`."""
+    return np.median(np.stack(scene_samples(sequence, n_samples)).astype(np.int16), axis=0)
 
 
 def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0, background=None):
@@ -983,7 +998,8 @@ class Tracker(_IcpState):
 
     def background_from_frames(self, sequence, M, theta, *, n_samples: int = 25, threshold: float = 30.0):
         """A :class:`mocap.background.BackgroundModel` learnt from ``n_samples`` frames spread
-        over ``sequence`` itself, for static cameras without images of the empty scene:
+        over ``sequence``'s whole recording (:func:`scene_samples`), for static cameras
+        without images of the empty scene:
         in each sample, every pixel within ``threshold`` grey levels of the samples'
         per-pixel median (and away, by the model's margin, from those that are not and from
         the model's silhouette at the start pose ``M``, ``theta``) is learnt. Where the
@@ -1007,12 +1023,11 @@ class Tracker(_IcpState):
         """[(image, not-to-learn mask)] of :meth:`background_from_frames` at the tracking
         resolution (``start``: (C, h, w) bool, the model's silhouette at the start pose), or
         None when the frames cannot be read or are too few (or grey)."""
-        idx = spread_frames(sequence, n_samples)
         try:
-            stack = np.stack([self._prepare_images(sequence.frame(i)) for i in idx])
+            stack = np.stack([self._prepare_images(img) for img in scene_samples(sequence, n_samples)])
         except (OSError, ValueError):
             return None
-        if stack.ndim != 5 or len(idx) < 3:
+        if stack.ndim != 5 or len(stack) < 3:
             return None
         med = np.median(stack, axis=0)
         return [(img, (np.abs(img.astype(np.int16) - med).max(axis=-1) > threshold) | start) for img in stack]
@@ -1509,10 +1524,13 @@ class Tracker(_IcpState):
         """A first-frame pose without any user input, for real footage.
 
         The person's silhouettes in the first frame (given masks, else the difference of the
-        frame from the per-pixel median of frames spread over the sequence) give one centroid
-        ray per camera; their least-squares intersection places the model, standing in its
-        rest pose, on the floor (z = 0) below it. ``n_headings`` headings are scored by
-        silhouette agreement; the two best and their opposites (silhouettes barely tell front
+        frame from the per-pixel median of frames spread over the whole recording,
+        :func:`scene_samples`) give one centroid ray per camera; their least-squares
+        intersection places the model on the floor (z = 0) below it, standing in its rest
+        pose or in one of :attr:`START_POSTURES` (bent over, crouching). ``n_headings``
+        headings in each posture are scored by silhouette agreement, the body scale is
+        searched in the best one's posture; the two best headings (each in its best posture)
+        and their opposites (silhouettes barely tell front
         from back) are refined by a first-frame fit (to the masks, or with the level-set
         segmentation), then each arm is searched globally (:meth:`_search_arms`: a hand at
         the face, an arm folded behind a slim trunk), and the fit that agrees best with
@@ -1527,7 +1545,10 @@ class Tracker(_IcpState):
         Limits: the person must move over the sequence (or the background must be free of
         them in most frames) for the median background; the floor must be the world plane
         z = 0 as in lab calibrations, and the subject standing on it (a first frame in
-        mid-air, jumping jacks at their top, lost the fit: 381 mm); the legs start at rest.
+        mid-air, jumping jacks at their top, lost the fit: 381 mm); the legs start at rest or
+        in a start posture (synthetic, given masks: a CMU 01_01 climber crouching with the
+        trunk 43 deg forward started 50 mm off standing, 2 mm with the postures; the dip
+        before a CMU jump 125 mm, 9 mm).
         It works with ``full_body``; a partial model's agreement (the share of its silhouette inside the
         image's) ranks poses poorly: measured on a synthetic sequence, full_body started
         within 4 mm, upper_torso 44 mm.
@@ -1547,13 +1568,23 @@ class Tracker(_IcpState):
         travel = None if facing is not None else self._travel_direction(sequence, frame, centre, silhouettes)
         if self.config.fit_scale and self.model is not self.template:
             self.set_model(self.template)
-        theta = np.zeros(self.model.n_joints)
+        postures = self._start_postures()
+        theta0 = postures[0][1]
 
-        def placed(a):
+        def placed(a, k=0):
+            pitch, th = postures[k]
             M = np.eye(4)
             M[:3, :3] = geometry.exp_so3([0.0, 0.0, a])
-            Rc = M[:3, :3] @ np.asarray(self.model.rest_vertices, np.float64).mean(axis=0)
-            M[:3, 3] = [centre[0] - Rc[0], centre[1] - Rc[1], 0.0]
+            if k == 0:  # standing at rest: the model's origin (between the feet) on the floor
+                Rc = M[:3, :3] @ np.asarray(self.model.rest_vertices, np.float64).mean(axis=0)
+                M[:3, 3] = [centre[0] - Rc[0], centre[1] - Rc[1], 0.0]
+                return M
+            from .model import pose as pose_numpy
+
+            M[:3, :3] = M[:3, :3] @ geometry.exp_so3([pitch, 0.0, 0.0])
+            V = pose_numpy(self.model, M, th).vertices
+            floor = float(np.asarray(self.model.rest_vertices)[:, 2].min())
+            M[:3, 3] = [centre[0] - V[:, 0].mean(), centre[1] - V[:, 1].mean(), floor - V[:, 2].min()]
             return M
 
         headings = 2 * np.pi * np.arange(n_headings) / n_headings
@@ -1566,31 +1597,28 @@ class Tracker(_IcpState):
             # the model faces -Y at rest: heading a turns that to (sin a, -cos a)
             fwd = np.stack([np.sin(headings), -np.cos(headings)], axis=1)
             allowed = fwd @ (to_cam / np.linalg.norm(to_cam)) > np.cos(np.radians(60.0))
-        scores = []
+        # each heading in each start posture; a heading's score is its best posture's
+        scores = np.full(n_headings, -1.0)
+        posture = np.zeros(n_headings, int)
         for k, a in enumerate(headings):
             if not allowed[k]:
-                scores.append(-1.0)
                 continue
-            self._upload_pose(placed(a), theta)
-            scores.append(float(np.mean(self._silhouette_iou(masks))))
+            for q in range(len(postures)):
+                self._upload_pose(placed(a, q), postures[q][1])
+                sc = float(np.mean(self._silhouette_iou(masks)))
+                if sc > scores[k]:
+                    scores[k], posture[k] = sc, q
         top = [int(k) for k in np.argsort(scores)[::-1][:2]]
-        if self.config.fit_scale:
-            # the subject's build: the uniform scale whose rest-pose silhouettes agree best
-            s0 = self._silhouette_scale(masks, placed(headings[top[0]]), theta)
-            if min(abs(s0 - self.SCALE_SEARCH[0]), abs(s0 - self.SCALE_SEARCH[-1])) < 1e-6:
-                # (the Pose2Sim footage started at frame 70, the subject bent over with the
-                # arms out: 0.80, and the model sat small inside the subject for 30 frames)
-                warnings.warn(
-                    f"automatic start at frame {frame}: the subject's scale came out at the bound of the "
-                    f"search ({s0:.2f} of the template's), so the start is probably wrong: the pose there is "
-                    "far from standing (bent over, arms out) or the silhouettes are poor; the template's "
-                    "size is kept. Start at another frame (--frames START:STOP), or give the first pose "
-                    "(--init-joints / --init-pose)",
-                    stacklevel=2)
-                s0 = 1.0
-            if abs(s0 - 1.0) > self.config.scale_tolerance:
-                from .model.ik import scale_model
+        from .model.ik import scale_model
 
+        # standing, the subject's build is the uniform scale whose rest-pose silhouettes
+        # agree best; a bent posture is only near the subject's, and a scale searched in it
+        # fills the difference (a crouch came out x1.10, 65 mm off): there the scale is
+        # searched at the fitted pose
+        bent = int(posture[top[0]]) > 0
+        if self.config.fit_scale and not bent:
+            s0 = self._start_scale(self._silhouette_scale(masks, placed(headings[top[0]]), theta0), frame)
+            if abs(s0 - 1.0) > self.config.scale_tolerance:
                 self.set_model(scale_model(self.template, s0), s0)
         # a silhouette barely tells front from back: refine the two best headings and
         # their opposites by a first-frame fit and keep the one that fits best
@@ -1601,26 +1629,75 @@ class Tracker(_IcpState):
             # backwards (a sidestep, with both of a pair across the way, drops neither)
             ahead = [k for k in cands if np.sin(headings[k]) * travel[0] - np.cos(headings[k]) * travel[1] > -0.5]
             cands = ahead or cands
-        best = (-1.0, None, None)
         images = None if given else sequence.frame(frame)
-        for k in cands:
+
+        def fit(M, th):
             if given:
-                M, th, info = self.track_frame(placed(headings[k]), theta, masks=masks)
-                score = float(np.mean(info["iou"]))
-            else:
-                # fit with the segmentation, but judge the fit against the independent
-                # median-background silhouettes: the level set is pulled towards the model,
-                # so its own agreement would flatter a wrong candidate
-                M, th, _ = self.track_frame(placed(headings[k]), theta, images=images)
-                self._upload_pose(M, th)
-                score = float(np.mean(self._silhouette_iou(masks)))
-            if score > best[0]:
-                best = (score, M, th)
+                M, th, info = self.track_frame(M, th, masks=masks)
+                return float(np.mean(info["iou"])), M, th
+            # fit with the segmentation, but judge the fit against the independent
+            # median-background silhouettes: the level set is pulled towards the model,
+            # so its own agreement would flatter a wrong candidate
+            M, th, _ = self.track_frame(M, th, images=images)
+            self._upload_pose(M, th)
+            return float(np.mean(self._silhouette_iou(masks))), M, th
+
+        best = (-1.0, None, None)
+        for k in cands:
+            q = int(posture[k])
+            cand = fit(placed(headings[k], q), postures[q][1])
+            if cand[0] > best[0]:
+                best = cand
+        if self.config.fit_scale and bent:
+            s1 = self._start_scale(self._silhouette_scale(masks, best[1], best[2], floor_pivot=True), frame)
+            if abs(s1 - 1.0) > self.config.scale_tolerance:
+                from .model import pose as pose_numpy
+
+                V = pose_numpy(self.model, best[1], best[2]).vertices
+                p = np.array([V[:, 0].mean(), V[:, 1].mean(), V[:, 2].min()])
+                M1 = best[1].copy()
+                M1[:3, 3] = p + s1 * (M1[:3, 3] - p)  # the scaled model posed there: p + s1 (V - p)
+                self.set_model(scale_model(self.template, s1), s1)
+                cand = fit(M1, best[2])
+                if cand[0] > best[0]:
+                    best = cand
+                else:
+                    self.set_model(self.template)
         best = self._search_arms(masks, best, images)
         if self.config.fit_scale and given:
             best = self._refine_scale(masks, best)
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
+
+    # the automatic start's postures besides standing at rest (radians): (root pitch, spine
+    # flexion, thigh, shank): the trunk pitched forward with the root, each thigh tilted
+    # forward and each shank back by the given angles in the world (hip flexion = pitch +
+    # thigh, knee flexion = thigh + shank, ankle dorsiflexion = shank), the feet on the
+    # floor. A subject bent over (Pose2Sim frame 70) or crouching (a CMU 01_01 climber at
+    # 43 deg, the dip before a jump) is not reached by the first frame's ICP from standing
+    START_POSTURES = ((0.35, 0.35, 0.0, 0.0), (0.6, 0.6, 0.0, 0.0), (0.8, 0.9, 0.0, 0.0),
+                      (0.4, 0.3, 0.6, 0.5), (0.6, 0.4, 1.0, 0.6))
+
+    def _start_postures(self) -> list:
+        """[(root pitch, theta (J,))] of the automatic start: standing at rest first, then
+        :attr:`START_POSTURES` where the model has the legs and spine to bend (clipped to
+        its joint limits)."""
+        n = self.model.n_joints
+        out = [(0.0, np.zeros(n))]
+        names = list(self.model.joint_names)
+        need = [side + j for side in ("l_", "r_") for j in ("hip_flex", "knee_flex", "ankle_dorsi")] + ["spine_flex"]
+        if not all(j in names for j in need):
+            return out
+        lim = np.asarray(self.model.joint_limits, np.float64)
+        for pitch, spine, thigh, shank in self.START_POSTURES:
+            th = np.zeros(n)
+            th[names.index("spine_flex")] = spine
+            for side in ("l_", "r_"):
+                th[names.index(side + "hip_flex")] = pitch + thigh
+                th[names.index(side + "knee_flex")] = thigh + shank
+                th[names.index(side + "ankle_dorsi")] = shank
+            out.append((float(pitch), np.clip(th, lim[:, 0], lim[:, 1])))
+        return out
 
     def _centroid_point(self, masks):
         """The least-squares intersection of the rays through the silhouettes' centroids
@@ -1750,15 +1827,35 @@ class Tracker(_IcpState):
 
     SCALE_SEARCH = np.round(np.arange(0.80, 1.2001, 0.02), 2)  # the automatic start's body scales
 
-    def _silhouette_scale(self, masks, M, theta) -> float:
+    def _start_scale(self, s0: float, frame: int) -> float:
+        """The automatic start's scale ``s0``, or 1 (with a warning) when it lies at the
+        bound of :attr:`SCALE_SEARCH`: a failed search, not a build."""
+        if min(abs(s0 - self.SCALE_SEARCH[0]), abs(s0 - self.SCALE_SEARCH[-1])) < 1e-6:
+            # (the Pose2Sim footage started at frame 70, the subject bent over with the
+            # arms out: 0.80, and the model sat small inside the subject for 30 frames)
+            warnings.warn(
+                f"automatic start at frame {frame}: the subject's scale came out at the bound of the "
+                f"search ({s0:.2f} of the template's), so the start is probably wrong: the pose there is "
+                "far from the start postures or the silhouettes are poor; the template's "
+                "size is kept. Start at another frame (--frames START:STOP), or give the first pose "
+                "(--init-joints / --init-pose)",
+                stacklevel=3)
+            return 1.0
+        return float(s0)
+
+    def _silhouette_scale(self, masks, M, theta, floor_pivot: bool = False) -> float:
         """The uniform body scale (of the template, one of :attr:`SCALE_SEARCH`) whose
         silhouettes, posed at ``M``, ``theta``, agree best with ``masks``: scaling the model
         about its origin (between the feet) is a similarity about ``M``'s translation,
-        V_s = t + s (V - t)."""
+        V_s = t + s (V - t). ``floor_pivot``: about the point on the floor below the posed
+        vertices' centroid instead, as the start places a bent posture (its centroid over
+        the silhouettes' centroid point, its lowest point on the floor; the model's origin
+        is off the floor there: a crouching start came out x1.06, 33 mm off, against x1.00
+        and 2 mm about that point)."""
         from .model import pose as pose_numpy
 
         V = pose_numpy(self.template, M, theta).vertices
-        t = M[:3, 3]
+        t = np.array([V[:, 0].mean(), V[:, 1].mean(), V[:, 2].min()]) if floor_pivot else M[:3, 3]
         best = (-1.0, 1.0)
         for s in self.SCALE_SEARCH:
             self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.faces)

@@ -148,6 +148,25 @@ def test_frame_range(tmp_path):
         seq.frame(2)
 
 
+def test_scene_samples_span_the_whole_recording(tmp_path):
+    """The static scene is learnt from frames spread over the whole recording, not the
+    selection alone (in a short selection a subject who stays put would be learnt)."""
+    from mocap.tracker import scene_samples
+
+    root = _make(tmp_path / "s", frames=10)
+    seq = open_sequence(root, frames=range(6, 9))
+    assert seq.n_recorded == 10 and seq.n_frames == 3
+    assert seq.recorded_frame(2)[0, 0, 0, 1] == 2  # folder frame 2, outside the selection
+    got = sorted(int(img[0, 0, 0, 1]) for img in scene_samples(seq, 5))
+    assert got == [0, 2, 4, 6, 9], got
+    assert len(scene_samples(seq, 25)) == 10  # every frame at most once
+    whole = open_sequence(root)
+    assert sorted(int(img[0, 0, 0, 1]) for img in scene_samples(whole, 4)) == [0, 3, 6, 9]
+    for bad in (-1, 10):
+        with pytest.raises(SequenceError, match="outside the recording"):
+            seq.recorded_frame(bad)
+
+
 def test_small_size_mismatch_pads_and_crops(tmp_path):
     root = _make(tmp_path / "s", masks=True, sizes={"cam_1": (W - 8, H), "cam_2": (W + 4, H - 2)})
     with pytest.warns(UserWarning) as rec:

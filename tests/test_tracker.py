@@ -355,6 +355,41 @@ def test_automatic_start_searches_the_arms(seq_dir, tmp_path):
     assert errs[Tracker.ARM_REFITS] < 30.0, errs
 
 
+def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
+    """A first frame crouching, the trunk forward (the dip before a jump): the first-frame
+    fit from standing does not reach it (and the scale search, standing, makes the subject
+    small); a start posture bent at the hips and knees does. The crouch is none of the
+    start postures."""
+    from mocap import geometry
+
+    model = mocap.load_model("full_body", resolution="paper")
+    names = list(model.joint_names)
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    theta = gt["theta"][0].copy()
+    pitch, spine, thigh, shank = 0.5, 0.3, 0.75, 0.5
+    theta[names.index("spine_flex")] = spine
+    for side in ("l_", "r_"):
+        theta[names.index(side + "hip_flex")] = pitch + thigh
+        theta[names.index(side + "knee_flex")] = thigh + shank
+        theta[names.index(side + "ankle_dorsi")] = shank
+    M = gt["M"][0].copy()
+    M[:3, :3] = M[:3, :3] @ geometry.exp_so3([pitch, 0.0, 0.0])
+    V = pose(model, M, theta).vertices
+    M[2, 3] += float(np.asarray(model.rest_vertices)[:, 2].min() - V[:, 2].min())  # feet on the floor
+    mocap.synthesize(tmp_path, motion=(M[None], theta[None]), model=model, size=(328, 245), seed=5)
+    seq = mocap.open_sequence(tmp_path, use_masks=True)
+    errs = {}
+    for postures in ((), Tracker.START_POSTURES):
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
+        tr.START_POSTURES = postures
+        Mf, th = tr.auto_initial_pose(seq, n_headings=8)
+        c = pose(tr.model, Mf, th).centres
+        errs[len(postures)] = 1000 * np.mean([np.linalg.norm(c[j] - seq.ground_truth_joints[n][0])
+                                              for j, n in enumerate(model.centre_names)])
+    assert errs[0] > 20.0, errs  # from standing: 35 mm (an arm folded onto the trunk, the hips 30 mm off)
+    assert errs[len(Tracker.START_POSTURES)] < 10.0, errs  # 1 mm
+
+
 def test_automatic_start_faces_the_way_the_subject_walks(seq_dir, tmp_path):
     """The same first frame, then moving 1 m/s forwards or backwards: the travel cue keeps
     the candidate headings that face where the subject goes (so a backwards walker is
