@@ -39,6 +39,7 @@ _EXPORTS = {
     "anatomical_angles": "mocap.evaluate",
     "read_joints_csv": "mocap.evaluate",
     "write_joints_csv": "mocap.evaluate",
+    "read_keypoints": "mocap.io.keypoints",
     "PointPoseError": "mocap.pointpose",
     "Poser": "mocap.model",
     "PoseError": "mocap.model",

@@ -97,12 +97,25 @@ def _load_init(init_joints, init_pose, init_from_truth, seq, model):
                   f"needs {model.n_joints}")
         return (M, theta)
     if init_joints is not None:
-        from .evaluate import read_joints_csv
+        from .io.keypoints import KeypointError, choose_convention, read_keypoints, to_world
 
-        joints, frames = read_joints_csv(init_joints)
-        first = {k: v[0] for k, v in joints.items() if np.all(np.isfinite(v[0]))}
+        try:
+            joints, frames, _ = read_keypoints(init_joints)
+        except KeypointError as exc:
+            _fail(f"--init-joints: {exc}")
+        if init_joints.suffix.lower() == ".trc":  # another system's axes: the ones the cameras see
+            axes, seen = choose_convention(joints, cameras=seq.cameras)
+            if not seen > 0.5:
+                _fail(f"--init-joints {init_joints}: in no axis convention do the cameras see its points "
+                      f"(best {axes}: {seen:.0%} in view); is it of this recording and calibration?")
+            log.info(f"--init-joints {init_joints.name}: axes {axes} ({seen:.0%} of its points in view)")
+            joints = to_world(joints, axes)
+        # the row of the first tracked frame (a file of the whole recording, --frames cut)
+        rows = np.flatnonzero(frames == int(seq.frame_numbers[0]))
+        row = int(rows[0]) if rows.size else 0
+        first = {k: v[row] for k, v in joints.items() if np.all(np.isfinite(v[row]))}
         if not first:
-            _fail(f"--init-joints {init_joints}: no finite joint centre in its first frame")
+            _fail(f"--init-joints {init_joints}: no finite joint centre in frame {int(frames[row])}")
         return first
     if init_from_truth:
         if seq.ground_truth_joints is None:
@@ -216,7 +229,7 @@ def track(
     frames: Optional[str] = typer.Option(None, help="Frame range 'start:stop' (stop exclusive) or a count."),
     cameras: Optional[str] = typer.Option(None, help="Comma-separated camera subset (default: all)."),
     use_masks: bool = typer.Option(False, "--use-masks", help="Use the sequence's masks/ instead of segmenting."),
-    init_joints: Optional[Path] = typer.Option(None, help="joints.csv whose first frame gives the start (IK)."),
+    init_joints: Optional[Path] = typer.Option(None, help="joints.csv, or another system's .trc (Pose2Sim, OpenSim), whose first tracked frame gives the start (IK)."),
     init_pose: Optional[Path] = typer.Option(None, help="pose .npz (M, theta) of the first frame."),
     init_from_truth: bool = typer.Option(False, "--init-from-truth", help="Start from ground_truth/joints.csv."),
     iterations: int = typer.Option(40, help="ICP iterations per frame."),
@@ -309,15 +322,18 @@ def batch(
 @app.command("eval")
 def eval_(
     out: Path = typer.Argument(..., help="Results folder (or joints.csv) of 'mocap track'."),
-    truth: Path = typer.Option(..., "--truth", help="Sequence folder with ground_truth/, or a joints.csv."),
+    truth: Path = typer.Option(..., "--truth", help="Sequence folder with ground_truth/, a joints.csv, or another "
+                               "system's .trc (Pose2Sim, OpenSim: names like LElbow mapped, axes found)."),
+    truth_offset: int = typer.Option(0, "--truth-offset", help="Added to the truth's frame numbers."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the errors as JSON."),
 ):
-    """Joint-centre errors (mm) and anatomical angle errors (degrees) against ground truth."""
+    """Joint-centre errors (mm) and anatomical angle errors (degrees) against ground truth
+    or another system's keypoints."""
     from .evaluate import evaluate, format_errors
 
     t = truth / "ground_truth" if (truth / "ground_truth").is_dir() else truth
     try:
-        errors = evaluate(out, t)
+        errors = evaluate(out, t, truth_offset=truth_offset)
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     typer.echo(format_errors(errors))

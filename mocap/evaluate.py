@@ -238,6 +238,34 @@ def _load_side(x, what: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
     )
 
 
+def _is_trc(x) -> bool:
+    return isinstance(x, (str, Path)) and Path(x).suffix.lower() == ".trc"
+
+
+def _load_trc(path, other, offset: int = 0):
+    """Joints of another system's ``.trc`` (:func:`mocap.io.keypoints.read_keypoints`) in the
+    world frame, the axis convention that puts them nearest ``other`` ((joints, frames)) on
+    the common frames: (joints, frames + offset, convention)."""
+    from .io.keypoints import KeypointError, choose_convention, read_keypoints, to_world
+
+    try:
+        pts, frames, _ = read_keypoints(path)
+    except KeypointError as exc:
+        raise EvaluationError(str(exc)) from exc
+    frames = frames + int(offset)
+    oj, of = other
+    common, i, j = np.intersect1d(frames, of, return_indices=True)
+    if common.size == 0:
+        raise EvaluationError(
+            f"evaluate: {path} frames [{frames.min()}..{frames.max()}] and the other side's [{of.min()}..{of.max()}] "
+            "do not overlap; check the frame numbering (truth_offset / --truth-offset)")
+    try:
+        name, _ = choose_convention({k: v[i] for k, v in pts.items()}, reference={k: v[j] for k, v in oj.items()})
+    except KeypointError as exc:
+        raise EvaluationError(f"evaluate: {path}: {exc}") from exc
+    return to_world(pts, name), frames, name
+
+
 def _stats(err: np.ndarray) -> dict:
     err = err[np.isfinite(err)]
     if err.size == 0:
@@ -245,13 +273,19 @@ def _stats(err: np.ndarray) -> dict:
     return {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err**2))), "max": float(err.max()), "n": int(err.size)}
 
 
-def evaluate(result, truth) -> dict:
+def evaluate(result, truth, *, truth_offset: int = 0) -> dict:
     """Errors of ``result`` against ``truth`` on the frames both contain.
 
     Args:
         result, truth: a results folder (with ``joints.csv``), a sequence or
             ``ground_truth`` folder, a ``joints.csv`` path, a dict name -> (F, 3) metres
-            (frames 0..F-1), or a ``(dict, frames)`` pair.
+            (frames 0..F-1), or a ``(dict, frames)`` pair. One of them may be another
+            system's ``.trc`` file (Pose2Sim, OpenSim): its point names are mapped onto the
+            joint centres and its axes are the convention of
+            :data:`mocap.io.keypoints.CONVENTIONS` that puts it nearest the other side
+            (reported as ``axes``).
+        truth_offset: added to the truth's frame numbers (a file numbered from the start
+            of a recording that the result's ``--frames`` cut).
 
     Returns:
         dict with
@@ -263,8 +297,20 @@ def evaluate(result, truth) -> dict:
         ``angle_error_deg``: name -> {rms, mean_abs, bias, n} of result - truth, degrees;
         ``overall_angle_deg``: {rms, mean_abs, n} pooled over the angles.
     """
-    rj, rf = _load_side(result, "result")
-    tj, tf = _load_side(truth, "truth")
+    axes = {}
+    if _is_trc(result) and _is_trc(truth):
+        raise EvaluationError("evaluate: both sides are .trc files; give the result or the truth as a joints.csv "
+                              "(a results folder) so that the other's axes can be found")
+    if _is_trc(result):
+        tj, tf = _load_side(truth, "truth")
+        rj, rf, axes["result"] = _load_trc(result, (tj, tf), offset=0)
+    else:
+        rj, rf = _load_side(result, "result")
+        if _is_trc(truth):
+            tj, tf, axes["truth"] = _load_trc(truth, (rj, rf), offset=truth_offset)
+        else:
+            tj, tf = _load_side(truth, "truth")
+            tf = tf + int(truth_offset)
     common, ri, ti = np.intersect1d(rf, tf, return_indices=True)
     if common.size == 0:
         raise EvaluationError(
@@ -294,6 +340,7 @@ def evaluate(result, truth) -> dict:
     pooled = np.concatenate(pooled) if pooled else np.zeros(0)
     return {
         "frames": int(common.size),
+        **({"axes": axes} if axes else {}),
         "joints": names,
         "missing_joints": [n for n in tj if n not in rj],
         "joint_error_mm": joint_err,
@@ -309,7 +356,9 @@ def evaluate(result, truth) -> dict:
 
 def format_errors(errors: dict) -> str:
     """A plain-text table of an :func:`evaluate` result."""
-    lines = [f"frames compared: {errors['frames']}", "", f"{'joint':<22}{'mean mm':>10}{'rms mm':>10}{'max mm':>10}"]
+    lines = [f"frames compared: {errors['frames']}"]
+    lines += [f"{side} axes: {name} (mocap.io.keypoints.CONVENTIONS)" for side, name in errors.get("axes", {}).items()]
+    lines += ["", f"{'joint':<22}{'mean mm':>10}{'rms mm':>10}{'max mm':>10}"]
     for name, s in errors["joint_error_mm"].items():
         lines.append(f"{name:<22}{s['mean']:>10.1f}{s['rms']:>10.1f}{s['max']:>10.1f}")
     o = errors["overall_mm"]

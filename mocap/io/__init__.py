@@ -1,4 +1,5 @@
-"""Motion and result files: BVH (read and write); TRC, MOT and CSV writers live beside it."""
+"""Motion and result files: BVH (read and write); TRC, MOT and CSV writers live beside it, and
+the reader of other systems' 3D keypoints (``mocap.io.keypoints``)."""
 
 from __future__ import annotations
 
