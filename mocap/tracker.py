@@ -1524,8 +1524,9 @@ class Tracker(_IcpState):
         """A first-frame pose without any user input, for real footage.
 
         The person's silhouettes in the first frame (given masks, else the difference of the
-        frame from the per-pixel median of frames spread over the whole recording,
-        :func:`scene_samples`) give one centroid ray per camera; their least-squares
+        frame from the sequence's images of the empty scene, or without them from the
+        per-pixel median of frames spread over the whole recording, :func:`scene_samples`)
+        give one centroid ray per camera; their least-squares
         intersection places the model on the floor (z = 0) below it, standing in its rest
         pose or in one of :attr:`START_POSTURES` (bent over, crouching). ``n_headings``
         headings in each posture are scored by silhouette agreement, the body scale is
@@ -1554,7 +1555,13 @@ class Tracker(_IcpState):
         within 4 mm, upper_torso 44 mm.
         """
         given = getattr(sequence, "has_masks", False)
-        bg = None if given else median_background(sequence)
+        bg = None
+        if not given:
+            # images of the empty scene, where the sequence has them, are the background; a
+            # median over the recording learns a subject who stays in place (the Pose2Sim
+            # footage's frame 70: the difference mask was the ghost of where they had stood)
+            empty = getattr(sequence, "background_images", lambda: None)()
+            bg = np.median(np.asarray(empty, np.int16), axis=0) if empty is not None else median_background(sequence)
 
         def silhouettes(f):
             m = sequence.masks(f) if given else median_foreground(sequence, f, background=bg)

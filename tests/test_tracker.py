@@ -1,6 +1,7 @@
 """The tracking loop on a small synthetic sequence (given masks)."""
 
 import dataclasses
+import warnings
 
 import cv2
 import numpy as np
@@ -388,6 +389,43 @@ def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
                                               for j, n in enumerate(model.centre_names)])
     assert errs[0] > 20.0, errs  # from standing: 35 mm (an arm folded onto the trunk, the hips 30 mm off)
     assert errs[len(Tracker.START_POSTURES)] < 10.0, errs  # 1 mm
+
+
+def test_automatic_start_uses_images_of_the_empty_scene(seq_dir, tmp_path):
+    """Images only, a subject who stays in place: the median over the frames holds the
+    subject and its difference mask is no silhouette (the start finds none); with images
+    of the empty scene (background/) the start's silhouettes come from them and place the
+    model on the subject. (Through the segmentation, at this size, the limbs of the start
+    are not reliable: only the placement is checked.)"""
+    import shutil
+
+    model = mocap.load_model("full_body", resolution="paper")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    T = 5
+    mocap.synthesize(tmp_path / "s", motion=(np.repeat(gt["M"][:1], T, axis=0), np.repeat(gt["theta"][:1], T, axis=0)),
+                     model=model, size=(328, 245), background="noise", noise=4.0, empty_frames=2, seed=7)
+    fwd = gt["M"][0][:3, :3] @ [0.0, -1.0, 0.0]  # the model faces -Y at rest
+    pelvis = mocap.open_sequence(seq_dir).ground_truth_joints["pelvis"][0]
+    k = model.centre_names.index("pelvis")
+    errs = {}
+    for empty in (True, False):
+        if not empty:
+            shutil.rmtree(tmp_path / "s" / "background")
+        seq = mocap.open_sequence(tmp_path / "s")
+        dots = [fwd[:2] @ (c.center - pelvis)[:2] / np.linalg.norm((c.center - pelvis)[:2]) for c in seq.cameras]
+        front = seq.cameras[int(np.argmax(dots))].name  # images alone barely tell front from back
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
+        tr.ARM_REFITS = 0
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                M, th = tr.auto_initial_pose(seq, n_headings=8, facing=front)
+            except TrackerError:  # fewer than two cameras with a silhouette
+                errs[empty] = np.inf
+                continue
+        errs[empty] = 1000 * np.linalg.norm(pose(tr.model, M, th).centres[k] - pelvis)
+    assert errs[True] < 50.0, errs  # 12 mm
+    assert errs[False] > 100.0, errs
 
 
 def test_automatic_start_faces_the_way_the_subject_walks(seq_dir, tmp_path):
