@@ -1526,7 +1526,9 @@ class Tracker(_IcpState):
         The person's silhouettes in the first frame (given masks, else the difference of the
         frame from the sequence's images of the empty scene, or without them from the
         per-pixel median of frames spread over the whole recording, :func:`scene_samples`)
-        give one centroid ray per camera; their least-squares
+        give one centroid ray per camera (difference masks from empty-scene images are
+        fitted to as given masks are; through the level set, started from the model, a
+        synthetic start landed 119-305 mm off against 31 mm); their least-squares
         intersection places the model on the floor (z = 0) below it, standing in its rest
         pose or in one of :attr:`START_POSTURES` (bent over, crouching). ``n_headings``
         headings in each posture are scored by silhouette agreement, the body scale is
@@ -1555,13 +1557,15 @@ class Tracker(_IcpState):
         within 4 mm, upper_torso 44 mm.
         """
         given = getattr(sequence, "has_masks", False)
-        bg = None
+        bg, clean = None, given
         if not given:
             # images of the empty scene, where the sequence has them, are the background; a
             # median over the recording learns a subject who stays in place (the Pose2Sim
-            # footage's frame 70: the difference mask was the ghost of where they had stood)
+            # footage's frame 70: the difference mask was the ghost of where they had stood).
+            # Their difference masks are fitted to as given masks are
             empty = getattr(sequence, "background_images", lambda: None)()
-            bg = np.median(np.asarray(empty, np.int16), axis=0) if empty is not None else median_background(sequence)
+            clean = empty is not None
+            bg = np.median(np.asarray(empty, np.int16), axis=0) if clean else median_background(sequence)
 
         def silhouettes(f):
             m = sequence.masks(f) if given else median_foreground(sequence, f, background=bg)
@@ -1636,10 +1640,10 @@ class Tracker(_IcpState):
             # backwards (a sidestep, with both of a pair across the way, drops neither)
             ahead = [k for k in cands if np.sin(headings[k]) * travel[0] - np.cos(headings[k]) * travel[1] > -0.5]
             cands = ahead or cands
-        images = None if given else sequence.frame(frame)
+        images = None if clean else sequence.frame(frame)
 
         def fit(M, th):
-            if given:
+            if images is None:
                 M, th, info = self.track_frame(M, th, masks=masks)
                 return float(np.mean(info["iou"])), M, th
             # fit with the segmentation, but judge the fit against the independent
@@ -1671,7 +1675,7 @@ class Tracker(_IcpState):
                 else:
                     self.set_model(self.template)
         best = self._search_arms(masks, best, images)
-        if self.config.fit_scale and given:
+        if self.config.fit_scale and clean:
             best = self._refine_scale(masks, best)
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]

@@ -394,9 +394,9 @@ def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
 def test_automatic_start_uses_images_of_the_empty_scene(seq_dir, tmp_path):
     """Images only, a subject who stays in place: the median over the frames holds the
     subject and its difference mask is no silhouette (the start finds none); with images
-    of the empty scene (background/) the start's silhouettes come from them and place the
-    model on the subject. (Through the segmentation, at this size, the limbs of the start
-    are not reliable: only the placement is checked.)"""
+    of the empty scene (background/) the start's silhouettes come from them, the candidates
+    are fitted to them as to given masks, and the model is placed on the subject (pelvis
+    17 mm, mean 31 mm at this size against 1-2 mm from the true masks)."""
     import shutil
 
     model = mocap.load_model("full_body", resolution="paper")
@@ -424,7 +424,7 @@ def test_automatic_start_uses_images_of_the_empty_scene(seq_dir, tmp_path):
                 errs[empty] = np.inf
                 continue
         errs[empty] = 1000 * np.linalg.norm(pose(tr.model, M, th).centres[k] - pelvis)
-    assert errs[True] < 50.0, errs  # 12 mm
+    assert errs[True] < 50.0, errs  # 17 mm
     assert errs[False] > 100.0, errs
 
 
