@@ -23,6 +23,7 @@ Angles are reported as RMS, mean absolute and mean signed (bias) error in degree
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -36,6 +37,7 @@ __all__ = [
     "format_errors",
     "read_joints_csv",
     "write_joints_csv",
+    "resample_to_frames",
     "read_angles_csv",
     "write_angles_csv",
 ]
@@ -242,20 +244,62 @@ def _is_trc(x) -> bool:
     return isinstance(x, (str, Path)) and Path(x).suffix.lower() == ".trc"
 
 
-def _load_trc(path, other, offset: int = 0):
+def _result_fps(x) -> float | None:
+    """The frame rate a results folder's ``summary.json`` records (``fps_sequence``), or None."""
+    if not isinstance(x, (str, Path)):
+        return None
+    p = Path(x)
+    summary = (p if p.is_dir() else p.parent) / "summary.json"
+    try:
+        fps = float(json.loads(summary.read_text()).get("fps_sequence"))
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+    return fps if np.isfinite(fps) and fps > 0 else None
+
+
+def resample_to_frames(points: dict, frames, fps: float, target_frames, target_fps: float) -> dict:
+    """``points`` ({name: (F, 3)} at ``frames`` of a ``fps`` recording) linearly interpolated
+    at the times of ``target_frames`` of a ``target_fps`` one (frame k at k / fps, both from
+    the same start); NaN where a target time lies outside the samples or next to a NaN."""
+    t = np.asarray(frames, np.float64) / float(fps)
+    tq = np.asarray(target_frames, np.float64) / float(target_fps)
+    order = np.argsort(t)
+    t = t[order]
+    k = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, max(len(t) - 2, 0))
+    ok = (tq >= t[0] - 1e-9) & (tq <= t[-1] + 1e-9) if len(t) else np.zeros(len(tq), bool)
+    out = {}
+    for name, v in points.items():
+        v = np.asarray(v, np.float64)[order]
+        if len(t) < 2:
+            r = np.full((len(tq), 3), np.nan)
+            r[ok] = v[0]
+        else:
+            a = np.clip((tq - t[k]) / np.maximum(t[k + 1] - t[k], 1e-12), 0.0, 1.0)[:, None]
+            r = (1.0 - a) * v[k] + a * v[k + 1]
+        r[~ok] = np.nan
+        out[name] = r
+    return out
+
+
+def _load_trc(path, other, offset: int = 0, other_fps: float | None = None):
     """Joints of another system's ``.trc`` (:func:`mocap.io.keypoints.read_keypoints`) in the
     world frame, the axis convention that puts them nearest ``other`` ((joints, frames)) on
-    the common frames: (joints, frames + offset, convention)."""
+    the common frames: (joints, frames + offset, convention). A file recorded at another
+    rate than ``other_fps`` (a marker system at 100-200 Hz against video) is resampled onto
+    the other side's frames by time (:func:`resample_to_frames`), ``offset`` in its own frames."""
     from .io.keypoints import KeypointError, choose_convention, read_keypoints, to_world
 
     try:
-        pts, frames, _ = read_keypoints(path)
+        pts, frames, fps = read_keypoints(path)
     except KeypointError as exc:
         raise EvaluationError(str(exc)) from exc
     frames = frames + int(offset)
     oj, of = other
+    if fps and other_fps and abs(fps / other_fps - 1.0) > 5e-3:
+        pts = resample_to_frames(pts, frames, fps, of, other_fps)
+        frames = np.asarray(of, np.int64)
     common, i, j = np.intersect1d(frames, of, return_indices=True)
-    if common.size == 0:
+    if common.size == 0 or not any(np.isfinite(v[i]).any() for v in pts.values()):
         raise EvaluationError(
             f"evaluate: {path} frames [{frames.min()}..{frames.max()}] and the other side's [{of.min()}..{of.max()}] "
             "do not overlap; check the frame numbering (truth_offset / --truth-offset)")
@@ -273,7 +317,8 @@ def _stats(err: np.ndarray) -> dict:
     return {"mean": float(err.mean()), "rms": float(np.sqrt(np.mean(err**2))), "max": float(err.max()), "n": int(err.size)}
 
 
-def evaluate(result, truth, *, truth_offset: int = 0) -> dict:
+def evaluate(result, truth, *, truth_offset: int = 0, result_fps: float | None = None,
+             truth_fps: float | None = None) -> dict:
     """Errors of ``result`` against ``truth`` on the frames both contain.
 
     Args:
@@ -286,6 +331,9 @@ def evaluate(result, truth, *, truth_offset: int = 0) -> dict:
             (reported as ``axes``).
         truth_offset: added to the truth's frame numbers (a file numbered from the start
             of a recording that the result's ``--frames`` cut).
+        result_fps, truth_fps: frame rates of the non-TRC side (a results folder's own is
+            read from its ``summary.json``); a ``.trc`` at another rate is resampled onto
+            that side's frames by time.
 
     Returns:
         dict with
@@ -303,11 +351,12 @@ def evaluate(result, truth, *, truth_offset: int = 0) -> dict:
                               "(a results folder) so that the other's axes can be found")
     if _is_trc(result):
         tj, tf = _load_side(truth, "truth")
-        rj, rf, axes["result"] = _load_trc(result, (tj, tf), offset=0)
+        rj, rf, axes["result"] = _load_trc(result, (tj, tf), offset=0, other_fps=truth_fps)
     else:
         rj, rf = _load_side(result, "result")
         if _is_trc(truth):
-            tj, tf, axes["truth"] = _load_trc(truth, (rj, rf), offset=truth_offset)
+            fps = result_fps if result_fps is not None else _result_fps(result)
+            tj, tf, axes["truth"] = _load_trc(truth, (rj, rf), offset=truth_offset, other_fps=fps)
         else:
             tj, tf = _load_side(truth, "truth")
             tf = tf + int(truth_offset)

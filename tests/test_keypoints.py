@@ -107,3 +107,23 @@ def test_init_joints_from_another_systems_trc(tmp_path):
     with pytest.raises(typer.Exit):
         _load_init(far, None, False, seq, None)  # no convention puts it in view
     assert read_keypoints(trc)[2] == pytest.approx(60.0)
+
+
+def test_a_marker_system_at_another_rate_is_resampled_by_time(tmp_path):
+    """A 120 Hz file against a 30 fps result: compared at the result's frame times."""
+    import json
+
+    def at(t):  # joint centres moving smoothly (linear in time), world
+        base = _walker(F=1, seed=1)
+        return {k: v[0][None] + np.stack([0.5 * t, 0.1 * t, 0.0 * t], axis=1) for k, v in base.items()}
+
+    res = tmp_path / "res"
+    write_joints_csv(res / "joints.csv", at(np.arange(12) / 30.0), frames=np.arange(12))
+    (res / "summary.json").write_text(json.dumps({"fps_sequence": 30.0}))
+    _pose2sim_trc(tmp_path / "vicon.trc", at(np.arange(60) / 120.0), frames=np.arange(60), fps=120.0)
+    e = evaluate(res, tmp_path / "vicon.trc")
+    assert e["frames"] == 12 and e["overall_mm"]["max"] < 1e-6, e["overall_mm"]
+    # without the result's rate the frames would be taken as the same instants: 120 Hz frame k
+    # against 30 fps frame k, a quarter of the way
+    e2 = evaluate(tmp_path / "res" / "joints.csv", tmp_path / "vicon.trc", result_fps=120.0)
+    assert e2["overall_mm"]["max"] > 10.0
