@@ -505,21 +505,26 @@ def median_background(sequence, n_samples: int = 25) -> np.ndarray:
     return np.median(np.stack(scene_samples(sequence, n_samples)).astype(np.int16), axis=0)
 
 
-def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0, background=None):
+def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0, background=None,
+                      kernel: int = 5, close_iterations: int = 3):
     """(C, H, W) uint8 foreground of ``frame``: pixels whose colour differs from the
     per-pixel median over ``n_samples`` frames spread over the sequence (or ``background``,
-    from :func:`median_background`) by more than ``threshold`` grey levels, cleaned by a
-    morphological opening/closing and kept to the largest connected blob per camera. A
-    static-camera heuristic for real footage."""
+    from :func:`median_background` or images of the empty scene) by more than ``threshold``
+    grey levels, cleaned by a morphological opening and ``close_iterations`` closings with a
+    ``kernel`` px square and kept to the largest connected blob per camera. A static-camera
+    heuristic for real footage. The closing fills holes where the person's colours are the
+    background's, and also gaps: three 5 px closings merged an arm hanging beside the trunk
+    with it (synthetic, 656 x 490, against an empty-scene background: IoU 0.92-0.97 with the
+    true masks, the start folded the arm into the trunk; two 3 px closings 0.96-0.98)."""
     bg = median_background(sequence, n_samples) if background is None else background
     img = np.asarray(sequence.frame(frame), np.int16)
     diff = np.abs(img - bg).max(axis=-1)
     out = np.zeros(diff.shape, np.uint8)
-    k = np.ones((5, 5), np.uint8)
+    k = np.ones((int(kernel), int(kernel)), np.uint8)
     for c in range(diff.shape[0]):
         m = (diff[c] > threshold).astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
-        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=3)
+        m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=int(close_iterations))
         n, lab, stats, _ = cv2.connectedComponentsWithStats(m)
         if n > 1:
             big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
@@ -1568,7 +1573,12 @@ class Tracker(_IcpState):
             bg = np.median(np.asarray(empty, np.int16), axis=0) if clean else median_background(sequence)
 
         def silhouettes(f):
-            m = sequence.masks(f) if given else median_foreground(sequence, f, background=bg)
+            if given:
+                m = sequence.masks(f)
+            elif clean:  # an empty-scene background differs little but where the person is
+                m = median_foreground(sequence, f, background=bg, kernel=3, close_iterations=2)
+            else:
+                m = median_foreground(sequence, f, background=bg)
             return np.stack([_resize_mask(x, self.size) for x in m])
 
         masks = silhouettes(frame)
