@@ -1535,7 +1535,8 @@ class Tracker(_IcpState):
         fitted to as given masks are; through the level set, started from the model, a
         synthetic start landed 119-305 mm off against 31 mm); their least-squares
         intersection places the model on the floor (z = 0) below it, standing in its rest
-        pose or in one of :attr:`START_POSTURES` (bent over, crouching). ``n_headings``
+        pose or, on masks or empty-scene differences, in one of :attr:`START_POSTURES`
+        (bent over, crouching). ``n_headings``
         headings in each posture are scored by silhouette agreement, the body scale is
         searched in the best one's posture; the two best headings (each in its best posture)
         and their opposites (silhouettes barely tell front
@@ -1589,7 +1590,11 @@ class Tracker(_IcpState):
         travel = None if facing is not None else self._travel_direction(sequence, frame, centre, silhouettes)
         if self.config.fit_scale and self.model is not self.template:
             self.set_model(self.template)
-        postures = self._start_postures()
+        # the bent postures only where the silhouettes can be trusted (masks, or the
+        # empty-scene difference): on the Pose2Sim footage's median-difference masks a bent
+        # posture outscored standing at frame 40, where the subject walks upright, and the
+        # run kept the trunk upright in 0 of 30 frames (30 of 30 standing)
+        postures = self._start_postures() if clean else self._start_postures()[:1]
         theta0 = postures[0][1]
 
         def placed(a, k=0):
@@ -1627,6 +1632,8 @@ class Tracker(_IcpState):
             for q in range(len(postures)):
                 self._upload_pose(placed(a, q), postures[q][1])
                 sc = float(np.mean(self._silhouette_iou(masks)))
+                if q > 0:  # a bent posture must beat standing clearly
+                    sc -= self.START_POSTURE_MARGIN
                 if sc > scores[k]:
                     scores[k], posture[k] = sc, q
         top = [int(k) for k in np.argsort(scores)[::-1][:2]]
@@ -1698,6 +1705,9 @@ class Tracker(_IcpState):
     # 43 deg, the dip before a jump) is not reached by the first frame's ICP from standing
     START_POSTURES = ((0.35, 0.35, 0.0, 0.0), (0.6, 0.6, 0.0, 0.0), (0.8, 0.9, 0.0, 0.0),
                       (0.4, 0.3, 0.6, 0.5), (0.6, 0.4, 1.0, 0.6))
+    # ... a bent posture's silhouette agreement (IoU) must beat standing's by this much (the
+    # crouching first frames measured won by 0.13-0.17)
+    START_POSTURE_MARGIN = 0.02
 
     def _start_postures(self) -> list:
         """[(root pitch, theta (J,))] of the automatic start: standing at rest first, then
