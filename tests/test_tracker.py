@@ -383,7 +383,11 @@ def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
     for postures in ((), Tracker.START_POSTURES):
         tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
         tr.START_POSTURES = postures
-        Mf, th = tr.auto_initial_pose(seq, n_headings=8)
+        if postures:
+            Mf, th = tr.auto_initial_pose(seq, n_headings=8)
+        else:  # standing, the scale search fails at its bound
+            with pytest.warns(UserWarning, match="bound of the search"):
+                Mf, th = tr.auto_initial_pose(seq, n_headings=8)
         c = pose(tr.model, Mf, th).centres
         errs[len(postures)] = 1000 * np.mean([np.linalg.norm(c[j] - seq.ground_truth_joints[n][0])
                                               for j, n in enumerate(model.centre_names)])
