@@ -262,8 +262,10 @@ class Sequence:
 
     def frame(self, k: int) -> np.ndarray:
         """Images of selected frame ``k``: (C, H, W, 3) uint8 RGB."""
-        n = self._check(k)
-        return np.stack([_fit(src.read(n), fit) for src, fit in zip(self._sources, self._fit_images)])
+        return self._read(self._check(k))
+
+    def _read(self, n: int) -> np.ndarray:
+        return np.stack([_fit(src.read(int(n)), fit) for src, fit in zip(self._sources, self._fit_images)])
 
     def recorded_frame(self, n: int) -> np.ndarray:
         """Images of folder frame number ``n`` of the whole recording (0..n_recorded - 1),
@@ -272,7 +274,7 @@ class Sequence:
         a short selection in which the subject stays put would learn the subject into."""
         if not isinstance(n, (int, np.integer)) or not 0 <= n < self.n_recorded:
             raise SequenceError(f"frame number {n!r} outside the recording's {self.n_recorded} frames (0..{self.n_recorded - 1})")
-        return np.stack([_fit(src.read(int(n)), fit) for src, fit in zip(self._sources, self._fit_images)])
+        return self._read(n)
 
     def masks(self, k: int) -> np.ndarray | None:
         """Silhouettes of selected frame ``k``: (C, H, W) uint8 0 / 255, or None without masks."""

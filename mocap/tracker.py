@@ -500,6 +500,13 @@ def scene_samples(sequence, n_samples: int = 25) -> list:
     return [sequence.recorded_frame(int(n)) for n in numbers]
 
 
+def _floor_point(V) -> np.ndarray:
+    """The point below the centroid of vertices ``V`` (N, 3) at their lowest height: where the
+    automatic start stands a posed model, and scales it about."""
+    V = np.asarray(V, np.float64)
+    return np.array([V[:, 0].mean(), V[:, 1].mean(), V[:, 2].min()])
+
+
 def median_background(sequence, n_samples: int = 25) -> np.ndarray:
     """(C, H, W, 3) per-pixel median of the images of :func:`scene_samples`."""
     return np.median(np.stack(scene_samples(sequence, n_samples)).astype(np.int16), axis=0)
@@ -1608,9 +1615,9 @@ class Tracker(_IcpState):
             from .model import pose as pose_numpy
 
             M[:3, :3] = M[:3, :3] @ geometry.exp_so3([pitch, 0.0, 0.0])
-            V = pose_numpy(self.model, M, th).vertices
+            p = _floor_point(pose_numpy(self.model, M, th).vertices)
             floor = float(np.asarray(self.model.rest_vertices)[:, 2].min())
-            M[:3, 3] = [centre[0] - V[:, 0].mean(), centre[1] - V[:, 1].mean(), floor - V[:, 2].min()]
+            M[:3, 3] = [centre[0] - p[0], centre[1] - p[1], floor - p[2]]
             return M
 
         headings = 2 * np.pi * np.arange(n_headings) / n_headings
@@ -1659,21 +1666,10 @@ class Tracker(_IcpState):
             cands = ahead or cands
         images = None if clean else sequence.frame(frame)
 
-        def fit(M, th):
-            if images is None:
-                M, th, info = self.track_frame(M, th, masks=masks)
-                return float(np.mean(info["iou"])), M, th
-            # fit with the segmentation, but judge the fit against the independent
-            # median-background silhouettes: the level set is pulled towards the model,
-            # so its own agreement would flatter a wrong candidate
-            M, th, _ = self.track_frame(M, th, images=images)
-            self._upload_pose(M, th)
-            return float(np.mean(self._silhouette_iou(masks))), M, th
-
         best = (-1.0, None, None)
         for k in cands:
             q = int(posture[k])
-            cand = fit(placed(headings[k], q), postures[q][1])
+            cand = self._start_fit(masks, placed(headings[k], q), postures[q][1], images)
             if cand[0] > best[0]:
                 best = cand
         if self.config.fit_scale and bent:
@@ -1681,12 +1677,11 @@ class Tracker(_IcpState):
             if abs(s1 - 1.0) > self.config.scale_tolerance:
                 from .model import pose as pose_numpy
 
-                V = pose_numpy(self.model, best[1], best[2]).vertices
-                p = np.array([V[:, 0].mean(), V[:, 1].mean(), V[:, 2].min()])
+                p = _floor_point(pose_numpy(self.model, best[1], best[2]).vertices)
                 M1 = best[1].copy()
                 M1[:3, 3] = p + s1 * (M1[:3, 3] - p)  # the scaled model posed there: p + s1 (V - p)
                 self.set_model(scale_model(self.template, s1), s1)
-                cand = fit(M1, best[2])
+                cand = self._start_fit(masks, M1, best[2], images)
                 if cand[0] > best[0]:
                     best = cand
                 else:
@@ -1845,16 +1840,22 @@ class Tracker(_IcpState):
             refits.append(np.clip(th, lim[:, 0], lim[:, 1]))
         cand = best
         for th_start in refits:
-            if images is None:
-                M, th, info = self.track_frame(M0, th_start, masks=masks)
-                score = float(np.mean(info["iou"]))
-            else:
-                M, th, _ = self.track_frame(M0, th_start, images=images)
-                self._upload_pose(M, th)
-                score = float(np.mean(self._silhouette_iou(masks)))
-            if score > cand[0]:
-                cand = (score, M, th)
+            fitted = self._start_fit(masks, M0, th_start, images)
+            if fitted[0] > cand[0]:
+                cand = fitted
         return cand
+
+    def _start_fit(self, masks, M, theta, images=None):
+        """A first-frame fit of the automatic start from (``M``, ``theta``): to ``masks``, or
+        with the segmentation of ``images`` judged against ``masks`` (the level set is pulled
+        towards the model, so its own agreement would flatter a wrong candidate). Returns
+        (mean silhouette agreement, M, theta)."""
+        if images is None:
+            M, theta, info = self.track_frame(M, theta, masks=masks)
+            return float(np.mean(info["iou"])), M, theta
+        M, theta, _ = self.track_frame(M, theta, images=images)
+        self._upload_pose(M, theta)
+        return float(np.mean(self._silhouette_iou(masks))), M, theta
 
     SCALE_SEARCH = np.round(np.arange(0.80, 1.2001, 0.02), 2)  # the automatic start's body scales
 
@@ -1886,7 +1887,7 @@ class Tracker(_IcpState):
         from .model import pose as pose_numpy
 
         V = pose_numpy(self.template, M, theta).vertices
-        t = np.array([V[:, 0].mean(), V[:, 1].mean(), V[:, 2].min()]) if floor_pivot else M[:3, 3]
+        t = _floor_point(V) if floor_pivot else M[:3, 3]
         best = (-1.0, 1.0)
         for s in self.SCALE_SEARCH:
             self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.faces)

@@ -103,9 +103,8 @@ def _in_view_share(points: dict, cameras) -> float:
         return 0.0
     shares = []
     for cam in cameras:
-        Xc = P @ np.asarray(cam.R, np.float64).T + np.asarray(cam.t, np.float64).ravel()
-        front = Xc[:, 2] > 0.1
-        uv = cam.project(P)
+        uv, depth = cam.project(P, return_depth=True)
+        front = depth > 0.1
         w, h = cam.size
         inside = front & np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
         shares.append(float(inside.mean()))
