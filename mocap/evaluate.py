@@ -351,6 +351,7 @@ def evaluate(result, truth, *, truth_offset: int = 0, result_fps: float | None =
                               "(a results folder) so that the other's axes can be found")
     if _is_trc(result):
         tj, tf = _load_side(truth, "truth")
+        tf = tf + int(truth_offset)
         rj, rf, axes["result"] = _load_trc(result, (tj, tf), offset=0, other_fps=truth_fps)
     else:
         rj, rf = _load_side(result, "result")

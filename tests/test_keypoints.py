@@ -82,6 +82,9 @@ def test_evaluate_against_a_pose2sim_trc(tmp_path):
     write_trc(tmp_path / "markers.trc", truth, 60.0, frames=np.arange(12) + 30)
     e2 = evaluate(tmp_path / "markers.trc", tmp_path / "res")
     assert e2["axes"] == {"result": "opensim"} and abs(e2["overall_mm"]["mean"] - 10.0) < 1e-6
+    write_trc(tmp_path / "late.trc", truth, 60.0, frames=np.arange(12) + 31)  # one frame later
+    e3 = evaluate(tmp_path / "late.trc", tmp_path / "res", truth_offset=1)  # the offset applies either way
+    assert e3["frames"] == 12 and abs(e3["overall_mm"]["mean"] - 10.0) < 1e-6
     with pytest.raises(EvaluationError, match="do not overlap"):
         evaluate(tmp_path / "res", trc)  # frames 0-11 against 30-41 without the offset
     bad = tmp_path / "bad.trc"
