@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .tracker import (FrameHistory, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState,
+from .tracker import (FrameHistory, _folder_frame, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState,
                       failed_frame_info, grow_into_foreground, predict_pose)
 
 __all__ = ["BatchTracker"]
@@ -362,7 +362,7 @@ class BatchTracker(_IcpState):
                         "sampled": sampled, "gated": gated, "seconds": seconds}
             s.poses.append((Mf, thf))
             del s.poses[:-2]
-            s.rec["frames"].append(f)
+            s.rec["frames"].append(_folder_frame(s.sequence, f))
             s.rec["M"].append(Mf)
             s.rec["theta"].append(thf)
             s.rec["centres"].append(cf)

@@ -260,6 +260,20 @@ class Sequence:
             raise SequenceError(f"frame index {k!r} outside the sequence's {self.n_frames} selected frames (0..{self.n_frames - 1})")
         return int(self.frame_numbers[int(k)])
 
+    def frame_number(self, k: int) -> int:
+        """The folder frame number of selected frame ``k`` (the ``frame`` column of the
+        ground-truth files and of the results that ``mocap track`` writes)."""
+        return self._check(k)
+
+    def selected_index(self, n: int) -> int:
+        """The selected frame whose folder number is ``n`` (the inverse of :meth:`frame_number`)."""
+        hit = np.flatnonzero(self.frame_numbers == int(n))
+        if not len(hit):
+            raise SequenceError(
+                f"frame {n} of {self.path} is not among the selected frames "
+                f"({self.frame_numbers[0]}..{self.frame_numbers[-1]}); open the sequence with those frames")
+        return int(hit[0])
+
     def frame(self, k: int) -> np.ndarray:
         """Images of selected frame ``k``: (C, H, W, 3) uint8 RGB."""
         return self._read(self._check(k))

@@ -283,12 +283,21 @@ class TrackerConfig:
                                  growth=self.harmonics_growth, full=self.harmonics_full)
 
 
+def _folder_frame(sequence, k) -> int:
+    """The folder frame number of selected frame ``k`` (``k`` itself for a sequence-like
+    object without ``frame_numbers``)."""
+    numbers = getattr(sequence, "frame_numbers", None)
+    return int(k) if numbers is None else int(numbers[int(k)])
+
+
 @dataclass
 class TrackResult:
     """Per-frame results of :meth:`Tracker.track`.
 
     Fields:
-        frames: (F,) int frame indices of the sequence.
+        frames: (F,) int frame numbers in the sequence folder (``Sequence.frame_numbers``
+            of the tracked frames: with ``--frames 50:62`` they are 50..61, as in the
+            ground-truth files and the recording), written in every results file.
         M: (F, 4, 4) float64 root motion per frame.
         theta: (F, J) float64 joint angles, radians.
         centres: (F, N, 3) float64 joint centres, world metres.
@@ -1504,13 +1513,13 @@ class Tracker(_IcpState):
                     for cam, m in zip(self.full_cameras, info["silhouettes"]):
                         d = Path(out) / "silhouettes" / cam.name
                         d.mkdir(parents=True, exist_ok=True)
-                        cv2.imwrite(str(d / f"{int(f):06d}.png"), m)
+                        cv2.imwrite(str(d / f"{_folder_frame(sequence, f):06d}.png"), m)
                 centres = info.get("centres")
                 if centres is None:
                     centres = pose_numpy(model, Mf, thf).centres
                 if not failed and not info.get("gated", False):
                     trusted = (f, np.asarray(centres, np.float64))
-                rec["frames"].append(f)
+                rec["frames"].append(_folder_frame(sequence, f))
                 rec["M"].append(Mf)
                 rec["theta"].append(thf)
                 rec["centres"].append(centres)

@@ -38,14 +38,15 @@ def overlay_images(seq, result, model, frame_index: int, *, masks=None, silhouet
     from .model import pose
     from .render import NodeBuffer
 
-    f = int(result.frames[frame_index])
-    imgs = np.array(seq.frame(f), copy=True)
+    f = int(result.frames[frame_index])  # the folder's frame number
+    k = seq.selected_index(f) if hasattr(seq, "selected_index") else f
+    imgs = np.array(seq.frame(k), copy=True)
     nb = NodeBuffer(seq.cameras, device=device)
     posed = pose(model, result.M[frame_index], result.theta[frame_index])
     nb.rasterize(posed.vertices.astype(np.float32), model.faces)
     sil = nb.face_id.numpy() >= 0
     if masks is None and getattr(seq, "has_masks", False):
-        masks = seq.masks(f)
+        masks = seq.masks(k)
     if masks is None and silhouette_dir is not None:
         masks = _saved_silhouettes(silhouette_dir, seq.camera_names, f, (imgs.shape[2], imgs.shape[1]))
     for c in range(imgs.shape[0]):
@@ -80,7 +81,8 @@ def overlay_contact_sheet(seq, result, model, path, *, n_frames: int = 6, width:
 
 def plot_angles(result, path, *, truth_joints=None, fps=None) -> Path:
     """Anatomical angles (DESIGN section 6) of the tracked joint centres over time, with the
-    truth's when given (``{name: (F, 3)}`` aligned with the tracked frames)."""
+    truth's when given (``{name: (N, 3)}`` row n the folder's frame n, e.g. the
+    ``ground_truth_joints`` of the whole sequence; the tracked ``result.frames`` pick the rows)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -223,6 +223,27 @@ def test_interrupted_run_keeps_finished_frames(seq_dir, tmp_path):
     assert TrackResult.load(tmp_path / "out").frames.tolist() == [0, 1]
 
 
+def test_results_carry_the_folder_frame_numbers_of_a_selection(seq_dir, tmp_path):
+    # --frames 2:4: the results' frame column is 2, 3 (the recording's and the truth's
+    # numbers), so eval, render and other tools line them up without an offset
+    seq = mocap.open_sequence(seq_dir, frames=range(2, 4), use_masks=True)
+    model = mocap.load_model("upper_torso")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10, sampling=False), device="cpu")
+    res = tr.track(seq, out=tmp_path / "out")
+    assert res.frames.tolist() == [2, 3]
+    assert TrackResult.load(tmp_path / "out").frames.tolist() == [2, 3]
+    with open(tmp_path / "out" / "joints.csv") as fh:
+        assert sorted({int(line.split(",")[0]) for line in list(fh)[1:]}) == [2, 3]
+    e = mocap.evaluate(tmp_path / "out", seq_dir / "ground_truth")
+    assert e["frames"] == 2 and e["overall_mm"]["mean"] < 25.0
+    # the overlay finds the folder's frame in the selection (and says so when it is not there)
+    from mocap.viz import overlay_images
+
+    assert overlay_images(seq, res, model, 1).shape[0] == len(seq.cameras)
+    with pytest.raises(mocap.SequenceError, match="not among the selected frames"):
+        seq.selected_index(0)
+
+
 def test_unreadable_frame_is_held_and_the_run_goes_on(seq_dir, tmp_path):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
