@@ -38,13 +38,13 @@ import warp as wp
 # pixels of one row handled by one thread
 RUN = wp.constant(32)
 # Knuth's multiplicative hash constant of block_pick (mocap.render.kept_ranks uses it too)
-PICK_MULTIPLIER = wp.constant(2654435761)
+PICK_MULTIPLIER = wp.constant(wp.uint32(2654435761))  # unsigned: it does not fit an int32
 
 
 @wp.func
 def block_pick(k: int) -> int:
     """A fixed hash of block index k (Knuth's multiplicative hash, the high 16 bits)."""
-    return int((wp.uint32(k) * wp.uint32(PICK_MULTIPLIER)) >> wp.uint32(16))
+    return int((wp.uint32(k) * PICK_MULTIPLIER) >> wp.uint32(16))
 
 
 @wp.func

@@ -500,7 +500,7 @@ def kept_ranks(total: int, capacity: int) -> np.ndarray:
     s = max(1, -(-int(total) // int(capacity)))
     k = np.arange(-(-int(total) // s), dtype=np.int64)
     n = np.minimum(s, total - k * s)
-    mult = np.uint64(_contour_module().PICK_MULTIPLIER)
+    mult = np.uint64(int(_contour_module().PICK_MULTIPLIER.value))
     pick = ((k.astype(np.uint64) * mult) % np.uint64(2**32)) >> np.uint64(16)
     return k * s + (pick.astype(np.int64) % n)
 
