@@ -522,7 +522,7 @@ def median_background(sequence, n_samples: int = 25) -> np.ndarray:
 
 
 def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: float = 30.0, background=None,
-                      kernel: int = 5, close_iterations: int = 3):
+                      kernel: int = 5, close_iterations: int = 3, grow: bool = False):
     """(C, H, W) uint8 foreground of ``frame``: pixels whose colour differs from the
     per-pixel median over ``n_samples`` frames spread over the sequence (or ``background``,
     from :func:`median_background` or images of the empty scene) by more than ``threshold``
@@ -531,7 +531,17 @@ def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: f
     heuristic for real footage. The closing fills holes where the person's colours are the
     background's, and also gaps: three 5 px closings merged an arm hanging beside the trunk
     with it (synthetic, 656 x 490, against an empty-scene background: IoU 0.92-0.97 with the
-    true masks, the start folded the arm into the trunk; two 3 px closings 0.96-0.98)."""
+    true masks, the start folded the arm into the trunk; two 3 px closings 0.96-0.98).
+
+    ``grow``: hysteresis for a background of the empty scene, whose difference elsewhere is
+    the pixel noise: the pixels over ``threshold`` are the seeds, and the foreground grows
+    from them into the connected pixels over a lower threshold, three times the camera's
+    median difference (the noise: most of the image is background), at least 10 and at most
+    ``threshold``. Dark trousers over a dark treadmill (synthetic, a lab photo, noise 4)
+    differ by 22-30 grey levels in a tenth of the body's pixels, the background by at most
+    17 in 99.9 % of its own: the fixed threshold lost the shanks (IoU 0.69-0.74, and the start
+    knelt: ankles 0.7 m off); with the growth 0.97-0.98, the start 14 mm off (134 mm
+    before) and that 40-frame run 3.1 mm (128 mm)."""
     bg = median_background(sequence, n_samples) if background is None else background
     img = np.asarray(sequence.frame(frame), np.int16)
     diff = np.abs(img - bg).max(axis=-1)
@@ -539,6 +549,14 @@ def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: f
     k = np.ones((int(kernel), int(kernel)), np.uint8)
     for c in range(diff.shape[0]):
         m = (diff[c] > threshold).astype(np.uint8)
+        if grow:
+            low = float(np.clip(3.0 * np.median(diff[c]), 10.0, threshold))
+            weak = (diff[c] > low).astype(np.uint8)
+            n, lab = cv2.connectedComponents(weak, connectivity=8)
+            seeded = np.zeros(n, bool)
+            seeded[np.unique(lab[m > 0])] = True
+            seeded[0] = False
+            m = seeded[lab].astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, k)
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, k, iterations=int(close_iterations))
         n, lab, stats, _ = cv2.connectedComponentsWithStats(m)
@@ -1593,7 +1611,7 @@ class Tracker(_IcpState):
             if given:
                 m = sequence.masks(f)
             elif clean:  # an empty-scene background differs little but where the person is
-                m = median_foreground(sequence, f, background=bg, kernel=3, close_iterations=2)
+                m = median_foreground(sequence, f, background=bg, kernel=3, close_iterations=2, grow=True)
             else:
                 m = median_foreground(sequence, f, background=bg)
             return np.stack([_resize_mask(x, self.size) for x in m])

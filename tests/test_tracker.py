@@ -416,6 +416,34 @@ def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
     assert errs[len(Tracker.START_POSTURES)] < 10.0, errs  # 1 mm
 
 
+def test_empty_scene_foreground_grows_into_camouflage(rng):
+    """A person whose legs differ from the empty scene by 22 grey levels only (dark trousers
+    over a dark floor), the rest by 60, the scene's noise sigma 4: the fixed threshold of 30
+    drops the legs, the growth from the strong pixels keeps them, and a patch of the scene
+    that differs as weakly but touches no strong pixel stays out."""
+    import types
+
+    from mocap.tracker import median_foreground
+
+    H, W = 120, 100
+    bg = rng.uniform(40, 200, (1, H, W, 3))
+    truth = np.zeros((1, H, W), bool)
+    img = bg.copy()
+    img[0, 10:60, 40:60] += 60.0  # trunk
+    img[0, 60:110, 42:58] += 22.0  # legs
+    truth[0, 10:110, 40:60] = True
+    truth[0, 60:110, 58:60] = truth[0, 60:110, 40:42] = False
+    img[0, 20:40, 5:20] += 22.0  # a weakly different patch of the scene, away from the person
+    img = np.clip(img + rng.normal(0, 4.0, img.shape), 0, 255).astype(np.uint8)
+    seq = types.SimpleNamespace(frame=lambda f: img)
+    iou = {}
+    for grow in (False, True):
+        m = median_foreground(seq, 0, background=bg, kernel=3, close_iterations=2, grow=grow)[0] > 0
+        iou[grow] = (m & truth[0]).sum() / (m | truth[0]).sum()
+        assert not m[20:40, 5:20].any()
+    assert iou[False] < 0.6 and iou[True] > 0.95, iou
+
+
 def test_automatic_start_uses_images_of_the_empty_scene(seq_dir, tmp_path):
     """Images only, a subject who stays in place: the median over the frames holds the
     subject and its difference mask is no silhouette (the start finds none); with images
