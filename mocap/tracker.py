@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -39,6 +40,8 @@ from .lowpass import contour_levels, harmonic_schedule
 from .pose import ChainSolver, SolverOptions
 
 __all__ = ["TrackerConfig", "Tracker", "TrackResult", "TrackerError"]
+
+log = logging.getLogger(__name__)
 
 
 class TrackerError(ValueError):
@@ -1619,8 +1622,13 @@ class Tracker(_IcpState):
         masks = silhouettes(frame)
         centre = self._centroid_point(masks)
         if centre is None:
-            raise TrackerError("automatic start: fewer than two cameras see a silhouette in the "
-                               "first frame; pass --init-joints or --init-pose")
+            raise TrackerError(
+                "automatic start: fewer than two cameras see a silhouette in the first frame"
+                + ("" if given or clean else
+                   " (it differs from the median over the recording only where the subject is not in "
+                   "most sampled frames: a subject who stays in place is in that median; record images "
+                   "of the empty scene into background/<cam>/, or track a longer recording)")
+                + "; pass --init-joints or --init-pose")
         travel = None if facing is not None else self._travel_direction(sequence, frame, centre, silhouettes)
         if self.config.fit_scale and self.model is not self.template:
             self.set_model(self.template)
@@ -1716,8 +1724,35 @@ class Tracker(_IcpState):
         best = self._search_arms(masks, best, images)
         if self.config.fit_scale and clean:
             best = self._refine_scale(masks, best)
+        if not clean:
+            self._check_median_start(masks, best, _folder_frame(sequence, frame))
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
         return best[1], best[2]
+
+    # the least agreement (median IoU over the cameras) of a start on median-difference
+    # silhouettes that passes without a warning
+    START_AGREEMENT = 0.1
+
+    def _check_median_start(self, masks, best, frame):
+        """Warn when the model started on median-difference silhouettes agrees with them
+        hardly at all (IoU, median over the cameras, under :attr:`START_AGREEMENT`): the
+        median of the recording then holds the subject (who stays near one place in most
+        sampled frames), and the difference is fragments or the ghost of where they stood,
+        which no pose fits. Measured (median IoU): two synthetic walks that barely leave
+        their spot in 40 / 60 frames (0.25 / 0.02 m), starts 302 / 387 mm off, 0.07 / 0.02;
+        the Pose2Sim footage, whose rough median masks do start the tracking, 0.37 (frame 0)
+        and 0.19 (frame 40), and 0.17 at frame 70, where they do not (a ghost): this catches
+        the gross failure only. ``frame``: the folder's frame number, for the message."""
+        self._upload_pose(best[1], best[2])
+        iou = self._silhouette_iou(masks)
+        log.info("automatic start at frame %d: agreement with the median-difference silhouettes %s",
+                 frame, ", ".join(f"{x:.2f}" for x in iou))
+        if np.median(iou) < self.START_AGREEMENT:
+            warnings.warn(
+                f"automatic start at frame {frame}: the model agrees poorly with the silhouettes from the median "
+                f"over the recording (IoU {', '.join(f'{x:.2f}' for x in iou)}); the subject likely stays near one "
+                "place, so the median holds them. Record images of the empty scene into background/<cam>/, track a "
+                "longer recording, or start from --init-joints / --init-pose", stacklevel=3)
 
     # the automatic start's postures besides standing at rest (radians): (root pitch, spine
     # flexion, thigh, shank): the trunk pitched forward with the root, each thigh tilted

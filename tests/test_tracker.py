@@ -444,6 +444,25 @@ def test_empty_scene_foreground_grows_into_camouflage(rng):
     assert iou[False] < 0.6 and iou[True] > 0.95, iou
 
 
+def test_start_on_median_silhouettes_warns_when_nothing_fits_them(seq_dir):
+    """The check after a start on median-difference silhouettes: the model's own
+    silhouettes pass; fragments beside it (what is left when the median holds the subject)
+    give a warning that says what to do."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body", resolution="paper")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10), device="cpu")
+    gt = np.load(seq_dir / "ground_truth" / "pose.npz")
+    start = (1.0, gt["M"][0], gt["theta"][0])
+    own = np.stack([(m > 0).astype(np.uint8) * 255 for m in seq.masks(0)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        tr._check_median_start(own, start, 0)
+    fragments = np.zeros_like(own)
+    fragments[:, :30, :30] = 255  # a corner of each image: no part of the subject
+    with pytest.warns(UserWarning, match="frame 7.*median holds them.*background/"):
+        tr._check_median_start(fragments, start, 7)
+
+
 def test_automatic_start_uses_images_of_the_empty_scene(seq_dir, tmp_path):
     """Images only, a subject who stays in place: the median over the frames holds the
     subject and its difference mask is no silhouette (the start finds none); with images
@@ -473,7 +492,8 @@ def test_automatic_start_uses_images_of_the_empty_scene(seq_dir, tmp_path):
             warnings.simplefilter("ignore")
             try:
                 M, th = tr.auto_initial_pose(seq, n_headings=8, facing=front)
-            except TrackerError:  # fewer than two cameras with a silhouette
+            except TrackerError as exc:  # fewer than two cameras with a silhouette
+                assert not empty and "median over the recording" in str(exc)
                 errs[empty] = np.inf
                 continue
         errs[empty] = 1000 * np.linalg.norm(pose(tr.model, M, th).centres[k] - pelvis)
