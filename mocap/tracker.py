@@ -551,10 +551,19 @@ def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: f
     out = np.zeros(diff.shape, np.uint8)
     k = np.ones((int(kernel), int(kernel)), np.uint8)
     for c in range(diff.shape[0]):
-        m = (diff[c] > threshold).astype(np.uint8)
+        d = diff[c]
+        if grow and np.median(d) > 8.0:
+            # a noisy camera (median difference over 8, a noise sigma over ~6): the difference of
+            # the images smoothed by a 1 px Gaussian, whose noise is ~3x less, at the cost of
+            # ~1 px of the outline (which costs more than it gains on a quiet camera)
+            def smooth(x):
+                return cv2.GaussianBlur(np.asarray(x, np.float32), (0, 0), 1.0)
+
+            d = np.abs(smooth(img[c]) - smooth(bg[c])).max(axis=-1)
+        m = (d > threshold).astype(np.uint8)
         if grow:
-            low = float(np.clip(3.0 * np.median(diff[c]), 10.0, threshold))
-            weak = (diff[c] > low).astype(np.uint8)
+            low = float(np.clip(3.0 * np.median(d), 10.0, threshold))
+            weak = (d > low).astype(np.uint8)
             n, lab = cv2.connectedComponents(weak, connectivity=8)
             seeded = np.zeros(n, bool)
             seeded[np.unique(lab[m > 0])] = True
