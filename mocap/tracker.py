@@ -544,21 +544,23 @@ def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: f
     differ by 22-30 grey levels in a tenth of the body's pixels, the background by at most
     17 in 99.9 % of its own: the fixed threshold lost the shanks (IoU 0.69-0.74, and the start
     knelt: ankles 0.7 m off); with the growth 0.97-0.98, the start 14 mm off (134 mm
-    before) and that 40-frame run 3.1 mm (128 mm)."""
+    before) and that 40-frame run 3.1 mm (128 mm). A noisy camera (median difference over
+    8) is differenced after a 1 px Gaussian smoothing (noise 8 over the lab photo: IoU
+    0.37-0.77 -> 0.91-0.92)."""
     bg = median_background(sequence, n_samples) if background is None else background
     img = np.asarray(sequence.frame(frame), np.int16)
     diff = np.abs(img - bg).max(axis=-1)
     out = np.zeros(diff.shape, np.uint8)
     k = np.ones((int(kernel), int(kernel)), np.uint8)
+    def smooth(x):
+        return cv2.GaussianBlur(np.asarray(x, np.float32), (0, 0), 1.0)
+
     for c in range(diff.shape[0]):
         d = diff[c]
         if grow and np.median(d) > 8.0:
             # a noisy camera (median difference over 8, a noise sigma over ~6): the difference of
             # the images smoothed by a 1 px Gaussian, whose noise is ~3x less, at the cost of
             # ~1 px of the outline (which costs more than it gains on a quiet camera)
-            def smooth(x):
-                return cv2.GaussianBlur(np.asarray(x, np.float32), (0, 0), 1.0)
-
             d = np.abs(smooth(img[c]) - smooth(bg[c])).max(axis=-1)
         m = (d > threshold).astype(np.uint8)
         if grow:
