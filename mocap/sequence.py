@@ -260,13 +260,9 @@ class Sequence:
             raise SequenceError(f"frame index {k!r} outside the sequence's {self.n_frames} selected frames (0..{self.n_frames - 1})")
         return int(self.frame_numbers[int(k)])
 
-    def frame_number(self, k: int) -> int:
-        """The folder frame number of selected frame ``k`` (the ``frame`` column of the
-        ground-truth files and of the results that ``mocap track`` writes)."""
-        return self._check(k)
-
     def selected_index(self, n: int) -> int:
-        """The selected frame whose folder number is ``n`` (the inverse of :meth:`frame_number`)."""
+        """The selected frame whose folder number is ``n`` (the inverse of ``frame_numbers``;
+        the ``frame`` column of the ground truth and of the results ``mocap track`` writes)."""
         hit = np.flatnonzero(self.frame_numbers == int(n))
         if not len(hit):
             raise SequenceError(
