@@ -927,6 +927,7 @@ class Tracker(_IcpState):
         self._rng = np.random.default_rng(cfg.seed)
         self.template = model  # the model as given (fit_scale scales copies of it)
         self._unbuilt = None  # (model, scale) before fit_build reshaped it
+        self._start_silhouettes = None  # (M, theta, masks, images) of an automatic start (_search_arms_in_build)
         self.set_model(model)
 
     def set_model(self, model, body_scale: float = 1.0, build=None):
@@ -1468,7 +1469,14 @@ class Tracker(_IcpState):
         if self._unbuilt is not None:  # an earlier sequence's subject: back to its scaled template
             self.set_model(*self._unbuilt)
             self._unbuilt = None
+        # an automatic start's silhouettes (auto_initial_pose, here or called before with
+        # its pose passed as init) for the arms' second search in the fitted build
+        start = self._start_silhouettes
+        self._start_silhouettes = None
         M, theta = self.initial_pose(sequence, init, frames[0])
+        if self._start_silhouettes is None and start is not None and isinstance(init, tuple) and \
+                np.array_equal(np.asarray(init[0]), start[0]) and np.array_equal(np.asarray(init[1]), start[1]):
+            self._start_silhouettes = start
         # the build fit segments the first frame without a background model: not the
         # previous sequence's (another scene, maybe another size), and not this one's
         # either, which is sampled around the start pose of the template's build (tried:
@@ -1477,6 +1485,7 @@ class Tracker(_IcpState):
         self.background = None
         if self.config.fit_build:
             M, theta = self._fit_build_first_frame(sequence, frames[0], use_masks, M, theta)
+            M, theta = self._search_arms_in_build(M, theta)
         if background is None and not use_masks and self.config.background_model:
             empty = getattr(sequence, "background_images", lambda: None)()
             if empty is not None:
@@ -1738,6 +1747,8 @@ class Tracker(_IcpState):
         if not clean:
             self._check_median_start(masks, best, _folder_frame(sequence, frame))
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
+        # track() searches the arms again in the build it fits (_search_arms_in_build)
+        self._start_silhouettes = (np.array(best[1]), np.array(best[2]), masks, images)
         return best[1], best[2]
 
     # the least agreement (median IoU over the cameras) of a start on median-difference
@@ -1860,18 +1871,22 @@ class Tracker(_IcpState):
         """Global search of the arms from the first-frame fit ``best`` (score, M, theta):
         each arm over :attr:`ARM_GRID` (the other arm as fitted), scored by silhouette
         agreement in batches of rendered hypotheses (:meth:`score_hypotheses`); the
-        :attr:`ARM_KEEP` best of each arm are combined, the combinations ranked the same
-        way, and the :attr:`ARM_REFITS` best, and both arms straight at each of
-        :attr:`ARM_PRESETS`, refitted by a first-frame fit (to ``masks``, or with the
-        segmentation of ``images`` judged against ``masks``). The rendered ranking only
-        proposes; a refit is kept when its full-size agreement beats the fit given.
-        Returns the best (score, M, theta) of the fit given and the refits."""
+        :attr:`ARM_KEEP` best of each arm, refined by a pattern search of the same score
+        (:meth:`_pattern_search`), are combined, the combinations ranked the same way, and
+        the :attr:`ARM_REFITS` best, and both arms straight at each of :attr:`ARM_PRESETS`,
+        refitted by a first-frame fit (to ``masks``, or with the segmentation of ``images``
+        judged against ``masks``); last, each arm's settings among those fits are combined,
+        ranked, and the best new combination refitted. The rendered ranking only proposes;
+        a refit is kept when its full-size agreement beats the fit given. Returns the best
+        (score, M, theta) of the fit given and the refits."""
         names = list(self.model.joint_names)
-        sides = []
+        sides, mains = [], []
         for side in ("l_", "r_"):
             dofs = [side + n for n in ("shoulder_flex", "shoulder_abd", "elbow_flex")]
             if all(d in names for d in dofs):
                 sides.append([names.index(d) for d in dofs])
+                mains.append(sides[-1] + [names.index(side + "shoulder_rot")] if side + "shoulder_rot" in names
+                             else sides[-1])
         if not sides:
             return best
         lim = np.asarray(self.model.joint_limits, np.float64)
@@ -1890,13 +1905,20 @@ class Tracker(_IcpState):
             return thetas, np.concatenate(out)
 
         kept = []
-        for dofs in sides:
+        for dofs, main in zip(sides, mains):
             arm = sorted({j for limb in limbs if set(dofs) & set(limb) for j in limb})
             ths = np.repeat(th0[None], len(grid) + 1, axis=0)  # row 0: the arm as fitted
             ths[1:, arm] = 0.0
             ths[1:, dofs] = grid
             ths, sc = scored(ths)
-            kept.append((arm, [ths[k][arm] for k in np.argsort(-sc)[:self.ARM_KEEP]]))
+            top = [int(k) for k in np.argsort(-sc)[:self.ARM_KEEP]]
+            # the grid is coarse (~40 deg): each kept setting is refined by a pattern search
+            # of the same score over the arm's main DOFs (shoulder flexion, abduction,
+            # rotation, elbow flexion); a slim subject's hanging arm ranked a grid point
+            # 34 deg off above the one nearest the truth
+            ths, sc = self._pattern_search(scored, ths[top], sc[top], main)
+            settings = {tuple(np.round(ths[k][arm], 6)): ths[k][arm] for k in np.argsort(-sc)}
+            kept.append((arm, list(settings.values())))
         combos = [th0.copy()]
         for choice in np.ndindex(*[len(v) for _, v in kept]):
             th = th0.copy()
@@ -1904,7 +1926,12 @@ class Tracker(_IcpState):
                 th[arm] = vals[k]
             combos.append(th)
         combos, sc = scored(combos)
-        refits = [combos[int(k)] for k in np.argsort(-sc) if k != 0][:self.ARM_REFITS]
+        arms = [arm for arm, _ in kept]
+        both = [j for arm in arms for j in arm]
+        # a combination that only repeats the fit given would refit it again
+        fresh = [int(k) for k in np.argsort(-sc)
+                 if not np.allclose(combos[int(k)][both], np.clip(th0, lim[:, 0], lim[:, 1])[both])]
+        refits = [combos[k] for k in fresh[:self.ARM_REFITS]]
         # and both arms straight, abducted alike (arms held out: a T pose, jumping jacks)
         for a in self.ARM_PRESETS:
             th = th0.copy()
@@ -1912,11 +1939,62 @@ class Tracker(_IcpState):
             th[[dofs[1] for dofs in sides]] = a  # the abductions
             refits.append(np.clip(th, lim[:, 0], lim[:, 1]))
         cand = best
+        fits = [best]
         for th_start in refits:
             fitted = self._start_fit(masks, M0, th_start, images)
+            fits.append(fitted)
+            if fitted[0] > cand[0]:
+                cand = fitted
+        # the arms barely interact in the silhouettes, but each refit is ranked by both: one
+        # that found the left arm may have lost the right (a slim subject started in the
+        # template's build, arms by the sides: a T-pose refit put the left arm within 5 deg
+        # and the right behind the back, and outscored the fit given). Each arm's settings
+        # of the fits are combined at the best fit's root, ranked, and the best
+        # combination that is not a fit already is refitted
+        options = [list({tuple(np.round(f[2][arm], 6)): np.asarray(f[2])[arm] for f in fits}.values())
+                   for arm in arms]
+        merged = []
+        for choice in np.ndindex(*[len(v) for v in options]):
+            th = np.asarray(cand[2], np.float64).copy()
+            for arm, vals, k in zip(arms, options, choice):
+                th[arm] = vals[k]
+            if not any(np.allclose(th[both], np.asarray(f[2])[both]) for f in fits):
+                merged.append(th)
+        if merged:
+            M0 = cand[1]  # scored() renders at the best fit's root from here on
+            merged, sc = scored(merged)
+            fitted = self._start_fit(masks, cand[1], merged[int(np.argmax(sc))], images)
             if fitted[0] > cand[0]:
                 cand = fitted
         return cand
+
+    ARM_STEPS = (0.3, 0.15, 0.08)  # the pattern search's step sizes, radians
+
+    @classmethod
+    def _pattern_search(cls, scored, thetas, scores, dofs, rounds: int = 3):
+        """Coordinate pattern search of the poses ``thetas`` (K, J) with their ``scores``
+        (K,) over the joints ``dofs``: at each of :attr:`ARM_STEPS`, up to ``rounds`` times,
+        every pose's 2 len(dofs) neighbours (one DOF +-step) are scored together by
+        ``scored`` (returns the clipped thetas and their scores) and each pose moves to its
+        best neighbour where that scores higher. Returns (thetas, scores)."""
+        thetas = np.array(thetas, np.float64)
+        scores = np.array(scores, np.float64)
+        K, n = len(thetas), 2 * len(dofs)
+        for step in cls.ARM_STEPS:
+            for _ in range(rounds):
+                nb = np.repeat(thetas, n, axis=0).reshape(K, n, -1)
+                for i, d in enumerate(dofs):
+                    nb[:, 2 * i, d] += step
+                    nb[:, 2 * i + 1, d] -= step
+                nb, sc = scored(nb.reshape(K * n, -1))
+                nb, sc = nb.reshape(K, n, -1), sc.reshape(K, n)
+                k = np.argmax(sc, axis=1)
+                better = sc[np.arange(K), k] > scores + 1e-6
+                if not better.any():
+                    break
+                thetas[better] = nb[np.arange(K), k][better]
+                scores[better] = sc[np.arange(K), k][better]
+        return thetas, scores
 
     def _start_fit(self, masks, M, theta, images=None):
         """A first-frame fit of the automatic start from (``M``, ``theta``): to ``masks``, or
@@ -1983,6 +2061,24 @@ class Tracker(_IcpState):
     )
     BUILD_STEPS = (0.06, 0.03)  # the line search's steps, coarse to fine
     BUILD_MIN_GAIN_MASKS = 1e-4  # a step's least gain in IoU on given masks (build_min_gain: segmented)
+
+    def _search_arms_in_build(self, M, theta):
+        """After an automatic start and the build fit: the arms searched again
+        (:meth:`_search_arms`) on the start's silhouettes with the subject's build, where it
+        differs from the template's. The start searched them in the template's build, whose
+        trunk hides a slim subject's hanging arms: measured on a synthetic subject x0.90,
+        girth x0.85, limbs x1.06 (CMU 14_14, given masks), both arms stayed 30-40 deg off
+        after the build fit (elbows 36 / 43 mm, wrists 46 / 54 mm, the run kept them for 11
+        frames); searched again 2.9 mm, the largest error of any joint 8 mm."""
+        start, self._start_silhouettes = self._start_silhouettes, None
+        if start is None or not self.build:
+            return M, theta
+        masks, images = start[2:]
+        self._upload_pose(M, theta)
+        score = float(np.mean(self._silhouette_iou(masks)))
+        best = self._search_arms(masks, (score, M, theta), images)
+        self.history = FrameHistory()  # the refits are not a history of this sequence
+        return best[1], best[2]
 
     def _fit_build_first_frame(self, sequence, f0, use_masks, M, theta):
         """:meth:`fit_build` on frame ``f0``: its masks; or the silhouettes segmented from its

@@ -356,8 +356,9 @@ def test_automatic_start_honours_the_facing_camera(seq_dir):
 
 def test_automatic_start_searches_the_arms(seq_dir, tmp_path):
     """A hand at the face (the first frame of CMU 01_01): the fit from arms lowered holds
-    that arm out along two cameras' line of sight, where the outlier rule drops its pairs,
-    and neither arm preset reaches it; the search over each arm's shoulder and elbow does."""
+    that arm out along two cameras' line of sight, where the outlier rule drops its pairs;
+    the search over each arm's shoulder and elbow reaches it (with the combined refits, or
+    with the arm presets alone and the merge of each arm's best settings)."""
     model = mocap.load_model("full_body", resolution="paper")
     gt = np.load(seq_dir / "ground_truth" / "pose.npz")
     theta = gt["theta"][:1].copy()
@@ -368,13 +369,42 @@ def test_automatic_start_searches_the_arms(seq_dir, tmp_path):
     seq = mocap.open_sequence(tmp_path, use_masks=True)
     wrist = model.centre_names.index("l_wrist")
     errs = {}
-    for refits in (0, Tracker.ARM_REFITS):  # 0: the two presets alone
+    for refits in (None, 0, Tracker.ARM_REFITS):  # None: no search; 0: the presets and the merge
         tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=20), device="cpu")
-        tr.ARM_REFITS = refits
+        if refits is None:
+            tr._search_arms = lambda masks, best, images=None: best
+        else:
+            tr.ARM_REFITS = refits
         M, th = tr.auto_initial_pose(seq)
         errs[refits] = 1000 * np.linalg.norm(pose(tr.model, M, th).centres[wrist] - seq.ground_truth_joints["l_wrist"][0])
-    assert errs[0] > 100.0, errs  # the case is hard without the search
-    assert errs[Tracker.ARM_REFITS] < 30.0, errs
+    assert errs[None] > 100.0, errs  # the case is hard without the search
+    assert errs[0] < 30.0 and errs[Tracker.ARM_REFITS] < 30.0, errs
+
+
+def test_arms_of_a_slim_subject_are_searched_again_in_its_build(tmp_path):
+    """A slim subject (x0.9, girth x0.85, limbs x1.06) with the arms hanging by the trunk
+    (CMU 14_14, first frame): the automatic start, in the template's build, hides the right
+    arm behind the trunk's silhouette in two cameras, and the build fit leaves it there;
+    the arms' second search in the fitted build finds it (measured: wrist 49 -> 4 mm)."""
+    from mocap.model.ik import reshape_model, scale_model
+
+    body = mocap.load_model("full_body", resolution="paper")
+    limbs = {s: 1.06 for s in body.segment_names if s.split("_", 1)[-1] in ("upperarm", "forearm", "thigh", "shank")}
+    slim = scale_model(reshape_model(body, lengths=limbs, girth=0.85), 0.9)
+    mocap.synthesize(tmp_path / "s", bvh=BVH, model=slim, frames=1, size=(328, 245), resolution="paper", seed=3)
+    seq = mocap.open_sequence(tmp_path / "s", use_masks=True)
+    model = mocap.load_model("full_body")
+    errs = {}
+    for again in (False, True):
+        tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15), device="cpu")
+        if not again:
+            tr._search_arms_in_build = lambda M, th: (M, th)
+        res = tr.track(seq, init=tr.auto_initial_pose(seq))  # as the CLI does: the start's pose passed on
+        assert res.build, "the slim build should be fitted"
+        e = _errors_mm(res, seq)[0]
+        errs[again] = max(e[res.centre_names.index(n)] for n in ("l_wrist", "r_wrist"))
+    assert errs[False] > 25.0, errs  # the case is hard without the second search
+    assert errs[True] < 12.0, errs
 
 
 def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
