@@ -1880,6 +1880,11 @@ class Tracker(_IcpState):
         a refit is kept when its full-size agreement beats the fit given. Returns the best
         (score, M, theta) of the fit given and the refits."""
         names = list(self.model.joint_names)
+        # the refinements (pattern search, merge) where the silhouettes are trusted (masks,
+        # the empty-scene difference: no images given); on median-difference silhouettes,
+        # rough (IoU 0.2-0.6 with the fitted model on the Pose2Sim footage), they fitted the
+        # arms to the masks' errors: frames 0-29 with a foot down 30 -> 26 of 30
+        refine = images is None
         sides, mains = [], []
         for side in ("l_", "r_"):
             dofs = [side + n for n in ("shoulder_flex", "shoulder_abd", "elbow_flex")]
@@ -1912,11 +1917,14 @@ class Tracker(_IcpState):
             ths[1:, dofs] = grid
             ths, sc = scored(ths)
             top = [int(k) for k in np.argsort(-sc)[:self.ARM_KEEP]]
-            # the grid is coarse (~40 deg): each kept setting is refined by a pattern search
-            # of the same score over the arm's main DOFs (shoulder flexion, abduction,
-            # rotation, elbow flexion); a slim subject's hanging arm ranked a grid point
-            # 34 deg off above the one nearest the truth
-            ths, sc = self._pattern_search(scored, ths[top], sc[top], main)
+            if refine:
+                # the grid is coarse (~40 deg): each kept setting is refined by a pattern
+                # search of the same score over the arm's main DOFs (shoulder flexion,
+                # abduction, rotation, elbow flexion); a slim subject's hanging arm ranked a
+                # grid point 34 deg off above the one nearest the truth
+                ths, sc = self._pattern_search(scored, ths[top], sc[top], main)
+            else:
+                ths, sc = ths[top], sc[top]
             settings = {tuple(np.round(ths[k][arm], 6)): ths[k][arm] for k in np.argsort(-sc)}
             kept.append((arm, list(settings.values())))
         combos = [th0.copy()]
@@ -1952,9 +1960,9 @@ class Tracker(_IcpState):
         # of the fits are combined at the best fit's root, ranked, and the best
         # combination that is not a fit already is refitted
         options = [list({tuple(np.round(f[2][arm], 6)): np.asarray(f[2])[arm] for f in fits}.values())
-                   for arm in arms]
+                   for arm in arms] if refine else []
         merged = []
-        for choice in np.ndindex(*[len(v) for v in options]):
+        for choice in (np.ndindex(*[len(v) for v in options]) if refine else ()):
             th = np.asarray(cand[2], np.float64).copy()
             for arm, vals, k in zip(arms, options, choice):
                 th[arm] = vals[k]
@@ -2069,9 +2077,12 @@ class Tracker(_IcpState):
         trunk hides a slim subject's hanging arms: measured on a synthetic subject x0.90,
         girth x0.85, limbs x1.06 (CMU 14_14, given masks), both arms stayed 30-40 deg off
         after the build fit (elbows 36 / 43 mm, wrists 46 / 54 mm, the run kept them for 11
-        frames); searched again 2.9 mm, the largest error of any joint 8 mm."""
+        frames); searched again 2.9 mm, the largest error of any joint 8 mm. Only on
+        trusted silhouettes (masks, the empty-scene difference): on the Pose2Sim footage's
+        median-difference ones the second search took frames 0-29 with a foot down from 26
+        to 14 of 30."""
         start, self._start_silhouettes = self._start_silhouettes, None
-        if start is None or not self.build:
+        if start is None or not self.build or start[3] is not None:
             return M, theta
         masks, images = start[2:]
         self._upload_pose(M, theta)
