@@ -209,7 +209,10 @@ class TrackerConfig:
             silhouette agreement improves (``TrackResult.build``). A heavier subject tracked
             with the template's build is otherwise pulled off (jumping jacks, girth x1.08 to
             x1.18: 10.7 mm mean joint error with the template, 1.1 mm with the true build).
-        build_range: ... the (lowest, highest) factor searched.
+        build_range: ... the (lowest, highest) factor searched. Up to x1.4: a subject of girth
+            x1.3 (walking with arm swing, given masks, 40 frames) was capped at x1.25 (trunk and
+            legs) with 6.5 mm mean joint error, elbow RMS 1.18 / 2.97 deg; searched to x1.4
+            (found: legs x1.30, trunk x1.27, arms x1.21) 4.1 mm, 0.90 / 2.05 deg.
         build_band_px: ... for a partial model, image-silhouette pixels farther than this
             from the model's silhouette do not count (the legs an upper-body model lacks).
         build_iterations: ... ICP iterations re-fitting the pose for each trial build.
@@ -270,7 +273,7 @@ class TrackerConfig:
     fit_scale: bool = True
     scale_tolerance: float = 0.01
     fit_build: bool = True
-    build_range: tuple = (0.8, 1.25)
+    build_range: tuple = (0.75, 1.4)
     build_band_px: float = 12.0
     build_iterations: int = 10
     build_rounds: int = 3
