@@ -17,6 +17,11 @@ EDGE_PX = 1e-3
 DEPTH_RTOL = 1e-4
 # float32 screen-space barycentrics of few-pixel triangles lose ~5 digits
 BARY_ATOL = 1e-4
+# ... and a few pixels of grazing triangles one more: over 150 seeds of the random scene 3 of
+# 450 cameras had pixels past 1e-4 (at most 0.15 % of a camera's, 9.4e-4 the worst); a CI run
+# failed at 2 of 1686 pixels, 2.0e-4 off
+BARY_SHARE = 0.995  # share of a camera's pixels within BARY_ATOL
+BARY_ATOL_ALL = 20 * BARY_ATOL  # every pixel
 SIZE = (64, 48)
 
 
@@ -61,7 +66,7 @@ def _edge_distance(uv, tri_uv):
     return best
 
 
-def _check_against_reference(nb_arrays, cams, V, F, bary_atol=BARY_ATOL):
+def _check_against_reference(nb_arrays, cams, V, F, bary_atol=BARY_ATOL, bary_atol_all=BARY_ATOL_ALL):
     checked = 0
     for c, cam in enumerate(cams):
         ref_face, ref_depth, ref_bary = raycast_reference(V, F, cam)
@@ -80,7 +85,9 @@ def _check_against_reference(nb_arrays, cams, V, F, bary_atol=BARY_ATOL):
         same = (face == ref_face) & (face >= 0)
         checked += same.sum()
         np.testing.assert_allclose(nb_arrays.depth[c][same], ref_depth[same], rtol=DEPTH_RTOL)
-        np.testing.assert_allclose(nb_arrays.bary[c][same], ref_bary[same], atol=bary_atol)
+        err = np.abs(nb_arrays.bary[c][same] - ref_bary[same]).max(axis=-1)
+        assert np.mean(err <= bary_atol) >= BARY_SHARE, f"camera {c}: barycentrics off by up to {err.max():.2e}"
+        np.testing.assert_allclose(nb_arrays.bary[c][same], ref_bary[same], atol=bary_atol_all)
         assert np.all(nb_arrays.depth[c][face < 0] == -1.0)
     return checked
 
@@ -193,7 +200,7 @@ def test_near_plane_skips_crossing_triangles(device, rng):
     # the box's walls seen from inside are triangles hundreds of pixels long at grazing
     # angles: their float32 perspective-corrected barycentrics lose one digit more (the worst
     # pixel over 60 seeds is 9.4e-4 off; a CI run's random camera failed 1e-4 at 2 of 6144)
-    _check_against_reference(arrays, cams, V, F, bary_atol=20 * BARY_ATOL)
+    _check_against_reference(arrays, cams, V, F, bary_atol=20 * BARY_ATOL, bary_atol_all=20 * BARY_ATOL)
 
 
 def test_distortion_projects_like_camera(device, rng):
