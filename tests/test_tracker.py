@@ -774,3 +774,28 @@ def test_tracker_segmenters_take_the_tracker_histogram_margin(seq_dir):
     own = SegmentConfig(iterations=12)
     tr = Tracker(model, seq.cameras, config=TrackerConfig(segment=own), device="cpu")
     assert tr.segmenters()[0].config == own and own.hist_margin == SegmentConfig().hist_margin
+
+
+def test_pattern_search_climbs_to_the_best_pose_within_its_last_step():
+    """The arm search's refinement on a known score: each pose moves to the peak of a smooth
+    score over the searched joints (to within the last step), the others stay, and a pose
+    already at the peak keeps its score."""
+    peak = np.array([0.4, -0.7, 1.1, 0.2])
+    dofs = [1, 2, 4, 5]
+    lo, hi = np.full(7, -2.0), np.full(7, 2.0)
+
+    def scored(thetas):
+        thetas = np.clip(np.asarray(thetas, np.float64), lo, hi)
+        return thetas, -np.sum((thetas[:, dofs] - peak) ** 2, axis=1)
+
+    starts = np.zeros((3, 7))
+    starts[0, dofs] = peak + [0.5, -0.4, 0.3, -0.6]
+    starts[1, dofs] = peak - [0.2, 0.2, 0.2, 0.2]
+    starts[2, dofs] = peak
+    starts[:, [0, 3, 6]] = 0.7
+    _, sc0 = scored(starts)
+    thetas, sc = Tracker._pattern_search(scored, starts, sc0, dofs, rounds=8)
+    assert np.all(sc >= sc0)
+    assert np.abs(thetas[:, dofs] - peak).max() <= Tracker.ARM_STEPS[-1] + 1e-9
+    assert np.all(thetas[:, [0, 3, 6]] == 0.7)
+    assert sc[2] == pytest.approx(0.0)
