@@ -930,7 +930,7 @@ class Tracker(_IcpState):
         self._rng = np.random.default_rng(cfg.seed)
         self.template = model  # the model as given (fit_scale scales copies of it)
         self._unbuilt = None  # (model, scale) before fit_build reshaped it
-        self._start_silhouettes = None  # (M, theta, masks, images) of an automatic start (_search_arms_in_build)
+        self._start_silhouettes = None  # (M, theta, masks) of an automatic start on trusted silhouettes
         self.set_model(model)
 
     def set_model(self, model, body_scale: float = 1.0, build=None):
@@ -1750,8 +1750,9 @@ class Tracker(_IcpState):
         if not clean:
             self._check_median_start(masks, best, _folder_frame(sequence, frame))
         self.history = FrameHistory()  # the candidates' fits are not a history of this sequence
-        # track() searches the arms again in the build it fits (_search_arms_in_build)
-        self._start_silhouettes = (np.array(best[1]), np.array(best[2]), masks, images)
+        # track() searches the arms again in the build it fits (_search_arms_in_build), on
+        # trusted silhouettes only
+        self._start_silhouettes = (np.array(best[1]), np.array(best[2]), masks) if clean else None
         return best[1], best[2]
 
     # the least agreement (median IoU over the cameras) of a start on median-difference
@@ -1903,14 +1904,17 @@ class Tracker(_IcpState):
         grid = np.array(np.meshgrid(*self.ARM_GRID, indexing="ij")).reshape(3, -1).T
         H = self.config.n_hypotheses
 
-        def scored(thetas):
+        def scored(thetas, M=M0):
             thetas = np.clip(np.asarray(thetas), lim[:, 0], lim[:, 1])
             out = []
             for k in range(0, len(thetas), H):
                 chunk = thetas[k:k + H]
                 pad = np.concatenate([chunk, np.repeat(chunk[-1:], H - len(chunk), axis=0)])
-                out.append(self.score_hypotheses(masks, np.repeat(M0[None], H, axis=0), pad)[:len(chunk)])
+                out.append(self.score_hypotheses(masks, np.repeat(M[None], H, axis=0), pad)[:len(chunk)])
             return thetas, np.concatenate(out)
+
+        def distinct(rows):  # the distinct settings of ``rows``, in their order
+            return list({tuple(np.round(r, 6)): np.asarray(r) for r in rows}.values())
 
         kept = []
         for dofs, main in zip(sides, mains):
@@ -1928,8 +1932,7 @@ class Tracker(_IcpState):
                 ths, sc = self._pattern_search(scored, ths[top], sc[top], main)
             else:
                 ths, sc = ths[top], sc[top]
-            settings = {tuple(np.round(ths[k][arm], 6)): ths[k][arm] for k in np.argsort(-sc)}
-            kept.append((arm, list(settings.values())))
+            kept.append((arm, distinct(ths[k][arm] for k in np.argsort(-sc))))
         combos = [th0.copy()]
         for choice in np.ndindex(*[len(v) for _, v in kept]):
             th = th0.copy()
@@ -1962,18 +1965,18 @@ class Tracker(_IcpState):
         # and the right behind the back, and outscored the fit given). Each arm's settings
         # of the fits are combined at the best fit's root, ranked, and the best
         # combination that is not a fit already is refitted
-        options = [list({tuple(np.round(f[2][arm], 6)): np.asarray(f[2])[arm] for f in fits}.values())
-                   for arm in arms] if refine else []
+        if not refine:
+            return cand
+        options = [distinct(np.asarray(f[2])[arm] for f in fits) for arm in arms]
         merged = []
-        for choice in (np.ndindex(*[len(v) for v in options]) if refine else ()):
+        for choice in np.ndindex(*[len(v) for v in options]):
             th = np.asarray(cand[2], np.float64).copy()
             for arm, vals, k in zip(arms, options, choice):
                 th[arm] = vals[k]
             if not any(np.allclose(th[both], np.asarray(f[2])[both]) for f in fits):
                 merged.append(th)
         if merged:
-            M0 = cand[1]  # scored() renders at the best fit's root from here on
-            merged, sc = scored(merged)
+            merged, sc = scored(merged, M=cand[1])  # at the best fit's root
             fitted = self._start_fit(masks, cand[1], merged[int(np.argmax(sc))], images)
             if fitted[0] > cand[0]:
                 cand = fitted
@@ -2085,12 +2088,12 @@ class Tracker(_IcpState):
         median-difference ones the second search took frames 0-29 with a foot down from 26
         to 14 of 30."""
         start, self._start_silhouettes = self._start_silhouettes, None
-        if start is None or not self.build or start[3] is not None:
+        if start is None or not self.build:
             return M, theta
-        masks, images = start[2:]
+        masks = start[2]
         self._upload_pose(M, theta)
         score = float(np.mean(self._silhouette_iou(masks)))
-        best = self._search_arms(masks, (score, M, theta), images)
+        best = self._search_arms(masks, (score, M, theta))
         self.history = FrameHistory()  # the refits are not a history of this sequence
         return best[1], best[2]
 
