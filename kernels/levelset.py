@@ -948,3 +948,50 @@ def background_terms(
         d2 += d * d
     lg = log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var) - 0.5 * d2 / var
     terms[cam, row, col] = wp.vec2(lg, log_rest)
+
+
+@wp.kernel
+def background_foreground(
+    image: wp.array4d(dtype=wp.uint8),  # (C, H, W, ch)
+    mean: wp.array4d(dtype=wp.float32),  # (C, H, W, ch)
+    count: wp.array3d(dtype=wp.int32),  # (C, H, W)
+    sigma: wp.array(dtype=wp.float32),  # (C,)
+    min_count: int,
+    k: float,  # noise sigmas a foreground pixel differs by
+    min_diff: float,  # ... and at least this many grey levels (largest channel difference)
+    shadow_lo: float,  # a shadow darkens the background to a in [shadow_lo, shadow_hi]
+    shadow_hi: float,
+    shadow_chroma: float,  # ... with a chromatic distortion below this (RGB only)
+    # outputs
+    fg: wp.array3d(dtype=wp.uint8),  # (C, H, W) 1 = clearly not the background
+):
+    """The learnt pixels that are clearly not their background and not a shadow cast on it
+    (``BackgroundModel.foreground``; ``BackgroundModel.foreground_reference`` is the NumPy
+    statement). One thread per (camera, pixel)."""
+    cam, row, col = wp.tid()
+    fg[cam, row, col] = wp.uint8(0)
+    if count[cam, row, col] < min_count:
+        return
+    ch = image.shape[3]
+    diff = float(0.0)
+    ib = float(0.0)
+    bb = float(0.0)
+    for c in range(ch):
+        v = float(image[cam, row, col, c])
+        b = mean[cam, row, col, c]
+        diff = wp.max(diff, wp.abs(v - b))
+        ib += v * b
+        bb += b * b
+    if diff <= wp.max(k * sigma[cam], min_diff):
+        return
+    if ch == 3:
+        bb = wp.max(bb, 1.0)
+        a = ib / bb
+        r2 = float(0.0)
+        for c in range(3):
+            d = float(image[cam, row, col, c]) - a * mean[cam, row, col, c]
+            r2 += d * d
+        chroma = wp.sqrt(r2) / wp.sqrt(wp.max(a * a * bb, 1.0))
+        if a >= shadow_lo and a <= shadow_hi and chroma < shadow_chroma:
+            return
+    fg[cam, row, col] = wp.uint8(1)

@@ -96,7 +96,7 @@ class BackgroundModel:
         self._image = wp.zeros((C, H, W, self.channels), dtype=wp.uint8, device=dev)
         self._free = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self._updates = 0  # no pixel can reach min_count before that many updates (no device read)
-        self._host = None  # (mean, learnt, sigma) on the host for foreground(), until the next update
+        self._fg = None  # (C, H, W) uint8 output of foreground(), made on first use
         # (C,) bool: the camera has learnt images of the empty scene (add_empty); a model learnt
         # only from the tracked frames may hold a subject who stood still
         self.empty_scene = np.zeros(C, bool)
@@ -141,7 +141,6 @@ class BackgroundModel:
         self.count.assign(wp.array(count, dtype=wp.int32, device=self.device))
         self.sigma_device.assign(wp.array(sigma, dtype=wp.float32, device=self.device))
         self.empty_scene[idx] = False
-        self._host = None
 
     def update(self, images, person=None, *, margin: bool = True) -> None:
         """Learn from ``images`` ((C, H, W, 3) or (C, H, W) uint8, NumPy or Warp) every pixel
@@ -171,7 +170,6 @@ class BackgroundModel:
         wp.launch(K.background_update, dim=self.shape, inputs=[img, self._free, self.max_count],
                   outputs=[self.mean, self.count], device=dev)
         self._updates += 1
-        self._host = None
 
     def grown(self, person) -> np.ndarray:
         """``person`` ((N, H, W), nonzero = the person) grown by ``margin_px``: the pixels
@@ -188,15 +186,29 @@ class BackgroundModel:
         a shadow cast on it. A shadow darkens the background without changing its hue:
         its colour is ``a B`` with ``a`` in ``shadow`` and a chromatic distortion
         ``|I - a B| / |a B|`` below ``shadow_chroma`` (the brightness-distortion test of
-        classic background subtraction; RGB only). Pixels not learnt are False (unknown)."""
+        classic background subtraction; RGB only). Pixels not learnt are False (unknown).
+        Computed on the model's device (kernel ``background_foreground``; one read-back of a
+        byte per pixel); :meth:`foreground_reference` is the same in NumPy. On the host it
+        took 0.12 s per call on the 2-core CPU and 0.22 s on the CUDA machine's, two calls
+        a tracked frame (bench/NOTES.md section 16)."""
+        img = self._upload(images)
+        if self._fg is None:
+            self._fg = wp.zeros(self.shape, dtype=wp.uint8, device=self.device)
+        wp.launch(K.background_foreground, dim=self.shape,
+                  inputs=[img, self.mean, self.count, self.sigma_device, self.min_count, float(k), float(min_diff),
+                          float(shadow[0]), float(shadow[1]), float(shadow_chroma)],
+                  outputs=[self._fg], device=self.device)
+        return self._fg.numpy() != 0
+
+    def foreground_reference(self, images, *, k: float = 4.0, min_diff: float = 25.0,
+                             shadow: tuple = (0.45, 0.95), shadow_chroma: float = 0.1) -> np.ndarray:
+        """NumPy statement of :meth:`foreground` (the tests compare the two)."""
         img = np.asarray(images)
         C, H, W = self.shape
         want = (C, H, W, 3) if self.channels == 3 else (C, H, W)
         if img.shape != want:
             raise BackgroundError(f"images of shape {img.shape}; this background model holds {want}")
-        if self._host is None:  # the model changes only by update(): read it once per update
-            self._host = (self.mean.numpy(), self.learnt, self.sigma[:, None, None])
-        B, learnt, sig = self._host
+        B, learnt, sig = self.mean.numpy(), self.learnt, self.sigma[:, None, None]
         I = img.reshape(C, H, W, self.channels).astype(np.float32)
         diff = np.abs(I - B).max(axis=-1)
         fg = learnt & (diff > np.maximum(k * sig, min_diff))

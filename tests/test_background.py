@@ -183,6 +183,29 @@ def test_foreground_finds_the_person_but_not_a_shadow(rng):
         model.foreground(img[:, :-1])
 
 
+@pytest.mark.parametrize("channels", [3, 1])
+def test_foreground_kernel_equals_numpy_reference(rng, channels):
+    C, H, W = 3, 60, 70
+    base = rng.uniform(0, 255, (C, H, W, 3))
+    model = BackgroundModel(C, H, W, channels)
+    grey = (lambda a: a[..., 0]) if channels == 1 else (lambda a: a)
+    for _ in range(3):
+        model.add_empty(grey(np.clip(base + rng.normal(0, 4, base.shape), 0, 255).astype(np.uint8)))
+    img = np.clip(base + rng.normal(0, 4, base.shape), 0, 255)
+    img[:, 10:30, 20:40] = rng.uniform(0, 255, (C, 20, 20, 3))  # a person
+    img[:, 35:50, 5:30] *= rng.uniform(0.3, 1.0, (C, 15, 25, 1))  # shadows of every depth
+    img = grey(img.astype(np.uint8))
+    model.count.assign(np.where(rng.random((C, H, W)) < 0.2, 0, 3).astype(np.int32))  # some not learnt
+    fg = model.foreground(img)
+    ref = model.foreground_reference(img)
+    assert fg.dtype == bool and fg.shape == (C, H, W)
+    assert 0.05 < ref.mean() < 0.5
+    # float32 sums in another order: a pixel on a threshold may flip
+    assert (fg != ref).mean() <= 1e-3
+    with pytest.raises(BackgroundError, match="shape"):
+        model.foreground_reference(img[:, :-1])
+
+
 def test_model_silhouette_grows_into_connected_foreground():
     from mocap.tracker import TrackerError, grow_into_foreground
 
