@@ -22,6 +22,7 @@ every slot's silhouettes are stable.
 
 from __future__ import annotations
 
+import logging
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -33,6 +34,8 @@ from .tracker import (FrameHistory, _folder_frame, Tracker, TrackerConfig, Track
                       failed_frame_info, grow_into_foreground, predict_pose)
 
 __all__ = ["BatchTracker"]
+
+log = logging.getLogger("mocap")
 
 _DIAG_KEYS = ("iou", "prediction_iou", "pairs", "cameras_used", "iterations", "step", "sampled",
               "failed", "gated", "seconds")
@@ -95,6 +98,7 @@ class BatchTracker(_IcpState):
                            device=device)
         one = self.one
         self.config, self.model, self.device = one.config, model, one.device
+        self.start_errors = {}  # sequence index -> why it had no start (the last track())
         self.cameras, self.size = one.cameras, one.size
         cfg, dev = self.config, self.device
         B, C, J = int(slots), len(self.cameras), model.n_joints
@@ -392,7 +396,9 @@ class BatchTracker(_IcpState):
     def track(self, sequences, *, inits=None, frames=None, use_masks=None, outs=None, progress=None,
               save_every: int = 25) -> list[TrackResult]:
         """Track ``sequences`` (``mocap.Sequence``), ``slots`` at a time; returns one
-        ``TrackResult`` per sequence, in order.
+        ``TrackResult`` per sequence, in order, or None for a sequence whose start failed
+        (no automatic start on its silhouettes, a bad initial pose): its error message is in
+        :attr:`start_errors` (index -> message) and the other sequences are tracked.
 
         Args:
             inits: per sequence, what :meth:`Tracker.track` takes as ``init`` (None: its
@@ -435,6 +441,7 @@ class BatchTracker(_IcpState):
             raise TrackerError("some sequences have masks and some not: batch them separately, or pass "
                                "use_masks=False to segment them all")
         total = sum(len(s.frames) for s in pending)
+        self.start_errors = {}
         queue = list(reversed(pending))
         slots = [None] * self.slots
         results = [None] * n
@@ -442,13 +449,20 @@ class BatchTracker(_IcpState):
 
         def refill():
             for b in range(self.slots):
-                if slots[b] is None and queue:
+                while slots[b] is None and queue:
                     s = queue.pop()
                     init = inits[s.index]
-                    if isinstance(init, str) and init == "auto":
-                        s.start = self.one.auto_initial_pose(s.sequence, s.frames[0])
-                    else:
-                        s.start = self.one.initial_pose(s.sequence, init, s.frames[0])
+                    try:
+                        if isinstance(init, str) and init == "auto":
+                            s.start = self.one.auto_initial_pose(s.sequence, s.frames[0])
+                        else:
+                            s.start = self.one.initial_pose(s.sequence, init, s.frames[0])
+                    except TrackerError as exc:
+                        # one session without a start does not stop the others
+                        self.start_errors[s.index] = str(exc)
+                        log.warning("sequence %d (%s): no start, not tracked: %s", s.index,
+                                    getattr(s.sequence, "path", "?"), exc)
+                        continue
                     slots[b] = s
 
         try:

@@ -24,6 +24,7 @@ log = logging.getLogger("mocap")
 
 EXIT_BAD_INPUT = 2
 EXIT_FRAMES_FAILED = 3
+EXIT_NO_START = 4  # mocap batch: some sequences had no start and were not tracked
 
 _BUNDLED_BVH = Path(__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
 
@@ -276,7 +277,9 @@ def batch(
     """Track many sequences of one rig headless, SLOTS at a time (mocap.BatchTracker).
 
     Each sequence's results go to OUT_ROOT/<its folder name>/ (the layout of 'mocap track'),
-    written as it goes; starts are found automatically unless --init-from-truth."""
+    written as it goes; starts are found automatically unless --init-from-truth. A sequence
+    without a start (see mocap track) is left out and named, the others are tracked, and
+    the exit status is 4."""
     from . import open_sequence
     from .batch import BatchTracker
     from .model import load_model
@@ -313,7 +316,12 @@ def batch(
     except (ValueError, OSError) as exc:
         _fail(str(exc))
     log.info(f"tracked {total} frames in {dt:.1f} s ({total / dt:.2f} frames/s); results in {out_root}")
-    failed = {str(o): int(np.sum(r.diagnostics["failed"])) for o, r in zip(outs, results) if np.any(r.diagnostics["failed"])}
+    for i, msg in sorted(bt.start_errors.items()):
+        log.error(f"{seqs[i]}: not tracked: {msg}")
+    failed = {str(o): int(np.sum(r.diagnostics["failed"])) for o, r in zip(outs, results)
+              if r is not None and np.any(r.diagnostics["failed"])}
+    if bt.start_errors:
+        raise typer.Exit(EXIT_NO_START)
     if failed:
         log.warning(f"frames failed and were held: {failed}; see each summary.json")
         raise typer.Exit(EXIT_FRAMES_FAILED)

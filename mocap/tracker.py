@@ -1756,29 +1756,35 @@ class Tracker(_IcpState):
         return best[1], best[2]
 
     # the least agreement (median IoU over the cameras) of a start on median-difference
-    # silhouettes that passes without a warning
+    # silhouettes that is tracked from
     START_AGREEMENT = 0.1
 
     def _check_median_start(self, masks, best, frame):
-        """Warn when the model started on median-difference silhouettes agrees with them
-        hardly at all (IoU, median over the cameras, under :attr:`START_AGREEMENT`): the
-        median of the recording then holds the subject (who stays near one place in most
-        sampled frames), and the difference is fragments or the ghost of where they stood,
-        which no pose fits. Measured (median IoU): two synthetic walks that barely leave
-        their spot in 40 / 60 frames (0.25 / 0.02 m), starts 302 / 387 mm off, 0.07 / 0.02;
-        the Pose2Sim footage, whose rough median masks do start the tracking, 0.37 (frame 0)
-        and 0.19 (frame 40), and 0.17 at frame 70, where they do not (a ghost): this catches
-        the gross failure only. ``frame``: the folder's frame number, for the message."""
+        """Refuse a start on median-difference silhouettes that agrees with them hardly at
+        all (IoU, median over the cameras, under :attr:`START_AGREEMENT`; a
+        :class:`TrackerError` that says what to do): the median of the recording then holds
+        the subject (who stays near one place in most sampled frames), and the difference is
+        fragments or the ghost of where they stood, which no pose fits. Measured (median
+        IoU): two synthetic walks that barely leave their spot in 40 / 60 frames (0.25 /
+        0.02 m), starts 302 / 387 mm off, 0.07 / 0.02; a CMU walk in place in front of the
+        lab photo (24 frames, blur 1 px) 0.01, tracked on 465 mm off at the pelvis (all
+        joints 629 mm) with only a warning, the tracker's silhouette agreement 0.89 (its level
+        set followed the wrong model): a batch of sessions got a result that looked like
+        one. Until 2026-12-19 this was a warning. The Pose2Sim footage, whose rough median
+        masks do start the tracking, agrees 0.37 (frame 0) and 0.19 (frame 40), and 0.17 at
+        frame 70, where they do not (a ghost): this catches the gross failure only.
+        ``frame``: the folder's frame number, for the message."""
         self._upload_pose(best[1], best[2])
         iou = self._silhouette_iou(masks)
         log.info("automatic start at frame %d: agreement with the median-difference silhouettes %s",
                  frame, ", ".join(f"{x:.2f}" for x in iou))
         if np.median(iou) < self.START_AGREEMENT:
-            warnings.warn(
-                f"automatic start at frame {frame}: the model agrees poorly with the silhouettes from the median "
-                f"over the recording (IoU {', '.join(f'{x:.2f}' for x in iou)}); the subject likely stays near one "
-                "place, so the median holds them. Record images of the empty scene into background/<cam>/, track a "
-                "longer recording, or start from --init-joints / --init-pose", stacklevel=3)
+            raise TrackerError(
+                f"automatic start at frame {frame}: no pose fits the silhouettes from the median over the "
+                f"recording (the best agrees IoU {', '.join(f'{x:.2f}' for x in iou)}); the subject likely stays "
+                "near one place, so the median holds them. Record images of the empty scene into "
+                "background/<cam>/, track a longer recording, or start from --init-joints / --init-pose "
+                "(a sequence's ground_truth/joints.csv, or another system's .trc)")
 
     # the automatic start's postures besides standing at rest (radians): (root pitch, spine
     # flexion, thigh, shank): the trunk pitched forward with the root, each thigh tilted

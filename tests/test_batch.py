@@ -86,6 +86,23 @@ def test_unreadable_frame_is_held_in_its_slot_only(seq_dir):
     assert 1000 * np.linalg.norm(res[0].centres[2, i] - gt["l_wrist"][4]) < 30.0
 
 
+def test_a_sequence_without_a_start_is_left_out_and_the_others_tracked(seq_dir, tmp_path):
+    """A session whose start fails (here: joint centres naming too few joints; in a batch of
+    recorded sessions, one whose automatic start finds no silhouette) is reported and
+    skipped; the batch goes on with the next in that slot."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    bt = BatchTracker(mocap.load_model("full_body"), seq.cameras, slots=1, config=CFG)
+    gt = seq.ground_truth_joints
+    bad = {"pelvis": gt["pelvis"][0]}
+    outs = [tmp_path / "bad", tmp_path / "good"]
+    res = bt.track([seq, seq], inits=[bad, None], frames=[[0, 1], [0, 1]], outs=outs)
+    assert res[0] is None and list(bt.start_errors) == [0]
+    assert "initial joint centres" in bt.start_errors[0]
+    assert res[1].frames.tolist() == [0, 1] and not (tmp_path / "bad").exists()
+    i = res[1].centre_names.index("pelvis")
+    assert 1000 * np.linalg.norm(res[1].centres[1, i] - gt["pelvis"][1]) < 15.0
+
+
 def test_interrupted_batch_keeps_finished_frames(seq_dir, tmp_path):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     bt = BatchTracker(mocap.load_model("full_body"), seq.cameras, slots=2, config=CFG)

@@ -474,10 +474,10 @@ def test_empty_scene_foreground_grows_into_camouflage(rng):
     assert iou[False] < 0.6 and iou[True] > 0.95, iou
 
 
-def test_start_on_median_silhouettes_warns_when_nothing_fits_them(seq_dir):
+def test_start_on_median_silhouettes_is_refused_when_nothing_fits_them(seq_dir):
     """The check after a start on median-difference silhouettes: the model's own
     silhouettes pass; fragments beside it (what is left when the median holds the subject)
-    give a warning that says what to do."""
+    are refused with an error that says what to do."""
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("full_body", resolution="paper")
     tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=10), device="cpu")
@@ -489,7 +489,7 @@ def test_start_on_median_silhouettes_warns_when_nothing_fits_them(seq_dir):
         tr._check_median_start(own, start, 0)
     fragments = np.zeros_like(own)
     fragments[:, :30, :30] = 255  # a corner of each image: no part of the subject
-    with pytest.warns(UserWarning, match="frame 7.*median holds them.*background/"):
+    with pytest.raises(TrackerError, match="frame 7.*median holds them.*background/.*--init-joints"):
         tr._check_median_start(fragments, start, 7)
 
 
