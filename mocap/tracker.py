@@ -2079,7 +2079,15 @@ class Tracker(_IcpState):
         ("length", ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm")),
         ("length", ("l_thigh", "r_thigh", "l_shank", "r_shank")),
     )
-    BUILD_STEPS = (0.06, 0.03)  # the line search's steps, coarse to fine
+    # the line search's steps, coarse to fine. The finest (2026-12-19): the start's uniform
+    # scale, fitted with the template's girth, takes a thicker subject for a taller one, and
+    # the trade of torso against leg length that undoes it is a 1-2 % move that 0.03
+    # overshoots (a CMU walk, every segment x1.1 thicker, given masks, 24 frames: scale
+    # x1.02, torso x0.94, pelvis 12.5 mm and spine 15.4 mm too high, 5.4 mm mean; with 0.015:
+    # torso x0.955, legs x0.985, 5.1 / 7.9 mm, 3.1 mm mean, the run 66 s against 56 s on the
+    # CPU; the slim subject of _search_arms_in_build 2.5 -> 2.6 mm, the girth-x1.3 one 4.1 ->
+    # 3.9 mm, arms x1.21 -> x1.23)
+    BUILD_STEPS = (0.06, 0.03, 0.015)
     BUILD_MIN_GAIN_MASKS = 1e-4  # a step's least gain in IoU on given masks (build_min_gain: segmented)
 
     def _search_arms_in_build(self, M, theta):
