@@ -222,7 +222,8 @@ class TrackerConfig:
             (factors the silhouettes barely see stay near 1).
         build_min_gain: ... with segmentation, the mean IoU a trial build must gain to be
             taken (given masks: ``Tracker.BUILD_MIN_GAIN_MASKS``, 1e-4), at the line
-            search's steps of 0.03 and more; a finer step needs proportionally less. Level-set
+            search's steps of ``Tracker.BUILD_GAIN_STEP`` (0.03) and more; a finer step needs
+            proportionally less. Level-set
             silhouettes are noisier than the build makes a difference: the template's
             build on a lab photo, first frame, segmented
             silhouettes agreed 0.9311 with the torso x0.97 and x1.00 alike (given masks
@@ -2090,6 +2091,12 @@ class Tracker(_IcpState):
     # 3.9 mm, arms x1.21 -> x1.23)
     BUILD_STEPS = (0.06, 0.03, 0.015)
     BUILD_MIN_GAIN_MASKS = 1e-4  # a step's least gain in IoU on given masks (build_min_gain: segmented)
+    # a step under this changes the silhouettes less: its least gain shrinks with it
+    # (segmented: 0.002 -> 0.001 at 0.015; the thick T-pose walk above, level set, 24 frames:
+    # pelvis 11.7 -> 4.2 mm, 5.7 -> 3.8 mm mean, elbow RMS 3.34 / 0.95 -> 3.26 / 1.49; the CMU
+    # jump over the lab photo (template build) the same 5.9 mm; Pose2Sim frames 0-29 30 / 30
+    # upright with a foot down, its build x1.06 -> x1.07 in trunk girth and torso length)
+    BUILD_GAIN_STEP = 0.03
 
     def _search_arms_in_build(self, M, theta):
         """After an automatic start and the build fit: the arms searched again
@@ -2286,14 +2293,7 @@ class Tracker(_IcpState):
                         if trial == factors:
                             break
                         sc, M2, th2 = refit(trial, best[1], best[2])
-                        # a step under 0.03 changes the silhouettes less: its least gain
-                        # shrinks with it (segmented: 0.002 -> 0.001 at 0.015; the thick
-                        # T-pose walk of BUILD_STEPS, level set, 24 frames: pelvis 11.7 ->
-                        # 4.2 mm, 5.7 -> 3.8 mm mean, elbow RMS 3.34 / 0.95 -> 3.26 / 1.49;
-                        # the CMU jump over the lab photo (template build) the same 5.9 mm;
-                        # Pose2Sim frames 0-29 30 / 30 upright with a foot down, its build
-                        # x1.06 -> x1.07 in trunk girth and torso length)
-                        if sc <= best[0] + gain * min(1.0, step / 0.03):
+                        if sc <= best[0] + gain * min(1.0, step / self.BUILD_GAIN_STEP):
                             break
                         factors, best, moved = trial, (sc, M2, th2), True
                     if moved:
