@@ -320,10 +320,11 @@ def batch(
         log.error(f"{seqs[i]}: not tracked: {msg}")
     failed = {str(o): int(np.sum(r.diagnostics["failed"])) for o, r in zip(outs, results)
               if r is not None and np.any(r.diagnostics["failed"])}
+    if failed:
+        log.warning(f"frames failed and were held: {failed}; see each summary.json")
     if bt.start_errors:
         raise typer.Exit(EXIT_NO_START)
     if failed:
-        log.warning(f"frames failed and were held: {failed}; see each summary.json")
         raise typer.Exit(EXIT_FRAMES_FAILED)
 
 
