@@ -1135,11 +1135,14 @@ class Tracker(_IcpState):
         when its agreement with the prediction is below ``camera_min_iou``, or when it fell
         by ``camera_drop`` more than the other cameras' agreement did, against its own
         median over the last frames (motion lowers every camera's agreement alike; a
-        corrupted image (Fig. 33) lowers one)."""
+        corrupted image (Fig. 33) lowers one). The reference is whatever history there is,
+        from the first tracked frame on: a corrupted image in frame 1 (its agreement 0.58
+        against 0.99 in the other three cameras, above ``camera_min_iou``) used to be fitted
+        to, and threw the model 250 mm off for good."""
         cfg = self.config
         used = iou_pred >= cfg.camera_min_iou
         hist = self.history.prediction_iou
-        if len(hist) >= 3 and len(iou_pred) >= 3:
+        if len(hist) >= 1 and len(iou_pred) >= 3:
             ref = np.median(np.asarray(hist), axis=0)
             drop = ref - iou_pred
             used &= (drop - np.median(drop)) <= cfg.camera_drop

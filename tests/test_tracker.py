@@ -9,7 +9,7 @@ import pytest
 import warp as wp
 
 import mocap
-from _sequences import UnreadableMasks
+from _sequences import CorruptedMask, UnreadableMasks
 from mocap.model import pose
 from mocap.tracker import Tracker, TrackerConfig, TrackerError, TrackResult
 
@@ -94,6 +94,21 @@ def test_corrupted_camera_is_skipped(seq_dir):
     masks[1, :40, :] = 255
     _, _, info = tr.track_frame(M0, th0, masks=masks)
     assert info["cameras_used"].tolist() == [True, False, True, True]
+
+
+def test_corrupted_camera_in_the_first_tracked_frame_is_skipped(seq_dir):
+    """A camera whose silhouette is shifted sideways in frame 1 agrees with the prediction
+    far less than the other three do, though above ``camera_min_iou``; with only the start
+    frame behind it, it must still be left out, and the model must not follow it."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15, sampling=False), device="cpu")
+    bad = CorruptedMask(seq, 1, 2, 12)
+    res = tr.track(bad, frames=[0, 1, 2])
+    pred = res.diagnostics["prediction_iou"][1]
+    assert pred[2] > tr.config.camera_min_iou and pred[2] < np.median(pred) - 0.2, pred
+    assert res.diagnostics["cameras_used"][1].tolist() == [True, True, False, True]
+    assert _errors_mm(res, seq).max() < 25.0
 
 
 def test_bad_initial_pose_raises(seq_dir):
