@@ -938,10 +938,15 @@ class Tracker(_IcpState):
     def set_model(self, model, body_scale: float = 1.0, build=None):
         """Track ``model`` from now on (rebuilds its device buffers; the cameras stay).
         ``body_scale`` records how it was scaled from the template (``fit_scale``), ``build``
-        how it was reshaped after that (:meth:`fit_build`)."""
+        how it was reshaped after that (:meth:`fit_build`). A model of the same joints (a
+        scaled or reshaped one) keeps the device pose and the frame's priors."""
         from .model import Poser
 
         dev, cfg, C = self.device, self.config, len(self.cameras)
+        pose_names = ("M_R", "M_t", "theta", "theta_prior", "M_R_prior", "M_t_prior")
+        kept = None
+        if getattr(self, "theta", None) is not None and self.theta.shape[1] == model.n_joints:
+            kept = {n: getattr(self, n).numpy() for n in pose_names}
         self.model = model
         self.body_scale = float(body_scale)
         self.build = dict(build or {})
@@ -957,6 +962,9 @@ class Tracker(_IcpState):
         self.theta_prior = wp.zeros((1, J), dtype=wp.float32, device=dev)
         self.M_R_prior = wp.zeros(1, dtype=wp.mat33, device=dev)
         self.M_t_prior = wp.zeros(1, dtype=wp.vec3, device=dev)
+        if kept is not None:
+            for n in pose_names:
+                getattr(self, n).assign(kept[n])
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
         # the cut plane of a partial model (model frame: z of its open rim) and the side kept
@@ -2272,6 +2280,13 @@ class Tracker(_IcpState):
         def refit(factors, M, th):
             self.set_model(self._build_model(base, factors), scale)
             self._upload_pose(M, th)
+            # the refits keep the frame's root prior (set_model keeps it; until 2026-12-20 it
+            # zeroed it and pulled every refit towards the world origin: a lower_body start
+            # 8.6 -> 205 mm, an upper_torso trunk grown x1.045 on a template subject) but damp
+            # the joint angles towards the rest pose, as they always did: a limb hidden in the
+            # start's silhouettes comes out of them (20 frames of a slim subject, given masks:
+            # 3.5 mm, against 8.7 mm with the start's angles as the prior, a wrist 38 mm off)
+            self.theta_prior.zero_()
             self._icp(masks, n_it, contours)
             M2, th2 = self._download_pose()
             return self._build_score(inside, factors, used), M2, th2

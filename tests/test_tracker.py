@@ -692,6 +692,28 @@ def test_subject_of_a_heavier_build_is_fitted(tmp_path):
     assert tr.build["girth"]["torso"] == pytest.approx(1.15, abs=0.07), tr.build
 
 
+def test_switching_to_a_reshaped_model_keeps_the_pose_and_its_priors(seq_dir):
+    """The build fit switches the model (set_model) and re-fits the pose for every trial
+    build: an ICP after the switch must run as it would without it. Until 2026-12-20 the
+    switch zeroed the temporal and root priors, every refit was pulled towards the world
+    origin, and a ``lower_body`` start 8.6 mm off became 205 mm."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("lower_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=15, sampling=False), device="cpu")
+    M, th = tr.initial_pose(seq, None, 0)
+    M0, th0, _ = tr.track_frame(M, th, masks=seq.masks(0))
+    masks = tr._frame_masks(seq.masks(0))
+    runs = []
+    for switch in (False, True):
+        tr._upload_pose(M0, th0)
+        if switch:
+            tr.set_model(tr.model, tr.body_scale)
+        tr._icp(masks, 10)
+        runs.append(tr._download_pose())
+    np.testing.assert_allclose(runs[1][0], runs[0][0], atol=1e-6)
+    np.testing.assert_allclose(runs[1][1], runs[0][1], atol=1e-6)
+
+
 def test_limb_lengths_start_from_joint_centres(tmp_path):
     """Started from joint centres, the arms' and legs' lengths come from their bones (the
     silhouettes' search goes on from there); without the build fit they stay the template's."""
