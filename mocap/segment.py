@@ -133,6 +133,14 @@ class SegmentConfig:
     hole_threshold: before each re-initialisation, open a hole in the foreground wherever
         the mean force over a window is below -hole_threshold nats (0: off; see
         ``mocap.kernels.levelset.nucleate_holes``).
+        Default 1 nat (2 until 2026-12-20): from a mask dilated by 10 px the gaps the
+        dilation closed (between an arm and the trunk, between the legs) open at 1 nat and
+        mostly stay shut at 2; the scenes of ``bench/bench_segment.py`` (Warp CPU, frames
+        1-2, IoU 2 -> 1 nat): dilated start, lab photo 0.940 -> 0.947, lab photo + noise
+        0.964 -> 0.969, ``mocap synth`` noise background 0.946 -> 0.974, ``mocap synth`` lab
+        photo 0.913 -> 0.928, texture 0.995 -> 0.999; previous-frame start within 0.001 on
+        every scene (worst camera-frame of the lab photo 0.966 -> 0.960). The tracker keeps
+        2 (``TrackerConfig.segment_hole_threshold``).
     hole_radius: ... the window's radius, pixels.
     local_weight: share of the local region statistics in the data force, in [0, 1] (0: the
         histograms alone). Each region's colours are also modelled by a Gaussian in a window
@@ -184,7 +192,7 @@ class SegmentConfig:
     floor: float = 0.01
     hist_margin: float = 8.0
     bg_band: float = 50.0
-    hole_threshold: float = 2.0
+    hole_threshold: float = 1.0
     hole_radius: int = 2
     local_weight: float = 0.5
     local_block: int = 8

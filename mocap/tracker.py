@@ -118,6 +118,10 @@ class TrackerConfig:
             2.21 -> 1.77 mm, left elbow RMS 3.06 -> 1.95 deg (0 px: 1.54 mm); girth x1.12,
             20 frames: 3.11 -> 2.41 mm; walking in front of a lab photo, 12 frames: 6.47 ->
             6.10 mm (3 px 6.12, 0 px 6.19).
+        segment_hole_threshold: ... the level set's ``hole_threshold`` when ``segment`` is
+            None: 2 nats, the value every tracker measurement was made with (the segmenter's
+            default, 1 nat since 2026-12-20, is for starts from a rough mask, whose closed
+            gaps between arm and trunk or between the legs must be opened).
         segment_local_weight: ... the level set's ``local_weight`` when ``segment`` is None:
             the share of the local region statistics in its data force (the segmenter's
             default, 0.5, is for starts from a rough mask; the tracker's start is the
@@ -249,6 +253,7 @@ class TrackerConfig:
     segment_refine_lambda: float = 0.05
     segment_hist_margin: float = 2.0
     segment_local_weight: float = 1.0
+    segment_hole_threshold: float = 2.0
     segment: object = None
     camera_min_iou: float = 0.35
     camera_drop: float = 0.08
@@ -1133,7 +1138,8 @@ class Tracker(_IcpState):
                 # the silhouette: far fewer steps than a cold start need
                 base = SegmentConfig(iterations=self.config.segment_iterations,
                                      hist_margin=self.config.segment_hist_margin,
-                                     local_weight=self.config.segment_local_weight)
+                                     local_weight=self.config.segment_local_weight,
+                                     hole_threshold=self.config.segment_hole_threshold)
             strong = dataclasses.replace(base, shape_lambda=max(base.shape_lambda, self.config.segment_refine_lambda))
             self._segmenter = (Segmenter(base, device=self.device), Segmenter(strong, device=self.device))
         return self._segmenter
