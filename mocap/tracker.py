@@ -948,10 +948,6 @@ class Tracker(_IcpState):
         from .model import Poser
 
         dev, cfg, C = self.device, self.config, len(self.cameras)
-        pose_names = ("M_R", "M_t", "theta", "theta_prior", "M_R_prior", "M_t_prior")
-        kept = None
-        if getattr(self, "theta", None) is not None and self.theta.shape[1] == model.n_joints:
-            kept = {n: getattr(self, n).numpy() for n in pose_names}
         self.model = model
         self.body_scale = float(body_scale)
         self.build = dict(build or {})
@@ -961,15 +957,13 @@ class Tracker(_IcpState):
         self.vertex_segment = wp.array(np.asarray(model.vertex_segment, np.int32), dtype=wp.int32, device=dev)
         self.faces = self.solver.faces  # (F,) vec3i, shared with the constraint rows
         J = model.n_joints
-        self.M_R = wp.zeros(1, dtype=wp.mat33, device=dev)
-        self.M_t = wp.zeros(1, dtype=wp.vec3, device=dev)
-        self.theta = wp.zeros((1, J), dtype=wp.float32, device=dev)
-        self.theta_prior = wp.zeros((1, J), dtype=wp.float32, device=dev)
-        self.M_R_prior = wp.zeros(1, dtype=wp.mat33, device=dev)
-        self.M_t_prior = wp.zeros(1, dtype=wp.vec3, device=dev)
-        if kept is not None:
-            for n in pose_names:
-                getattr(self, n).assign(kept[n])
+        if getattr(self, "theta", None) is None or self.theta.shape[1] != J:
+            self.M_R = wp.zeros(1, dtype=wp.mat33, device=dev)
+            self.M_t = wp.zeros(1, dtype=wp.vec3, device=dev)
+            self.theta = wp.zeros((1, J), dtype=wp.float32, device=dev)
+            self.theta_prior = wp.zeros((1, J), dtype=wp.float32, device=dev)
+            self.M_R_prior = wp.zeros(1, dtype=wp.mat33, device=dev)
+            self.M_t_prior = wp.zeros(1, dtype=wp.vec3, device=dev)
         self.pivot_rest = tuple(float(x) for x in np.asarray(model.rest_vertices, np.float64).mean(axis=0))
         self.partial = bool(np.any(np.asarray(model.face_open)))
         # the cut plane of a partial model (model frame: z of its open rim) and the side kept
