@@ -88,24 +88,26 @@ def _sequence(name: str, bvh: Path, *, frames, noise: float = 0.0, corrupt: floa
     return out
 
 
-def errors(res, seq) -> dict:
-    """Per-frame and pooled errors of a ``TrackResult`` against the sequence's ground truth."""
-    from mocap.evaluate import anatomical_angles
-
+def _joint_offsets(res, seq):
+    """Names of the model's centres that the ground truth has, and their (F, N, 3) offsets
+    from it (result - truth, mm) and truth (m) over the tracked frames."""
     gt = seq.ground_truth_joints
     names = [n for n in res.centre_names if n in gt]
+    truth = np.stack([gt[n][res.frames] for n in names], axis=1)
     cols = [res.centre_names.index(n) for n in names]
-    truth = np.stack([gt[n][res.frames] for n in names], axis=1)            # (F, N, 3)
-    err = np.linalg.norm(res.centres[:, cols] - truth, axis=-1) * 1000.0     # (F, N) mm
-    a = anatomical_angles(res.joints())
-    b = anatomical_angles({n: gt[n][res.frames] for n in names})
-    angles = {}
-    for k in a:
-        if k in b and ("elbow" in k or "knee" in k):
-            d = a[k] - b[k]
-            d = d[np.isfinite(d)]
-            if d.size:
-                angles[k] = {"rms": float(np.sqrt(np.mean(d**2))), "bias": float(np.mean(d))}
+    return names, (res.centres[:, cols] - truth) * 1000.0, truth
+
+
+def errors(res, seq) -> dict:
+    """Per-frame and pooled errors of a ``TrackResult`` against the sequence's ground truth;
+    the angles' RMS and bias are :func:`mocap.evaluate`'s."""
+    import mocap
+
+    names, d, truth = _joint_offsets(res, seq)
+    err = np.linalg.norm(d, axis=-1)  # (F, N) mm
+    ev = mocap.evaluate((res.joints(), res.frames), (dict(zip(names, truth.transpose(1, 0, 2))), res.frames))
+    angles = {k: {"rms": v["rms"], "bias": v["bias"]} for k, v in ev["angle_error_deg"].items()
+              if ("elbow" in k or "knee" in k) and v["n"]}
 
     def worst(part):
         vals = [v["rms"] for k, v in angles.items() if part in k]
@@ -113,8 +115,7 @@ def errors(res, seq) -> dict:
 
     return {"frames": len(res.frames), "mean_joint_mm": float(err.mean()), "max_joint_mm": float(err.max()),
             "lost_frames": int((err.max(axis=1) > 100.0).sum()), "per_frame_mm": err.mean(axis=1).round(2).tolist(),
-            "elbow_rms_deg": worst("elbow"), "knee_rms_deg": worst("knee"), "angles_deg": angles,
-            "_err": err, "_names": names}
+            "elbow_rms_deg": worst("elbow"), "knee_rms_deg": worst("knee"), "angles_deg": angles}
 
 
 def _track(seq_dir, model_name, *, use_masks, device, cameras=None, skinning="blend"):
@@ -132,7 +133,6 @@ def _track(seq_dir, model_name, *, use_masks, device, cameras=None, skinning="bl
 
 def _row(case, impl, device, seq_dir, res, seq, dt, extra=None):
     e = errors(res, seq)
-    e.pop("_err"), e.pop("_names")
     bounds = BOUNDS.get(case.split(" ")[0], {})
     passed = {k: (e[k] is not None and e[k] <= v) for k, v in bounds.items() if k in e}
     row = {"case": case, "impl": impl, "device": device,
@@ -148,14 +148,14 @@ def _row(case, impl, device, seq_dir, res, seq, dt, extra=None):
     return row
 
 
-def _recovery(res, seq, seq_dir, bound_mm: float) -> dict:
+def _recovery(per_frame_mm, frames, seq_dir, bound_mm: float) -> dict:
     """Frames after each corrupted frame until the frame's mean error is under ``bound_mm``."""
     import json
 
     meta = json.loads((Path(seq_dir) / "meta.json").read_text())
     bad = sorted({c["frame"] for c in meta.get("corrupted", [])})
-    per = np.asarray(errors(res, seq)["per_frame_mm"])
-    pos = {int(f): i for i, f in enumerate(res.frames)}
+    per = np.asarray(per_frame_mm)
+    pos = {int(f): i for i, f in enumerate(frames)}
     rec = {}
     for f in bad:
         if f not in pos:
@@ -164,25 +164,20 @@ def _recovery(res, seq, seq_dir, bound_mm: float) -> dict:
         while i + k < len(per) and per[i + k] > bound_mm:
             k += 1
         rec[str(f)] = k if i + k < len(per) else None  # None: not back by the sequence's end
-    worst = max((v for v in rec.values() if v is not None), default=0)
     never = [f for f, v in rec.items() if v is None]
+    worst = max((v for v in rec.values() if v is not None), default=0)
     return {"corrupted_frames": bad, "recovery": rec, "recovery_frames": worst if not never else None,
             "not_recovered": never}
 
 
 def _depth_split(res, seq, cam) -> dict:
     """Mean error along each joint's viewing ray of ``cam`` and across it, mm."""
-    e = errors(res, seq)
-    gt = seq.ground_truth_joints
-    names = e["_names"]
-    cols = [res.centre_names.index(n) for n in names]
-    truth = np.stack([gt[n][res.frames] for n in names], axis=1)
-    d = (res.centres[:, cols] - truth) * 1000.0
+    _, d, truth = _joint_offsets(res, seq)
     ray = truth - cam.center
     ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-    along = np.abs(np.sum(d * ray, axis=-1))
-    across = np.linalg.norm(d - np.sum(d * ray, axis=-1, keepdims=True) * ray, axis=-1)
-    return {"along_ray_mm": float(along.mean()), "across_ray_mm": float(across.mean())}
+    along = np.sum(d * ray, axis=-1, keepdims=True)
+    return {"along_ray_mm": float(np.abs(along).mean()),
+            "across_ray_mm": float(np.linalg.norm(d - along * ray, axis=-1).mean())}
 
 
 def run(devices):
@@ -192,33 +187,33 @@ def run(devices):
     jj = "cmu_14_14_jumping_jacks"
     first = range(0, FRAMES)
     for dev in devices:
-        synth_dev = dev
         if "masks" in chosen:
             for name, bvh in mots.items():
                 for render in ("full_body", "upper_torso"):
-                    sd = _sequence(name, bvh, frames=first, device=synth_dev, model=render)
+                    sd = _sequence(name, bvh, frames=first, device=dev, model=render)
                     res, seq, dt = _track(sd, "upper_torso", use_masks=True, device=dev)
                     rows.append(_row(f"masks {name} ({render} render)", "mocap upper_torso", dev, sd, res, seq, dt))
         if "segment" in chosen:
             for name, bvh in mots.items():
-                sd = _sequence(name, bvh, frames=first, noise=8.0, device=synth_dev)
+                sd = _sequence(name, bvh, frames=first, noise=8.0, device=dev)
                 res, seq, dt = _track(sd, "upper_torso", use_masks=False, device=dev)
                 rows.append(_row(f"segment {name} (noise 8)", "mocap upper_torso level set", dev, sd, res, seq, dt))
         if "corrupt" in chosen:
-            sd = _sequence(jj, mots[jj], frames=first, corrupt=0.05, device=synth_dev)
+            sd = _sequence(jj, mots[jj], frames=first, corrupt=0.05, device=dev)
             res, seq, dt = _track(sd, "upper_torso", use_masks=True, device=dev)
-            rec = _recovery(res, seq, sd, BOUNDS["masks"]["mean_joint_mm"])
-            row = _row(f"corrupt {jj} (5 % of images and masks)", "mocap upper_torso", dev, sd, res, seq, dt, rec)
+            row = _row(f"corrupt {jj} (5 % of images and masks)", "mocap upper_torso", dev, sd, res, seq, dt)
+            rec = _recovery(row["per_frame_mm"], res.frames, sd, BOUNDS["masks"]["mean_joint_mm"])
+            row.update(rec)
             row["bounds"] = BOUNDS["corrupt"]
             row["passed"] = rec["recovery_frames"] is not None and rec["recovery_frames"] <= 3
             rows.append(row)
         if "lower" in chosen and "cmu_1006_walking" in mots:
             sd = _sequence("cmu_1006_walking", mots["cmu_1006_walking"], frames=range(WALK_START, WALK_START + FRAMES),
-                           device=synth_dev)
+                           device=dev)
             res, seq, dt = _track(sd, "lower_body", use_masks=True, device=dev)
             rows.append(_row(f"lower cmu_1006_walking frames {WALK_START}-{WALK_START + FRAMES - 1}", "mocap lower_body",
                              dev, sd, res, seq, dt))
-        sd = _sequence(jj, mots[jj], frames=first, device=synth_dev) if {"full", "cameras", "skinning"} & set(chosen) else None
+        sd = _sequence(jj, mots[jj], frames=first, device=dev) if {"full", "cameras", "skinning"} & set(chosen) else None
         if "full" in chosen:
             res, seq, dt = _track(sd, "full_body", use_masks=True, device=dev)
             rows.append(_row(f"full {jj}", "mocap full_body", dev, sd, res, seq, dt))

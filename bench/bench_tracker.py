@@ -41,15 +41,12 @@ def _sequences():
 
 
 def _accuracy(res, seq):
-    gt = seq.ground_truth_joints
-    err = np.array([[np.linalg.norm(res.centres[i, j] - gt[n][f]) for j, n in enumerate(res.centre_names)]
-                    for i, f in enumerate(res.frames)]) * 1000
-    from mocap.evaluate import anatomical_angles
+    from bench_accuracy import errors
 
-    a, b = anatomical_angles(res.joints()), anatomical_angles({k: v[res.frames] for k, v in gt.items()})
-    rms = {k: float(np.sqrt(np.mean((a[k] - b[k]) ** 2))) for k in a if "elbow" in k}
-    return {"mean_joint_mm": float(err.mean()), "max_joint_mm": float(err.max()),
-            "elbow_rms_deg": rms, "lost_frames": int((err.max(axis=1) > 100).sum())}
+    e = errors(res, seq)
+    return {"mean_joint_mm": e["mean_joint_mm"], "max_joint_mm": e["max_joint_mm"],
+            "elbow_rms_deg": {k: v["rms"] for k, v in e["angles_deg"].items() if "elbow" in k},
+            "lost_frames": e["lost_frames"]}
 
 
 def _track_case(devices, seq_dir, model_name, use_masks, rows, label, n_frames):
