@@ -43,7 +43,15 @@ class SolverOptions:
     Fields:
         k_median: pairs farther than k times the median pair distance are outliers.
         floor_px: ... but the threshold is never below this many pixels (DESIGN section 3:
-            once the torso fits, a fast arm's pairs would otherwise all be rejected).
+            once the torso fits, a fast arm's pairs would otherwise all be rejected) ...
+        floor_final_px, floor_decay: ... over the low-pass iterations of a frame's
+            schedule (Fig. 12), when the fast arm is caught; over the next ``floor_decay``
+            unfiltered iterations the floor falls geometrically to ``floor_final_px``
+            (:meth:`floors`). With the floor at 20 px to the end, silhouette the model does
+            not explain pulled it off by up to 20 px: the arms hanging beside the hips of
+            ``lower_body`` (CMU walk frames 70-99, given masks, 10.1 mm, knee flexion RMS
+            3.25 / 3.41 deg, pelvis 13 mm ahead), the thigh a swinging hand passes for
+            ``upper_torso`` (elbow RMS 4.2 deg).
         two_sided: also pair every rim point with its nearest image ray.
         damping: Levenberg-Marquardt factor on the diagonal of the normal equations.
         damping_abs: absolute diagonal term; joints without correspondences keep their value.
@@ -64,6 +72,8 @@ class SolverOptions:
 
     k_median: float = 3.0
     floor_px: float = 20.0
+    floor_final_px: float = 4.0
+    floor_decay: int = 8
     two_sided: bool = True
     damping: float = 1e-3
     damping_abs: float = 1e-7
@@ -74,6 +84,15 @@ class SolverOptions:
     tangent_weight: float = 0.3
     rim_inside_px: int = 3
     rim_inside_reach: float = 0.15
+
+    def floors(self, schedule) -> list:
+        """The outlier floor (pixels) of each iteration of a frame's low-pass ``schedule``
+        (cut-offs, None = unfiltered): ``floor_px`` up to the first unfiltered iteration,
+        then falling geometrically to ``floor_final_px`` over ``floor_decay`` iterations."""
+        first = next((i for i, h in enumerate(schedule) if h is None), len(schedule))
+        lo, hi, n = float(self.floor_final_px), float(self.floor_px), max(int(self.floor_decay), 1)
+        lo = min(lo, hi)
+        return [hi if i <= first else max(lo, hi * (lo / hi) ** ((i - first) / n)) for i in range(len(schedule))]
 
 
 class ChainSolver:
@@ -173,8 +192,9 @@ class ChainSolver:
 
     def step(self, cams, img_count, rim_point, rim_uv, rim_count, face_id, bary, cam_weight,
              R_post, t_post, axis_w, point_w, pivot_rest, theta, theta_prior, M_R, M_t, vertices,
-             prior_R, prior_t):
-        """One linear step (launches only). Updates ``M_R``, ``M_t`` and ``theta`` in place."""
+             prior_R, prior_t, floor_px=None):
+        """One linear step (launches only). Updates ``M_R``, ``M_t`` and ``theta`` in place.
+        ``floor_px``: this iteration's outlier floor (default ``options.floor_px``)."""
         B, C, NI, NR = self.shape
         o = self.options
         dev = self.device
@@ -186,7 +206,7 @@ class ChainSolver:
         self.rhs.zero_()
         self.match(cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t)
         wp.launch(kk.pair_thresholds, dim=(B, C),
-                  inputs=[self.hist, float(o.k_median), float(o.floor_px)],
+                  inputs=[self.hist, float(o.k_median), float(o.floor_px if floor_px is None else floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
         wp.launch(kc.chain_rows, dim=(B, C, NI + NR),
                   inputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold,

@@ -295,6 +295,14 @@ class TrackerConfig:
         return harmonic_schedule(self.iterations, start=self.harmonics_start,
                                  growth=self.harmonics_growth, full=self.harmonics_full)
 
+    def floors(self, n: int | None = None) -> list:
+        """The outlier floor (pixels) of each iteration (``SolverOptions.floors``); ``n``: of
+        the last ``n`` iterations, as a shorter round runs the schedule's tail. The same
+        with ``lowpass`` off, so that the low-pass comparison changes only the contours."""
+        f = self.solver.floors(harmonic_schedule(self.iterations, start=self.harmonics_start,
+                                                 growth=self.harmonics_growth, full=self.harmonics_full))
+        return f if n is None or n >= len(f) else f[len(f) - n:]
+
 
 def _folder_frame(sequence, k) -> int:
     """The folder frame number of selected frame ``k`` (``k`` itself for a sequence-like
@@ -702,6 +710,7 @@ class ScheduleGraph:
             # first iteration
             o._clip_levels(self.pts, self.count, self.keep)
         current, it = None, 0
+        floors = o.config.floors(len(sched))
         for it, h in enumerate(sched, start=1):
             li = levels.index(h)
             if li != current:
@@ -709,7 +718,7 @@ class ScheduleGraph:
                 wp.copy(o.img_count, self.count[li])
                 o.solver.set_image_points(o.dcams, o.img_pts, o.img_count)
                 current = li
-            o._iteration(render=not rendered)
+            o._iteration(render=not rendered, floor_px=floors[it - 1])
             rendered = False
             if stop is not None and stop(it, h):
                 break
@@ -834,16 +843,17 @@ class _IcpState:
         wp.launch(kk.compact_clipped, dim=(L, B, C), inputs=[keep, n_far, float(cfg.cut_absent_share)],
                   outputs=[pts, count, self.solver.unmodelled], device=self.device)
 
-    def _iteration(self, render: bool = True):
+    def _iteration(self, render: bool = True, floor_px=None):
         """One ICP iteration (DESIGN section 3 step 4a-4f): launches only, no host sync.
-        ``render=False``: the poser and the node buffer already hold the device pose's."""
+        ``render=False``: the poser and the node buffer already hold the device pose's;
+        ``floor_px``: the iteration's outlier floor (``TrackerConfig.floors``)."""
         out = self._pose_and_render() if render else self.poser.out
         rim = self.rim
         self.solver.step(self.dcams, self.img_count, rim.batched["points"], rim.batched["uv"], rim.batched["count"],
                          self.nb.batched["face_id"], self.nb.batched["bary"], self.cam_weight,
                          out.R_post, out.t_post, out.solver_axes, out.points, self.pivot_rest,
                          self.theta, self.theta_prior, self.M_R, self.M_t, out.vertices,
-                         self.M_R_prior, self.M_t_prior)
+                         self.M_R_prior, self.M_t_prior, floor_px)
 
     def capture_iteration(self):
         """Capture one ICP iteration as a CUDA graph (after one eager warm-up iteration, so
@@ -882,9 +892,10 @@ class _IcpState:
             return len(sched)
         g.upload(pts, cnt)
         last, tol = sched[-1], self.config.tol
+        floors = self.config.floors(len(sched))
 
         def converged(it, h):
-            return (self.device.is_cpu and h == last and it % 3 == 0
+            return (self.device.is_cpu and h == last and it % 3 == 0 and floors[it - 1] <= floors[-1]
                     and float(self.solver.step_norm.numpy()[active].max()) < tol)
 
         return g.ops(sched, levels, converged)

@@ -457,8 +457,10 @@ def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
         c = pose(tr.model, Mf, th).centres
         errs[len(postures)] = 1000 * np.mean([np.linalg.norm(c[j] - seq.ground_truth_joints[n][0])
                                               for j, n in enumerate(model.centre_names)])
-    assert errs[0] > 20.0, errs  # from standing: 35 mm (an arm folded onto the trunk, the hips 30 mm off)
-    assert errs[len(Tracker.START_POSTURES)] < 10.0, errs  # 1 mm
+    # from standing: 13 mm, the hips off (35 mm, an arm folded onto the trunk too, before the
+    # outlier floor fell over the schedule); from the postures 1 mm
+    assert errs[len(Tracker.START_POSTURES)] < 10.0, errs
+    assert errs[0] > 4.0 * errs[len(Tracker.START_POSTURES)], errs
 
 
 def test_empty_scene_foreground_grows_into_camouflage(rng):
