@@ -2175,12 +2175,24 @@ class Tracker(_IcpState):
     def _limb_lengths_from_joints(self, centres: dict):
         """Start the build's arm and leg lengths from first-frame joint centres ``centres``
         ({name: (3,)}): the ratio of their summed bone lengths (shoulder-elbow-wrist,
-        hip-knee-ankle, both sides) to the current model's. The silhouettes' line search
-        (:meth:`fit_build`) goes on from there; another system's joint centres, defined
-        otherwise, only move its start. Only the limbs: a neck or spine centre differs too
-        much between systems to set the torso's length."""
+        hip-knee-ankle, both sides) to the current model's at its inverse-kinematics fit
+        to them. The silhouettes' line search (:meth:`fit_build`) goes on from there;
+        another system's joint centres, defined otherwise, only move its start. Only the
+        limbs: a neck or spine centre differs too much between systems to set the torso's
+        length. The model's lengths are taken in the fitted pose, not at rest: the
+        shoulder's joint point migrates with the arm (4.21), and the template's own
+        shoulder-elbow distance is 7 % shorter with the arms down than at rest (a CMU walk's
+        first frame started the template subject's arms at x0.964, and the line search
+        stopped at x0.994: left elbow flexion biased by -1.6 deg over the walk)."""
+        from .model import pose as pose_numpy
+        from .model.ik import fit_joint_centres
+
         model = self.model
-        rest = {n: np.asarray(model.centre_rest[i], np.float64) for i, n in enumerate(model.centre_names)}
+        names = [n for n in model.centre_names if n in centres]
+        targets = np.stack([np.asarray(centres[n], np.float64) for n in names])[None]
+        ik = fit_joint_centres(model, names, targets)
+        posed = pose_numpy(model, ik.M[0], ik.theta[0]).centres
+        rest = {n: np.asarray(posed[i], np.float64) for i, n in enumerate(model.centre_names)}
         factors = {}
         for (kind, segs), group in zip(self.BUILD_GROUPS, self._build_groups(model)):
             bones = self.LIMB_BONES.get(segs) if kind == "length" else None
