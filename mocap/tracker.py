@@ -699,9 +699,10 @@ class ScheduleGraph:
         self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=self.owner.device))
         self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=self.owner.device))
 
-    def ops(self, sched, levels, stop=None) -> int:
-        """The launches of the schedule (what the graph holds). Eager runs may pass
-        ``stop(iteration, cut_off)``, asked after each iteration; returns iterations run."""
+    def ops(self, sched, levels, floors, stop=None) -> int:
+        """The launches of the schedule (what the graph holds), ``floors`` the outlier floor
+        of each iteration. Eager runs may pass ``stop(iteration, cut_off)``, asked after
+        each iteration; returns iterations run."""
         o = self.owner
         rendered = o.cut is not None
         if rendered:
@@ -710,7 +711,6 @@ class ScheduleGraph:
             # first iteration
             o._clip_levels(self.pts, self.count, self.keep)
         current, it = None, 0
-        floors = o.config.floors(len(sched))
         for it, h in enumerate(sched, start=1):
             li = levels.index(h)
             if li != current:
@@ -724,10 +724,10 @@ class ScheduleGraph:
                 break
         return it
 
-    def run(self, sched, levels, pts, cnt):
+    def run(self, sched, levels, pts, cnt, floors):
         """Upload the levels and launch the schedule's graph (captured on first use)."""
         self.upload(pts, cnt)
-        key = tuple(sched)
+        key = (tuple(sched), tuple(floors))
         g = self.graphs.get(key)
         if g is None:
             # warm-up (module loads, buffers) outside the capture; the pose is put back
@@ -739,7 +739,7 @@ class ScheduleGraph:
             for a, b in zip((o.M_R, o.M_t, o.theta), saved):
                 wp.copy(a, b)
             with wp.ScopedCapture(device=self.owner.device) as cap:
-                self.ops(sched, levels)
+                self.ops(sched, levels, floors)
             g = self.graphs[key] = cap.graph
         wp.capture_launch(g)
 
@@ -881,24 +881,25 @@ class _IcpState:
             self._schedule = ScheduleGraph(self, len(dict.fromkeys(self.config.schedule())))
         return self._schedule
 
-    def _run_schedule(self, sched, levels, pts, cnt, active) -> int:
+    def _run_schedule(self, sched, levels, pts, cnt, active, floors=None) -> int:
         """The ICP iterations of ``sched`` against the level contours ``pts`` (L, B, C, NI, 2),
         ``cnt`` (L, B, C): one graph launch on CUDA; elsewhere the same launches eagerly, on
         the CPU stopped once every ``active`` problem's update is below ``tol`` (checked
         every third iteration at the last cut-off). Returns the iterations run."""
         g = self.schedule_graph()
+        if floors is None:
+            floors = self.config.floors(len(sched))
         if self.device.is_cuda and self.config.cuda_graph:
-            g.run(sched, levels, pts, cnt)
+            g.run(sched, levels, pts, cnt, floors)
             return len(sched)
         g.upload(pts, cnt)
         last, tol = sched[-1], self.config.tol
-        floors = self.config.floors(len(sched))
 
         def converged(it, h):
             return (self.device.is_cpu and h == last and it % 3 == 0 and floors[it - 1] <= floors[-1]
                     and float(self.solver.step_norm.numpy()[active].max()) < tol)
 
-        return g.ops(sched, levels, converged)
+        return g.ops(sched, levels, floors, converged)
 
 
 class Tracker(_IcpState):
@@ -1005,11 +1006,12 @@ class Tracker(_IcpState):
         M, theta = self._download_poses()
         return M[0], theta[0]
 
-    def _icp(self, masks, n_iter, contours=None):
+    def _icp(self, masks, n_iter, contours=None, floors=None):
         """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run.
-        ``contours``: their levels from :meth:`_contour_levels` when already computed."""
+        ``contours``: their levels from :meth:`_contour_levels` when already computed;
+        ``floors``: the iterations' outlier floors (default ``TrackerConfig.floors``)."""
         sched, levels, pts, cnt = contours if contours is not None else self._contour_levels(masks, n_iter)
-        return self._run_schedule(sched, levels, pts[:, None], cnt[:, None], [0])
+        return self._run_schedule(sched, levels, pts[:, None], cnt[:, None], [0], floors)
 
     def _contour_levels(self, masks, n_iter):
         """The low-pass schedule of ``n_iter`` ICP iterations, its distinct cut-offs, and the
@@ -2299,6 +2301,11 @@ class Tracker(_IcpState):
         M0, th0, info = self.track_frame(M, theta, masks=masks)
         used = np.asarray(info["cameras_used"], bool)
         contours = self._contour_levels(masks, n_it)
+        # a trial build moves the joints by centimetres: each refit starts at the full outlier
+        # floor and lowers it as a frame does (with the schedule's tail, at the final floor
+        # throughout, the refits could not follow: the heavy subject's torso came out x1.045
+        # against x1.09 and its hips 22 mm high, 11.9 mm mean joint error against 8.8)
+        refit_floors = cfg.solver.floors([None] * n_it)
 
         def refit(factors, M, th):
             self.set_model(self._build_model(base, factors), scale)
@@ -2310,7 +2317,7 @@ class Tracker(_IcpState):
             # start's silhouettes comes out of them (20 frames of a slim subject, given masks:
             # 3.5 mm, against 8.7 mm with the start's angles as the prior, a wrist 38 mm off)
             self.theta_prior.zero_()
-            self._icp(masks, n_it, contours)
+            self._icp(masks, n_it, contours, refit_floors)
             M2, th2 = self._download_pose()
             return self._build_score(inside, factors, used), M2, th2
 
