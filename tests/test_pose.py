@@ -255,3 +255,24 @@ def test_update_pose_warp_equals_reference(device, rng):
     np.testing.assert_allclose(M_t.numpy()[0], M_ref[:3, 3], atol=2e-6)
     np.testing.assert_allclose(th.numpy()[0], th_ref, atol=2e-5)
     assert step.numpy()[0] == pytest.approx(np.abs(delta).max(), rel=1e-6)
+
+
+def test_outlier_floor_holds_over_the_lowpass_then_falls():
+    """The floor of ``pair_thresholds`` per iteration: ``floor_px`` while the schedule
+    band-limits the contours and at its first unfiltered iteration, then falling
+    geometrically to ``floor_final_px``; a shorter round runs the tail, and switching the
+    low-pass off changes the contours only."""
+    from mocap.pose import SolverOptions
+    from mocap.tracker import TrackerConfig
+
+    o = SolverOptions(floor_px=20.0, floor_final_px=4.0, floor_decay=4)
+    f = o.floors([8, 12, None, None, None, None, None, None, None])
+    assert f[:3] == [20.0, 20.0, 20.0]
+    assert all(a > b for a, b in zip(f[2:6], f[3:7]))  # strictly falling over floor_decay
+    assert f[6:] == pytest.approx([4.0, 4.0, 4.0]) and min(f) >= 4.0
+    assert o.floors([None] * 3)[0] == 20.0  # a round that starts unfiltered starts at the full floor
+    assert SolverOptions(floor_px=3.0, floor_final_px=4.0).floors([None] * 5) == [3.0] * 5  # never above floor_px
+    cfg = TrackerConfig(solver=o)
+    full = cfg.floors()
+    assert len(full) == cfg.iterations and cfg.floors(10) == full[-10:]
+    assert TrackerConfig(solver=o, lowpass=False).floors() == full
