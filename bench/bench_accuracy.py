@@ -25,8 +25,9 @@ its build fit included). Cases (``MOCAP_ACC_CASES``, comma-separated, picks some
              apart: the error split into its part along each joint's viewing ray of the
              first camera and across it (the depth ambiguity of the paper's Fig. 16).
 ``skinning`` jumping jacks, ``full_body``, given masks of the blended render, the tracker's
-             model rigid (every vertex on one segment) and blended: the elbow-flexion bias
-             (mean signed error) and RMS of each.
+             model rigid (every vertex on one segment) and blended, each with and without
+             the paper's shoulder morphs (joint migration and RBF morphs, 4.21-4.28): the
+             elbow-flexion bias (mean signed error) and RMS of each.
 
 Accuracy is the point here, not speed; frames per second over ``track`` are recorded too.
 Run alone (``python bench/bench_accuracy.py``, writes ``bench/results/accuracy.json``, or
@@ -118,12 +119,16 @@ def errors(res, seq) -> dict:
             "elbow_rms_deg": worst("elbow"), "knee_rms_deg": worst("knee"), "angles_deg": angles}
 
 
-def _track(seq_dir, model_name, *, use_masks, device, cameras=None, skinning="blend"):
+def _track(seq_dir, model_name, *, use_masks, device, cameras=None, skinning="blend", morphs=True):
+    import dataclasses
+
     import mocap
     from mocap.tracker import Tracker, TrackerConfig
 
     seq = mocap.open_sequence(seq_dir, cameras=cameras, use_masks=use_masks)
     model = mocap.load_model(model_name, skinning=skinning)
+    if not morphs:  # without the shoulder's joint migration and RBF morphs (4.21-4.28)
+        model = dataclasses.replace(model, morphs=[])
     tr = Tracker(model, seq.cameras, config=TrackerConfig(), device=device)
     t0 = time.perf_counter()
     res = tr.track(seq)
@@ -226,9 +231,10 @@ def run(devices):
                 rows.append(_row(f"cameras {jj}: {label}", "mocap full_body", dev, sd, res, seq, dt,
                                  _depth_split(res, seq, seq.cameras[0])))
         if "skinning" in chosen:
-            for skin in ("rigid", "blend"):
-                res, seq, dt = _track(sd, "full_body", use_masks=True, device=dev, skinning=skin)
-                rows.append(_row(f"skinning {jj}: model {skin}", f"mocap full_body {skin}", dev, sd, res, seq, dt))
+            for skin, morphs in (("rigid", True), ("rigid", False), ("blend", True), ("blend", False)):
+                res, seq, dt = _track(sd, "full_body", use_masks=True, device=dev, skinning=skin, morphs=morphs)
+                tag = skin if morphs else f"{skin}, no morphs"
+                rows.append(_row(f"skinning {jj}: model {tag}", f"mocap full_body {tag}", dev, sd, res, seq, dt))
     return rows
 
 
