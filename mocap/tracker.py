@@ -2190,11 +2190,10 @@ class Tracker(_IcpState):
         from .model.ik import fit_joint_centres
 
         model = self.model
-        names = [n for n in model.centre_names if n in centres]
-        targets = np.stack([np.asarray(centres[n], np.float64) for n in names])[None]
-        ik = fit_joint_centres(model, names, targets)
+        known = [n for n in model.centre_names if n in centres]
+        ik = fit_joint_centres(model, known, np.stack([np.asarray(centres[n], np.float64) for n in known])[None])
         posed = pose_numpy(model, ik.M[0], ik.theta[0]).centres
-        rest = {n: np.asarray(posed[i], np.float64) for i, n in enumerate(model.centre_names)}
+        fitted = {n: np.asarray(posed[i], np.float64) for i, n in enumerate(model.centre_names)}
         factors = {}
         for (kind, segs), group in zip(self.BUILD_GROUPS, self._build_groups(model)):
             bones = self.LIMB_BONES.get(segs) if kind == "length" else None
@@ -2203,9 +2202,9 @@ class Tracker(_IcpState):
             target = have = 0.0
             for side in ("l_", "r_"):
                 names = [(side + a, side + b) for a, b in bones]
-                if all(a in centres and b in centres and a in rest and b in rest for a, b in names):
+                if all(a in centres and b in centres and a in fitted and b in fitted for a, b in names):
                     target += sum(np.linalg.norm(np.asarray(centres[a]) - np.asarray(centres[b])) for a, b in names)
-                    have += sum(np.linalg.norm(rest[a] - rest[b]) for a, b in names)
+                    have += sum(np.linalg.norm(fitted[a] - fitted[b]) for a, b in names)
             if have > 0 and np.isfinite(target):
                 lo, hi = self.config.build_range
                 f = float(np.clip(round(target / have, 3), lo, hi))

@@ -838,3 +838,33 @@ def test_pattern_search_climbs_to_the_best_pose_within_its_last_step():
     assert np.abs(thetas[:, dofs] - peak).max() <= Tracker.ARM_STEPS[-1] + 1e-9
     assert np.all(thetas[:, [0, 3, 6]] == 0.7)
     assert sc[2] == pytest.approx(0.0)
+
+
+def test_limb_lengths_from_joints_of_the_template_with_its_arms_down(seq_dir):
+    """The template's own joint centres with the arms lowered (the shoulder's joint point
+    migrates with the arm, 4.21, so their shoulder-elbow distance is shorter than at rest)
+    start no build: the lengths are compared in the fitted pose. A subject with 8 % longer
+    arms starts at about x1.08."""
+    from mocap.model.ik import reshape_model
+
+    model = mocap.load_model("upper_torso", resolution="paper")
+    names = list(model.joint_names)
+    theta = np.zeros(model.n_joints)
+    for side in ("l_", "r_"):
+        theta[names.index(side + "shoulder_abd")] = 1.2  # arms lowered towards the trunk
+        theta[names.index(side + "elbow_flex")] = 0.3
+    M = np.eye(4)
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    rest = dict(zip(model.centre_names, np.asarray(model.centre_rest, np.float64)))
+    down = dict(zip(model.centre_names, pose(model, M, theta).centres))
+    ratio = (np.linalg.norm(down["l_shoulder"] - down["l_elbow"])
+             / np.linalg.norm(rest["l_shoulder"] - rest["l_elbow"]))
+    assert ratio < 0.97, ratio  # the migration the comparison must not read as a shorter arm
+    tr = Tracker(model, seq.cameras, device="cpu")
+    tr._limb_lengths_from_joints(down)
+    assert tr.build == {}
+    arms = ("l_upperarm", "r_upperarm", "l_forearm", "r_forearm")
+    longer = reshape_model(model, lengths={s: 1.08 for s in arms})
+    tr = Tracker(model, seq.cameras, device="cpu")
+    tr._limb_lengths_from_joints(dict(zip(longer.centre_names, pose(longer, M, theta).centres)))
+    assert tr.build["length"]["l_upperarm"] == pytest.approx(1.08, abs=0.015)
