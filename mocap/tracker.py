@@ -699,11 +699,13 @@ class ScheduleGraph:
         self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=self.owner.device))
         self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=self.owner.device))
 
-    def ops(self, sched, levels, floors, stop=None) -> int:
+    def ops(self, sched, levels, floors=None, stop=None) -> int:
         """The launches of the schedule (what the graph holds), ``floors`` the outlier floor
-        of each iteration. Eager runs may pass ``stop(iteration, cut_off)``, asked after
-        each iteration; returns iterations run."""
+        of each iteration (default ``TrackerConfig.floors``). Eager runs may pass
+        ``stop(iteration, cut_off)``, asked after each iteration; returns iterations run."""
         o = self.owner
+        if floors is None:
+            floors = o.config.floors(len(sched))
         rendered = o.cut is not None
         if rendered:
             # a partial model drops the contour of the parts it lacks, for the frame's
