@@ -288,19 +288,20 @@ class TrackerConfig:
     build_min_gain: float = 0.002
     seed: int = 0
 
-    def schedule(self) -> list:
-        """The per-iteration Fourier cut-offs (None = unfiltered)."""
-        if not self.lowpass:
-            return [None] * self.iterations
+    def _cutoffs(self) -> list:
+        """The low-pass cut-offs of the iterations (Fig. 12), whether or not ``lowpass``."""
         return harmonic_schedule(self.iterations, start=self.harmonics_start,
                                  growth=self.harmonics_growth, full=self.harmonics_full)
+
+    def schedule(self) -> list:
+        """The per-iteration Fourier cut-offs (None = unfiltered)."""
+        return self._cutoffs() if self.lowpass else [None] * self.iterations
 
     def floors(self, n: int | None = None) -> list:
         """The outlier floor (pixels) of each iteration (``SolverOptions.floors``); ``n``: of
         the last ``n`` iterations, as a shorter round runs the schedule's tail. The same
         with ``lowpass`` off, so that the low-pass comparison changes only the contours."""
-        f = self.solver.floors(harmonic_schedule(self.iterations, start=self.harmonics_start,
-                                                 growth=self.harmonics_growth, full=self.harmonics_full))
+        f = self.solver.floors(self._cutoffs())
         return f if n is None or n >= len(f) else f[len(f) - n:]
 
 
