@@ -2184,7 +2184,8 @@ class Tracker(_IcpState):
         to them. The silhouettes' line search (:meth:`fit_build`) goes on from there;
         another system's joint centres, defined otherwise, only move its start. Only the
         limbs: a neck or spine centre differs too much between systems to set the torso's
-        length. The model's lengths are taken in the fitted pose, not at rest: the
+        length. Returns that fit when the model stays as it was (None when it changed).
+        The model's lengths are taken in the fitted pose, not at rest: the
         shoulder's joint point migrates with the arm (4.21), and the template's own
         shoulder-elbow distance is 7 % shorter with the arms down than at rest (a CMU walk's
         first frame started the template subject's arms at x0.964, and the line search
@@ -2214,10 +2215,11 @@ class Tracker(_IcpState):
                 if abs(f - 1.0) > 0.01:
                     factors[group] = f
         if not factors:
-            return
+            return ik
         base, scale = model, self.body_scale
         self.set_model(self._build_model(base, factors), scale, self._build_dict(factors))
         self._unbuilt = (base, scale)
+        return None
 
     def _build_groups(self, model) -> list:
         """:attr:`BUILD_GROUPS` with the segments ``model`` has (a group may end up empty)."""
@@ -2404,9 +2406,9 @@ class Tracker(_IcpState):
                 elif self.model is not self.template:
                     self.set_model(self.template)
                 self._unbuilt = None
-            if self.config.fit_build:
-                self._limb_lengths_from_joints(dict(zip(names, targets[0])))
-            ik = fit_joint_centres(self.model, names, targets)
+            ik = self._limb_lengths_from_joints(dict(zip(names, targets[0]))) if self.config.fit_build else None
+            if ik is None:  # the model changed (or was not fitted yet)
+                ik = fit_joint_centres(self.model, names, targets)
             return ik.M[0], ik.theta[0]
         M, theta = init
         self._upload_pose(M, theta)  # validates
