@@ -56,20 +56,28 @@ def fourier_lowpass(points, n_harmonics: int | None, n_out: int | None = None) -
     return resample_closed(out, n_out)
 
 
-def _resample_closed_rows(z, n: int) -> list:
+def _resample_closed_rows(z, n: int) -> np.ndarray:
     """:func:`resample_closed` of each row of ``z`` ((G, m) complex: G closed polylines of m
-    points each), the arc lengths computed for all rows at once."""
+    points each) -> (G, n, 2). One interpolation for all rows: row g's arc lengths and
+    query points are shifted by g times a span longer than any row, which keeps the
+    concatenated abscissae increasing and each query inside its own row (a Python loop of
+    two ``np.interp`` calls per row cost more than the transforms themselves)."""
+    G, m = z.shape
     closed = np.concatenate([z, z[:, :1]], axis=1)
-    seg = np.abs(np.diff(closed, axis=1))
-    s = np.concatenate([np.zeros((len(z), 1)), np.cumsum(seg, axis=1)], axis=1)
-    out = []
-    for row, arc in zip(closed, s):
-        total = arc[-1]
-        if total <= 0:
-            out.append(np.repeat([[row[0].real, row[0].imag]], n, axis=0))
-            continue
-        q = np.linspace(0.0, total, n, endpoint=False)
-        out.append(np.stack([np.interp(q, arc, row.real), np.interp(q, arc, row.imag)], axis=1))
+    s = np.zeros((G, m + 1))
+    np.cumsum(np.abs(np.diff(closed, axis=1)), axis=1, out=s[:, 1:])
+    total = s[:, -1]
+    span = 2.0 * float(total.max()) + 1.0
+    shift = span * np.arange(G)[:, None]
+    q = total[:, None] * (np.arange(n) / n)[None, :] + shift
+    xp = (s + shift).ravel()
+    flat = closed.ravel()
+    out = np.empty((G, n, 2))
+    out[..., 0] = np.interp(q.ravel(), xp, flat.real).reshape(G, n)
+    out[..., 1] = np.interp(q.ravel(), xp, flat.imag).reshape(G, n)
+    flat_rows = total <= 0  # a contour of one repeated point: resample_closed repeats it
+    if flat_rows.any():
+        out[flat_rows] = np.stack([closed[flat_rows, 0].real, closed[flat_rows, 0].imag], axis=-1)[:, None, :]
     return out
 
 
