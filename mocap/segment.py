@@ -48,8 +48,8 @@ Additions to the paper:
   ``dt * clip / (pi * eps)`` pixels;
 - a stopping rule: every ``check_every`` iterations, stop once at most ``tol`` times the
   contour length of pixels changed side in every camera;
-- local region statistics (``local_weight``, by default half the data force where they are
-  known; the tracker's level set, started from the prediction, uses them alone): each region's colours in a window of 5 x 5 blocks of 8 px around each block are
+- local region statistics (``local_weight``, by default three quarters of the data force
+  where they are known; the tracker's level set, started from the prediction, uses them alone): each region's colours in a window of 5 x 5 blocks of 8 px around each block are
   modelled by a Gaussian (mean and covariance, with a variance floor of 16 grey levels^2),
   and log p1/p2 at a pixel is that of the two local Gaussians, interpolated bilinearly
   between block centres. A global histogram gives a colour that the person and the room
@@ -111,9 +111,20 @@ class SegmentError(ValueError):
 class SegmentConfig:
     """Options of the level-set segmentation; lengths in pixels, log densities in nats.
 
-    iterations: maximum number of evolution steps of (4.20).
-    nu: curvature weight of (4.19), nats per pixel of contour length.
-    dt: time step; ``dt * nu / (pi * eps)`` must be <= 0.5 for a stable curvature flow.
+    iterations: maximum number of evolution steps of (4.20) (250: with ``dt`` 0.375 a start
+        10 px out needs ~150 steps to shrink onto the person, the rest removes what the
+        opened holes leave; the stopping rule ends most runs from a close start sooner).
+    nu: curvature weight of (4.19), nats per pixel of contour length. Default 8 with ``dt``
+        0.375 (1.5 and 1.0 until 2026-12-20; the defaults below were chosen together, see
+        "Defaults of 2026-12-20"): started 10 px outside the person, the contour shrinks
+        through a ring of background, and where that is the colour of the clothes (a dark
+        treadmill beside dark trousers) the data force is ~0 and a weak length term let the
+        contour creep out along the clutter (on the synthetic lab photo, 500-750 px per
+        camera outside the start after 150 steps; ~100 at nu = 8). A larger nu also rounds
+        off fingers; the tracker, whose start is the prediction, keeps 1.5
+        (``TrackerConfig.segment_nu``).
+    dt: time step; ``dt * nu / (pi * eps)`` must be <= 0.5 for a stable curvature flow
+        (0.375 * 8 / (2 pi) = 0.48).
     eps: width of the regularised Heaviside H, pixels.
     bins: histogram bins per colour channel (joint RGB: bins**3) or grey levels.
     hist_sigma: standard deviation of the Gaussian smoothing of the histograms, bins.
@@ -133,17 +144,21 @@ class SegmentConfig:
     hole_threshold: before each re-initialisation, open a hole in the foreground wherever
         the mean force over a window is below -hole_threshold nats (0: off; see
         ``mocap.kernels.levelset.nucleate_holes``).
-        Default 1 nat (2 until 2026-12-20): from a mask dilated by 10 px the gaps the
+        Default 0.5 nat (with ``nu`` 8; see "Defaults of 2026-12-20" below; 1 nat before,
+        2 until the morning of 2026-12-20): from a mask dilated by 10 px the gaps the
         dilation closed (between an arm and the trunk, between the legs) open at 1 nat and
         mostly stay shut at 2; the scenes of ``bench/bench_segment.py`` (Warp CPU, frames
         1-2, IoU 2 -> 1 nat): dilated start, lab photo 0.940 -> 0.947, lab photo + noise
         0.964 -> 0.969, ``mocap synth`` noise background 0.946 -> 0.974, ``mocap synth`` lab
         photo 0.913 -> 0.928, texture 0.995 -> 0.999; previous-frame start within 0.001 on
         every scene (worst camera-frame of the lab photo 0.966 -> 0.960). The tracker keeps
-        2 (``TrackerConfig.segment_hole_threshold``).
+        2 (``TrackerConfig.segment_hole_threshold``). Below 0.5 holes also open in the dark
+        trousers of a close start (0.4: the synthetic lab photo's previous-frame start 0.971
+        -> 0.959, frames 1-2), above it the dilated start loses (0.6: 0.951 -> 0.949, 0.75:
+        0.947).
     hole_radius: ... the window's radius, pixels.
     local_weight: share of the local region statistics in the data force, in [0, 1] (0: the
-        histograms alone). Each region's colours are also modelled by a Gaussian in a window
+        histograms alone; default 0.75, 0.5 until 2026-12-20). Each region's colours are also modelled by a Gaussian in a window
         around each block of pixels (``local_block`` pixels square; the window is
         2 ``local_radius`` + 1 blocks wide), and the force is the log-linear pool
         ``(1 - local_weight) log p1/p2 + local_weight log q1/q2`` of the histograms' and these
@@ -175,11 +190,37 @@ class SegmentConfig:
         exact Euclidean distance transform, then the distance to its sub-pixel zero
         crossing; several times faster than jump flooding on the Warp CPU backend), or
         "auto" (edt on the CPU, jfa on CUDA).
+
+    Defaults of 2026-12-20 (``nu`` 1.5 -> 8, ``dt`` 1.0 -> 0.375, ``hole_threshold`` 1 -> 0.5,
+    ``local_weight`` 0.5 -> 0.75, ``iterations`` 150 -> 250). IoU with the true mask, mean
+    (worst camera-frame), Warp CPU, the scenes of ``bench/bench_segment.py``, drawn figures
+    frames 1-8, ``mocap synth`` frames 1-5, old -> new:
+
+    ==========================  ======================  ======================
+    scene                       previous-frame start    start dilated by 10 px
+    ==========================  ======================  ======================
+    texture                     0.999 -> 0.993 (0.963)  0.999 -> 0.994
+    texture + noise 12          0.997 -> 0.992 (0.960)  0.998 -> 0.996
+    lab photo                   0.997 -> 0.993 (0.948)  0.958 -> 0.966
+    lab photo + noise 12        0.991 -> 0.984 (0.942)  0.968 -> 0.972
+    synth, noise background     0.994 -> 0.989 (0.977)  0.975 -> 0.976
+    synth, lab photo            0.969 -> 0.977 (0.962)  0.927 -> 0.956
+    ==========================  ======================  ======================
+
+    The synthetic lab photo failed both starts before (0.969 < 0.97 from the previous frame,
+    0.927 < 0.95 dilated); the drawn figures' previous-frame starts lose a little (a larger
+    ``nu`` rounds off their thin stripes and hands). Neither change alone passes: ``nu`` 8
+    alone 0.942 on the synthetic lab photo (dilated, frame 1), with holes at 0.5 nat 0.949,
+    with ``local_weight`` 0.75 0.955. Tried and left: an edge-weighted length term
+    (geodesic active contours, ``g = 1 / (1 + |grad I|^2 / k^2)``, k 5-40): 0.923-0.941, the
+    treadmill's own texture edges lowered the cost of the leaks it was to stop; statistics
+    that ignore pixels outside the prior mask: no change (the leaks are not learnt from,
+    they are where the two regions' colours agree).
     """
 
-    iterations: int = 150
-    nu: float = 1.5
-    dt: float = 1.0
+    iterations: int = 250
+    nu: float = 8.0
+    dt: float = 0.375
     eps: float = 2.0
     bins: int = 32
     hist_sigma: float = 1.0
@@ -192,9 +233,9 @@ class SegmentConfig:
     floor: float = 0.01
     hist_margin: float = 8.0
     bg_band: float = 50.0
-    hole_threshold: float = 1.0
+    hole_threshold: float = 0.5
     hole_radius: int = 2
-    local_weight: float = 0.5
+    local_weight: float = 0.75
     local_block: int = 8
     local_radius: int = 2
     local_reg: float = 16.0

@@ -122,6 +122,11 @@ class TrackerConfig:
             None: 2 nats, the value every tracker measurement was made with (the segmenter's
             default, 1 nat since 2026-12-20, is for starts from a rough mask, whose closed
             gaps between arm and trunk or between the legs must be opened).
+        segment_nu, segment_dt: ... the level set's curvature weight ``nu`` and time step
+            ``dt`` when ``segment`` is None: 1.5 and 1.0, the values every tracker measurement
+            was made with (the segmenter's defaults, 8 and 0.375 since 2026-12-20, hold a
+            contour that starts 10 px out in clutter from leaking along it; the tracker's 15
+            iterations from the prediction, a few pixels off, need the larger step).
         segment_local_weight: ... the level set's ``local_weight`` when ``segment`` is None:
             the share of the local region statistics in its data force (the segmenter's
             default, 0.5, is for starts from a rough mask; the tracker's start is the
@@ -131,7 +136,8 @@ class TrackerConfig:
             footage, `mocap track`, trunk upright and a foot down in 27 and 16 of frames 0-29
             -> 30 and 30, 18 and 4 of frames 40-69 -> 30 and 30.
         segment: a ``SegmentConfig`` for the level set (None: its defaults with
-            ``segment_iterations``, ``segment_hist_margin`` and ``segment_local_weight``).
+            ``segment_iterations``, ``segment_hist_margin``, ``segment_local_weight``,
+            ``segment_hole_threshold``, ``segment_nu`` and ``segment_dt``).
         camera_min_iou: a camera whose image silhouette overlaps the predicted model
             silhouette less than this is skipped for the frame (corrupted frame).
         camera_drop: ... and so is one whose agreement fell this much more than the other
@@ -254,6 +260,8 @@ class TrackerConfig:
     segment_hist_margin: float = 2.0
     segment_local_weight: float = 1.0
     segment_hole_threshold: float = 2.0
+    segment_nu: float = 1.5
+    segment_dt: float = 1.0
     segment: object = None
     camera_min_iou: float = 0.35
     camera_drop: float = 0.08
@@ -1149,7 +1157,8 @@ class Tracker(_IcpState):
                 base = SegmentConfig(iterations=self.config.segment_iterations,
                                      hist_margin=self.config.segment_hist_margin,
                                      local_weight=self.config.segment_local_weight,
-                                     hole_threshold=self.config.segment_hole_threshold)
+                                     hole_threshold=self.config.segment_hole_threshold,
+                                     nu=self.config.segment_nu, dt=self.config.segment_dt)
             strong = dataclasses.replace(base, shape_lambda=max(base.shape_lambda, self.config.segment_refine_lambda))
             self._segmenter = (Segmenter(base, device=self.device), Segmenter(strong, device=self.device))
         return self._segmenter

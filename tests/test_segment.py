@@ -664,11 +664,17 @@ def test_constant_image_gives_finite_smoothed_mask(rng):
     C, H, W = 1, 40, 50
     img = np.full((C, H, W, 3), rng.integers(0, 256), np.uint8)
     yy, xx = np.mgrid[:H, :W]
-    init = (np.hypot(yy - rng.uniform(18, 22), xx - rng.uniform(22, 28)) < 12)[None]
-    res = Segmenter(SegmentConfig(iterations=30, tol=0.0)).segment(img, init, extended_output=True)
+    r = 12.0
+    init = (np.hypot(yy - rng.uniform(18, 22), xx - rng.uniform(22, 28)) < r)[None]
+    cfg = SegmentConfig(iterations=30, tol=0.0)
+    res = Segmenter(cfg).segment(img, init, extended_output=True)
     assert np.all(np.isfinite(res.phi)) and np.all(np.isfinite(res.energy))
-    # only curvature (and the shape pull) act: the contour stays where it was, to a pixel or two
-    assert _iou(res.masks[0], init[0]) > 0.85
+    # only curvature (and the shape pull against it) act: the circle shrinks, at most by the
+    # curvature flow's dt * nu * H'(0) / r per step (1.2 px over 30 steps of the defaults),
+    # and grows nowhere
+    shrink = cfg.iterations * cfg.dt * cfg.nu / (np.pi * cfg.eps * r)
+    assert _iou(res.masks[0], init[0]) > ((r - shrink - 0.5) / r) ** 2
+    assert not np.any((res.masks[0] > 0) & ~init[0])
 
 
 @pytest.mark.parametrize("fill", [0, 1])
