@@ -157,13 +157,13 @@ class BatchTracker(_IcpState):
                 # as Tracker._segment: the model grown into what is clearly not background
                 flat = grow_into_foreground(flat, self._bg.foreground(flat_images), self.config.segment_grow_px)
                 init = flat.reshape(init.shape)
-            res = seg.segment(flat_images, flat, prior_masks=flat, background=self._bg)
+            res = seg.segment(flat_images, flat, background=self._bg, phi=False)  # prior: the initial masks
             return res.masks.reshape(init.shape), failed
         except SegmentError:
             masks = np.zeros_like(init)
             for b in np.flatnonzero(live):
                 try:
-                    masks[b] = seg.segment(images[b], init[b], prior_masks=init[b]).masks
+                    masks[b] = seg.segment(images[b], init[b], phi=False).masks
                 except SegmentError as exc:
                     warnings.warn(f"slot {b}: {exc}; holding the predicted pose")
                     failed[b] = True

@@ -302,7 +302,8 @@ class SegmentResult:
     """Output of :meth:`Segmenter.segment`.
 
     masks: (C, H, W) uint8, 255 inside the silhouette (Phi > 0), 0 outside.
-    phi: (C, H, W) float32, the final level set, pixels.
+    phi: (C, H, W) float32, the final level set, pixels (None when not asked for:
+        ``segment(..., phi=False)``).
     energy: (iterations, C) float32, energy (4.19) after each iteration; None unless
         ``extended_output=True``.
     iterations: number of iterations run (the stopping rule may end before the maximum).
@@ -310,7 +311,7 @@ class SegmentResult:
     """
 
     masks: np.ndarray
-    phi: np.ndarray
+    phi: np.ndarray | None
     energy: np.ndarray | None
     iterations: int
     converged: bool
@@ -675,13 +676,15 @@ class Segmenter:
         return SegmentState(self.config, int(cameras), int(height), int(width), int(channels), self.device)
 
     def segment(self, images, init_masks, *, prior_masks=None, background=None,
-                extended_output: bool = False) -> SegmentResult:
+                extended_output: bool = False, phi: bool = True) -> SegmentResult:
         """Segment ``images`` ((C, H, W, 3) RGB or (C, H, W) grey, uint8) starting from
         ``init_masks`` ((C, H, W), nonzero = person). ``prior_masks`` (same shape) is the
         shape prior of the shape term; by default the initial masks. ``background``: a
         :class:`mocap.background.BackgroundModel` of these cameras mixed into p2 where it
-        has learnt the background (None: the histograms alone). Cameras of different
-        sizes must be padded to one size by the caller."""
+        has learnt the background (None: the histograms alone). ``phi``: also return the
+        final level set (False: ``SegmentResult.phi`` is None, one read-back less; a
+        tracker needs only the masks). Cameras of different sizes must be padded to one
+        size by the caller."""
         images = np.asarray(images)
         if images.dtype != np.uint8:
             raise SegmentError(f"images have dtype {images.dtype}; convert to uint8 (0..255)")
@@ -708,7 +711,8 @@ class Segmenter:
         dev = self.device
         state.set_images(wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev))
         state.init_from_mask(wp.array(init, dtype=wp.uint8, device=dev))
-        if prior_masks is not None:
+        if prior_masks is not None and prior_masks is not init_masks:
+            # (the initial masks are the prior already: init_from_mask copied their distance)
             state.set_prior(wp.array(self._as_mask(prior_masks, shape, "prior_masks"), dtype=wp.uint8, device=dev))
         cfg = self.config
         terms = None
@@ -740,7 +744,7 @@ class Segmenter:
         energy = state.energy.numpy()[:done].copy() if extended_output else None
         return SegmentResult(
             masks=state.mask.numpy().copy(),
-            phi=state.phi.numpy().copy(),
+            phi=state.phi.numpy().copy() if phi else None,
             energy=energy,
             iterations=done,
             converged=converged,

@@ -509,17 +509,27 @@ def grow_into_foreground(init, foreground, radius: float) -> np.ndarray:
         raise TrackerError(f"foreground of shape {fg.shape} for silhouettes of shape {init.shape}")
     k3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
     out = np.where(init > 0, 255, 0).astype(np.uint8)
+    H, W = init.shape[1:]
+    # every pixel that can join lies within radius of the model: work in the model's box
+    # grown by the radius and the 3 x 3 opening's reach (the same result as on the whole
+    # image: the box holds every pixel of the components and each distance's path)
+    grow = int(np.ceil(max(float(radius), 0.0))) + 3
     for c in range(init.shape[0]):
-        model = init[c] > 0
-        if not model.any() or radius <= 0:
+        model_full = init[c] > 0
+        if radius <= 0 or not model_full.any():
             continue
-        f = cv2.morphologyEx(fg[c].astype(np.uint8), cv2.MORPH_OPEN, k3) > 0
+        rows = np.flatnonzero(model_full.any(axis=1))
+        cols = np.flatnonzero(model_full.any(axis=0))
+        y0, y1 = max(int(rows[0]) - grow, 0), min(int(rows[-1]) + grow + 1, H)
+        x0, x1 = max(int(cols[0]) - grow, 0), min(int(cols[-1]) + grow + 1, W)
+        model = model_full[y0:y1, x0:x1]
+        f = cv2.morphologyEx(np.ascontiguousarray(fg[c, y0:y1, x0:x1], np.uint8), cv2.MORPH_OPEN, k3) > 0
         near = cv2.distanceTransform((~model).astype(np.uint8), cv2.DIST_L2, 3) <= float(radius)
         n, lab = cv2.connectedComponents(((f & near) | model).astype(np.uint8), connectivity=8)
         keep = np.zeros(n, bool)
         keep[np.unique(lab[model])] = True
         keep[0] = False
-        out[c][keep[lab]] = 255
+        out[c, y0:y1, x0:x1][keep[lab]] = 255
     return out
 
 
@@ -1064,8 +1074,8 @@ class Tracker(_IcpState):
         if self.background is not None and self.config.segment_grow_px > 0:
             # a limb the prediction lost is inside the start where the background is known
             init = grow_into_foreground(init, self.background.foreground(images), self.config.segment_grow_px)
-        res = self.segmenters()[1 if refine else 0].segment(images, init, prior_masks=init,
-                                                            background=self.background)
+        # the shape prior is the initial mask (the default): no second signed distance
+        res = self.segmenters()[1 if refine else 0].segment(images, init, background=self.background, phi=False)
         return res.masks
 
     def background_model(self, empty_images):
