@@ -332,12 +332,20 @@ def hist_blur(
 @wp.kernel
 def hist_total(
     hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    chunk: int,  # bins summed per thread
     # outputs
     total: wp.array2d(dtype=wp.float32),  # (C, 2) sum over bins, zeroed by the caller
 ):
-    """Mass of each smoothed histogram. One thread per (camera, region, bin)."""
-    cam, region, b = wp.tid()
-    wp.atomic_add(total, cam, region, hist[cam, region, b])
+    """Mass of each smoothed histogram. One thread per (camera, region, run of ``chunk``
+    bins), one atomic add per thread: with a thread (and an atomic) per bin, the 2 x 32768
+    adds of a camera's joint histograms onto two addresses serialised (~0.47 ms a launch on
+    an H200, bench/NOTES.md section 19)."""
+    cam, region, k = wp.tid()
+    b0 = k * chunk
+    acc = float(0.0)
+    for b in range(b0, wp.min(b0 + chunk, hist.shape[2])):
+        acc += hist[cam, region, b]
+    wp.atomic_add(total, cam, region, acc)
 
 
 @wp.kernel

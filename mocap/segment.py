@@ -583,7 +583,9 @@ class SegmentState:
                           outputs=[h_other], device=self.device)
                 h_cur, h_other = h_other, h_cur
         self._total.zero_()
-        wp.launch(K.hist_total, dim=(C, 2, nb), inputs=[h_cur], outputs=[self._total], device=self.device)
+        chunk = 256
+        wp.launch(K.hist_total, dim=(C, 2, (nb + chunk - 1) // chunk), inputs=[h_cur, chunk], outputs=[self._total],
+                  device=self.device)
         wp.launch(K.hist_log_density, dim=(C, 2, nb), inputs=[h_cur, self._total, self.config.floor],
                   outputs=[self.log_p], device=self.device)
         if self.local.weight > 0.0:
