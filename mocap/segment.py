@@ -679,7 +679,8 @@ class Segmenter:
 
     def segment(self, images, init_masks, *, prior_masks=None, background=None,
                 extended_output: bool = False, phi: bool = True) -> SegmentResult:
-        """Segment ``images`` ((C, H, W, 3) RGB or (C, H, W) grey, uint8) starting from
+        """Segment ``images`` ((C, H, W, 3) RGB or (C, H, W) grey, uint8; NumPy, or a Warp
+        array on the segmenter's device, used without a copy to the host) starting from
         ``init_masks`` ((C, H, W), nonzero = person). ``prior_masks`` (same shape) is the
         shape prior of the shape term; by default the initial masks. ``background``: a
         :class:`mocap.background.BackgroundModel` of these cameras mixed into p2 where it
@@ -687,16 +688,26 @@ class Segmenter:
         final level set (False: ``SegmentResult.phi`` is None, one read-back less; a
         tracker needs only the masks). Cameras of different sizes must be padded to one
         size by the caller."""
-        images = np.asarray(images)
-        if images.dtype != np.uint8:
-            raise SegmentError(f"images have dtype {images.dtype}; convert to uint8 (0..255)")
-        if images.ndim == 4 and images.shape[-1] == 3:
+        on_device = None  # a Warp array of this segmenter's device is used without a copy
+        if isinstance(images, wp.array):
+            if images.device != self.device:
+                raise SegmentError(f"images on {images.device}, segmenter on {self.device}; pass NumPy images or "
+                                   "a Warp array on the segmenter's device")
+            if images.dtype != wp.uint8:
+                raise SegmentError(f"images have dtype {images.dtype}; convert to uint8 (0..255)")
+            on_device = images
+        else:
+            images = np.asarray(images)
+            if images.dtype != np.uint8:
+                raise SegmentError(f"images have dtype {images.dtype}; convert to uint8 (0..255)")
+        dims = tuple(images.shape)
+        if len(dims) == 4 and dims[-1] == 3:
             channels = 3
-        elif images.ndim == 3:
+        elif len(dims) == 3:
             channels = 1
         else:
-            raise SegmentError(f"images of shape {images.shape}; expected (C, H, W, 3) RGB or (C, H, W) grey")
-        shape = images.shape[:3]
+            raise SegmentError(f"images of shape {dims}; expected (C, H, W, 3) RGB or (C, H, W) grey")
+        shape = dims[:3]
         init = self._as_mask(init_masks, shape, "init_masks")
         fg = init.reshape(shape[0], -1).astype(bool).sum(axis=1)
         for cam, n in enumerate(fg):
@@ -711,7 +722,8 @@ class Segmenter:
         if state is None:
             state = self._states[key] = self.bind(*shape, channels=channels)
         dev = self.device
-        state.set_images(wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev))
+        state.set_images(on_device if on_device is not None
+                         else wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev))
         state.init_from_mask(wp.array(init, dtype=wp.uint8, device=dev))
         if prior_masks is not None and prior_masks is not init_masks:
             # (the initial masks are the prior already: init_from_mask copied their distance)

@@ -958,6 +958,7 @@ class Tracker(_IcpState):
         self.nb = NodeBuffer(self.cameras, batch=1, device=dev)
         self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
+        self._images_buffer = None  # the segmented frame's images on the device (_device_images)
         self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
         self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
         self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
@@ -1131,6 +1132,16 @@ class Tracker(_IcpState):
             return None
         med = np.median(stack, axis=0)
         return [(img, (np.abs(img.astype(np.int16) - med).max(axis=-1) > threshold) | start) for img in stack]
+
+    def _device_images(self, images) -> wp.array:
+        """The frame's images ((C, H, W[, 3]) uint8 NumPy) in a device buffer kept between
+        frames (reallocated when the shape changes)."""
+        a = np.ascontiguousarray(images, np.uint8)
+        buf = self._images_buffer
+        if buf is None or tuple(buf.shape) != a.shape:
+            buf = self._images_buffer = wp.zeros(a.shape, dtype=wp.uint8, device=self.device)
+        buf.assign(a)
+        return buf
 
     def _learn_background(self, images, masks, used, render: bool = True):
         """Update :attr:`background` from a tracked frame: every pixel away from both the
@@ -1385,7 +1396,9 @@ class Tracker(_IcpState):
         else:
             if images is None:
                 raise TrackerError("track_frame needs images or masks")
-            images = self._prepare_images(images)
+            # one upload of the frame: the level set's rounds, the background model's
+            # foreground test and its update all read the device copy
+            images = self._device_images(self._prepare_images(images))
             masks = self._segment(images)
             rounds = max(1, cfg.segmentation_rounds)
         # camera plausibility against the prediction (paper Fig. 33)

@@ -709,3 +709,18 @@ def test_bad_inputs_raise(rng):
         SegmentConfig(iterations=0)
     with pytest.raises(SegmentError, match="bins"):
         Segmenter(SegmentConfig(bins=128)).bind(1, 8, 8, channels=3)
+
+
+def test_segment_takes_images_already_on_the_device(rng):
+    """A Warp array of the segmenter's device gives what the same NumPy images give (the
+    tracker uploads a frame once for all its rounds); a wrong dtype is named."""
+    C, H, W = 2, 40, 48
+    img, truth = _scene(rng, C, H, W)
+    init = np.stack([np.roll(t, 2, axis=1) for t in truth])
+    seg = Segmenter(SegmentConfig(iterations=30))
+    a = seg.segment(img, init)
+    b = seg.segment(wp.array(img, dtype=wp.uint8, device="cpu"), init, phi=False)
+    np.testing.assert_array_equal(a.masks, b.masks)
+    assert b.phi is None and a.iterations == b.iterations
+    with pytest.raises(SegmentError, match="dtype"):
+        seg.segment(wp.array(img.astype(np.float32), dtype=wp.float32, device="cpu"), init)
