@@ -49,7 +49,8 @@ Additions to the paper:
 - a stopping rule: every ``check_every`` iterations, stop once at most ``tol`` times the
   contour length of pixels changed side in every camera;
 - local region statistics (``local_weight``, by default three quarters of the data force
-  where they are known; the tracker's level set, started from the prediction, uses them alone): each region's colours in a window of 5 x 5 blocks of 8 px around each block are
+  where they are known; the tracker's level set, started from the prediction, uses them
+  alone): each region's colours in a window of 5 x 5 blocks of 8 px around each block are
   modelled by a Gaussian (mean and covariance, with a variance floor of 16 grey levels^2),
   and log p1/p2 at a pixel is that of the two local Gaussians, interpolated bilinearly
   between block centres. A global histogram gives a colour that the person and the room
@@ -158,9 +159,9 @@ class SegmentConfig:
         0.947).
     hole_radius: ... the window's radius, pixels.
     local_weight: share of the local region statistics in the data force, in [0, 1] (0: the
-        histograms alone; default 0.75, 0.5 until 2026-12-20). Each region's colours are also modelled by a Gaussian in a window
-        around each block of pixels (``local_block`` pixels square; the window is
-        2 ``local_radius`` + 1 blocks wide), and the force is the log-linear pool
+        histograms alone; default 0.75, 0.5 until 2026-12-20). Each region's colours are
+        also modelled by a Gaussian in a window around each block of pixels
+        (``local_block`` pixels square; the window is 2 ``local_radius`` + 1 blocks wide), and the force is the log-linear pool
         ``(1 - local_weight) log p1/p2 + local_weight log q1/q2`` of the histograms' and these
         local densities' ratios (each clipped): a person's colour that the room has somewhere
         (a blue shirt, blue mats by the feet) is told apart by what lies next to it.

@@ -120,7 +120,7 @@ class TrackerConfig:
             6.10 mm (3 px 6.12, 0 px 6.19).
         segment_hole_threshold: ... the level set's ``hole_threshold`` when ``segment`` is
             None: 2 nats, the value every tracker measurement was made with (the segmenter's
-            default, 1 nat since 2026-12-20, is for starts from a rough mask, whose closed
+            default, 0.5 nat since 2026-12-20, is for starts from a rough mask, whose closed
             gaps between arm and trunk or between the legs must be opened).
         segment_nu, segment_dt: ... the level set's curvature weight ``nu`` and time step
             ``dt`` when ``segment`` is None: 1.5 and 1.0, the values every tracker measurement
@@ -129,7 +129,7 @@ class TrackerConfig:
             iterations from the prediction, a few pixels off, need the larger step).
         segment_local_weight: ... the level set's ``local_weight`` when ``segment`` is None:
             the share of the local region statistics in its data force (the segmenter's
-            default, 0.5, is for starts from a rough mask; the tracker's start is the
+            default, 0.75, is for starts from a rough mask; the tracker's start is the
             prediction). Measured (full_body, level set of the noisy images, 0 -> 1; README):
             walking in front of a lab photo, 12 frames, 6.20 -> 1.20 mm (left elbow RMS 4.53
             -> 0.20 deg); bundled jumping jacks, 8 frames, 2.03 -> 1.08 mm; the Pose2Sim
