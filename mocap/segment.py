@@ -161,8 +161,9 @@ class SegmentConfig:
     local_weight: share of the local region statistics in the data force, in [0, 1] (0: the
         histograms alone; default 0.75, 0.5 until 2026-12-20). Each region's colours are
         also modelled by a Gaussian in a window around each block of pixels
-        (``local_block`` pixels square; the window is 2 ``local_radius`` + 1 blocks wide), and the force is the log-linear pool
-        ``(1 - local_weight) log p1/p2 + local_weight log q1/q2`` of the histograms' and these
+        (``local_block`` pixels square; the window is 2 ``local_radius`` + 1 blocks wide),
+        and the force is the log-linear pool ``(1 - local_weight) log p1/p2 + local_weight
+        log q1/q2`` of the histograms' and these
         local densities' ratios (each clipped): a person's colour that the room has somewhere
         (a blue shirt, blue mats by the feet) is told apart by what lies next to it.
     local_block: ... side of a block, pixels.
