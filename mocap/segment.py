@@ -94,6 +94,7 @@ a window's densities learn what a rough start got wrong.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -663,17 +664,25 @@ class SegmentState:
 class Segmenter:
     """Level-set segmentation of C same-size camera images at once (section 4.1).
 
-    ``Segmenter(config=None, device="cpu")``; :meth:`segment` takes NumPy images and masks
-    and returns a :class:`SegmentResult`; :meth:`bind` returns a :class:`SegmentState` for
-    a tracker that keeps everything on the device.
+    ``Segmenter(config=None, device="cpu", threads=None)``; :meth:`segment` takes NumPy
+    images and masks and returns a :class:`SegmentResult`; :meth:`bind` returns a
+    :class:`SegmentState` for a tracker that keeps everything on the device. ``threads``
+    (CPU device only; default: the cores this process may use): the cameras are split into
+    that many groups evolved side by side (the same masks as one group).
     """
 
-    def __init__(self, config: SegmentConfig | None = None, device: str = "cpu"):
+    def __init__(self, config: SegmentConfig | None = None, device: str = "cpu", threads: int | None = None):
         if config is not None and not isinstance(config, SegmentConfig):
             raise SegmentError(f"config must be a SegmentConfig, got {type(config).__name__}")
         self.config = config if config is not None else SegmentConfig()
         self.device = wp.get_device(device)
+        if threads is None:
+            threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        if int(threads) < 1:
+            raise SegmentError(f"threads = {threads}; give at least 1")
+        self.threads = int(threads)
         self._states: dict[tuple, SegmentState] = {}
+        self._pool = None  # host threads of the camera groups on the CPU device (_run_all)
 
     def bind(self, cameras: int, height: int, width: int, *, channels: int = 3) -> SegmentState:
         """Preallocated device state for C cameras of H x W pixels, ``channels`` 3 (RGB) or 1."""
@@ -719,18 +728,21 @@ class Segmenter:
                     f"init mask of camera {cam} is {what}: there is no second region to estimate a density from; "
                     "give a mask with both person and background pixels (e.g. a box around the person)"
                 )
-        key = (*shape, channels)
-        state = self._states.get(key)
-        if state is None:
-            state = self._states[key] = self.bind(*shape, channels=channels)
         dev = self.device
-        state.set_images(on_device if on_device is not None
-                         else wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev))
-        state.init_from_mask(wp.array(init, dtype=wp.uint8, device=dev))
-        if prior_masks is not None and prior_masks is not init_masks:
-            # (the initial masks are the prior already: init_from_mask copied their distance)
-            state.set_prior(wp.array(self._as_mask(prior_masks, shape, "prior_masks"), dtype=wp.uint8, device=dev))
         cfg = self.config
+        C = shape[0]
+        groups = self._groups(C)
+        states = []
+        for g, (c0, c1) in enumerate(groups):
+            key = (c1 - c0, *shape[1:], channels, g)
+            if key not in self._states:
+                self._states[key] = self.bind(c1 - c0, *shape[1:], channels=channels)
+            states.append(self._states[key])
+        full = on_device if on_device is not None else wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev)
+        prior = None
+        if prior_masks is not None and prior_masks is not init_masks:
+            # (the initial masks are the prior already: init_from_mask copies their distance)
+            prior = self._as_mask(prior_masks, shape, "prior_masks")
         terms = None
         if background is not None:
             if tuple(background.shape) != tuple(shape) or background.channels != channels:
@@ -739,32 +751,65 @@ class Segmenter:
             if background.device != dev:
                 raise SegmentError(f"background model on {background.device}, segmenter on {dev}; make the "
                                    "model on the segmenter's device")
-            terms = background.terms(state.image, cfg.bins)
-        state.set_background(terms)
-        mix = np.zeros(shape[0], np.int32)
+            terms = background.terms(full, cfg.bins)
+        mix = np.zeros(C, np.int32)
         if cfg.local_background and background is not None:
             mix[:] = background.empty_scene
-        state.local.background.assign(wp.array(mix, dtype=wp.int32, device=dev))
+        for (c0, c1), state in zip(groups, states):
+            state.set_images(full[c0:c1] if len(groups) > 1 else full)
+            state.init_from_mask(wp.array(init[c0:c1], dtype=wp.uint8, device=dev))
+            if prior is not None:
+                state.set_prior(wp.array(prior[c0:c1], dtype=wp.uint8, device=dev))
+            state.set_background(None if terms is None else terms[c0:c1])
+            state.local.background.assign(wp.array(mix[c0:c1], dtype=wp.int32, device=dev))
         done = 0
         converged = False
         while done < cfg.iterations:
             n = min(cfg.check_every, cfg.iterations - done)
-            state.run(n, record_energy=extended_output)
+            self._run_all(states, n, extended_output)
             done += n
             if cfg.tol > 0.0:
-                state.check_launch()
-                counts = state.counts.numpy()
+                # every camera's level set is independent of the others'; only this rule sees
+                # them all, so camera groups stop together and give what one state gives
+                counts = []
+                for state in states:
+                    state.check_launch()
+                    counts.append(state.counts.numpy())
+                counts = np.concatenate(counts)
                 if np.all(counts[:, 0] <= cfg.tol * np.maximum(counts[:, 1], 1)):
                     converged = True
                     break
-        energy = state.energy.numpy()[:done].copy() if extended_output else None
+        cat = (lambda arrays: np.concatenate(arrays)) if len(states) > 1 else (lambda arrays: arrays[0].copy())
+        energy = None
+        if extended_output:
+            energy = np.concatenate([st.energy.numpy()[:done] for st in states], axis=1)
         return SegmentResult(
-            masks=state.mask.numpy().copy(),
-            phi=state.phi.numpy().copy() if phi else None,
+            masks=cat([st.mask.numpy() for st in states]),
+            phi=cat([st.phi.numpy() for st in states]) if phi else None,
             energy=energy,
             iterations=done,
             converged=converged,
         )
+
+    def _groups(self, cameras: int) -> list:
+        """Camera ranges [(c0, c1)] that :meth:`segment` evolves as separate states: one on
+        CUDA (the device runs all cameras' pixels in one launch); on the CPU device, where a
+        Warp launch runs on one core, one per core (``threads``, at most one per camera), each
+        group's launches in its own host thread (a launch releases the interpreter lock)."""
+        n = max(1, min(int(self.threads), int(cameras))) if self.device.is_cpu else 1
+        bounds = np.linspace(0, cameras, n + 1).round().astype(int)
+        return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def _run_all(self, states, n: int, record_energy: bool):
+        if len(states) == 1:
+            states[0].run(n, record_energy=record_energy)
+            return
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=len(states), thread_name_prefix="mocap-segment")
+        for f in [self._pool.submit(st.run, n, record_energy=record_energy) for st in states]:
+            f.result()
 
     @staticmethod
     def _as_mask(mask, shape, name) -> np.ndarray:

@@ -724,3 +724,23 @@ def test_segment_takes_images_already_on_the_device(rng):
     assert b.phi is None and a.iterations == b.iterations
     with pytest.raises(SegmentError, match="dtype"):
         seg.segment(wp.array(img.astype(np.float32), dtype=wp.float32, device="cpu"), init)
+
+
+def test_camera_groups_in_threads_give_the_single_state_result(rng):
+    """On the CPU device the cameras are evolved in groups on host threads; every camera's
+    level set is independent of the others' and the stopping rule sees all of them, so the
+    masks, Phi and the energies equal those of one state of all cameras."""
+    C, H, W = 3, 36, 44
+    img, truth = _scene(rng, C, H, W)
+    init = np.stack([np.roll(t, 3, axis=0) for t in truth])
+    one = Segmenter(SegmentConfig(iterations=40), threads=1)
+    two = Segmenter(SegmentConfig(iterations=40), threads=2)
+    assert two._groups(C) == [(0, 2), (2, 3)]
+    a = one.segment(img, init, extended_output=True)
+    b = two.segment(img, init, extended_output=True)
+    np.testing.assert_array_equal(a.masks, b.masks)
+    np.testing.assert_array_equal(a.phi, b.phi)
+    np.testing.assert_array_equal(a.energy, b.energy)
+    assert a.iterations == b.iterations
+    with pytest.raises(SegmentError, match="threads"):
+        Segmenter(threads=0)
