@@ -61,7 +61,8 @@ def _resample_closed_rows(z, n: int) -> np.ndarray:
     points each) -> (G, n, 2). One interpolation for all rows: row g's arc lengths and
     query points are shifted by g times a span longer than any row, which keeps the
     concatenated abscissae increasing and each query inside its own row (a Python loop of
-    two ``np.interp`` calls per row cost more than the transforms themselves)."""
+    two ``np.interp`` calls per row cost more than the transforms themselves). A row of one
+    repeated point (length 0) interpolates to that point, as :func:`resample_closed` repeats it."""
     G, m = z.shape
     closed = np.concatenate([z, z[:, :1]], axis=1)
     s = np.zeros((G, m + 1))
@@ -75,9 +76,6 @@ def _resample_closed_rows(z, n: int) -> np.ndarray:
     out = np.empty((G, n, 2))
     out[..., 0] = np.interp(q.ravel(), xp, flat.real).reshape(G, n)
     out[..., 1] = np.interp(q.ravel(), xp, flat.imag).reshape(G, n)
-    flat_rows = total <= 0  # a contour of one repeated point: resample_closed repeats it
-    if flat_rows.any():
-        out[flat_rows] = np.stack([closed[flat_rows, 0].real, closed[flat_rows, 0].imag], axis=-1)[:, None, :]
     return out
 
 

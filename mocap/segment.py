@@ -740,8 +740,7 @@ class Segmenter:
             states.append(self._states[key])
         full = on_device if on_device is not None else wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=dev)
         prior = None
-        if prior_masks is not None and prior_masks is not init_masks:
-            # (the initial masks are the prior already: init_from_mask copies their distance)
+        if prior_masks is not None:
             prior = self._as_mask(prior_masks, shape, "prior_masks")
         terms = None
         if background is not None:
@@ -756,7 +755,7 @@ class Segmenter:
         if cfg.local_background and background is not None:
             mix[:] = background.empty_scene
         for (c0, c1), state in zip(groups, states):
-            state.set_images(full[c0:c1] if len(groups) > 1 else full)
+            state.set_images(full[c0:c1])
             state.init_from_mask(wp.array(init[c0:c1], dtype=wp.uint8, device=dev))
             if prior is not None:
                 state.set_prior(wp.array(prior[c0:c1], dtype=wp.uint8, device=dev))
@@ -779,13 +778,12 @@ class Segmenter:
                 if np.all(counts[:, 0] <= cfg.tol * np.maximum(counts[:, 1], 1)):
                     converged = True
                     break
-        cat = (lambda arrays: np.concatenate(arrays)) if len(states) > 1 else (lambda arrays: arrays[0].copy())
         energy = None
         if extended_output:
             energy = np.concatenate([st.energy.numpy()[:done] for st in states], axis=1)
         return SegmentResult(
-            masks=cat([st.mask.numpy() for st in states]),
-            phi=cat([st.phi.numpy() for st in states]) if phi else None,
+            masks=np.concatenate([st.mask.numpy() for st in states]),  # (a copy, also of one state)
+            phi=np.concatenate([st.phi.numpy() for st in states]) if phi else None,
             energy=energy,
             iterations=done,
             converged=converged,
