@@ -248,6 +248,8 @@ def normal_equations_sparse(
     rhs: wp.array2d(dtype=wp.float32),  # (B, R)
     # outputs
     H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1): [A^T A | A^T rhs], upper triangle (accumulated)
+    i0: int,  # rows i0 <= i < i1 of H (the whole of it: 0, n)
+    i1: int,
 ):
     """The same sums as :func:`normal_equations`, one thread per problem walking its rows
     and skipping zero entries: a correspondence's row is non-zero only for the root and the
@@ -261,14 +263,18 @@ def normal_equations_sparse(
     does (a rejected or absent pair). The sums are the same, bit for bit (summing the rows
     three at a time, one read-modify-write of H per correspondence, was 1.5-1.8x faster but
     changed float32 rounding enough to flip the build fit's greedy search on a test subject:
-    arms x1.06 long instead of x1.00)."""
+    arms x1.06 long instead of x1.00).
+
+    ``i0``, ``i1``: only rows ``i0 <= i < i1`` of H. Every entry is summed over the rows of A
+    in the same order whatever the range, so launches of disjoint ranges on host threads
+    give the whole H bit for bit (``ChainSolver`` does so on the CPU device)."""
     b = wp.tid()
     n = A.shape[2]
     for r in range(A.shape[1]):
         if A[b, r, 3] == 0.0 and A[b, r, 4] == 0.0 and A[b, r, 5] == 0.0:
             continue
         rr = rhs[b, r]
-        for i in range(n):
+        for i in range(i0, i1):
             ai = A[b, r, i]
             if ai != 0.0:
                 H[b, i, n] = H[b, i, n] + ai * rr

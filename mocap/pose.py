@@ -24,6 +24,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
+from .hostpool import camera_groups, run_parallel
 from .kernels import constraints as kc
 from .kernels import correspond as kk
 
@@ -174,6 +175,9 @@ class ChainSolver:
         # CUDA: pairs by match_partial / match_finish in chunks of this many partners
         self.match_chunk = int(match_chunk if match_chunk is not None else (128 if self.device.is_cuda else 0))
         self._keys = None  # (B, C, NI + NR) keys of match_partial, made on first use
+        # the CPU device: the pair search (one thread per pair) of a group of cameras per core
+        self._groups = camera_groups(dev, C)
+        self._h_rows = _balanced_rows(n, len(camera_groups(dev, n)))  # ... and of the normal equations
 
     def set_silhouettes(self, img_mask, cut=None):
         """The image silhouettes (B, C, H, W) uint8 the rim -> image rule reads (a device
@@ -215,8 +219,11 @@ class ChainSolver:
                           wp.vec3(*pivot_rest), vertices, float(o.tangent_weight)],
                   outputs=[self.A, self.rhs, self.n_used], device=dev)
         if dev.is_cpu:
-            # threads run one after another on the CPU: walk the rows once, skipping zeros
-            wp.launch(kc.normal_equations_sparse, dim=B, inputs=[self.A, self.rhs], outputs=[self.H], device=dev)
+            # threads run one after another on the CPU: walk the rows once, skipping zeros;
+            # disjoint row ranges of H side by side on the cores (the same sums, bit for bit)
+            run_parallel([lambda r=r: wp.launch(kc.normal_equations_sparse, dim=B, inputs=[self.A, self.rhs],
+                                                outputs=[self.H, r[0], r[1]], device=dev)
+                          for r in self._h_rows])
         else:
             wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                       inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
@@ -236,9 +243,25 @@ class ChainSolver:
         rule.uv, rule.M_R, rule.M_t = rim_uv, M_R, M_t
         outs = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist]
         if not self.match_chunk:
-            wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
-                      inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, cams["R"], cams["t"],
-                              cams["focal"], int(o.two_sided), rule], outputs=outs, device=dev)
+            if len(self._groups) == 1:
+                wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
+                          inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, cams["R"], cams["t"],
+                                  cams["focal"], int(o.two_sided), rule], outputs=outs, device=dev)
+                return
+
+            def group(c0, c1):
+                # a camera's pair threads read and write only its own slices (its histogram
+                # included): groups of cameras run side by side on the CPU (mocap.hostpool)
+                r = kk.RimRule()
+                r.uv, r.mask, r.unmodelled = rule.uv[:, c0:c1], rule.mask[:, c0:c1], rule.unmodelled[:, c0:c1]
+                r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
+                wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
+                          inputs=[self.img_n[:, c0:c1], self.img_m[:, c0:c1], img_count[:, c0:c1],
+                                  rim_point[:, c0:c1], rim_count[:, c0:c1], cams["R"][c0:c1], cams["t"][c0:c1],
+                                  cams["focal"][c0:c1], int(o.two_sided), r],
+                          outputs=[a[:, c0:c1] for a in outs], device=dev)
+
+            run_parallel([lambda g=g: group(*g) for g in self._groups])
             return
         ch = self.match_chunk
         if self._keys is None:
@@ -276,6 +299,19 @@ class ChainSolver:
         wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta], block_dim=T,
                         device=dev)
         return delta
+
+def _balanced_rows(n: int, parts: int) -> list[tuple[int, int]]:
+    """``parts`` ranges of the n rows of the upper-triangular H of near-equal work, for
+    ``normal_equations_sparse``: row i holds n - i + 1 sums (with its right-hand side), and
+    the six of the root twist take a term from every used constraint row, a joint's only
+    from the rows of its chain (weighed 1/2; measured, upper_torso on the CPU: rows 0-4
+    9.6 ms, 5-25 11.0 ms, 2.5 ms of each the walk over the rows)."""
+    i = np.arange(n, dtype=np.float64)
+    work = np.cumsum((n - i + 1) * np.where(i < 6, 1.0, 0.5))
+    cuts = [0] + [int(np.searchsorted(work, work[-1] * k / parts)) + 1 for k in range(1, parts)] + [n]
+    cuts = sorted({min(max(c, 0), n) for c in cuts})
+    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
+
 
 # ------------------------------------------------------------------------------------
 # NumPy references

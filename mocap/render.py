@@ -26,6 +26,7 @@ import numpy as np
 import warp as wp
 
 from .camera import Camera, device_cameras
+from .hostpool import camera_groups, run_parallel
 
 __all__ = [
     "RenderError",
@@ -134,6 +135,7 @@ class NodeBuffer:
         self.width, self.height = cams[0].size
         self.n_cameras = len(cams)
         dev = self.device
+        self._groups = camera_groups(dev, self.n_cameras)  # one on CUDA, one per core on the CPU
         self.device_cameras = device_cameras(cams, dev)
         self.K, self.dist = self.device_cameras["K"], self.device_cameras["dist"]
         self.R, self.t = self.device_cameras["R"], self.device_cameras["t"]
@@ -246,14 +248,28 @@ class NodeBuffer:
         if self.use_bounds:
             wp.launch(raster.model_bounds, dim=(B, C), inputs=[self._uvz, W, H, self.near],
                       outputs=[self._bounds], device=dev)
-        if faces.shape[0] > 0:
-            wp.launch(raster.raster_faces, dim=(B, C, faces.shape[0]),
-                      inputs=[self._uvz, faces, W, H, self.near], outputs=[self._keys], device=dev)
         run = 1 if dev.is_cuda else 32  # columns per thread (see kernels.raster.resolve)
-        wp.launch(raster.resolve, dim=(B, C, H, (W + run - 1) // run),
-                  inputs=[self._keys, self._uvz, verts, faces, run, self._bounds, int(self.use_bounds)],
-                  outputs=[self._face_id, self._bary, self._depth, self._node_id, self._mask],
-                  device=dev)
+
+        def draw(c0, c1):
+            # every buffer sliced along the camera axis: a camera's threads touch only its own
+            # pixels (the atomic minimum included), so groups of cameras may run side by side
+            def cams(a):
+                return a if (c0, c1) == (0, C) else a[:, c0:c1]
+
+            if faces.shape[0] > 0:
+                wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0]),
+                          inputs=[cams(self._uvz), faces, W, H, self.near], outputs=[cams(self._keys)], device=dev)
+            wp.launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
+                      inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
+                              int(self.use_bounds)],
+                      outputs=[cams(self._face_id), cams(self._bary), cams(self._depth), cams(self._node_id),
+                               cams(self._mask)],
+                      device=dev)
+
+        if len(self._groups) == 1:  # CUDA: one launch each over all cameras (graph-capturable)
+            draw(0, C)
+        else:  # the CPU device: a group of cameras per core (mocap.hostpool)
+            run_parallel([lambda g=g: draw(*g) for g in self._groups])
         return self
 
     # --- host helpers ----------------------------------------------------------------------

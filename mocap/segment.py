@@ -94,12 +94,12 @@ a window's densities learn what a rough start got wrong.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
+from mocap.hostpool import camera_groups, cpu_threads, run_parallel
 from mocap.kernels import levelset as K
 
 __all__ = ["SegmentConfig", "SegmentError", "SegmentResult", "SegmentState", "Segmenter"]
@@ -677,12 +677,11 @@ class Segmenter:
         self.config = config if config is not None else SegmentConfig()
         self.device = wp.get_device(device)
         if threads is None:
-            threads = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            threads = cpu_threads()
         if int(threads) < 1:
             raise SegmentError(f"threads = {threads}; give at least 1")
         self.threads = int(threads)
         self._states: dict[tuple, SegmentState] = {}
-        self._pool = None  # host threads of the camera groups on the CPU device (_run_all)
 
     def bind(self, cameras: int, height: int, width: int, *, channels: int = 3) -> SegmentState:
         """Preallocated device state for C cameras of H x W pixels, ``channels`` 3 (RGB) or 1."""
@@ -794,20 +793,10 @@ class Segmenter:
         CUDA (the device runs all cameras' pixels in one launch); on the CPU device, where a
         Warp launch runs on one core, one per core (``threads``, at most one per camera), each
         group's launches in its own host thread (a launch releases the interpreter lock)."""
-        n = max(1, min(int(self.threads), int(cameras))) if self.device.is_cpu else 1
-        bounds = np.linspace(0, cameras, n + 1).round().astype(int)
-        return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+        return camera_groups(self.device, cameras, self.threads)
 
     def _run_all(self, states, n: int, record_energy: bool):
-        if len(states) == 1:
-            states[0].run(n, record_energy=record_energy)
-            return
-        if self._pool is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._pool = ThreadPoolExecutor(max_workers=len(states), thread_name_prefix="mocap-segment")
-        for f in [self._pool.submit(st.run, n, record_energy=record_energy) for st in states]:
-            f.result()
+        run_parallel([lambda st=st: st.run(n, record_energy=record_energy) for st in states])
 
     @staticmethod
     def _as_mask(mask, shape, name) -> np.ndarray:

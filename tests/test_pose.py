@@ -9,7 +9,7 @@ import warp as wp
 from mocap import geometry
 from mocap.kernels import constraints as kc
 from mocap.model import apply_update, load_model, pose
-from mocap.pose import chain_rows_numpy, solve_damped_numpy, update_root_numpy
+from mocap.pose import _balanced_rows, chain_rows_numpy, solve_damped_numpy, update_root_numpy
 
 # finite differences of float64 residuals: relative 1e-3 is the bound
 _FD_REL = 1e-3
@@ -193,9 +193,14 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     np.testing.assert_allclose(Hd[:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
     # the row-walking variant of the CPU backend gives the same sums
     Hs = wp.zeros((1, n_dofs, n_dofs + 1), dtype=wp.float32, device=device)
-    wp.launch(kc.normal_equations_sparse, dim=1, inputs=[A, rhs], outputs=[Hs], device=device)
+    wp.launch(kc.normal_equations_sparse, dim=1, inputs=[A, rhs], outputs=[Hs, 0, n_dofs], device=device)
     np.testing.assert_allclose(Hs.numpy()[0][:, :n_dofs][iu], Href[iu], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(Hs.numpy()[0][:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
+    # ... and launched over disjoint row ranges of H (the CPU's host threads), bit for bit
+    Hp = wp.zeros_like(Hs)
+    for i0, i1 in _balanced_rows(n_dofs, 3):
+        wp.launch(kc.normal_equations_sparse, dim=1, inputs=[A, rhs], outputs=[Hp, i0, i1], device=device)
+    np.testing.assert_array_equal(Hp.numpy(), Hs.numpy())
     th32 = theta.astype(np.float32)[None]
     prior = (th32 + 0.01).astype(np.float32)
     pw = np.full(model.n_joints, 1e-3, np.float32)

@@ -232,3 +232,24 @@ def test_bad_inputs_raise(device):
         nb.rasterize(np.zeros((5, 3), np.float32), np.zeros((1, 3), np.int32))
     with pytest.raises(RenderError, match="faces"):
         nb.rasterize(np.zeros((2, 5, 3), np.float32), np.zeros((4,), np.int32))
+
+
+def test_camera_groups_on_host_threads_equal_one_launch(rng, monkeypatch):
+    """On the CPU device the cameras are drawn in groups on host threads, on views of the
+    buffers sliced along the camera axis: bit for bit what one launch over all gives."""
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=3)
+    shifts = rng.uniform(-0.2, 0.2, size=(2, 3))
+    verts = (V[None] + shifts[:, None]).astype(np.float32)
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("MOCAP_THREADS", threads)
+        nb = NodeBuffer(cams, batch=2, device="cpu")
+        assert len(nb._groups) == int(threads)
+        for _ in range(2):  # the second call empties the keys of the first (use_bounds)
+            a = nb.rasterize(verts[::-1].copy(), F).rasterize(verts, F).to_numpy()
+        out[threads] = (a, nb.mask().copy())
+    (a1, m1), (a3, m3) = out["1"], out["3"]
+    for name in ("face_id", "bary", "depth", "node_id"):
+        assert np.array_equal(getattr(a1, name), getattr(a3, name)), name
+    assert np.array_equal(m1, m3) and m1.any()

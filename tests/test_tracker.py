@@ -180,6 +180,29 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
         assert np.abs(out[0] - out[1]).max() <= 5e-3
 
 
+def test_camera_groups_on_host_threads_give_the_same_icp(seq_dir, monkeypatch):
+    """On the CPU device the render, the pair search and the normal equations run in groups
+    (of cameras, of the rows of H) on host threads: the same ICP, bit for bit."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    cfg = TrackerConfig(iterations=10, tol=0.0, sampling=False)
+    masks = seq.masks(1)
+    out = []
+    for threads in ("1", "3"):
+        monkeypatch.setenv("MOCAP_THREADS", threads)
+        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+        assert len(tr.nb._groups) == min(int(threads), len(seq.cameras))
+        assert len(tr.solver._h_rows) == int(threads)
+        M0, th0 = tr.initial_pose(seq, None, 0)
+        tr._upload_pose(M0, th0)
+        tr.theta_prior.assign(tr.theta)
+        tr.M_R_prior.assign(tr.M_R)
+        tr.M_t_prior.assign(tr.M_t)
+        assert tr._icp(masks, cfg.iterations) == cfg.iterations
+        out.append(np.concatenate([a.ravel() for a in tr._download_pose()]))
+    assert np.array_equal(out[0], out[1])
+
+
 @pytest.mark.parametrize("margin", [0.03, -0.12])
 def test_partial_model_clipping_on_the_device_equals_numpy(seq_dir, device, margin):
     """upper_torso on a whole-body render: the legs' contour goes, the rest stays, and the

@@ -1,0 +1,92 @@
+"""Camera groups on host threads, for the Warp CPU device.
+
+A Warp CPU launch runs its whole grid on one core and releases the interpreter lock while
+it runs (Warp >= 1.3 keeps the thread index off static storage, so one kernel may run in
+several host threads at once). Kernels whose cameras are independent of each other (each
+camera's threads read and write only that camera's slices, atomics included) can therefore
+be launched once per group of cameras, on array views sliced along the camera axis, one
+group per core: the same results, bit for bit, in a fraction of the time.
+
+On CUDA there is one group (the device runs every camera's threads in one launch, and a
+frame's launches are captured in a graph); the callers keep their single launch there.
+
+``camera_groups(device, cameras, threads=None)`` gives the ranges; ``run_parallel(fns)``
+runs callables side by side (the first on the calling thread) and re-raises the first error.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+__all__ = ["cpu_threads", "camera_groups", "run_parallel"]
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def cpu_threads() -> int:
+    """Host threads for the CPU device's camera groups: ``MOCAP_THREADS`` when set (e.g. 1
+    for each of several tracking processes run side by side), else the cores this process
+    may use (its affinity where the system tells it)."""
+    env = os.environ.get("MOCAP_THREADS", "").strip()
+    if env:
+        try:
+            n = int(env)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ValueError(f"MOCAP_THREADS={env!r}: give a whole number of threads >= 1 (or unset it to use "
+                             "every core this process may run on)")
+        return n
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def camera_groups(device, cameras: int, threads: int | None = None) -> list[tuple[int, int]]:
+    """Camera ranges ``[(c0, c1), ...]`` covering ``0..cameras``: one range on CUDA; on the
+    CPU device one per thread (``threads``, default :func:`cpu_threads`), at most one per
+    camera, of near-equal sizes."""
+    cameras = int(cameras)
+    if cameras < 1:
+        return []
+    n = 1
+    if getattr(device, "is_cpu", False):
+        n = max(1, min(int(threads) if threads is not None else cpu_threads(), cameras))
+    bounds = [round(i * cameras / n) for i in range(n + 1)]
+    return [(bounds[i], bounds[i + 1]) for i in range(n)]
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < workers:
+            old, _POOL = _POOL, ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mocap-cameras")
+            if old is not None:
+                old.shutdown(wait=False)
+        return _POOL
+
+
+def run_parallel(fns) -> None:
+    """Call every function of ``fns`` (no arguments), the first on this thread and the rest
+    on the shared pool, and wait for all; the first exception is raised after all ended."""
+    fns = list(fns)
+    if len(fns) <= 1:
+        for f in fns:
+            f()
+        return
+    futures = [_pool(len(fns) - 1).submit(f) for f in fns[1:]]
+    error = None
+    try:
+        fns[0]()
+    except BaseException as e:  # noqa: BLE001  (re-raised below, after the others ended)
+        error = e
+    for fut in futures:
+        try:
+            fut.result()
+        except BaseException as e:  # noqa: BLE001
+            error = error or e
+    if error is not None:
+        raise error
