@@ -330,6 +330,31 @@ def hist_blur(
 
 
 @wp.kernel
+def hist_blur_lines(
+    hist_in: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+    weights: wp.array1d(dtype=wp.float32),  # (2 * radius + 1,) Gaussian taps
+    radius: int,
+    bins: int,
+    stride: int,
+    # outputs
+    hist_out: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
+):
+    """:func:`hist_blur` with one thread per (camera, region, line of ``bins`` bins along
+    the blurred axis), for the CPU backend, where a thread costs tens of nanoseconds and
+    the per-bin kernel's 2 x 32768 threads a camera cost more than their taps. The same
+    sums in the same order: bit for bit the per-bin kernel's result."""
+    cam, region, line = wp.tid()
+    b0 = (line // stride) * (stride * bins) + line % stride
+    for coord in range(bins):
+        acc = float(0.0)
+        for k in range(-radius, radius + 1):
+            c = coord + k
+            if c >= 0 and c < bins:
+                acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
+        hist_out[cam, region, b0 + coord * stride] = acc
+
+
+@wp.kernel
 def hist_total(
     hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
     chunk: int,  # bins summed per thread

@@ -582,8 +582,12 @@ class SegmentState:
         if self._taps is not None:
             radius = (self._taps.shape[0] - 1) // 2
             for bins, stride in self._blur_axes:
-                wp.launch(K.hist_blur, dim=(C, 2, nb), inputs=[h_cur, self._taps, radius, bins, stride],
-                          outputs=[h_other], device=self.device)
+                if self.device.is_cpu:  # a line of bins per thread (the same sums)
+                    wp.launch(K.hist_blur_lines, dim=(C, 2, nb // bins),
+                              inputs=[h_cur, self._taps, radius, bins, stride], outputs=[h_other], device=self.device)
+                else:
+                    wp.launch(K.hist_blur, dim=(C, 2, nb), inputs=[h_cur, self._taps, radius, bins, stride],
+                              outputs=[h_other], device=self.device)
                 h_cur, h_other = h_other, h_cur
         self._total.zero_()
         chunk = 256

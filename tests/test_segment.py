@@ -473,6 +473,19 @@ def test_histograms_match_numpy(device, rng, colour):
     np.testing.assert_allclose(state.log_p.numpy()[1, 0], -math.log(state.n_bins), rtol=_HIST_RTOL)
 
 
+def test_blur_by_lines_equals_the_blur_by_bins(device, rng):
+    """The CPU's blur pass (a line of bins per thread) gives the per-bin kernel's sums."""
+    b, C = 8, 2
+    hist = wp.array(rng.random((C, 2, b ** 3)).astype(np.float32), device=device)
+    taps = wp.array(np.array([0.1, 0.2, 0.4, 0.2, 0.1], np.float32), device=device)
+    for stride in (b * b, b, 1):
+        out = [wp.zeros_like(hist), wp.zeros_like(hist)]
+        wp.launch(K.hist_blur, dim=(C, 2, b ** 3), inputs=[hist, taps, 2, b, stride], outputs=[out[0]], device=device)
+        wp.launch(K.hist_blur_lines, dim=(C, 2, b * b), inputs=[hist, taps, 2, b, stride], outputs=[out[1]],
+                  device=device)
+        assert np.array_equal(out[0].numpy(), out[1].numpy()), stride
+
+
 @pytest.mark.parametrize("colour", [True, False])
 def test_local_statistics_match_numpy(device, rng, colour):
     # 4 px blocks that do not divide 21 x 26, a window of 3 x 3 blocks, weights ramped over
