@@ -178,6 +178,7 @@ class ChainSolver:
         # the CPU device: the pair search (one thread per pair) of a group of cameras per core
         self._groups = camera_groups(dev, C)
         self._h_rows = _balanced_rows(n, len(camera_groups(dev, n)))  # ... and of the normal equations
+        self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
 
     def set_silhouettes(self, img_mask, cut=None):
         """The image silhouettes (B, C, H, W) uint8 the rim -> image rule reads (a device
@@ -212,12 +213,25 @@ class ChainSolver:
         wp.launch(kk.pair_thresholds, dim=(B, C),
                   inputs=[self.hist, float(o.k_median), float(o.floor_px if floor_px is None else floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
-        wp.launch(kc.chain_rows, dim=(B, C, NI + NR),
-                  inputs=[self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold,
-                          cam_weight, rim_point, rim_uv, face_id, bary, self.faces, self.face_open,
-                          self.rest_vertices, self.segment_joint, R_post, t_post, self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t,
-                          wp.vec3(*pivot_rest), vertices, float(o.tangent_weight)],
-                  outputs=[self.A, self.rhs, self.n_used], device=dev)
+        shared = [self.faces, self.face_open, self.rest_vertices, self.segment_joint, R_post, t_post,
+                  self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t, wp.vec3(*pivot_rest),
+                  vertices, float(o.tangent_weight)]
+        per_camera = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold, cam_weight, rim_point,
+                      rim_uv, face_id, bary]
+        if len(self._groups) == 1:
+            wp.launch(kc.chain_rows, dim=(B, C, NI + NR), inputs=per_camera + shared,
+                      outputs=[self.A, self.rhs, self.n_used], device=dev)
+        else:
+            # a camera's rows are its own block of A and rhs; the count of used pairs, one
+            # atomic per problem shared by the cameras, goes to a counter per group, summed
+            NP = NI + NR
+            counts = self._used_per_group
+            counts.zero_()
+            run_parallel([lambda g=g, c0=c0, c1=c1: wp.launch(
+                kc.chain_rows, dim=(B, c1 - c0, NP), inputs=[a[:, c0:c1] for a in per_camera] + shared,
+                outputs=[self.A[:, 3 * c0 * NP:3 * c1 * NP], self.rhs[:, 3 * c0 * NP:3 * c1 * NP], counts[g]],
+                device=dev) for g, (c0, c1) in enumerate(self._groups)])
+            self.n_used.numpy()[:] = counts.numpy().sum(axis=0)  # host views of the CPU's memory
         if dev.is_cpu:
             # threads run one after another on the CPU: walk the rows once, skipping zeros;
             # disjoint row ranges of H side by side on the cores (the same sums, bit for bit)
