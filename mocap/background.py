@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 import warp as wp
 
+from mocap.hostpool import camera_groups, run_parallel
 from mocap.kernels import levelset as K
 
 __all__ = ["BackgroundModel", "BackgroundError"]
@@ -100,6 +101,26 @@ class BackgroundModel:
         # (C,) bool: the camera has learnt images of the empty scene (add_empty); a model learnt
         # only from the tracked frames may hold a subject who stood still
         self.empty_scene = np.zeros(C, bool)
+        self._groups = camera_groups(dev, C)  # one on CUDA, one per core on the CPU
+
+    def _launch(self, kernel, inputs, outputs) -> None:
+        """One thread per (camera, row, column) of ``kernel``, whose every array argument
+        leads with the camera axis and whose cameras are independent: one launch on CUDA,
+        a group of cameras per core on the CPU device (views sliced along that axis, the
+        same results bit for bit; :mod:`mocap.hostpool`)."""
+        C, H, W = self.shape
+        if len(self._groups) == 1:
+            wp.launch(kernel, dim=self.shape, inputs=inputs, outputs=outputs, device=self.device)
+            return
+
+        def group(c0, c1):
+            def cams(a):
+                return a[c0:c1] if isinstance(a, wp.array) else a
+
+            wp.launch(kernel, dim=(c1 - c0, H, W), inputs=[cams(a) for a in inputs],
+                      outputs=[cams(a) for a in outputs], device=self.device)
+
+        run_parallel([lambda g=g: group(*g) for g in self._groups])
 
     # -- inputs --------------------------------------------------------------------------
     def _upload(self, images) -> wp.array:
@@ -162,13 +183,11 @@ class BackgroundModel:
         dev = self.device
         # camera noise from the residuals of the pixels learnt before this frame
         self._sums.zero_()
-        wp.launch(K.background_stats, dim=self.shape,
-                  inputs=[img, self.mean, self.count, self._free, self.sigma_device, self.min_count],
-                  outputs=[self._sums], device=dev)
+        self._launch(K.background_stats, [img, self.mean, self.count, self._free, self.sigma_device, self.min_count],
+                     [self._sums])
         wp.launch(K.background_sigma, dim=C, inputs=[self._sums, self.min_sigma, 500.0],
                   outputs=[self.sigma_device], device=dev)
-        wp.launch(K.background_update, dim=self.shape, inputs=[img, self._free, self.max_count],
-                  outputs=[self.mean, self.count], device=dev)
+        self._launch(K.background_update, [img, self._free, self.max_count], [self.mean, self.count])
         self._updates += 1
 
     def grown(self, person) -> np.ndarray:
@@ -194,10 +213,9 @@ class BackgroundModel:
         img = self._upload(images)
         if self._fg is None:
             self._fg = wp.zeros(self.shape, dtype=wp.uint8, device=self.device)
-        wp.launch(K.background_foreground, dim=self.shape,
-                  inputs=[img, self.mean, self.count, self.sigma_device, self.min_count, float(k), float(min_diff),
-                          float(shadow[0]), float(shadow[1]), float(shadow_chroma)],
-                  outputs=[self._fg], device=self.device)
+        self._launch(K.background_foreground,
+                     [img, self.mean, self.count, self.sigma_device, self.min_count, float(k), float(min_diff),
+                      float(shadow[0]), float(shadow[1]), float(shadow_chroma)], [self._fg])
         return self._fg.numpy() != 0
 
     def foreground_reference(self, images, *, k: float = 4.0, min_diff: float = 25.0,
@@ -235,8 +253,7 @@ class BackgroundModel:
             return None
         img = self._upload(images)
         log_bin = self.channels * math.log(256.0 / float(bins))
-        wp.launch(K.background_terms, dim=self.shape,
-                  inputs=[img, self.mean, self.count, self.sigma_device, self.min_count, math.log(self.weight),
-                          math.log(1.0 - self.weight), log_bin],
-                  outputs=[self._terms], device=self.device)
+        self._launch(K.background_terms,
+                     [img, self.mean, self.count, self.sigma_device, self.min_count, math.log(self.weight),
+                      math.log(1.0 - self.weight), log_bin], [self._terms])
         return self._terms

@@ -248,3 +248,24 @@ def test_grey_images_and_bad_inputs(rng):
         BackgroundModel(C, H, W, weight=1.0)
     with pytest.raises(SegmentError, match="background model"):
         Segmenter(device="cpu").segment(image(), truth, background=BackgroundModel(C, H, W + 1))
+
+
+def test_camera_groups_on_host_threads_equal_one_launch(rng, monkeypatch):
+    """On the CPU device the per-pixel kernels run a group of cameras per host thread (views
+    sliced along the camera axis): the same model, terms and foreground bit for bit."""
+    C, H, W = 3, 40, 52
+    truth, image = _camouflage_scene(rng, C, H, W)
+    frames = [image() for _ in range(5)]
+    frames[-1][:, 10:20, 10:20] = (250, 20, 240)  # something clearly not the background
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("MOCAP_THREADS", threads)
+        model = BackgroundModel(C, H, W, 3, margin_px=3, min_count=2, max_count=3, device="cpu")
+        assert len(model._groups) == int(threads)
+        for i, f in enumerate(frames[:-1]):
+            model.update(f, None if i == 0 else np.roll(truth, 3 * i, axis=2))
+        out[threads] = (model.mean.numpy().copy(), model.count.numpy().copy(), model.sigma.copy(),
+                        model.terms(frames[-1], 16).numpy().copy(), model.foreground(frames[-1]))
+    for a, b in zip(out["1"], out["3"]):
+        assert np.array_equal(a, b)
+    assert out["3"][4].any()
