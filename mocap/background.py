@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import warp as wp
 
-from mocap.hostpool import camera_groups, run_parallel
+from mocap.hostpool import camera_groups, run_parallel, view
 from mocap.kernels import levelset as K
 
 __all__ = ["BackgroundModel", "BackgroundError"]
@@ -115,7 +115,7 @@ class BackgroundModel:
 
         def group(c0, c1):
             def cams(a):
-                return a[c0:c1] if isinstance(a, wp.array) else a
+                return view(a, c0, c1) if isinstance(a, wp.array) else a
 
             wp.launch(kernel, dim=(c1 - c0, H, W), inputs=[cams(a) for a in inputs],
                       outputs=[cams(a) for a in outputs], device=self.device)

@@ -20,10 +20,13 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["cpu_threads", "camera_groups", "run_parallel"]
+__all__ = ["cpu_threads", "camera_groups", "run_parallel", "view"]
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
+_VIEWS: dict = {}  # (id, start, stop, axis) -> (array, view); see view()
+_VIEWS_MAX = 256
+_VIEWS_LOCK = threading.Lock()
 
 
 def cpu_threads() -> int:
@@ -90,3 +93,21 @@ def run_parallel(fns) -> None:
             error = error or e
     if error is not None:
         raise error
+
+
+def view(a, start: int, stop: int, axis: int = 0):
+    """``a[start:stop]`` along ``axis`` (0 or 1) of a Warp array, kept for the next call with
+    the same array: making a view costs ~40 us in Python, and the ICP slices the same
+    buffers every iteration. At most ``_VIEWS_MAX`` are kept (the oldest dropped first); each
+    keeps its array alive, so an id is never reused while its entry lives."""
+    key = (id(a), int(start), int(stop), int(axis))
+    with _VIEWS_LOCK:
+        hit = _VIEWS.get(key)
+        if hit is not None and hit[0] is a:
+            return hit[1]
+    v = a[start:stop] if axis == 0 else a[:, start:stop]
+    with _VIEWS_LOCK:
+        if len(_VIEWS) >= _VIEWS_MAX:
+            del _VIEWS[next(iter(_VIEWS))]
+        _VIEWS[key] = (a, v)
+    return v

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .hostpool import camera_groups, run_parallel
+from .hostpool import camera_groups, run_parallel, view
 from .kernels import constraints as kc
 from .kernels import correspond as kk
 
@@ -179,6 +179,7 @@ class ChainSolver:
         self._groups = camera_groups(dev, C)
         self._h_rows = _balanced_rows(n, len(camera_groups(dev, n)))  # ... and of the normal equations
         self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
+        self._used_rows = [self._used_per_group[g] for g in range(len(self._groups))]  # (B,) views
 
     def set_silhouettes(self, img_mask, cut=None):
         """The image silhouettes (B, C, H, W) uint8 the rim -> image rule reads (a device
@@ -228,8 +229,9 @@ class ChainSolver:
             counts = self._used_per_group
             counts.zero_()
             run_parallel([lambda g=g, c0=c0, c1=c1: wp.launch(
-                kc.chain_rows, dim=(B, c1 - c0, NP), inputs=[a[:, c0:c1] for a in per_camera] + shared,
-                outputs=[self.A[:, 3 * c0 * NP:3 * c1 * NP], self.rhs[:, 3 * c0 * NP:3 * c1 * NP], counts[g]],
+                kc.chain_rows, dim=(B, c1 - c0, NP), inputs=[view(a, c0, c1, axis=1) for a in per_camera] + shared,
+                outputs=[view(self.A, 3 * c0 * NP, 3 * c1 * NP, axis=1), view(self.rhs, 3 * c0 * NP, 3 * c1 * NP, axis=1),
+                         self._used_rows[g]],
                 device=dev) for g, (c0, c1) in enumerate(self._groups)])
             self.n_used.numpy()[:] = counts.numpy().sum(axis=0)  # host views of the CPU's memory
         if dev.is_cpu:
@@ -266,14 +268,17 @@ class ChainSolver:
             def group(c0, c1):
                 # a camera's pair threads read and write only its own slices (its histogram
                 # included): groups of cameras run side by side on the CPU (mocap.hostpool)
+                def cv(a):
+                    return view(a, c0, c1, axis=1)
+
                 r = kk.RimRule()
-                r.uv, r.mask, r.unmodelled = rule.uv[:, c0:c1], rule.mask[:, c0:c1], rule.unmodelled[:, c0:c1]
+                r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
                 r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
                 wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
-                          inputs=[self.img_n[:, c0:c1], self.img_m[:, c0:c1], img_count[:, c0:c1],
-                                  rim_point[:, c0:c1], rim_count[:, c0:c1], cams["R"][c0:c1], cams["t"][c0:c1],
-                                  cams["focal"][c0:c1], int(o.two_sided), r],
-                          outputs=[a[:, c0:c1] for a in outs], device=dev)
+                          inputs=[cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count),
+                                  view(cams["R"], c0, c1), view(cams["t"], c0, c1), view(cams["focal"], c0, c1),
+                                  int(o.two_sided), r],
+                          outputs=[cv(a) for a in outs], device=dev)
 
             run_parallel([lambda g=g: group(*g) for g in self._groups])
             return

@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from .camera import Camera, device_cameras
-from .hostpool import camera_groups, run_parallel
+from .hostpool import camera_groups, run_parallel, view
 
 __all__ = [
     "RenderError",
@@ -254,7 +254,7 @@ class NodeBuffer:
             # every buffer sliced along the camera axis: a camera's threads touch only its own
             # pixels (the atomic minimum included), so groups of cameras may run side by side
             def cams(a):
-                return a if (c0, c1) == (0, C) else a[:, c0:c1]
+                return a if (c0, c1) == (0, C) else view(a, c0, c1, axis=1)
 
             if faces.shape[0] > 0:
                 wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0]),
