@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import warp as wp
 
-from mocap.hostpool import camera_groups, run_parallel, view
+from mocap.hostpool import ViewCache, camera_groups, run_parallel
 from mocap.kernels import levelset as K
 
 __all__ = ["BackgroundModel", "BackgroundError"]
@@ -102,6 +102,7 @@ class BackgroundModel:
         # only from the tracked frames may hold a subject who stood still
         self.empty_scene = np.zeros(C, bool)
         self._groups = camera_groups(dev, C)  # one on CUDA, one per core on the CPU
+        self._slices = ViewCache()  # the groups' sliced views, made once
 
     def _launch(self, kernel, inputs, outputs) -> None:
         """One thread per (camera, row, column) of ``kernel``, whose every array argument
@@ -115,7 +116,7 @@ class BackgroundModel:
 
         def group(c0, c1):
             def cams(a):
-                return view(a, c0, c1) if isinstance(a, wp.array) else a
+                return self._slices(a, c0, c1) if isinstance(a, wp.array) else a
 
             wp.launch(kernel, dim=(c1 - c0, H, W), inputs=[cams(a) for a in inputs],
                       outputs=[cams(a) for a in outputs], device=self.device)

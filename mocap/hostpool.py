@@ -20,13 +20,10 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["cpu_threads", "camera_groups", "run_parallel", "view"]
+__all__ = ["cpu_threads", "camera_groups", "run_parallel", "ViewCache"]
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
-_VIEWS: dict = {}  # (id, start, stop, axis) -> (array, view); see view()
-_VIEWS_MAX = 256
-_VIEWS_LOCK = threading.Lock()
 
 
 def cpu_threads() -> int:
@@ -95,19 +92,28 @@ def run_parallel(fns) -> None:
         raise error
 
 
-def view(a, start: int, stop: int, axis: int = 0):
-    """``a[start:stop]`` along ``axis`` (0 or 1) of a Warp array, kept for the next call with
-    the same array: making a view costs ~40 us in Python, and the ICP slices the same
-    buffers every iteration. At most ``_VIEWS_MAX`` are kept (the oldest dropped first); each
-    keeps its array alive, so an id is never reused while its entry lives."""
-    key = (id(a), int(start), int(stop), int(axis))
-    with _VIEWS_LOCK:
-        hit = _VIEWS.get(key)
+class ViewCache:
+    """``cache(a, start, stop, axis=0)``: ``a[start:stop]`` along ``axis`` (0 or 1) of a Warp
+    array, kept for the next call with the same array. Making a view costs ~40 us in
+    Python, and the grouped ICP slices the same buffers every iteration. Each owner (a node
+    buffer, a solver, a background model) keeps its own cache, freed with it; at most
+    ``maxsize`` views, the oldest dropped first (an array made anew for each call only
+    misses); an entry holds its array, so an id is not reused while the entry lives."""
+
+    def __init__(self, maxsize: int = 64):
+        self.maxsize = int(maxsize)
+        self._views: dict = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, a, start: int, stop: int, axis: int = 0):
+        key = (id(a), int(start), int(stop), int(axis))
+        with self._lock:
+            hit = self._views.get(key)
         if hit is not None and hit[0] is a:
             return hit[1]
-    v = a[start:stop] if axis == 0 else a[:, start:stop]
-    with _VIEWS_LOCK:
-        if len(_VIEWS) >= _VIEWS_MAX:
-            del _VIEWS[next(iter(_VIEWS))]
-        _VIEWS[key] = (a, v)
-    return v
+        v = a[start:stop] if axis == 0 else a[:, start:stop]
+        with self._lock:
+            if len(self._views) >= self.maxsize:
+                del self._views[next(iter(self._views))]
+            self._views[key] = (a, v)
+        return v

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .hostpool import camera_groups, run_parallel, view
+from .hostpool import ViewCache, camera_groups, run_parallel
 from .kernels import constraints as kc
 from .kernels import correspond as kk
 
@@ -177,6 +177,7 @@ class ChainSolver:
         self._keys = None  # (B, C, NI + NR) keys of match_partial, made on first use
         # the CPU device: the pair search (one thread per pair) of a group of cameras per core
         self._groups = camera_groups(dev, C)
+        self._slices = ViewCache()  # the groups' sliced views, made once
         self._h_rows = _balanced_rows(n, len(camera_groups(dev, n)))  # ... and of the normal equations
         self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
         self._used_rows = [self._used_per_group[g] for g in range(len(self._groups))]  # (B,) views
@@ -228,11 +229,16 @@ class ChainSolver:
             NP = NI + NR
             counts = self._used_per_group
             counts.zero_()
-            run_parallel([lambda g=g, c0=c0, c1=c1: wp.launch(
-                kc.chain_rows, dim=(B, c1 - c0, NP), inputs=[view(a, c0, c1, axis=1) for a in per_camera] + shared,
-                outputs=[view(self.A, 3 * c0 * NP, 3 * c1 * NP, axis=1), view(self.rhs, 3 * c0 * NP, 3 * c1 * NP, axis=1),
-                         self._used_rows[g]],
-                device=dev) for g, (c0, c1) in enumerate(self._groups)])
+            sl = self._slices
+
+            def group(g, c0, c1):
+                r0, r1 = 3 * c0 * NP, 3 * c1 * NP
+                wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP),
+                          inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
+                          outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
+                          device=dev)
+
+            run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
             self.n_used.numpy()[:] = counts.numpy().sum(axis=0)  # host views of the CPU's memory
         if dev.is_cpu:
             # threads run one after another on the CPU: walk the rows once, skipping zeros;
@@ -268,16 +274,15 @@ class ChainSolver:
             def group(c0, c1):
                 # a camera's pair threads read and write only its own slices (its histogram
                 # included): groups of cameras run side by side on the CPU (mocap.hostpool)
-                def cv(a):
-                    return view(a, c0, c1, axis=1)
+                def cv(a, axis=1):
+                    return self._slices(a, c0, c1, axis=axis)
 
                 r = kk.RimRule()
                 r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
                 r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
                 wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
                           inputs=[cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count),
-                                  view(cams["R"], c0, c1), view(cams["t"], c0, c1), view(cams["focal"], c0, c1),
-                                  int(o.two_sided), r],
+                                  cv(cams["R"], 0), cv(cams["t"], 0), cv(cams["focal"], 0), int(o.two_sided), r],
                           outputs=[cv(a) for a in outs], device=dev)
 
             run_parallel([lambda g=g: group(*g) for g in self._groups])

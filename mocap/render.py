@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from .camera import Camera, device_cameras
-from .hostpool import camera_groups, run_parallel, view
+from .hostpool import ViewCache, camera_groups, run_parallel
 
 __all__ = [
     "RenderError",
@@ -136,6 +136,7 @@ class NodeBuffer:
         self.n_cameras = len(cams)
         dev = self.device
         self._groups = camera_groups(dev, self.n_cameras)  # one on CUDA, one per core on the CPU
+        self._slices = ViewCache()  # the groups' sliced views, made once
         self.device_cameras = device_cameras(cams, dev)
         self.K, self.dist = self.device_cameras["K"], self.device_cameras["dist"]
         self.R, self.t = self.device_cameras["R"], self.device_cameras["t"]
@@ -254,7 +255,7 @@ class NodeBuffer:
             # every buffer sliced along the camera axis: a camera's threads touch only its own
             # pixels (the atomic minimum included), so groups of cameras may run side by side
             def cams(a):
-                return a if (c0, c1) == (0, C) else view(a, c0, c1, axis=1)
+                return a if (c0, c1) == (0, C) else self._slices(a, c0, c1, axis=1)
 
             if faces.shape[0] > 0:
                 wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0]),

@@ -2,10 +2,12 @@
 
 import threading
 
+import numpy as np
+
 import pytest
 import warp as wp
 
-from mocap.hostpool import camera_groups, cpu_threads, run_parallel
+from mocap.hostpool import ViewCache, camera_groups, cpu_threads, run_parallel
 
 
 def test_groups_cover_the_cameras_in_near_equal_ranges(monkeypatch):
@@ -43,3 +45,15 @@ def test_run_parallel_runs_all_and_raises_after_all_ended():
     with pytest.raises(RuntimeError, match="group failed"):
         run_parallel([lambda: ok(0), bad, lambda: ok(2)])
     assert sorted(seen) == [0, 2]
+
+
+def test_view_cache_keeps_each_view_of_the_same_array():
+    a = wp.array(np.arange(24, dtype=np.float32).reshape(2, 3, 4), device="cpu")
+    b = wp.zeros_like(a)
+    cache = ViewCache(maxsize=2)
+    v = cache(a, 1, 3, axis=1)
+    assert cache(a, 1, 3, axis=1) is v  # made once
+    np.testing.assert_array_equal(v.numpy(), a.numpy()[:, 1:3])
+    np.testing.assert_array_equal(cache(a, 1, 2).numpy(), a.numpy()[1:2])
+    assert cache(b, 1, 3, axis=1) is not v  # another array, its own view; the oldest dropped
+    assert cache(a, 1, 3, axis=1) is not v
