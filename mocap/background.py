@@ -110,9 +110,6 @@ class BackgroundModel:
         a group of cameras per core on the CPU device (views sliced along that axis, the
         same results bit for bit; :mod:`mocap.hostpool`)."""
         C, H, W = self.shape
-        if len(self._groups) == 1:
-            wp.launch(kernel, dim=self.shape, inputs=inputs, outputs=outputs, device=self.device)
-            return
 
         def group(c0, c1):
             def cams(a):

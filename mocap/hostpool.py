@@ -98,7 +98,8 @@ class ViewCache:
     Python, and the grouped ICP slices the same buffers every iteration. Each owner (a node
     buffer, a solver, a background model) keeps its own cache, freed with it; at most
     ``maxsize`` views, the oldest dropped first (an array made anew for each call only
-    misses); an entry holds its array, so an id is not reused while the entry lives."""
+    misses); an entry holds its array, so an id is not reused while the entry lives. The
+    whole axis is the array itself, so one code path serves one group and several."""
 
     def __init__(self, maxsize: int = 64):
         self.maxsize = int(maxsize)
@@ -106,6 +107,8 @@ class ViewCache:
         self._lock = threading.Lock()
 
     def __call__(self, a, start: int, stop: int, axis: int = 0):
+        if start == 0 and stop == a.shape[axis]:
+            return a  # the whole axis (one group, as on CUDA): the array itself, no view
         key = (id(a), int(start), int(stop), int(axis))
         with self._lock:
             hit = self._views.get(key)

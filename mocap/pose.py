@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .hostpool import ViewCache, camera_groups, run_parallel
+from .hostpool import ViewCache, camera_groups, cpu_threads, run_parallel
 from .kernels import constraints as kc
 from .kernels import correspond as kk
 
@@ -178,9 +178,11 @@ class ChainSolver:
         # the CPU device: the pair search (one thread per pair) of a group of cameras per core
         self._groups = camera_groups(dev, C)
         self._slices = ViewCache()  # the groups' sliced views, made once
-        self._h_rows = _balanced_rows(n, len(camera_groups(dev, n)))  # ... and of the normal equations
+        self._h_rows = _balanced_rows(n, cpu_threads()) if dev.is_cpu else [(0, n)]  # ... and of H's rows
         self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
-        self._used_rows = [self._used_per_group[g] for g in range(len(self._groups))]  # (B,) views
+        # (B,) counters of chain_rows' used pairs: n_used itself for one group
+        self._used_rows = ([self.n_used] if len(self._groups) == 1
+                           else [self._used_per_group[g] for g in range(len(self._groups))])
 
     def set_silhouettes(self, img_mask, cut=None):
         """The image silhouettes (B, C, H, W) uint8 the rim -> image rule reads (a device
@@ -220,26 +222,23 @@ class ChainSolver:
                   vertices, float(o.tangent_weight)]
         per_camera = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold, cam_weight, rim_point,
                       rim_uv, face_id, bary]
-        if len(self._groups) == 1:
-            wp.launch(kc.chain_rows, dim=(B, C, NI + NR), inputs=per_camera + shared,
-                      outputs=[self.A, self.rhs, self.n_used], device=dev)
-        else:
-            # a camera's rows are its own block of A and rhs; the count of used pairs, one
-            # atomic per problem shared by the cameras, goes to a counter per group, summed
-            NP = NI + NR
-            counts = self._used_per_group
-            counts.zero_()
-            sl = self._slices
+        # a camera's rows are its own block of A and rhs; the count of used pairs, one atomic
+        # per problem shared by the cameras, goes to a counter per group when there are
+        # several (the CPU device), summed on the host; with one (CUDA) straight to n_used
+        NP = NI + NR
+        sl = self._slices
+        if len(self._groups) > 1:
+            self._used_per_group.zero_()
 
-            def group(g, c0, c1):
-                r0, r1 = 3 * c0 * NP, 3 * c1 * NP
-                wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP),
-                          inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
-                          outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
-                          device=dev)
+        def group(g, c0, c1):
+            r0, r1 = 3 * c0 * NP, 3 * c1 * NP
+            wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP), inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
+                      outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
+                      device=dev)
 
-            run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
-            self.n_used.numpy()[:] = counts.numpy().sum(axis=0)  # host views of the CPU's memory
+        run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
+        if len(self._groups) > 1:
+            self.n_used.numpy()[:] = self._used_per_group.numpy().sum(axis=0)  # host views of the CPU's memory
         if dev.is_cpu:
             # threads run one after another on the CPU: walk the rows once, skipping zeros;
             # disjoint row ranges of H side by side on the cores (the same sums, bit for bit)
@@ -265,21 +264,17 @@ class ChainSolver:
         rule.uv, rule.M_R, rule.M_t = rim_uv, M_R, M_t
         outs = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist]
         if not self.match_chunk:
-            if len(self._groups) == 1:
-                wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
-                          inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, cams["R"], cams["t"],
-                                  cams["focal"], int(o.two_sided), rule], outputs=outs, device=dev)
-                return
-
             def group(c0, c1):
                 # a camera's pair threads read and write only its own slices (its histogram
                 # included): groups of cameras run side by side on the CPU (mocap.hostpool)
                 def cv(a, axis=1):
                     return self._slices(a, c0, c1, axis=axis)
 
-                r = kk.RimRule()
-                r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
-                r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
+                r = rule
+                if len(self._groups) > 1:  # the rule's per-camera arrays, sliced alike
+                    r = kk.RimRule()
+                    r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
+                    r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
                 wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
                           inputs=[cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count),
                                   cv(cams["R"], 0), cv(cams["t"], 0), cv(cams["focal"], 0), int(o.two_sided), r],

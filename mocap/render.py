@@ -255,7 +255,7 @@ class NodeBuffer:
             # every buffer sliced along the camera axis: a camera's threads touch only its own
             # pixels (the atomic minimum included), so groups of cameras may run side by side
             def cams(a):
-                return a if (c0, c1) == (0, C) else self._slices(a, c0, c1, axis=1)
+                return self._slices(a, c0, c1, axis=1)
 
             if faces.shape[0] > 0:
                 wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0]),
@@ -267,10 +267,9 @@ class NodeBuffer:
                                cams(self._mask)],
                       device=dev)
 
-        if len(self._groups) == 1:  # CUDA: one launch each over all cameras (graph-capturable)
-            draw(0, C)
-        else:  # the CPU device: a group of cameras per core (mocap.hostpool)
-            run_parallel([lambda g=g: draw(*g) for g in self._groups])
+        # CUDA: one group, one launch each over all cameras (graph-capturable); the CPU
+        # device: a group of cameras per core (mocap.hostpool)
+        run_parallel([lambda g=g: draw(*g) for g in self._groups])
         return self
 
     # --- host helpers ----------------------------------------------------------------------
