@@ -349,9 +349,13 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
     - ``device copy``: ``wp.copy`` of a 256 MiB array (read + write counted);
     - ``level-set step``: one ``evolve_step`` over 4 x 656 x 490, with and without the
       narrow band. Bytes counted per pixel: inside the band 4 (Phi, its stencil neighbours
-      come from cache) + 4 (bin) + 8 (log p1, log p2) + 4 (prior) + 4 (write) = 24; outside
-      4 + 4 = 8. On CUDA the inputs rotate over enough copies to exceed ``rotate_mb`` MB, so
-      the L2 cache cannot hold them between launches;
+      come from cache) + 4 (the data force) + 4 (write) = 12; outside 4 + 4 = 8. On CUDA the
+      inputs rotate over enough copies to exceed ``rotate_mb`` MB, so the L2 cache cannot
+      hold them between launches;
+    - ``level-set data force``: one ``force_map`` (made once per re-estimation of the
+      densities, then read by every step), over the pixels within the band or inside. Bytes
+      counted: 4 (Phi) per pixel, and at a mapped pixel 4 (bin) + 4 (prior) + 4 (write),
+      and 12 (colour) with the local statistics;
     - ``signed distance``: one re-initialisation by jump flooding and (CPU) by the host EDT.
     """
     import sys
@@ -387,31 +391,50 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
         band = cfg.band
         inside = float(np.mean(np.abs(phi) <= band)) if band > 0 else 1.0
         local_on = state.local.weight > 0.0
-        # phi, bin, prior, out (float32/int32) and with the local statistics the colour (vec3)
-        per_set = (16 + (12 if local_on else 0)) * C * H * W
+        # the force map's inputs: phi, bin, prior, force (float32/int32) and with the local
+        # statistics the colour (vec3); the step's: phi, force, out
+        per_set = (16 + (12 if local_on else 0) + 4) * C * H * W
         n_sets = max(1, int(math.ceil(rotate_mb * 1e6 / per_set))) if cuda else 1
+        run_len = 1 if cuda else 32
+        dim = (C, H, (W + run_len - 1) // run_len)
+        level = -band if band > 0 else -3.0e38
         sets = []
         for _ in range(n_sets):
             local = K.LocalStats()
             local.colour = wp.clone(state.colour)
             local.mean, local.inv, local.norm = state.local.mean, state.local.inv, state.local.norm
             local.block, local.weight = state.local.block, state.local.weight
+            local.log_bin, local.background = state.local.log_bin, state.local.background
             sets.append((wp.clone(state.phi), wp.clone(state.bin_index), wp.clone(state.prior_phi),
-                         wp.zeros_like(state.phi), local))
-        run_len = 1 if cuda else 32
+                         wp.zeros_like(state.phi), wp.zeros_like(state.phi), local))
+        k = [0]
+
+        def force_map():
+            p, bi, pr, force, _, local = sets[k[0] % n_sets]
+            k[0] += 1
+            wp.launch(K.force_map, dim=dim,
+                      inputs=[bi, state.log_p, pr, state.bg, 0, local, cfg.clip, cfg.shape_lambda, p, level,
+                              int(cfg.hole_radius), run_len], outputs=[force], device=d)
+
+        t = time_call(force_map, device=d, repeats=50 if cuda else 10)
+        mapped = float(np.mean(phi >= level))  # (the runs' windows map a few pixels more)
+        nbytes = C * H * W * (4 + mapped * (12 + (12 if local_on else 0)))
+        gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
+        rows.append(dict(case="level-set data force (once per re-estimation)", impl="warp force_map", device=d,
+                         size=dict(cameras=C, width=W, height=H, mapped_fraction=mapped, rotating_sets=n_sets,
+                                   scene=scene),
+                         bytes=nbytes, gb_per_s=gbs, fraction_of_copy=gbs / copy_gbs, **t))
         for label, bnd, frac in (("full image", 0.0, 1.0), (f"narrow band {band:.0f} px", band, inside)):
-            k = [0]
+            k[0] = 0
 
             def step(bnd=bnd):
-                p, bi, pr, out, local = sets[k[0] % n_sets]
+                p, _, _, force, out, _ = sets[k[0] % n_sets]
                 k[0] += 1
-                wp.launch(K.evolve_step, dim=(C, H, (W + run_len - 1) // run_len),
-                          inputs=[p, bi, state.log_p, pr, state.bg, 0, local, cfg.dt, cfg.nu, cfg.eps, cfg.clip,
-                                  cfg.shape_lambda, bnd, run_len], outputs=[out], device=d)
+                wp.launch(K.evolve_step, dim=dim, inputs=[p, force, cfg.dt, cfg.nu, cfg.eps, bnd, run_len],
+                          outputs=[out], device=d)
 
             t = time_call(step, device=d, repeats=50 if cuda else 10)
-            # the local statistics' blocks (a few kB per camera) stay in the cache
-            nbytes = C * H * W * ((24 + (12 if local_on else 0)) * frac + 8 * (1 - frac))
+            nbytes = C * H * W * (12 * frac + 8 * (1 - frac))
             gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
             rows.append(dict(case=f"level-set step ({label})", impl="warp evolve_step", device=d,
                              size=dict(cameras=C, width=W, height=H, band_fraction=frac, rotating_sets=n_sets,

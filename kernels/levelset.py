@@ -668,17 +668,10 @@ def region_force(
 @wp.kernel
 def evolve_step(
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
-    bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
-    log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
-    prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W) signed distance of the prior mask
-    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W) per-pixel background model terms (see log_p2)
-    use_bg: int,  # 1: p2 mixes in the per-pixel background model
-    local: LocalStats,  # local region statistics (weight 0: none)
+    force: wp.array3d(dtype=wp.float32),  # (C, H, W) the data part of the force, from force_map
     dt: float,  # time step
     nu: float,  # curvature weight of (4.19)
     eps: float,  # Heaviside width, pixels
-    clip: float,  # bound on |log p1/p2|, nats
-    shape_lambda: float,  # weight of the shape term, nats per pixel of prior distance (0: off)
     band: float,  # narrow band: pixels with |Phi| > band are copied unchanged (0: off)
     run: int,  # columns per thread (1 on CUDA; more on the CPU, where a thread costs more)
     # outputs
@@ -694,8 +687,14 @@ def evolve_step(
     up to the distance where the pull outweighs log p1/p2, while next to the prior contour
     (where the true contour is) the pull is ~0.
 
+    The data part of the bracket (:func:`region_force`: log p1/p2 and the shape term) does
+    not depend on Phi: it changes only when the densities are re-estimated, so
+    :func:`force_map` writes it once per re-estimation and re-initialisation into ``force``,
+    and a step reads it (4 bytes) instead of the bin, both densities, the background terms,
+    the local statistics and the prior distance of every band pixel.
+
     Narrow band: a pixel farther than ``band`` from the zero level is copied (8 bytes of
-    traffic instead of ~24 and no stencil); ``SegmentState`` picks ``band`` so that no such
+    traffic instead of 16 and no stencil); ``SegmentState`` picks ``band`` so that no such
     pixel could reach the zero level before the next re-initialisation."""
     cam, row, chunk = wp.tid()
     c0 = chunk * run
@@ -704,10 +703,8 @@ def evolve_step(
         if band > 0.0 and wp.abs(p) > band:
             phi_out[cam, row, col] = p
             continue
-        b = bin_index[cam, row, col]
-        force = region_force(log_p, bg, use_bg, local, prior_phi, clip, shape_lambda, cam, row, col, b)
-        force += nu * curvature(phi, cam, row, col, 1.0)
-        phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * force
+        f = force[cam, row, col] + nu * curvature(phi, cam, row, col, 1.0)
+        phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * f
 
 
 @wp.kernel
@@ -715,21 +712,26 @@ def force_map(
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
     log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
-    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W), as in evolve_step
+    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W) per-pixel background model terms (see log_p2)
     use_bg: int,
     local: LocalStats,
     clip: float,
     shape_lambda: float,
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
+    level: float,  # map the pixels within ``radius`` of a pixel with Phi >= level
     radius: int,  # nucleate_holes' window radius
     run: int,  # columns per thread, as in evolve_step
     # outputs
     force: wp.array3d(dtype=wp.float32),  # (C, H, W)
 ):
-    """The data part of the force (:func:`region_force`) for :func:`nucleate_holes`, at
-    the pixels it reads: a run of columns is mapped only when an inside pixel (Phi > 0) lies
-    within ``radius`` of it (elsewhere ``force`` keeps what it held; no window reads it).
-    One thread per (camera, row, run of ``run`` columns)."""
+    """The data part of the force (:func:`region_force`) for :func:`evolve_step` and
+    :func:`nucleate_holes`, at the pixels they read: a run of columns is mapped only when a
+    pixel with Phi >= ``level`` lies within ``radius`` of it (elsewhere ``force`` keeps what
+    it held). ``SegmentState`` passes ``level = -band``: the narrow band's pixels are the
+    only ones a step changes until the next re-initialisation, and every pixel inside the
+    contour when the holes open was inside or in the band when the map was made, so one map
+    serves every step and the hole opening between two re-estimations. One thread per
+    (camera, row, run of ``run`` columns)."""
     cam, row, chunk = wp.tid()
     h = phi.shape[1]
     w = phi.shape[2]
@@ -738,7 +740,7 @@ def force_map(
     near = int(0)
     for r in range(wp.max(row - radius, 0), wp.min(row + radius + 1, h)):
         for c in range(wp.max(c0 - radius, 0), wp.min(c1 + radius, w)):
-            if phi[cam, r, c] > 0.0:
+            if phi[cam, r, c] >= level:
                 near = 1
                 break
         if near != 0:
@@ -799,7 +801,7 @@ def energy_terms(
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W)
     log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB)
     prior_phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
-    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W), as in evolve_step
+    bg: wp.array3d(dtype=wp.vec2),  # (C, H, W) per-pixel background model terms (see log_p2)
     use_bg: int,
     local: LocalStats,
     nu: float,
@@ -811,7 +813,7 @@ def energy_terms(
     energy: wp.array2d(dtype=wp.float32),  # (iterations, C), zeroed by the caller
 ):
     """Energy (4.19) of the current Phi, summed per camera (with the same clipped log ratio
-    as :func:`evolve_step`, and the shape term when on). One thread per (camera, pixel)."""
+    as :func:`force_map`, and the shape term when on). One thread per (camera, pixel)."""
     cam, row, col = wp.tid()
     p = phi[cam, row, col]
     b = bin_index[cam, row, col]

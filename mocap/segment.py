@@ -375,6 +375,10 @@ class SegmentState:
         self.bin_index = wp.zeros(self.shape, dtype=wp.int32, device=dev)
         self.phi = wp.zeros(self.shape, dtype=wp.float32, device=dev)
         self._phi_tmp = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        # the data part of the force (levelset.force_map) at the pixels the steps and the hole
+        # opening read; made again on first use after anything it depends on changed
+        self._force = wp.zeros(self.shape, dtype=wp.float32, device=dev)
+        self._force_stale = True
         self.prior_phi = wp.zeros(self.shape, dtype=wp.float32, device=dev)
         self._seed = (wp.zeros(self.shape, dtype=wp.vec2, device=dev), wp.zeros(self.shape, dtype=wp.vec2, device=dev))
         self._hist = (
@@ -431,6 +435,7 @@ class SegmentState:
                 f"for {tuple(self.image.shape)} uint8"
             )
         wp.copy(self.image, images)
+        self._force_stale = True
         kernel = K.image_bins_rgb if self.channels == 3 else K.image_bins_grey
         wp.launch(kernel, dim=self.shape, inputs=[self.image, self.config.bins],
                   outputs=[self.bin_index, self.colour], device=self.device)
@@ -452,6 +457,7 @@ class SegmentState:
         """Mix a per-pixel background model into p2 (``terms``: (C, H, W) vec2 Warp array, as
         :meth:`mocap.background.BackgroundModel.terms` computes them), or back to the
         histograms alone (None)."""
+        self._force_stale = True
         if terms is None:
             self.use_background = 0
             return
@@ -464,6 +470,7 @@ class SegmentState:
     def set_prior(self, mask: wp.array):
         """Shape prior of the shape term: the signed distance of ``mask`` ((C, H, W) uint8)."""
         self._check_mask(mask)
+        self._force_stale = True
         wp.launch(K.mask_to_sign, dim=self._run_dim, inputs=[mask, self._run], outputs=[self.prior_phi],
                   device=self.device)
         self._signed_distance(self.prior_phi)
@@ -553,21 +560,33 @@ class SegmentState:
     def reinitialise(self):
         """Reset Phi to the signed distance of its zero level (``SegmentConfig.distance``)."""
         self._signed_distance(self.phi)
+        self._force_stale = True  # the narrow band moved
+
+    def _data_force(self) -> wp.array:
+        """The data part of the force (:func:`levelset.force_map`) at every pixel a step or
+        the hole opening reads before the next re-estimation or re-initialisation: made on
+        first use after either (or a new image, prior or background model), then reused."""
+        if self._force_stale:
+            cfg = self.config
+            # the band's pixels are the only ones the steps change; without a band, all
+            level = -self.band if self.band > 0.0 else -3.0e38
+            wp.launch(K.force_map, dim=self._run_dim,
+                      inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
+                              cfg.clip, cfg.shape_lambda, self.phi, level, int(max(cfg.hole_radius, 0)), self._run],
+                      outputs=[self._force], device=self.device)
+            self._force_stale = False
+        return self._force
 
     def open_holes(self):
         """Open holes where the data say background (``SegmentConfig.hole_threshold``)."""
         cfg = self.config
         if cfg.hole_threshold <= 0.0:
             return
-        # the force map reuses the evolution's scratch Phi (free between steps)
-        wp.launch(K.force_map, dim=self._run_dim,
-                  inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
-                          cfg.clip, cfg.shape_lambda, self.phi, int(cfg.hole_radius), self._run],
-                  outputs=[self._phi_tmp],
-                  device=self.device)
+        force = self._data_force()
         wp.launch(K.nucleate_holes, dim=self._run_dim,
-                  inputs=[self._phi_tmp, cfg.hole_threshold, int(cfg.hole_radius), self._run],
+                  inputs=[force, cfg.hole_threshold, int(cfg.hole_radius), self._run],
                   outputs=[self.phi], device=self.device)
+        self._force_stale = True  # Phi changed outside the band
 
     def update_histograms(self):
         """EM re-estimation of log p1, log p2 from the current regions (section 4.1)."""
@@ -576,6 +595,7 @@ class SegmentState:
         h_cur, h_other = self._hist
         h_cur.zero_()
         cfg = self.config
+        self._force_stale = True
         wp.launch(K.hist_accumulate, dim=self._run_dim,
                   inputs=[self.bin_index, self.phi, cfg.hist_margin, cfg.bg_band, self._run], outputs=[h_cur],
                   device=self.device)
@@ -607,14 +627,10 @@ class SegmentState:
     def step(self):
         """One step of (4.20) (Phi -> Phi), without the schedule of :meth:`run`."""
         cfg = self.config
-        wp.launch(
-            K.evolve_step,
-            dim=self._run_dim,
-            inputs=[self.phi, self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
-                    cfg.dt, cfg.nu, cfg.eps, cfg.clip, cfg.shape_lambda, self.band, self._run],
-            outputs=[self._phi_tmp],
-            device=self.device,
-        )
+        force = self._data_force()
+        wp.launch(K.evolve_step, dim=self._run_dim,
+                  inputs=[self.phi, force, cfg.dt, cfg.nu, cfg.eps, self.band, self._run],
+                  outputs=[self._phi_tmp], device=self.device)
         self.phi, self._phi_tmp = self._phi_tmp, self.phi
 
     def record_energy(self, row: int):

@@ -381,15 +381,20 @@ def test_evolve_step_matches_numpy(device, rng):
         if band:
             assert 0.2 < np.mean(np.abs(phi) > band) < 0.9
         out = wp.zeros((C, H, W), dtype=wp.float32, device=device)
-        wp.launch(
-            K.evolve_step,
-            dim=(C, H, (W + run - 1) // run),
-            inputs=[wp.array(phi, device=device), wp.array(bin_index, device=device), wp.array(log_p, device=device),
-                    wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
-                    _local_struct(device, *local) if use_local else none, dt, nu, eps, clip, lam, band, run],
-            outputs=[out],
-            device=device,
-        )
+        dim = (C, H, (W + run - 1) // run)
+        phi_wp = wp.array(phi, device=device)
+        # the data force at the band's pixels (all without a band); the step must not read
+        # the others, which keep NaN
+        force = wp.array(np.full((C, H, W), np.nan, np.float32), device=device)
+        wp.launch(K.force_map, dim=dim,
+                  inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
+                          wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
+                          _local_struct(device, *local) if use_local else none, clip, lam, phi_wp,
+                          -band if band else -3.0e38, 0, run],
+                  outputs=[force], device=device)
+        assert np.isnan(force.numpy()).any() == (band > 0)
+        wp.launch(K.evolve_step, dim=dim, inputs=[phi_wp, force, dt, nu, eps, band, run], outputs=[out],
+                  device=device)
         np.testing.assert_allclose(out.numpy(), ref, rtol=_STEP_RTOL, atol=_STEP_ATOL)
 
 
@@ -425,7 +430,7 @@ def test_nucleate_holes_matches_numpy(device, rng):
                   inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
                           wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
                           _local_struct(device, *local) if use_local else _no_local(device, C, H, W), clip, lam,
-                          out, radius, run],
+                          out, 0.0, radius, run],
                   outputs=[force], device=device)
         assert np.isnan(force.numpy()).any()  # some run was far from every inside pixel
         wp.launch(K.nucleate_holes, dim=dim, inputs=[force, threshold, radius, run], outputs=[out], device=device)
