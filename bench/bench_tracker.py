@@ -169,7 +169,7 @@ def _variant_rows(tr, masks, size, dev):
         rows.append({"case": "stage: damped normal-equation solve", "impl": impl, "device": dev, "size": size,
                      **time_call(lambda m=mode: solve(m), device=dev)})
     tr._pose_and_render()
-    for impl, ch in (("one thread per pair (match_pairs)", 0),
+    for impl, ch in (("one thread per pair, pruned by chunk bounds (match_bounds + match_pairs)", 0),
                      ("chunks of 128 partners (match_partial + match_finish)", 128)):
         rows.append({"case": "stage: contour pairs (both directions)", "impl": impl, "device": dev, "size": size,
                      **time_call(lambda c=ch: pairs(c), device=dev)})

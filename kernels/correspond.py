@@ -107,6 +107,62 @@ def _rim_pulls(b: int, c: int, j: int, rule: RimRule, rim_point: wp.array3d(dtyp
     return False
 
 
+# partners per chunk of the pruned search (match_pairs): rim points come in row-major order,
+# so a chunk spans ~2 rows of the model silhouette; image points come along the contour
+RIM_CHUNK = wp.constant(8)
+LINE_CHUNK = wp.constant(16)
+# relative slack of the chunks' lower bounds, far above float32 rounding (~1e-6 relative)
+BOUND_SLACK = wp.constant(1.0e-4)
+
+
+@wp.kernel
+def match_bounds(
+    img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_m: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
+    img_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR)
+    rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
+    # outputs
+    rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, ceil(NR / RIM_CHUNK))
+    rim_radius: wp.array3d(dtype=wp.float32),  # (B, C, ceil(NR / RIM_CHUNK))
+    line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, ceil(NI / LINE_CHUNK))
+):
+    """Bounds of the chunks of partners for :func:`match_pairs`. A rim chunk (``RIM_CHUNK``
+    consecutive rim points): its centroid and the largest distance of a point from it. A
+    line chunk (``LINE_CHUNK`` consecutive image rays (n_i, m_i), first ray i0): ``(a, b)``
+    with a = max |n_i - n_i0| and b = max |c x (n_i - n_i0) - (m_i - m_i0)| for the camera
+    centre c (~0: every ray's moment is c x n). One thread per (problem, camera, chunk)."""
+    b, c, k = wp.tid()
+    if k < rim_centre.shape[2]:
+        j0 = k * RIM_CHUNK
+        j1 = wp.min(j0 + RIM_CHUNK, rim_count[b, c])
+        if j0 < j1:
+            s = wp.vec3(0.0)
+            for j in range(j0, j1):
+                s += rim_point[b, c, j]
+            ctr = s / float(j1 - j0)
+            r = float(0.0)
+            for j in range(j0, j1):
+                r = wp.max(r, wp.length(rim_point[b, c, j] - ctr))
+            rim_centre[b, c, k] = ctr
+            rim_radius[b, c, k] = r
+    if k < line_spread.shape[2]:
+        i0 = k * LINE_CHUNK
+        i1 = wp.min(i0 + LINE_CHUNK, img_count[b, c])
+        if i0 < i1:
+            n0 = img_n[b, c, i0]
+            m0 = img_m[b, c, i0]
+            cc = center[c]
+            sa = float(0.0)
+            sb = float(0.0)
+            for i in range(i0 + 1, i1):
+                dn = img_n[b, c, i] - n0
+                sa = wp.max(sa, wp.length(dn))
+                sb = wp.max(sb, wp.length(wp.cross(cc, dn) - (img_m[b, c, i] - m0)))
+            line_spread[b, c, k] = wp.vec2(sa, sb)
+
+
 @wp.kernel
 def match_pairs(
     img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
@@ -117,6 +173,10 @@ def match_pairs(
     R: wp.array(dtype=wp.mat33),  # (C,)
     t: wp.array(dtype=wp.vec3),  # (C,)
     focal: wp.array(dtype=wp.float32),  # (C,) mean focal length, pixels
+    center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
+    rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, NR / RIM_CHUNK) from match_bounds
+    rim_radius: wp.array3d(dtype=wp.float32),
+    line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, NI / LINE_CHUNK) from match_bounds
     two_sided: int,  # 1: also rim -> image pairs
     rule: RimRule,  # which rim points get a rim -> image pair (_rim_pulls)
     # outputs
@@ -126,9 +186,18 @@ def match_pairs(
     pair_dist: wp.array3d(dtype=wp.float32),  # (B, C, NI + NR) distance in pixels
     hist: wp.array3d(dtype=wp.int32),  # (B, C, HIST_BINS) histogram of pair_dist (accumulated)
 ):
-    """Nearest-neighbour pairs by point-line distance (3.4), brute force over the camera's
-    other contour, ranked by the squared distance (``wp.length`` takes a double-precision
-    square root per pair on the CPU backend). One thread per (problem, camera, pair slot)."""
+    """Nearest-neighbour pairs by point-line distance (3.4): the partner of least squared
+    distance ``||X x n - m||^2`` (``wp.length`` takes a double-precision square root per
+    pair on the CPU backend), the first of equals, exactly as a search over every partner
+    finds it (:func:`match_partial`). One thread per (problem, camera, pair slot).
+
+    The search skips chunks of partners that cannot hold a nearer one (``match_bounds``):
+    the distance is 1-Lipschitz in X, so no rim point of a chunk is nearer to a ray than its
+    centroid's distance less its radius; and for a point X and rays i of a chunk,
+    ``|X x n_i - m_i| >= |X x n_i0 - m_i0| - |X - c| a - b``. It first searches the chunk of
+    least bound, then every other chunk whose bound (less a slack far above rounding) is
+    below the nearest distance so far, ranking by (distance, index) so that the order of
+    the chunks does not matter. On the tracker's contours it reads ~1/4 of the partners."""
     b, c, p = wp.tid()
     ni = img_n.shape[2]
     nr_count = rim_count[b, c]
@@ -141,21 +210,70 @@ def match_pairs(
         if p < ni_count:
             n = img_n[b, c, p]
             m = img_m[b, c, p]
-            for j in range(nr_count):
-                d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
-                if d < best_d:
-                    best_d = d
-                    best = j
+            slack = BOUND_SLACK * wp.length(m)
+            n_chunks = (nr_count + RIM_CHUNK - 1) // RIM_CHUNK
+            first = int(-1)
+            least = float(1.0e30)
+            for k in range(n_chunks):
+                lb = wp.length(wp.cross(rim_centre[b, c, k], n) - m) - rim_radius[b, c, k]
+                if lb < least:
+                    least = lb
+                    first = k
+            for q in range(n_chunks + 1):
+                k = first
+                if q > 0:
+                    k = q - 1
+                    if k == first:
+                        continue
+                    ctr = rim_centre[b, c, k]
+                    r = rim_radius[b, c, k]
+                    lb = wp.length(wp.cross(ctr, n) - m) - r * (1.0 + BOUND_SLACK) - BOUND_SLACK * wp.length(ctr)
+                    if lb > slack and (lb - slack) * (lb - slack) > best_d:
+                        continue
+                if k < 0:
+                    continue
+                for j in range(k * RIM_CHUNK, wp.min(k * RIM_CHUNK + RIM_CHUNK, nr_count)):
+                    d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
+                    if d < best_d or (d == best_d and j < best):
+                        best_d = d
+                        best = j
     else:
         j = p - ni
         if two_sided != 0 and j < nr_count and _rim_pulls(b, c, j, rule, rim_point):
             X = rim_point[b, c, j]
+            reach = wp.length(X - center[c])
+            slack = BOUND_SLACK * wp.length(X)
+            n_chunks = (ni_count + LINE_CHUNK - 1) // LINE_CHUNK
+            first = int(-1)
+            least = float(1.0e30)
+            for k in range(n_chunks):
+                i0 = k * LINE_CHUNK
+                ab = line_spread[b, c, k]
+                lb = wp.length(wp.cross(X, img_n[b, c, i0]) - img_m[b, c, i0]) - (reach * ab[0] + ab[1])
+                if lb < least:
+                    least = lb
+                    first = k
             best_k = int(-1)
-            for k in range(ni_count):
-                d = wp.length_sq(wp.cross(X, img_n[b, c, k]) - img_m[b, c, k])
-                if d < best_d:
-                    best_d = d
-                    best_k = k
+            for q in range(n_chunks + 1):
+                k = first
+                if q > 0:
+                    k = q - 1
+                    if k == first:
+                        continue
+                    i0 = k * LINE_CHUNK
+                    ab = line_spread[b, c, k]
+                    m0 = img_m[b, c, i0]
+                    lb = (wp.length(wp.cross(X, img_n[b, c, i0]) - m0) - (reach * ab[0] + ab[1]) * (1.0 + BOUND_SLACK)
+                          - BOUND_SLACK * wp.length(m0))
+                    if lb > slack and (lb - slack) * (lb - slack) > best_d:
+                        continue
+                if k < 0:
+                    continue
+                for i in range(k * LINE_CHUNK, wp.min(k * LINE_CHUNK + LINE_CHUNK, ni_count)):
+                    d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
+                    if d < best_d or (d == best_d and i < best_k):
+                        best_d = d
+                        best_k = i
             if best_k >= 0:
                 best = j
                 n = img_n[b, c, best_k]

@@ -175,6 +175,8 @@ class ChainSolver:
         # CUDA: pairs by match_partial / match_finish in chunks of this many partners
         self.match_chunk = int(match_chunk if match_chunk is not None else (128 if self.device.is_cuda else 0))
         self._keys = None  # (B, C, NI + NR) keys of match_partial, made on first use
+        # match_pairs' chunk bounds (match_bounds), made on first use
+        self._bounds = None
         # the CPU device: the pair search (one thread per pair) of a group of cameras per core
         self._groups = camera_groups(dev, C)
         self._slices = ViewCache()  # the groups' sliced views, made once
@@ -256,14 +258,24 @@ class ChainSolver:
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram
-        (accumulated into ``hist``): one thread per pair, or with ``match_chunk`` the
-        partner loops split into chunks merged by an atomic minimum (the same pairs)."""
+        (accumulated into ``hist``): one thread per pair, skipping the chunks of partners
+        whose bounds (``match_bounds``) rule them out, or with ``match_chunk`` the partner
+        loops split into chunks merged by an atomic minimum (the same pairs)."""
         B, C, NI, NR = self.shape
         o, dev = self.options, self.device
         rule = self.rule
         rule.uv, rule.M_R, rule.M_t = rim_uv, M_R, M_t
         outs = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist]
         if not self.match_chunk:
+            if self._bounds is None:
+                ncr = (NR + kk.RIM_CHUNK - 1) // kk.RIM_CHUNK
+                nci = (NI + kk.LINE_CHUNK - 1) // kk.LINE_CHUNK
+                self._bounds = (wp.zeros((B, C, ncr), dtype=wp.vec3, device=dev),
+                                wp.zeros((B, C, ncr), dtype=wp.float32, device=dev),
+                                wp.zeros((B, C, nci), dtype=wp.vec2, device=dev))
+            bounds = self._bounds
+            n_bound = max(bounds[0].shape[2], bounds[2].shape[2])
+
             def group(c0, c1):
                 # a camera's pair threads read and write only its own slices (its histogram
                 # included): groups of cameras run side by side on the CPU (mocap.hostpool)
@@ -275,9 +287,12 @@ class ChainSolver:
                     r = kk.RimRule()
                     r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
                     r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
+                ins = [cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count)]
+                wp.launch(kk.match_bounds, dim=(B, c1 - c0, n_bound), inputs=ins + [cv(cams["center"], 0)],
+                          outputs=[cv(a) for a in bounds], device=dev)
                 wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
-                          inputs=[cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count),
-                                  cv(cams["R"], 0), cv(cams["t"], 0), cv(cams["focal"], 0), int(o.two_sided), r],
+                          inputs=ins + [cv(cams["R"], 0), cv(cams["t"], 0), cv(cams["focal"], 0),
+                                        cv(cams["center"], 0)] + [cv(a) for a in bounds] + [int(o.two_sided), r],
                           outputs=[cv(a) for a in outs], device=dev)
 
             run_parallel([lambda g=g: group(*g) for g in self._groups])

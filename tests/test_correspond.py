@@ -19,6 +19,36 @@ def _cams():
     ]
 
 
+def _match_pairs(img_n, img_m, icount, X, rc, dc, two_sided, rule, outs, hist, device):
+    """``match_bounds`` then the pruned ``match_pairs``, as ``ChainSolver.match`` runs them."""
+    B, C, NI = img_n.shape
+    NR = X.shape[2]
+    bounds = (wp.zeros((B, C, -(-NR // kk.RIM_CHUNK)), dtype=wp.vec3, device=device),
+              wp.zeros((B, C, -(-NR // kk.RIM_CHUNK)), dtype=wp.float32, device=device),
+              wp.zeros((B, C, -(-NI // kk.LINE_CHUNK)), dtype=wp.vec2, device=device))
+    ins = [img_n, img_m, icount, X, rc]
+    wp.launch(kk.match_bounds, dim=(B, C, max(bounds[0].shape[2], bounds[2].shape[2])),
+              inputs=ins + [dc["center"]], outputs=list(bounds), device=device)
+    wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
+              inputs=ins + [dc["R"], dc["t"], dc["focal"], dc["center"], *bounds, two_sided, rule],
+              outputs=list(outs) + [hist], device=device)
+
+
+def _partial_pairs(img_n, img_m, icount, X, rc, dc, rule, chunk, device):
+    """The chunked search of CUDA (``match_partial`` + ``match_finish``): outputs and histogram."""
+    B, C, NI = img_n.shape
+    NR = X.shape[2]
+    keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=device)
+    keys.fill_(kk.NO_KEY)
+    outs = [wp.zeros((B, C, NI + NR), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+    hist = wp.zeros((B, C, kk.HIST_BINS), dtype=wp.int32, device=device)
+    wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + chunk - 1) // chunk),
+              inputs=[img_n, img_m, icount, X, rc, 1, rule, chunk], outputs=[keys], device=device)
+    wp.launch(kk.match_finish, dim=(B, C, NI + NR), inputs=[keys, img_n, img_m, X, dc["R"], dc["t"], dc["focal"]],
+              outputs=outs + [hist], device=device)
+    return outs, hist
+
+
 def test_match_pairs_equals_reference(device, rng):
     cams = _cams()
     C, NI, NR = len(cams), 40, 60
@@ -62,11 +92,8 @@ def test_match_pairs_equals_reference(device, rng):
     rule.cut = wp.vec3(*cut)
     outs = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
     hist = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
-    wp.launch(kk.match_pairs, dim=(1, C, NP),
-              inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
-                      wp.array(rim_count, dtype=wp.int32, device=device), dc["R"], dc["t"], dc["focal"], 1,
-                      rule],
-              outputs=outs + [hist], device=device)
+    _match_pairs(img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
+                 wp.array(rim_count, dtype=wp.int32, device=device), dc, 1, rule, outs, hist, device)
     rim, n, m, d = (o.numpy()[0] for o in outs)
     ref = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X, rim_count[0],
                             np.stack([c.R for c in cams]), np.stack([c.t for c in cams]),
@@ -115,8 +142,7 @@ def test_match_pairs_equals_reference(device, rng):
         Xw = wp.array(X[None], dtype=wp.vec3, device=device)
         rc = wp.array(rim_count, dtype=wp.int32, device=device)
         if chunk == 0:
-            wp.launch(kk.match_pairs, dim=(1, C, NP), inputs=[img_n, img_m, wp_icount, Xw, rc, dc["R"], dc["t"],
-                                                              dc["focal"], 1, rule], outputs=outs3 + [h3], device=device)
+            _match_pairs(img_n, img_m, wp_icount, Xw, rc, dc, 1, rule, outs3, h3, device)
         else:
             wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
                       inputs=[img_n, img_m, wp_icount, Xw, rc, 1, rule, chunk], outputs=[keys], device=device)
@@ -128,9 +154,68 @@ def test_match_pairs_equals_reference(device, rng):
     # rim_inside_px = 0 turns the rule off, as documented (and as the reference does)
     rule.inside_px = 0
     off = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
-    wp.launch(kk.match_pairs, dim=(1, C, NP), inputs=[img_n, img_m, wp_icount, Xw, rc, dc["R"], dc["t"], dc["focal"], 1,
-                                                      rule], outputs=off + [wp.zeros_like(hist)], device=device)
+    _match_pairs(img_n, img_m, wp_icount, Xw, rc, dc, 1, rule, off, wp.zeros_like(hist), device)
     np.testing.assert_array_equal(off[0].numpy(), outs[0].numpy())
+
+
+def test_pruned_search_equals_the_exhaustive_one(device, rng):
+    # contours as the tracker has them: rim points of a closed 3D curve in the row-major order
+    # of their pixels (as write_rim writes them), image points along another sample of it, so
+    # the chunks are compact and most are skipped; exact ties (a repeated rim point, a repeated
+    # image point, in chunks far apart) must go to the first index, as in the exhaustive search
+    cams = _cams()
+    C, NI, NR = len(cams), 120, 300
+    dc = device_cameras(cams, device)
+
+    def ring(k, noise):
+        a = np.sort(rng.uniform(0.0, 2.0 * np.pi, k))
+        pts = np.stack([0.3 * np.cos(a), 0.15 * np.sin(a), 1.0 + 0.7 * np.sin(a)], axis=1)
+        return pts + rng.normal(0.0, noise, pts.shape)
+
+    X = np.zeros((1, C, NR, 3), np.float32)
+    img = np.zeros((1, C, NI, 2), np.float32)
+    for c, cam in enumerate(cams):
+        P = ring(NR, 0.005)
+        uv = np.rint(cam.project(P))
+        X[0, c] = P[np.lexsort((uv[:, 0], uv[:, 1]))]
+        img[0, c] = cam.project(ring(NI, 0.01))
+        X[0, c, 200] = X[0, c, 37]
+        img[0, c, 90] = img[0, c, 10]
+    img_count = np.array([[NI - 3, NI]], np.int32)
+    rim_count = np.array([[NR - 10, NR]], np.int32)
+    img_n = wp.zeros((1, C, NI), dtype=wp.vec3, device=device)
+    img_m = wp.zeros((1, C, NI), dtype=wp.vec3, device=device)
+    icount = wp.array(img_count, dtype=wp.int32, device=device)
+    wp.launch(kk.contour_rays, dim=(1, C, NI),
+              inputs=[wp.array(img, dtype=wp.vec2, device=device), icount, dc["K"], dc["dist"], dc["R"],
+                      dc["center"]], outputs=[img_n, img_m], device=device)
+    rule = kk.RimRule()
+    rule.uv = wp.zeros((1, C, NR), dtype=wp.vec2, device=device)
+    rule.mask = wp.zeros((1, C, 1, 1), dtype=wp.uint8, device=device)
+    rule.unmodelled = wp.zeros((1, C), dtype=wp.int32, device=device)
+    rule.inside_px = 0
+    rule.M_R = wp.array(np.eye(3, dtype=np.float32)[None], dtype=wp.mat33, device=device)
+    rule.M_t = wp.zeros(1, dtype=wp.vec3, device=device)
+    rule.cut = wp.vec3(0.0, 1.0, 0.0)
+    Xw = wp.array(X, dtype=wp.vec3, device=device)
+    rc = wp.array(rim_count, dtype=wp.int32, device=device)
+    outs = [wp.zeros((1, C, NI + NR), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+    hist = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
+    _match_pairs(img_n, img_m, icount, Xw, rc, dc, 1, rule, outs, hist, device)
+    ref, ref_hist = _partial_pairs(img_n, img_m, icount, Xw, rc, dc, rule, 7, device)
+    for a, b in zip(outs, ref):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    np.testing.assert_array_equal(hist.numpy(), ref_hist.numpy())
+    rim = outs[0].numpy()[0]
+    # the ties: no pair names the repeat, some name the first (a nearest partner of some ray)
+    assert not np.any(rim[:, :NI] == 200) and np.any(rim[:, :NI] == 37)
+    assert np.all(rim[0, :NI - 3] >= 0) and np.all(rim[1, NI:] == np.arange(NR))
+    # the pairs are the NumPy reference's (up to float32 near-ties)
+    npref = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X[0], rim_count[0],
+                              np.stack([c.R for c in cams]), np.stack([c.t for c in cams]), dc["focal"].numpy())
+    valid = npref[0] >= 0
+    np.testing.assert_array_equal(rim >= 0, valid)
+    assert np.mean(rim[valid] == npref[0][valid]) > 0.98
 
 
 def test_threshold_is_floored_median(device, rng):
