@@ -107,12 +107,68 @@ def _rim_pulls(b: int, c: int, j: int, rule: RimRule, rim_point: wp.array3d(dtyp
     return False
 
 
-# partners per chunk of the pruned search (match_pairs): rim points come in row-major order,
-# so a chunk spans ~2 rows of the model silhouette; image points come along the contour
-RIM_CHUNK = wp.constant(8)
+# partners per chunk of the pruned search (match_pairs): rim points in the Z-order of their
+# pixels (rim_order), image points along the contour
+RIM_CHUNK = wp.constant(16)
 LINE_CHUNK = wp.constant(16)
 # relative slack of the chunks' lower bounds, far above float32 rounding (~1e-6 relative)
 BOUND_SLACK = wp.constant(1.0e-4)
+
+
+@wp.func
+def _spread_bits(x: int) -> int:
+    """The 10 low bits of ``x`` at the even bit positions (Morton code)."""
+    x = x & 0x3FF
+    x = (x | (x << 8)) & 0x00FF00FF
+    x = (x | (x << 4)) & 0x0F0F0F0F
+    x = (x | (x << 2)) & 0x33333333
+    x = (x | (x << 1)) & 0x55555555
+    return x
+
+
+@wp.kernel
+def rim_order(
+    rim_uv: wp.array3d(dtype=wp.vec2),  # (B, C, NR) pixels of the rim points
+    rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    # scratch
+    keys: wp.array3d(dtype=wp.int32),  # (B, C, NR)
+    tmp: wp.array3d(dtype=wp.int32),  # (B, C, NR)
+    counts: wp.array3d(dtype=wp.int32),  # (B, C, 128)
+    # outputs
+    order: wp.array3d(dtype=wp.int32),  # (B, C, NR) rim indices in Z-order of their pixels
+):
+    """The rim points' indices sorted by the Morton code of their pixel (2-pixel cells,
+    coordinates clamped to 2048 pixels), for :func:`match_bounds`' rim chunks: in the rim's
+    own row-major order consecutive points hold both edges of a few rows (a chunk radius of
+    ~20 cm on the tracker's frames), in Z-order they are neighbours (~2-7 cm). A stable least-significant-digit radix sort, 3
+    passes of 7 bits, so the order is deterministic. One thread per (problem, camera): ~3 x
+    (128 + 2 NR) steps."""
+    b, c = wp.tid()
+    nr = rim_count[b, c]
+    for j in range(nr):
+        uv = rim_uv[b, c, j]
+        x = wp.clamp(int(uv[0] * 0.5), 0, 1023)
+        y = wp.clamp(int(uv[1] * 0.5), 0, 1023)
+        keys[b, c, j] = _spread_bits(x) | (_spread_bits(y) << 1)
+        order[b, c, j] = j
+    for pass_ in range(3):
+        shift = 7 * pass_
+        for k in range(128):
+            counts[b, c, k] = 0
+        for s in range(nr):
+            counts[b, c, (keys[b, c, order[b, c, s]] >> shift) & 127] += 1
+        total = int(0)
+        for k in range(128):
+            n_k = counts[b, c, k]
+            counts[b, c, k] = total
+            total += n_k
+        for s in range(nr):
+            j = order[b, c, s]
+            digit = (keys[b, c, j] >> shift) & 127
+            tmp[b, c, counts[b, c, digit]] = j
+            counts[b, c, digit] += 1
+        for s in range(nr):
+            order[b, c, s] = tmp[b, c, s]
 
 
 @wp.kernel
@@ -122,6 +178,7 @@ def match_bounds(
     img_count: wp.array2d(dtype=wp.int32),  # (B, C)
     rim_point: wp.array3d(dtype=wp.vec3),  # (B, C, NR)
     rim_count: wp.array2d(dtype=wp.int32),  # (B, C)
+    order: wp.array3d(dtype=wp.int32),  # (B, C, NR) from rim_order
     center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
     # outputs
     rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, ceil(NR / RIM_CHUNK))
@@ -129,24 +186,26 @@ def match_bounds(
     line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, ceil(NI / LINE_CHUNK))
 ):
     """Bounds of the chunks of partners for :func:`match_pairs`. A rim chunk (``RIM_CHUNK``
-    consecutive rim points): its centroid and the largest distance of a point from it. A
-    line chunk (``LINE_CHUNK`` consecutive image rays (n_i, m_i), first ray i0): ``(a, b)``
-    with a = max |n_i - n_i0| and b = max |c x (n_i - n_i0) - (m_i - m_i0)| for the camera
-    centre c (~0: every ray's moment is c x n). One thread per (problem, camera, chunk)."""
+    consecutive rim points of ``order``): its centroid and its radius (the largest distance
+    of a point from the centroid). A line chunk (``LINE_CHUNK`` consecutive image rays
+    (n_i, m_i), first ray i0): ``(a, b)`` with a = max |n_i - n_i0| and
+    b = max |c x (n_i - n_i0) - (m_i - m_i0)| for the camera centre c (~0: every ray's moment
+    is c x n). Each is widened by ``BOUND_SLACK`` of itself and of the magnitudes its float32
+    rounding scales with (|centroid|, |m_i0|). One thread per (problem, camera, chunk)."""
     b, c, k = wp.tid()
     if k < rim_centre.shape[2]:
         j0 = k * RIM_CHUNK
         j1 = wp.min(j0 + RIM_CHUNK, rim_count[b, c])
         if j0 < j1:
             s = wp.vec3(0.0)
-            for j in range(j0, j1):
-                s += rim_point[b, c, j]
+            for q in range(j0, j1):
+                s += rim_point[b, c, order[b, c, q]]
             ctr = s / float(j1 - j0)
             r = float(0.0)
-            for j in range(j0, j1):
-                r = wp.max(r, wp.length(rim_point[b, c, j] - ctr))
+            for q in range(j0, j1):
+                r = wp.max(r, wp.length(rim_point[b, c, order[b, c, q]] - ctr))
             rim_centre[b, c, k] = ctr
-            rim_radius[b, c, k] = r
+            rim_radius[b, c, k] = r * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(ctr)
     if k < line_spread.shape[2]:
         i0 = k * LINE_CHUNK
         i1 = wp.min(i0 + LINE_CHUNK, img_count[b, c])
@@ -160,7 +219,7 @@ def match_bounds(
                 dn = img_n[b, c, i] - n0
                 sa = wp.max(sa, wp.length(dn))
                 sb = wp.max(sb, wp.length(wp.cross(cc, dn) - (img_m[b, c, i] - m0)))
-            line_spread[b, c, k] = wp.vec2(sa, sb)
+            line_spread[b, c, k] = wp.vec2(sa * (1.0 + BOUND_SLACK), sb * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(m0))
 
 
 @wp.kernel
@@ -174,6 +233,7 @@ def match_pairs(
     t: wp.array(dtype=wp.vec3),  # (C,)
     focal: wp.array(dtype=wp.float32),  # (C,) mean focal length, pixels
     center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
+    order: wp.array3d(dtype=wp.int32),  # (B, C, NR) the rim chunks' points (rim_order)
     rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, NR / RIM_CHUNK) from match_bounds
     rim_radius: wp.array3d(dtype=wp.float32),
     line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, NI / LINE_CHUNK) from match_bounds
@@ -194,10 +254,11 @@ def match_pairs(
     The search skips chunks of partners that cannot hold a nearer one (``match_bounds``):
     the distance is 1-Lipschitz in X, so no rim point of a chunk is nearer to a ray than its
     centroid's distance less its radius; and for a point X and rays i of a chunk,
-    ``|X x n_i - m_i| >= |X x n_i0 - m_i0| - |X - c| a - b``. It first searches the chunk of
-    least bound, then every other chunk whose bound (less a slack far above rounding) is
-    below the nearest distance so far, ranking by (distance, index) so that the order of
-    the chunks does not matter. On the tracker's contours it reads ~1/4 of the partners."""
+    ``|X x n_i - m_i| >= |X x n_i0 - m_i0| - |X - c| a - b``. It first takes every chunk's
+    first partner, then searches each chunk whose bound (less a slack far above rounding) is
+    below the nearest distance so far, comparing squares (no root per chunk) and ranking by
+    (distance, index) so that the order of the search does not matter. On the tracker's
+    contours it reads ~1/3 of the partners."""
     b, c, p = wp.tid()
     ni = img_n.shape[2]
     nr_count = rim_count[b, c]
@@ -212,68 +273,54 @@ def match_pairs(
             m = img_m[b, c, p]
             slack = BOUND_SLACK * wp.length(m)
             n_chunks = (nr_count + RIM_CHUNK - 1) // RIM_CHUNK
-            first = int(-1)
-            least = float(1.0e30)
+            # a first nearest distance from each chunk's first point
             for k in range(n_chunks):
-                lb = wp.length(wp.cross(rim_centre[b, c, k], n) - m) - rim_radius[b, c, k]
-                if lb < least:
-                    least = lb
-                    first = k
-            for q in range(n_chunks + 1):
-                k = first
-                if q > 0:
-                    k = q - 1
-                    if k == first:
-                        continue
-                    ctr = rim_centre[b, c, k]
-                    r = rim_radius[b, c, k]
-                    lb = wp.length(wp.cross(ctr, n) - m) - r * (1.0 + BOUND_SLACK) - BOUND_SLACK * wp.length(ctr)
-                    if lb > slack and (lb - slack) * (lb - slack) > best_d:
-                        continue
-                if k < 0:
+                j = order[b, c, k * RIM_CHUNK]
+                d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
+                if d < best_d or (d == best_d and j < best):
+                    best_d = d
+                    best = j
+            best_dist = wp.sqrt(best_d)
+            for k in range(n_chunks):
+                # skip when |c x n - m| > radius + slack + nearest distance (squared: no root)
+                reach = rim_radius[b, c, k] + slack + best_dist
+                if wp.length_sq(wp.cross(rim_centre[b, c, k], n) - m) > reach * reach:
                     continue
-                for j in range(k * RIM_CHUNK, wp.min(k * RIM_CHUNK + RIM_CHUNK, nr_count)):
+                for q in range(k * RIM_CHUNK + 1, wp.min(k * RIM_CHUNK + RIM_CHUNK, nr_count)):
+                    j = order[b, c, q]
                     d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
                     if d < best_d or (d == best_d and j < best):
                         best_d = d
                         best = j
+                        best_dist = wp.sqrt(best_d)
     else:
         j = p - ni
         if two_sided != 0 and j < nr_count and _rim_pulls(b, c, j, rule, rim_point):
             X = rim_point[b, c, j]
-            reach = wp.length(X - center[c])
+            far = wp.length(X - center[c])
             slack = BOUND_SLACK * wp.length(X)
             n_chunks = (ni_count + LINE_CHUNK - 1) // LINE_CHUNK
-            first = int(-1)
-            least = float(1.0e30)
+            best_k = int(-1)
+            # a first nearest distance from each chunk's first ray
+            for k in range(n_chunks):
+                i = k * LINE_CHUNK
+                d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
+                if d < best_d or (d == best_d and i < best_k):
+                    best_d = d
+                    best_k = i
+            best_dist = wp.sqrt(best_d)
             for k in range(n_chunks):
                 i0 = k * LINE_CHUNK
                 ab = line_spread[b, c, k]
-                lb = wp.length(wp.cross(X, img_n[b, c, i0]) - img_m[b, c, i0]) - (reach * ab[0] + ab[1])
-                if lb < least:
-                    least = lb
-                    first = k
-            best_k = int(-1)
-            for q in range(n_chunks + 1):
-                k = first
-                if q > 0:
-                    k = q - 1
-                    if k == first:
-                        continue
-                    i0 = k * LINE_CHUNK
-                    ab = line_spread[b, c, k]
-                    m0 = img_m[b, c, i0]
-                    lb = (wp.length(wp.cross(X, img_n[b, c, i0]) - m0) - (reach * ab[0] + ab[1]) * (1.0 + BOUND_SLACK)
-                          - BOUND_SLACK * wp.length(m0))
-                    if lb > slack and (lb - slack) * (lb - slack) > best_d:
-                        continue
-                if k < 0:
+                reach = far * ab[0] + ab[1] + slack + best_dist
+                if wp.length_sq(wp.cross(X, img_n[b, c, i0]) - img_m[b, c, i0]) > reach * reach:
                     continue
-                for i in range(k * LINE_CHUNK, wp.min(k * LINE_CHUNK + LINE_CHUNK, ni_count)):
+                for i in range(i0 + 1, wp.min(i0 + LINE_CHUNK, ni_count)):
                     d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
                     if d < best_d or (d == best_d and i < best_k):
                         best_d = d
                         best_k = i
+                        best_dist = wp.sqrt(best_d)
             if best_k >= 0:
                 best = j
                 n = img_n[b, c, best_k]

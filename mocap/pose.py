@@ -273,7 +273,10 @@ class ChainSolver:
                 self._bounds = (wp.zeros((B, C, ncr), dtype=wp.vec3, device=dev),
                                 wp.zeros((B, C, ncr), dtype=wp.float32, device=dev),
                                 wp.zeros((B, C, nci), dtype=wp.vec2, device=dev))
+                self._order = [wp.zeros((B, C, NR), dtype=wp.int32, device=dev) for _ in range(3)]
+                self._order.append(wp.zeros((B, C, 128), dtype=wp.int32, device=dev))
             bounds = self._bounds
+            keys, tmp, order, counts = self._order
             n_bound = max(bounds[0].shape[2], bounds[2].shape[2])
 
             def group(c0, c1):
@@ -288,11 +291,14 @@ class ChainSolver:
                     r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
                     r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
                 ins = [cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count)]
-                wp.launch(kk.match_bounds, dim=(B, c1 - c0, n_bound), inputs=ins + [cv(cams["center"], 0)],
+                wp.launch(kk.rim_order, dim=(B, c1 - c0), inputs=[cv(rim_uv), cv(rim_count)],
+                          outputs=[cv(keys), cv(tmp), cv(counts), cv(order)], device=dev)
+                wp.launch(kk.match_bounds, dim=(B, c1 - c0, n_bound), inputs=ins + [cv(order), cv(cams["center"], 0)],
                           outputs=[cv(a) for a in bounds], device=dev)
                 wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
                           inputs=ins + [cv(cams["R"], 0), cv(cams["t"], 0), cv(cams["focal"], 0),
-                                        cv(cams["center"], 0)] + [cv(a) for a in bounds] + [int(o.two_sided), r],
+                                        cv(cams["center"], 0), cv(order)] + [cv(a) for a in bounds]
+                          + [int(o.two_sided), r],
                           outputs=[cv(a) for a in outs], device=dev)
 
             run_parallel([lambda g=g: group(*g) for g in self._groups])

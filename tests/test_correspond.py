@@ -20,18 +20,24 @@ def _cams():
 
 
 def _match_pairs(img_n, img_m, icount, X, rc, dc, two_sided, rule, outs, hist, device):
-    """``match_bounds`` then the pruned ``match_pairs``, as ``ChainSolver.match`` runs them."""
+    """``rim_order``, ``match_bounds``, then the pruned ``match_pairs``, as
+    ``ChainSolver.match`` runs them (the rim points' pixels from ``rule.uv``). Returns the
+    order."""
     B, C, NI = img_n.shape
     NR = X.shape[2]
     bounds = (wp.zeros((B, C, -(-NR // kk.RIM_CHUNK)), dtype=wp.vec3, device=device),
               wp.zeros((B, C, -(-NR // kk.RIM_CHUNK)), dtype=wp.float32, device=device),
               wp.zeros((B, C, -(-NI // kk.LINE_CHUNK)), dtype=wp.vec2, device=device))
+    keys, tmp, order = (wp.zeros((B, C, NR), dtype=wp.int32, device=device) for _ in range(3))
+    wp.launch(kk.rim_order, dim=(B, C), inputs=[rule.uv, rc],
+              outputs=[keys, tmp, wp.zeros((B, C, 128), dtype=wp.int32, device=device), order], device=device)
     ins = [img_n, img_m, icount, X, rc]
     wp.launch(kk.match_bounds, dim=(B, C, max(bounds[0].shape[2], bounds[2].shape[2])),
-              inputs=ins + [dc["center"]], outputs=list(bounds), device=device)
+              inputs=ins + [order, dc["center"]], outputs=list(bounds), device=device)
     wp.launch(kk.match_pairs, dim=(B, C, NI + NR),
-              inputs=ins + [dc["R"], dc["t"], dc["focal"], dc["center"], *bounds, two_sided, rule],
+              inputs=ins + [dc["R"], dc["t"], dc["focal"], dc["center"], order, *bounds, two_sided, rule],
               outputs=list(outs) + [hist], device=device)
+    return order
 
 
 def _partial_pairs(img_n, img_m, icount, X, rc, dc, rule, chunk, device):
@@ -180,6 +186,7 @@ def test_pruned_search_equals_the_exhaustive_one(device, rng):
         X[0, c] = P[np.lexsort((uv[:, 0], uv[:, 1]))]
         img[0, c] = cam.project(ring(NI, 0.01))
         X[0, c, 200] = X[0, c, 37]
+        img[0, c, 50] = cam.project(X[0, c, 37].astype(np.float64)[None])[0]  # its ray meets both
         img[0, c, 90] = img[0, c, 10]
     img_count = np.array([[NI - 3, NI]], np.int32)
     rim_count = np.array([[NR - 10, NR]], np.int32)
@@ -190,7 +197,8 @@ def test_pruned_search_equals_the_exhaustive_one(device, rng):
               inputs=[wp.array(img, dtype=wp.vec2, device=device), icount, dc["K"], dc["dist"], dc["R"],
                       dc["center"]], outputs=[img_n, img_m], device=device)
     rule = kk.RimRule()
-    rule.uv = wp.zeros((1, C, NR), dtype=wp.vec2, device=device)
+    uv = np.stack([cam.project(X[0, c]) for c, cam in enumerate(cams)]).astype(np.float32)
+    rule.uv = wp.array(uv[None], dtype=wp.vec2, device=device)
     rule.mask = wp.zeros((1, C, 1, 1), dtype=wp.uint8, device=device)
     rule.unmodelled = wp.zeros((1, C), dtype=wp.int32, device=device)
     rule.inside_px = 0
@@ -201,14 +209,22 @@ def test_pruned_search_equals_the_exhaustive_one(device, rng):
     rc = wp.array(rim_count, dtype=wp.int32, device=device)
     outs = [wp.zeros((1, C, NI + NR), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
     hist = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
-    _match_pairs(img_n, img_m, icount, Xw, rc, dc, 1, rule, outs, hist, device)
+    order = _match_pairs(img_n, img_m, icount, Xw, rc, dc, 1, rule, outs, hist, device).numpy()[0]
+    # the chunks' order: the rim indices sorted stably by the Morton code of 2-pixel cells
+    for c in range(C):
+        cell = np.clip((uv[c, : rim_count[0, c]] * 0.5).astype(int), 0, 1023)
+        code = np.zeros(len(cell), np.int64)
+        for bit in range(10):
+            code |= ((cell[:, 0] >> bit) & 1) << (2 * bit) | ((cell[:, 1] >> bit) & 1) << (2 * bit + 1)
+        np.testing.assert_array_equal(order[c, : rim_count[0, c]], np.argsort(code, kind="stable"))
     ref, ref_hist = _partial_pairs(img_n, img_m, icount, Xw, rc, dc, rule, 7, device)
     for a, b in zip(outs, ref):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     np.testing.assert_array_equal(hist.numpy(), ref_hist.numpy())
     rim = outs[0].numpy()[0]
-    # the ties: no pair names the repeat, some name the first (a nearest partner of some ray)
-    assert not np.any(rim[:, :NI] == 200) and np.any(rim[:, :NI] == 37)
+    # the tie: the ray through the repeated rim point pairs with its first index
+    np.testing.assert_array_equal(rim[:, 50], [37, 37])
+    assert not np.any(rim[:, :NI] == 200)
     assert np.all(rim[0, :NI - 3] >= 0) and np.all(rim[1, NI:] == np.arange(NR))
     # the pairs are the NumPy reference's (up to float32 near-ties)
     npref = match_pairs_numpy(img_n.numpy()[0], img_m.numpy()[0], img_count[0], X[0], rim_count[0],
