@@ -242,6 +242,11 @@ def normal_equations(
         wp.atomic_add(H, b, i, j, acc)
 
 
+# a constraint row's non-zero columns in normal_equations_sparse (at most 64 DOFs)
+_vec64i = wp.types.vector(length=64, dtype=wp.int32)
+_vec64f = wp.types.vector(length=64, dtype=wp.float32)
+
+
 @wp.kernel
 def normal_equations_sparse(
     A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows
@@ -255,7 +260,9 @@ def normal_equations_sparse(
     and skipping zero entries: a correspondence's row is non-zero only for the root and the
     joints of its chain (about half the columns), and the rows of rejected or absent pairs
     are all zero. For the CPU backend, where threads run one after another and the dense kernel's
-    per-(i, j) loops over all rows cost ~4x more; CUDA keeps the parallel kernel.
+    per-(i, j) loops over all rows cost ~4x more; CUDA keeps the parallel kernel. A row's
+    non-zero columns are gathered once, so the products run over them alone (the same
+    products in the same order as testing every column).
 
     A row is skipped at once when its root-translation entries are zero: every column of a
     correspondence's row r is row r of W [n]x applied to some vector (:func:`chain_rows`),
@@ -270,18 +277,28 @@ def normal_equations_sparse(
     give the whole H bit for bit (``ChainSolver`` does so on the CPU device)."""
     b = wp.tid()
     n = A.shape[2]
+    col = _vec64i()  # the row's non-zero columns, ascending, and their values
+    val = _vec64f()
     for r in range(A.shape[1]):
         if A[b, r, 3] == 0.0 and A[b, r, 4] == 0.0 and A[b, r, 5] == 0.0:
             continue
         rr = rhs[b, r]
-        for i in range(i0, i1):
-            ai = A[b, r, i]
-            if ai != 0.0:
+        nz = int(0)
+        for j in range(n):
+            aj = A[b, r, j]
+            if aj != 0.0:
+                col[nz] = j
+                val[nz] = aj
+                nz += 1
+        for q in range(nz):
+            i = col[q]
+            if i >= i1:
+                break
+            if i >= i0:
+                ai = val[q]
                 H[b, i, n] = H[b, i, n] + ai * rr
-                for j in range(i, n):
-                    aj = A[b, r, j]
-                    if aj != 0.0:
-                        H[b, i, j] = H[b, i, j] + ai * aj
+                for q2 in range(q, nz):
+                    H[b, i, col[q2]] = H[b, i, col[q2]] + ai * val[q2]
 
 
 @wp.kernel
