@@ -175,8 +175,10 @@ class ChainSolver:
         # CUDA: pairs by match_partial / match_finish in chunks of this many partners
         self.match_chunk = int(match_chunk if match_chunk is not None else (128 if self.device.is_cuda else 0))
         self._keys = None  # (B, C, NI + NR) keys of match_partial, made on first use
-        # match_pairs' chunk bounds (match_bounds), made on first use
+        # match_pairs' chunk bounds (match_bounds) and the rim's Z-order (rim_order: its keys,
+        # scratch, order and digit counts), made on first use
         self._bounds = None
+        self._order = None
         # the CPU device: the pair search (one thread per pair) of a group of cameras per core
         self._groups = camera_groups(dev, C)
         self._slices = ViewCache()  # the groups' sliced views, made once
