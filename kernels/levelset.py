@@ -342,9 +342,20 @@ def hist_blur_lines(
     """:func:`hist_blur` with one thread per (camera, region, line of ``bins`` bins along
     the blurred axis), for the CPU backend, where a thread costs tens of nanoseconds and
     the per-bin kernel's 2 x 32768 threads a camera cost more than their taps. The same
-    sums in the same order: bit for bit the per-bin kernel's result."""
+    sums in the same order: bit for bit the per-bin kernel's result. A line of empty bins
+    (most of a joint colour histogram's) is written as zeros without its taps: the taps'
+    sum of zeros is exactly zero."""
     cam, region, line = wp.tid()
     b0 = (line // stride) * (stride * bins) + line % stride
+    empty = bool(True)
+    for coord in range(bins):
+        if hist_in[cam, region, b0 + coord * stride] != 0.0:
+            empty = False
+            break
+    if empty:
+        for coord in range(bins):
+            hist_out[cam, region, b0 + coord * stride] = 0.0
+        return
     for coord in range(bins):
         acc = float(0.0)
         for k in range(-radius, radius + 1):

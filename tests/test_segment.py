@@ -479,12 +479,17 @@ def test_histograms_match_numpy(device, rng, colour):
 
 
 def test_blur_by_lines_equals_the_blur_by_bins(device, rng):
-    """The CPU's blur pass (a line of bins per thread) gives the per-bin kernel's sums."""
+    """The CPU's blur pass (a line of bins per thread) gives the per-bin kernel's sums, also
+    on the lines of empty bins it skips (a sparse histogram, as a joint colour one is)."""
     b, C = 8, 2
-    hist = wp.array(rng.random((C, 2, b ** 3)).astype(np.float32), device=device)
+    h = rng.random((C, 2, b ** 3)).astype(np.float32)
+    h[rng.random(h.shape) < 0.9] = 0.0
+    cube = h.reshape(C, 2, b, b, b)
+    assert (cube == 0).all(axis=2).any() and (cube == 0).all(axis=4).any()  # empty lines to skip
+    hist = wp.array(h, device=device)
     taps = wp.array(np.array([0.1, 0.2, 0.4, 0.2, 0.1], np.float32), device=device)
     for stride in (b * b, b, 1):
-        out = [wp.zeros_like(hist), wp.zeros_like(hist)]
+        out = [wp.array(np.full(h.shape, np.nan, np.float32), device=device) for _ in range(2)]
         wp.launch(K.hist_blur, dim=(C, 2, b ** 3), inputs=[hist, taps, 2, b, stride], outputs=[out[0]], device=device)
         wp.launch(K.hist_blur_lines, dim=(C, 2, b * b), inputs=[hist, taps, 2, b, stride], outputs=[out[1]],
                   device=device)
