@@ -140,9 +140,9 @@ def rim_order(
     """The rim points' indices sorted by the Morton code of their pixel (2-pixel cells,
     coordinates clamped to 2048 pixels), for :func:`match_bounds`' rim chunks: in the rim's
     own row-major order consecutive points hold both edges of a few rows (a chunk radius of
-    ~20 cm on the tracker's frames), in Z-order they are neighbours (~2-7 cm). A stable least-significant-digit radix sort, 3
-    passes of 7 bits, so the order is deterministic. One thread per (problem, camera): ~3 x
-    (128 + 2 NR) steps."""
+    ~20 cm on the tracker's frames), in Z-order they are neighbours (~2-7 cm). A stable
+    least-significant-digit radix sort, 3 passes of 7 bits, so the order is deterministic.
+    One thread per (problem, camera): ~3 x (128 + 2 NR) steps."""
     b, c = wp.tid()
     nr = rim_count[b, c]
     for j in range(nr):
@@ -219,7 +219,8 @@ def match_bounds(
                 dn = img_n[b, c, i] - n0
                 sa = wp.max(sa, wp.length(dn))
                 sb = wp.max(sb, wp.length(wp.cross(cc, dn) - (img_m[b, c, i] - m0)))
-            line_spread[b, c, k] = wp.vec2(sa * (1.0 + BOUND_SLACK), sb * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(m0))
+            line_spread[b, c, k] = wp.vec2(sa * (1.0 + BOUND_SLACK),
+                                           sb * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(m0))
 
 
 @wp.kernel
@@ -235,7 +236,7 @@ def match_pairs(
     center: wp.array(dtype=wp.vec3),  # (C,) camera centres, world
     order: wp.array3d(dtype=wp.int32),  # (B, C, NR) the rim chunks' points (rim_order)
     rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, NR / RIM_CHUNK) from match_bounds
-    rim_radius: wp.array3d(dtype=wp.float32),
+    rim_radius: wp.array3d(dtype=wp.float32),  # (B, C, NR / RIM_CHUNK) from match_bounds
     line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, NI / LINE_CHUNK) from match_bounds
     two_sided: int,  # 1: also rim -> image pairs
     rule: RimRule,  # which rim points get a rim -> image pair (_rim_pulls)

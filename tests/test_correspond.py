@@ -114,17 +114,8 @@ def test_match_pairs_equals_reference(device, rng):
     # the chunked search (CUDA's path) finds exactly the single loop's pairs, at chunk
     # sizes that split both partner lists unevenly and that hold them whole
     for chunk in (7, 64):
-        keys = wp.zeros((1, C, NP), dtype=wp.uint64, device=device)
-        keys.fill_(kk.NO_KEY)
-        outs2 = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
-        hist2 = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
-        wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
-                  inputs=[img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
-                          wp.array(rim_count, dtype=wp.int32, device=device), 1, rule, chunk],
-                  outputs=[keys], device=device)
-        wp.launch(kk.match_finish, dim=(1, C, NP),
-                  inputs=[keys, img_n, img_m, wp.array(X[None], dtype=wp.vec3, device=device), dc["R"], dc["t"],
-                          dc["focal"]], outputs=outs2 + [hist2], device=device)
+        outs2, hist2 = _partial_pairs(img_n, img_m, wp_icount, wp.array(X[None], dtype=wp.vec3, device=device),
+                                      wp.array(rim_count, dtype=wp.int32, device=device), dc, rule, chunk, device)
         for a, b in zip(outs, outs2):
             np.testing.assert_array_equal(a.numpy(), b.numpy())
         np.testing.assert_array_equal(hist.numpy(), hist2.numpy())
@@ -140,20 +131,15 @@ def test_match_pairs_equals_reference(device, rng):
     assert 5 < dropped.sum() < rim_count[0, 1] - 5
     assert np.all(X[1, np.flatnonzero(dropped), 2] < 1.15)  # none far above the cut
     np.testing.assert_array_equal(ref2[0][0], ref[0][0])
+    Xw = wp.array(X[None], dtype=wp.vec3, device=device)
+    rc = wp.array(rim_count, dtype=wp.int32, device=device)
     for chunk in (0, 16):
-        keys = wp.zeros((1, C, NP), dtype=wp.uint64, device=device)
-        keys.fill_(kk.NO_KEY)
-        outs3 = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
-        h3 = wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device)
-        Xw = wp.array(X[None], dtype=wp.vec3, device=device)
-        rc = wp.array(rim_count, dtype=wp.int32, device=device)
         if chunk == 0:
-            _match_pairs(img_n, img_m, wp_icount, Xw, rc, dc, 1, rule, outs3, h3, device)
+            outs3 = [wp.zeros((1, C, NP), dtype=t, device=device) for t in (wp.int32, wp.vec3, wp.vec3, wp.float32)]
+            _match_pairs(img_n, img_m, wp_icount, Xw, rc, dc, 1, rule, outs3,
+                         wp.zeros((1, C, kk.HIST_BINS), dtype=wp.int32, device=device), device)
         else:
-            wp.launch(kk.match_partial, dim=(1, C, NP, (max(NI, NR) + chunk - 1) // chunk),
-                      inputs=[img_n, img_m, wp_icount, Xw, rc, 1, rule, chunk], outputs=[keys], device=device)
-            wp.launch(kk.match_finish, dim=(1, C, NP), inputs=[keys, img_n, img_m, Xw, dc["R"], dc["t"], dc["focal"]],
-                      outputs=outs3 + [h3], device=device)
+            outs3, _ = _partial_pairs(img_n, img_m, wp_icount, Xw, rc, dc, rule, chunk, device)
         got = outs3[0].numpy()[0]
         np.testing.assert_array_equal(got[:, NI:] >= 0, ref2[0][:, NI:] >= 0)
         np.testing.assert_array_equal(got[0], outs[0].numpy()[0, 0])
