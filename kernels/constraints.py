@@ -529,3 +529,37 @@ def update_pose(
         theta[b, j] = wp.clamp(t1, joint_limits[j, 0], joint_limits[j, 1])
         theta[b, j + 1] = wp.clamp(t2, joint_limits[j + 1, 0], joint_limits[j + 1, 1])
         theta[b, j + 2] = wp.clamp(t3, joint_limits[j + 2, 0], joint_limits[j + 2, 1])
+
+
+@wp.kernel
+def icp_continue(
+    step_norm: wp.array(dtype=wp.float32),  # (B,) from update_pose
+    active: wp.array(dtype=wp.int32),  # (B,) 1 where a problem's update counts for the stop
+    tol: wp.float64,  # rad / m
+    start: int,  # > 0: the iteration just run; 0: the one after counter's
+    n_total: int,  # iterations of the schedule
+    # in and out
+    counter: wp.array(dtype=wp.int32),  # (1,) iterations run so far
+    go: wp.array(dtype=wp.int32),  # (1,) 1: run another iteration (a while node's condition)
+):
+    """The ICP's stop rule after an iteration, on the device, so that a captured schedule
+    can end early (``wp.capture_while``): count the iteration; stop after the last one or,
+    at every third, once every active problem's update is below ``tol`` (NaN counts as not
+    converged, as NumPy's max does). One thread."""
+    it = start
+    if start == 0:
+        it = counter[0] + 1
+    counter[0] = it
+    keep = int(1)
+    if it >= n_total:
+        keep = 0
+    elif it % 3 == 0:
+        done = int(1)
+        for b in range(step_norm.shape[0]):
+            if active[b] != 0:
+                s = step_norm[b]
+                if wp.isnan(s) or wp.float64(s) >= tol:
+                    done = 0
+        if done == 1:
+            keep = 0
+    go[0] = keep

@@ -13,9 +13,9 @@ headless run over many recorded sessions of different lengths keeps every slot b
 What stays per sequence, on the host: reading the masks or images, the Fourier low-pass
 contours (3.15), the camera plausibility check, and the rare sampling step, which runs
 for the one sequence that needs it through a single-sequence :class:`Tracker` (the same
-code as unbatched tracking). The results equal unbatched tracking but for one thing: on
-the CPU device the ICP of a frame stops early once every slot's update is below ``tol``
-(unbatched: once its own is), so a slot may run a few more iterations of a converged fit.
+code as unbatched tracking). The results equal unbatched tracking but for one thing: the
+ICP of a frame stops early once every slot's update is below ``tol`` (unbatched: once its
+own is), so a slot may run a few more iterations of a converged fit.
 With segmentation, the alternation of segmentation and ICP (Fig. 24) likewise stops when
 every slot's silhouettes are stable.
 """

@@ -35,6 +35,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
+from .kernels import constraints as ck
 from .kernels import correspond as kk
 from .lowpass import contour_levels, harmonic_schedule
 from .pose import ChainSolver, SolverOptions
@@ -72,8 +73,10 @@ class TrackerConfig:
         image_capacity: sampled image-contour points per camera.
         rim_capacity: rim points per camera.
         solver: options of the linear step (outlier threshold, damping, prior).
-        tol: stop the ICP of a frame once every update is below this (rad / m); checked on
-            the CPU device only, CUDA runs the fixed count (graph-capturable). The updates
+        tol: stop the ICP of a frame once every update is below this (rad / m), checked
+            every third iteration once the schedule is at its last cut-off and outlier floor;
+            0 runs the fixed count. On CUDA the rule runs inside the frame's graph (a
+            conditional node, ``ScheduleGraph``; CUDA 12.4+, else the fixed count). The updates
             of a converged frame do not vanish: pairs change between iterations, and the
             largest component keeps jittering at 1e-3 to 1e-2. Measured (2026-12-18, bundled
             jumping jacks, CPU), 2e-4 -> 2e-3: upper_torso given masks 40 -> 21-36 iterations
@@ -695,6 +698,12 @@ class ScheduleGraph:
     iterations, so a frame's ICP is one graph launch and needs no host synchronisation.
     One graph per distinct schedule (the first round's and the shorter later rounds').
 
+    The stop rule (``TrackerConfig.tol``) runs on the device too (``icp_continue``): the
+    schedule's iterations up to its first check are launched in turn, the rest is a loop of
+    one iteration and the rule, which a graph holds as a conditional while node
+    (``wp.capture_while``; CUDA 12.4+, else the graph runs the whole schedule). Eager runs
+    (the CPU device) take the same loop, the rule read from host memory.
+
     ``owner`` (a ``Tracker`` or ``BatchTracker``) provides ``img_pts``, ``img_count``,
     ``solver``, ``dcams``, ``device`` and ``_iteration()``.
     """
@@ -711,28 +720,60 @@ class ScheduleGraph:
         self.graphs = {}
         # a partial model's clipping (_IcpState._clip_levels): scratch
         self.keep = wp.zeros((n_levels, B, C, NI), dtype=wp.int32, device=dev) if owner.cut is not None else None
+        # the stop rule: the problems it waits for, the iterations run, the loop's condition
+        self.active = wp.zeros(B, dtype=wp.int32, device=dev)
+        self.counter = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.go = wp.zeros(1, dtype=wp.int32, device=dev)
 
-    def upload(self, pts, cnt):
+    def upload(self, pts, cnt, active=None):
+        """The levels' contours, and the problems whose updates the stop rule waits for
+        (``active``: indices or a (B,) bool mask; default every problem)."""
         L = pts.shape[0]
         self._host_pts[:L], self._host_count[:L] = pts, cnt
-        self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=self.owner.device))
-        self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=self.owner.device))
+        dev = self.owner.device
+        self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=dev))
+        self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=dev))
+        mask = np.ones(self.active.shape[0], np.int32)
+        if active is not None:
+            mask[:] = 0
+            mask[np.asarray(active)] = 1
+        self.active.assign(wp.array(mask, dtype=wp.int32, device=dev))
 
-    def ops(self, sched, levels, floors=None, stop=None) -> int:
+    def first_check(self, sched, floors) -> int:
+        """The iteration after which the stop rule is first asked: the first third one at
+        the schedule's last cut-off whose outlier floor is down to the final one. From there
+        on every iteration must be the same (the loop repeats one), and a check must be left
+        before the end; else 0: the schedule runs whole."""
+        tol, n = self.owner.config.tol, len(sched)
+        if tol <= 0.0:
+            return 0
+        last, final = sched[-1], floors[-1]
+        checks = [it for it in range(3, n + 1, 3) if sched[it - 1] == last and floors[it - 1] <= final]
+        if not checks or checks[0] >= n:
+            return 0
+        k = checks[0]
+        if any(sched[i] != last or floors[i] != final for i in range(k, n)):
+            return 0
+        return k
+
+    def ops(self, sched, levels, floors=None, stop: bool = True) -> int:
         """The launches of the schedule (what the graph holds), ``floors`` the outlier floor
-        of each iteration (default ``TrackerConfig.floors``). Eager runs may pass
-        ``stop(iteration, cut_off)``, asked after each iteration; returns iterations run."""
+        of each iteration (default ``TrackerConfig.floors``); with ``stop`` the iterations
+        after :meth:`first_check` as the loop of the stop rule. Returns that first check
+        (0: no loop; :meth:`iterations` tells how many ran)."""
         o = self.owner
         if floors is None:
             floors = o.config.floors(len(sched))
+        n = len(sched)
+        k = self.first_check(sched, floors) if stop else 0
         rendered = o.cut is not None
         if rendered:
             # a partial model drops the contour of the parts it lacks, for the frame's
             # starting pose, on the device (part of the graph); its render serves the
             # first iteration
             o._clip_levels(self.pts, self.count, self.keep)
-        current, it = None, 0
-        for it, h in enumerate(sched, start=1):
+        current = None
+        for it, h in enumerate(sched[:k] if k else sched, start=1):
             li = levels.index(h)
             if li != current:
                 wp.copy(o.img_pts, self.pts[li])
@@ -741,16 +782,32 @@ class ScheduleGraph:
                 current = li
             o._iteration(render=not rendered, floor_px=floors[it - 1])
             rendered = False
-            if stop is not None and stop(it, h):
-                break
-        return it
+        if k:
+            self._rule(k, n)
+            wp.capture_while(self.go, self._loop_body, floor_px=floors[-1], n=n)
+        return k
 
-    def run(self, sched, levels, pts, cnt, floors):
-        """Upload the levels and launch the schedule's graph (captured on first use)."""
-        self.upload(pts, cnt)
-        key = (tuple(sched), tuple(floors))
-        g = self.graphs.get(key)
-        if g is None:
+    def _rule(self, start: int, n: int):
+        wp.launch(ck.icp_continue, dim=1,
+                  inputs=[self.owner.solver.step_norm, self.active, wp.float64(self.owner.config.tol), start, n],
+                  outputs=[self.counter, self.go], device=self.owner.device)
+
+    def _loop_body(self, floor_px, n):
+        self.owner._iteration(floor_px=floor_px)
+        self._rule(0, n)
+
+    def iterations(self, sched, k: int) -> int:
+        """Iterations run by the last :meth:`ops` (or graph) that returned ``k``."""
+        return int(self.counter.numpy()[0]) if k else len(sched)
+
+    def run(self, sched, levels, pts, cnt, floors, active=None) -> int:
+        """Upload the levels and launch the schedule's graph (captured on first use);
+        returns the iterations run (a read-back where the stop rule can end it early)."""
+        self.upload(pts, cnt, active)
+        stop = bool(getattr(wp, "is_conditional_graph_supported", lambda: False)())
+        key = (tuple(sched), tuple(floors), stop)
+        entry = self.graphs.get(key)
+        if entry is None:
             # warm-up (module loads, buffers) outside the capture; the pose is put back
             o = self.owner
             saved = [wp.clone(a) for a in (o.M_R, o.M_t, o.theta)]
@@ -760,9 +817,11 @@ class ScheduleGraph:
             for a, b in zip((o.M_R, o.M_t, o.theta), saved):
                 wp.copy(a, b)
             with wp.ScopedCapture(device=self.owner.device) as cap:
-                self.ops(sched, levels, floors)
-            g = self.graphs[key] = cap.graph
-        wp.capture_launch(g)
+                k = self.ops(sched, levels, floors, stop)
+            entry = self.graphs[key] = (cap.graph, k)
+        graph, k = entry
+        wp.capture_launch(graph)
+        return self.iterations(sched, k)
 
 
 class _IcpState:
@@ -904,23 +963,17 @@ class _IcpState:
 
     def _run_schedule(self, sched, levels, pts, cnt, active, floors=None) -> int:
         """The ICP iterations of ``sched`` against the level contours ``pts`` (L, B, C, NI, 2),
-        ``cnt`` (L, B, C): one graph launch on CUDA; elsewhere the same launches eagerly, on
-        the CPU stopped once every ``active`` problem's update is below ``tol`` (checked
-        every third iteration at the last cut-off). Returns the iterations run."""
+        ``cnt`` (L, B, C): one graph launch on CUDA, elsewhere the same launches eagerly;
+        stopped once every ``active`` problem's update is below ``tol`` (checked every third
+        iteration at the last cut-off, :meth:`ScheduleGraph.first_check`). Returns the
+        iterations run."""
         g = self.schedule_graph()
         if floors is None:
             floors = self.config.floors(len(sched))
         if self.device.is_cuda and self.config.cuda_graph:
-            g.run(sched, levels, pts, cnt, floors)
-            return len(sched)
-        g.upload(pts, cnt)
-        last, tol = sched[-1], self.config.tol
-
-        def converged(it, h):
-            return (self.device.is_cpu and h == last and it % 3 == 0 and floors[it - 1] <= floors[-1]
-                    and float(self.solver.step_norm.numpy()[active].max()) < tol)
-
-        return g.ops(sched, levels, floors, converged)
+            return g.run(sched, levels, pts, cnt, floors, active)
+        g.upload(pts, cnt, active)
+        return g.iterations(sched, g.ops(sched, levels, floors))
 
 
 class Tracker(_IcpState):

@@ -180,6 +180,74 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
         assert np.abs(out[0] - out[1]).max() <= 5e-3
 
 
+def _start_icp(tr, seq):
+    M0, th0 = tr.initial_pose(seq, None, 0)
+    tr._upload_pose(M0, th0)
+    tr.theta_prior.assign(tr.theta)
+    tr.M_R_prior.assign(tr.M_R)
+    tr.M_t_prior.assign(tr.M_t)
+
+
+def test_icp_stop_rule_on_the_device_equals_the_host_rule(seq_dir, device):
+    """The ICP's stop rule runs as a kernel, so that a CUDA graph can hold it as a loop: it
+    stops after the iteration, and at the pose, that the documented rule asked on the host
+    gives (every third iteration at the last cut-off and final floor, the update below
+    ``tol``)."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    masks = seq.masks(1)
+    n = 30
+    cfg = TrackerConfig(iterations=n, tol=0.0, sampling=False, cuda_graph=False)
+    tr = Tracker(model, seq.cameras, config=cfg, device=device)
+    _start_icp(tr, seq)
+    norms, thetas = [], []
+    iteration = tr._iteration
+
+    def spy(*args, **kwargs):
+        iteration(*args, **kwargs)
+        norms.append(float(tr.solver.step_norm.numpy()[0]))
+        thetas.append(tr.theta.numpy()[0].copy())
+
+    tr._iteration = spy
+    assert tr._icp(masks, n) == n == len(norms)
+    sched, floors = cfg.schedule(), cfg.floors()
+    checks = [it for it in range(3, n + 1, 3) if sched[it - 1] == sched[-1] and floors[it - 1] <= floors[-1]]
+    assert checks[0] < n and tr.schedule_graph().first_check(sched, floors) == 0  # tol 0: no rule
+    # a tolerance just above the smallest update at a check before the last: the rule
+    # stops there, and not before (every earlier check's update is larger)
+    stop = min(checks[:-1], key=lambda it: (norms[it - 1], it))
+    tol = float(np.nextafter(np.float64(norms[stop - 1]), np.inf))
+    # CUDA's float32 atomics change the updates from run to run: there only the rule's
+    # first check, which a huge tolerance always passes
+    cases = ((tol, stop), (1.0e9, checks[0])) if device == "cpu" else ((1.0e9, checks[0]),)
+    for t, expected in cases:
+        tr2 = Tracker(model, seq.cameras, config=dataclasses.replace(cfg, tol=t), device=device)
+        _start_icp(tr2, seq)
+        assert tr2.schedule_graph().first_check(sched, floors) == checks[0]
+        assert tr2._icp(masks, n) == expected
+        if device == "cpu":
+            np.testing.assert_array_equal(tr2.theta.numpy()[0], thetas[expected - 1])
+
+
+def test_icp_stop_rule_inside_the_cuda_graph(seq_dir):
+    """On CUDA the frame's graph holds the stop rule as a conditional loop: a tolerance no
+    update misses ends it at the first check, as the eager launches do."""
+    if not wp.is_cuda_available() or not wp.is_conditional_graph_supported():
+        pytest.skip("conditional CUDA graph nodes need a CUDA 12.4+ device")
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    masks = seq.masks(1)
+    counts = []
+    for graph, tol in ((True, 1.0e9), (False, 1.0e9), (True, 0.0)):
+        cfg = TrackerConfig(iterations=30, tol=tol, sampling=False, cuda_graph=graph)
+        tr = Tracker(model, seq.cameras, config=cfg, device="cuda:0")
+        _start_icp(tr, seq)
+        counts.append(tr._icp(masks, cfg.iterations))
+        assert np.all(np.isfinite(tr.theta.numpy()))
+    first = tr.schedule_graph().first_check(cfg.schedule(), cfg.floors())
+    assert first < cfg.iterations and counts == [first, first, cfg.iterations]
+
+
 def test_camera_groups_on_host_threads_give_the_same_icp(seq_dir, monkeypatch):
     """On the CPU device the render, the pair search and the normal equations run in groups
     (of cameras, of the rows of H) on host threads: the same ICP, bit for bit."""
