@@ -193,6 +193,9 @@ class SegmentConfig:
         exact Euclidean distance transform, then the distance to its sub-pixel zero
         crossing; several times faster than jump flooding on the Warp CPU backend), or
         "auto" (edt on the CPU, jfa on CUDA).
+    cuda_graph: on CUDA, capture the launches of the iterations between two checks of the
+        stopping rule (with the check) as a graph, once for each state they start from,
+        and replay it (:meth:`SegmentState.run`); False: eager launches.
 
     Defaults of 2026-12-20 (``nu`` 1.5 -> 8, ``dt`` 1.0 -> 0.375, ``hole_threshold`` 1 -> 0.5,
     ``local_weight`` 0.5 -> 0.75, ``iterations`` 150 -> 250). IoU with the true mask, mean
@@ -247,6 +250,7 @@ class SegmentConfig:
     local_background: bool = True
     narrow_band: bool = True
     distance: str = "auto"
+    cuda_graph: bool = True
 
     @property
     def band(self) -> float:
@@ -425,6 +429,9 @@ class SegmentState:
             step //= 2
         self._jfa_steps.append(1)  # JFA+1: one extra unit pass repairs most jump-flooding misses
         self.iteration = 0  # iterations since init_from_mask (host counter: a fixed schedule)
+        # CUDA graphs of run() by the state they start from, and the schedule's period
+        self._graphs = {}
+        self._period = math.lcm(int(config.hist_every), int(config.reinit_every))
 
     # -- inputs --------------------------------------------------------------------------
     def set_images(self, images: wp.array):
@@ -644,15 +651,39 @@ class SegmentState:
             device=self.device,
         )
 
-    def run(self, n_iterations: int, *, record_energy: bool = False):
+    def run(self, n_iterations: int, *, record_energy: bool = False, check: bool = False):
         """Run a fixed number of iterations (no host reads; graph-capturable), then write
         :attr:`mask`. Histograms are re-estimated at iterations 0, hist_every, ... and Phi
         re-initialised after every reinit_every-th iteration, counted from init_from_mask.
         With ``record_energy`` the energy after iteration i goes to ``energy[i]`` (rows past
-        ``config.iterations`` are not recorded)."""
+        ``config.iterations`` are not recorded); with ``check`` :meth:`check_launch` follows.
+
+        On CUDA (``config.cuda_graph``, no energy recorded) the call's launches are captured
+        as a graph the first time they start from a given state (the iteration within the
+        re-estimation and re-initialisation periods, whether the data force is stale, the
+        background mix, Phi's buffer) and replayed after: a call is then one launch. Inside
+        a caller's capture the launches go into that graph."""
+        graph = self.device.is_cuda and self.config.cuda_graph and not record_energy
+        if graph and not self.device.is_capturing:
+            key = (int(n_iterations), self.iteration % self._period, self._force_stale, self.use_background,
+                   self.phi.ptr, bool(check))
+            entry = self._graphs.get(key)
+            if entry is None:
+                # the capture records the launches and leaves the host state where they end
+                with wp.ScopedCapture(device=self.device) as cap:
+                    self._run_launches(int(n_iterations), False, check)
+                entry = self._graphs[key] = (cap.graph, self._force_stale)
+            else:
+                self.iteration += int(n_iterations)
+                self._force_stale = entry[1]
+            wp.capture_launch(entry[0])
+            return
+        self._run_launches(int(n_iterations), record_energy, check)
+
+    def _run_launches(self, n_iterations: int, record_energy: bool, check: bool):
         cfg = self.config
         start_buffer = self.phi
-        for _ in range(int(n_iterations)):
+        for _ in range(n_iterations):
             it = self.iteration
             if it % cfg.hist_every == 0:
                 self.update_histograms()
@@ -668,6 +699,8 @@ class SegmentState:
             wp.copy(self._phi_tmp, self.phi)
             self.phi, self._phi_tmp = self._phi_tmp, self.phi
         self._write_mask()
+        if check:
+            self.check_launch()
 
     def _write_mask(self):
         wp.launch(K.phi_to_mask, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self.mask],
@@ -784,16 +817,12 @@ class Segmenter:
         converged = False
         while done < cfg.iterations:
             n = min(cfg.check_every, cfg.iterations - done)
-            self._run_all(states, n, extended_output)
+            self._run_all(states, n, extended_output, cfg.tol > 0.0)
             done += n
             if cfg.tol > 0.0:
                 # every camera's level set is independent of the others'; only this rule sees
                 # them all, so camera groups stop together and give what one state gives
-                counts = []
-                for state in states:
-                    state.check_launch()
-                    counts.append(state.counts.numpy())
-                counts = np.concatenate(counts)
+                counts = np.concatenate([state.counts.numpy() for state in states])
                 if np.all(counts[:, 0] <= cfg.tol * np.maximum(counts[:, 1], 1)):
                     converged = True
                     break
@@ -815,8 +844,8 @@ class Segmenter:
         group's launches in its own host thread (a launch releases the interpreter lock)."""
         return camera_groups(self.device, cameras, self.threads)
 
-    def _run_all(self, states, n: int, record_energy: bool):
-        run_parallel([lambda st=st: st.run(n, record_energy=record_energy) for st in states])
+    def _run_all(self, states, n: int, record_energy: bool, check: bool = False):
+        run_parallel([lambda st=st: st.run(n, record_energy=record_energy, check=check) for st in states])
 
     @staticmethod
     def _as_mask(mask, shape, name) -> np.ndarray:

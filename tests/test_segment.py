@@ -683,6 +683,27 @@ def test_device_state_run_equals_segment(rng):
     np.testing.assert_allclose(state.phi.numpy(), res.phi, atol=1e-6)
 
 
+def test_cuda_graph_replay_equals_eager_launches(rng):
+    """On CUDA the iterations between two checks run as a captured graph, one per starting
+    state, replayed by later calls and frames: the masks of eager launches, as far as two
+    eager runs (float atomics in any order) agree."""
+    if not any(d.is_cuda for d in wp.get_devices()):
+        pytest.skip("CUDA graphs need a CUDA device")
+    C, H, W = 2, 120, 150
+    img, truth = _scene(rng, C, H, W)
+    init = np.roll(truth, (3, 3), axis=(1, 2))
+    out = {}
+    for graph in (False, True):
+        seg = Segmenter(SegmentConfig(iterations=45, tol=0.0, cuda_graph=graph), device="cuda:0")
+        out[graph] = [seg.segment(img, init) for _ in range(2)]  # the second call replays
+        states = list(seg._states.values())
+        assert all(bool(st._graphs) == graph for st in states)
+    for a, b in zip(out[False], out[True]):
+        assert a.iterations == b.iterations == 45
+        assert np.mean(a.masks != b.masks) < 1e-3
+        assert _iou(b.masks[0], truth[0]) > 0.9
+
+
 def test_constant_image_gives_finite_smoothed_mask(rng):
     C, H, W = 1, 40, 50
     img = np.full((C, H, W, 3), rng.integers(0, 256), np.uint8)
