@@ -85,6 +85,17 @@ def face_sample(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, u: float, v: float) -> wp
 
 
 @wp.kernel
+def clear_keys(
+    keys: wp.array(dtype=wp.uint64),  # flat view of a key buffer
+    value: wp.uint64,
+):
+    """Fill a 64-bit key buffer with ``value`` (one thread per key). ``array.fill_`` of a
+    64-bit value allocates a device temporary for the pattern, which a conditional CUDA
+    graph node's body may not do; this launch may."""
+    keys[wp.tid()] = value
+
+
+@wp.kernel
 def project_vertices(
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
     K: wp.array(dtype=wp.mat33),  # (C,)
