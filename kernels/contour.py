@@ -102,6 +102,41 @@ def count_boundary_runs(
 
 
 @wp.kernel
+def scan_rows(
+    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
+    # outputs
+    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R) exclusive scan within the row
+    row_sum: wp.array3d(dtype=wp.int32),  # (B, C, H) boundary pixels of the row
+):
+    """One thread per (batch, camera, row): first half of a camera's exclusive scan of its
+    runs in row-major order, the allocation-free one of the CUDA path (``scan_add_rows``)."""
+    batch, cam, row = wp.tid()
+    s = int(0)
+    for k in range(run_count.shape[3]):
+        run_offset[batch, cam, row, k] = s
+        s += run_count[batch, cam, row, k]
+    row_sum[batch, cam, row] = s
+
+
+@wp.kernel
+def scan_add_rows(
+    row_sum: wp.array3d(dtype=wp.int32),  # (B, C, H) from scan_rows
+    # in and out
+    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
+):
+    """One thread per (batch, camera, row): add the boundary pixels of the camera's earlier
+    rows. The result is each camera's own exclusive scan (its first run at 0), which is all
+    that ``finish_boundary_scan`` and the writers use: offsets relative to the camera's
+    first run. The threads of a camera read the same row sums in step (a broadcast)."""
+    batch, cam, row = wp.tid()
+    s = int(0)
+    for k in range(row):
+        s += row_sum[batch, cam, k]
+    for k in range(run_offset.shape[3]):
+        run_offset[batch, cam, row, k] = run_offset[batch, cam, row, k] + s
+
+
+@wp.kernel
 def finish_boundary_scan(
     run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
     run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R) exclusive scan over all runs, flattened

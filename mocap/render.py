@@ -315,6 +315,10 @@ class _BoundaryScan:
         self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._count = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._no_bounds = wp.zeros((1, 1, 4), dtype=wp.int32, device=dev)  # unused when scanning all
+        # CUDA: the scan by two launches of our own (wp.utils.array_scan allocates CUB's
+        # scratch at each call, which the ICP's stop-rule loop, a conditional graph node,
+        # may not); the CPU keeps Warp's host scan
+        self._row_sum = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev) if dev.is_cuda else None
 
     def scan(self, mask4: wp.array, bounds: wp.array | None = None):
         """``bounds``: (B, C, >= 4) boxes holding all of the mask's foreground (a node
@@ -324,7 +328,13 @@ class _BoundaryScan:
         wp.launch(contour.count_boundary_runs, dim=self._run_count.shape,
                   inputs=[mask4, bounds if use else self._no_bounds, use],
                   outputs=[self._run_count], device=self.device)
-        wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
+        if self._row_sum is None:
+            wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
+        else:
+            wp.launch(contour.scan_rows, dim=self._row_sum.shape, inputs=[self._run_count],
+                      outputs=[self._run_offset, self._row_sum], device=self.device)
+            wp.launch(contour.scan_add_rows, dim=self._row_sum.shape, inputs=[self._row_sum],
+                      outputs=[self._run_offset], device=self.device)
         wp.launch(contour.finish_boundary_scan, dim=self._base.shape,
                   inputs=[self._run_count, self._run_offset, self.capacity],
                   outputs=[self._base, self._total, self._stride, self._count], device=self.device)
