@@ -237,15 +237,16 @@ def test_icp_stop_rule_inside_the_cuda_graph(seq_dir):
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
     masks = seq.masks(1)
-    counts = []
+    counts, first = [], []
     for graph, tol in ((True, 1.0e9), (False, 1.0e9), (True, 0.0)):
         cfg = TrackerConfig(iterations=30, tol=tol, sampling=False, cuda_graph=graph)
         tr = Tracker(model, seq.cameras, config=cfg, device="cuda:0")
         _start_icp(tr, seq)
         counts.append(tr._icp(masks, cfg.iterations))
+        first.append(tr.schedule_graph().first_check(cfg.schedule(), cfg.floors()))
         assert np.all(np.isfinite(tr.theta.numpy()))
-    first = tr.schedule_graph().first_check(cfg.schedule(), cfg.floors())
-    assert first < cfg.iterations and counts == [first, first, cfg.iterations]
+    assert 0 < first[0] == first[1] < cfg.iterations and first[2] == 0  # tol 0: no rule
+    assert counts == [first[0], first[0], cfg.iterations]
 
 
 def test_camera_groups_on_host_threads_give_the_same_icp(seq_dir, monkeypatch):
