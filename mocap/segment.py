@@ -740,14 +740,17 @@ class Segmenter:
         """Preallocated device state for C cameras of H x W pixels, ``channels`` 3 (RGB) or 1."""
         return SegmentState(self.config, int(cameras), int(height), int(width), int(channels), self.device)
 
-    def segment(self, images, init_masks, *, prior_masks=None, background=None,
+    def segment(self, images, init_masks, *, prior_masks=None, background=None, background_terms=None,
                 extended_output: bool = False, phi: bool = True) -> SegmentResult:
         """Segment ``images`` ((C, H, W, 3) RGB or (C, H, W) grey, uint8; NumPy, or a Warp
         array on the segmenter's device, used without a copy to the host) starting from
         ``init_masks`` ((C, H, W), nonzero = person). ``prior_masks`` (same shape) is the
         shape prior of the shape term; by default the initial masks. ``background``: a
         :class:`mocap.background.BackgroundModel` of these cameras mixed into p2 where it
-        has learnt the background (None: the histograms alone). ``phi``: also return the
+        has learnt the background (None: the histograms alone); ``background_terms``: its
+        :meth:`~mocap.background.BackgroundModel.terms` of these images at this config's
+        bins when already made (a tracker's rounds segment one frame's images again).
+        ``phi``: also return the
         final level set (False: ``SegmentResult.phi`` is None, one read-back less; a
         tracker needs only the masks). Cameras of different sizes must be padded to one
         size by the caller."""
@@ -802,7 +805,7 @@ class Segmenter:
             if background.device != dev:
                 raise SegmentError(f"background model on {background.device}, segmenter on {dev}; make the "
                                    "model on the segmenter's device")
-            terms = background.terms(full, cfg.bins)
+            terms = background.terms(full, cfg.bins) if background_terms is None else background_terms
         mix = np.zeros(C, np.int32)
         if cfg.local_background and background is not None:
             mix[:] = background.empty_scene

@@ -1012,6 +1012,7 @@ class Tracker(_IcpState):
         self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
         self._images_buffer = None  # the segmented frame's images on the device (_device_images)
+        self._frame_cache = {}  # the background model's results for those images (_per_frame)
         self.cam_weight = wp.ones((1, C), dtype=wp.float32, device=dev)
         self.img_pts = wp.zeros((1, C, cfg.image_capacity), dtype=wp.vec2, device=dev)
         self.img_count = wp.zeros((1, C), dtype=wp.int32, device=dev)
@@ -1125,12 +1126,36 @@ class Tracker(_IcpState):
         shape pull so that low-contrast parts (dark clothes on a dark floor) are kept."""
         self._pose_and_render()
         init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
-        if self.background is not None and self.config.segment_grow_px > 0:
-            # a limb the prediction lost is inside the start where the background is known
-            init = grow_into_foreground(init, self.background.foreground(images), self.config.segment_grow_px)
+        seg = self.segmenters()[1 if refine else 0]
+        bg, terms = self.background, None
+        if bg is not None:
+            if self.config.segment_grow_px > 0:
+                # a limb the prediction lost is inside the start where the background is known
+                fg = self._per_frame(("foreground",), lambda: bg.foreground(images))
+                init = grow_into_foreground(init, fg, self.config.segment_grow_px)
+            # the terms are the model's own buffer, which the next call overwrites: one entry
+            bins = seg.config.bins
+            made, terms = self._per_frame(("terms",), lambda: (bins, bg.terms(images, bins)))
+            if made != bins:
+                terms = bg.terms(images, bins)
+                self._per_frame(("terms",), None, (bins, terms))
         # the shape prior is the initial mask (the default): no second signed distance
-        res = self.segmenters()[1 if refine else 0].segment(images, init, background=self.background, phi=False)
+        res = seg.segment(images, init, background=bg, background_terms=terms, phi=False)
         return res.masks
+
+    def _per_frame(self, key, make, value=None):
+        """What the background model makes of the frame's images (its foreground test, its
+        level-set terms), made once a frame by ``make()``: the rounds of the alternation
+        (Fig. 24) segment the same images against the same model. Forgotten when new images
+        are uploaded (:meth:`_device_images`) or the model changes (another model, an
+        update). ``value``: store it instead."""
+        bg = self.background
+        full = (id(bg), bg._updates) + tuple(key)
+        if value is not None:
+            self._frame_cache[full] = value
+        elif full not in self._frame_cache:
+            self._frame_cache[full] = make()
+        return self._frame_cache[full]
 
     def background_model(self, empty_images):
         """A :class:`mocap.background.BackgroundModel` at the tracking resolution, learnt
@@ -1194,6 +1219,7 @@ class Tracker(_IcpState):
         if buf is None or tuple(buf.shape) != a.shape:
             buf = self._images_buffer = wp.zeros(a.shape, dtype=wp.uint8, device=self.device)
         buf.assign(a)
+        self._frame_cache = {}  # what was made of the last images (_per_frame)
         return buf
 
     def _learn_background(self, images, masks, used, render: bool = True):

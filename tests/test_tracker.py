@@ -862,6 +862,38 @@ def test_background_model_from_empty_frames_and_tracked_frames(tmp_path):
     assert np.all(np.abs(tr.background.sigma - 4.0) < 1.5), tr.background.sigma
 
 
+def test_rounds_of_a_frame_make_the_background_results_once(tmp_path, monkeypatch):
+    """The alternation's rounds (Fig. 24) segment one frame's images against one background
+    model: its foreground test and level-set terms are made once a frame, with the pose of
+    making them every round, bit for bit."""
+    out = tmp_path / "bg"
+    mocap.synthesize(out, bvh=BVH, frames=2, size=(328, 245), resolution="paper", seed=5,
+                     background="noise", noise=4.0, empty_frames=3)
+    seq = mocap.open_sequence(out, use_masks=False)
+    gt = np.load(out / "ground_truth" / "pose.npz")
+    model = mocap.load_model("full_body", resolution="paper")
+    # segmentation_tol 0: every round runs
+    cfg = TrackerConfig(iterations=8, segmentation_rounds=3, segmentation_tol=0.0, sampling=False)
+    runs = []
+    for cached in (True, False):
+        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+        bgm = tr.background = tr.background_model(seq.background_images())
+        calls = dict.fromkeys(("terms", "foreground"), 0)
+        for name in calls:
+            def counted(*args, _f=getattr(bgm, name), _name=name, **kwargs):
+                calls[_name] += 1
+                return _f(*args, **kwargs)
+
+            monkeypatch.setattr(bgm, name, counted)
+        if not cached:
+            monkeypatch.setattr(tr, "_per_frame", lambda key, make, value=None: make() if value is None else value)
+        M, theta, info = tr.track_frame(gt["M"][1], gt["theta"][1], images=seq.frame(1))
+        runs.append((M, theta, calls))
+    assert runs[0][2] == {"terms": 1, "foreground": 1} and runs[1][2] == {"terms": 3, "foreground": 3}
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
 def test_background_from_frames_learns_where_the_subject_walks_through(seq_dir, tmp_path):
     """No images of the empty scene: a subject walking 1 m/s across the rig. The background
     sampled from the sequence's own frames is learnt where they pass (and equals the empty
