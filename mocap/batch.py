@@ -31,7 +31,7 @@ import numpy as np
 import warp as wp
 
 from .tracker import (FrameHistory, _folder_frame, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState,
-                      failed_frame_info, grow_into_foreground, predict_pose)
+                      failed_frame_info, predict_pose)
 
 __all__ = ["BatchTracker"]
 
@@ -127,6 +127,7 @@ class BatchTracker(_IcpState):
         self._clip_scratch = None  # the partial model's clipping scratch (_clip_buffers)
         self._pool = None  # threads decoding the slots' frames (_reader_pool)
         self._bg = None  # BackgroundModel of slots x cameras, when segmenting
+        self._frame_cache = {}  # its results for the step's images (_IcpState._per_frame)
 
     def _icp(self, masks, n_iter, active):
         """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
@@ -153,11 +154,14 @@ class BatchTracker(_IcpState):
         try:
             flat = init.reshape(B * C, *init.shape[2:])
             flat_images = images.reshape(B * C, *images.shape[2:])
-            if self._bg is not None and self.config.segment_grow_px > 0:
-                # as Tracker._segment: the model grown into what is clearly not background
-                flat = grow_into_foreground(flat, self._bg.foreground(flat_images), self.config.segment_grow_px)
+            terms = None
+            if self._bg is not None:
+                # as Tracker._segment: the model grown into what is clearly not background,
+                # the model's results made once a step
+                flat, terms = self._background_inputs(self._bg, seg, flat_images, flat)
                 init = flat.reshape(init.shape)
-            res = seg.segment(flat_images, flat, background=self._bg, phi=False)  # prior: the initial masks
+            res = seg.segment(flat_images, flat, background=self._bg, background_terms=terms,
+                              phi=False)  # prior: the initial masks
             return res.masks.reshape(init.shape), failed
         except SegmentError:
             masks = np.zeros_like(init)
@@ -287,6 +291,7 @@ class BatchTracker(_IcpState):
             stack = np.stack([data[k] for k in src])
             if segmenting:
                 images = stack
+                self._frame_cache = {}  # new images (_per_frame)
                 self._background_for(slots, images)
                 masks, bad = self._segment(images, live)
                 failed |= bad

@@ -834,6 +834,34 @@ class _IcpState:
     partial model's cut plane, or None), and ``_graph``, ``_schedule``, ``_clip_scratch``
     (None)."""
 
+    def _per_frame(self, bg, key, make, value=None):
+        """What the background model ``bg`` makes of the frame's images (its foreground
+        test, its level-set terms), made once a frame by ``make()``: the rounds of the
+        alternation (Fig. 24) segment the same images against the same model. Kept in
+        ``_frame_cache``, which the owner empties with new images; an update of the model
+        or another model misses it. ``value``: store it instead."""
+        full = (id(bg), bg._updates) + tuple(key)
+        if value is not None:
+            self._frame_cache[full] = value
+        elif full not in self._frame_cache:
+            self._frame_cache[full] = make()
+        return self._frame_cache[full]
+
+    def _background_inputs(self, bg, seg, images, init):
+        """``init`` grown into ``bg``'s foreground of ``images`` (``segment_grow_px``) and
+        ``bg``'s level-set terms for segmenter ``seg``, once a frame (:meth:`_per_frame`)."""
+        if self.config.segment_grow_px > 0:
+            # a limb the prediction lost is inside the start where the background is known
+            fg = self._per_frame(bg, ("foreground",), lambda: bg.foreground(images))
+            init = grow_into_foreground(init, fg, self.config.segment_grow_px)
+        # the terms are the model's own buffer, which the next call overwrites: one entry
+        bins = seg.config.bins
+        made, terms = self._per_frame(bg, ("terms",), lambda: (bins, bg.terms(images, bins)))
+        if made != bins:
+            terms = bg.terms(images, bins)
+            self._per_frame(bg, ("terms",), None, (bins, terms))
+        return init, terms
+
     def _upload_poses(self, Ms, thetas):
         """Device poses from (B, 4, 4) root motions and (B, J) joint angles."""
         Ms = np.asarray(Ms, np.float64)
@@ -1129,33 +1157,10 @@ class Tracker(_IcpState):
         seg = self.segmenters()[1 if refine else 0]
         bg, terms = self.background, None
         if bg is not None:
-            if self.config.segment_grow_px > 0:
-                # a limb the prediction lost is inside the start where the background is known
-                fg = self._per_frame(("foreground",), lambda: bg.foreground(images))
-                init = grow_into_foreground(init, fg, self.config.segment_grow_px)
-            # the terms are the model's own buffer, which the next call overwrites: one entry
-            bins = seg.config.bins
-            made, terms = self._per_frame(("terms",), lambda: (bins, bg.terms(images, bins)))
-            if made != bins:
-                terms = bg.terms(images, bins)
-                self._per_frame(("terms",), None, (bins, terms))
+            init, terms = self._background_inputs(bg, seg, images, init)
         # the shape prior is the initial mask (the default): no second signed distance
         res = seg.segment(images, init, background=bg, background_terms=terms, phi=False)
         return res.masks
-
-    def _per_frame(self, key, make, value=None):
-        """What the background model makes of the frame's images (its foreground test, its
-        level-set terms), made once a frame by ``make()``: the rounds of the alternation
-        (Fig. 24) segment the same images against the same model. Forgotten when new images
-        are uploaded (:meth:`_device_images`) or the model changes (another model, an
-        update). ``value``: store it instead."""
-        bg = self.background
-        full = (id(bg), bg._updates) + tuple(key)
-        if value is not None:
-            self._frame_cache[full] = value
-        elif full not in self._frame_cache:
-            self._frame_cache[full] = make()
-        return self._frame_cache[full]
 
     def background_model(self, empty_images):
         """A :class:`mocap.background.BackgroundModel` at the tracking resolution, learnt
