@@ -850,17 +850,17 @@ class _IcpState:
     def _background_inputs(self, bg, seg, images, init):
         """``init`` grown into ``bg``'s foreground of ``images`` (``segment_grow_px``) and
         ``bg``'s level-set terms for segmenter ``seg``, once a frame (:meth:`_per_frame`)."""
+        # keyed by the images' array too: a caller's other images miss the cache
         if self.config.segment_grow_px > 0:
             # a limb the prediction lost is inside the start where the background is known
-            fg = self._per_frame(bg, ("foreground",), lambda: bg.foreground(images))
+            fg = self._per_frame(bg, ("foreground", id(images)), lambda: bg.foreground(images))
             init = grow_into_foreground(init, fg, self.config.segment_grow_px)
         # the terms are the model's own buffer, which the next call overwrites: one entry
         bins = seg.config.bins
-        made, terms = self._per_frame(bg, ("terms",), lambda: (bins, bg.terms(images, bins)))
-        if made != bins:
-            terms = bg.terms(images, bins)
-            self._per_frame(bg, ("terms",), None, (bins, terms))
-        return init, terms
+        entry = self._per_frame(bg, ("terms",), lambda: (bins, id(images), bg.terms(images, bins)))
+        if entry[:2] != (bins, id(images)):
+            entry = self._per_frame(bg, ("terms",), None, (bins, id(images), bg.terms(images, bins)))
+        return init, entry[2]
 
     def _upload_poses(self, Ms, thetas):
         """Device poses from (B, 4, 4) root motions and (B, J) joint angles."""
