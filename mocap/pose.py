@@ -309,7 +309,7 @@ class ChainSolver:
         ch = self.match_chunk
         if self._keys is None:
             self._keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
-        clear_keys(self._keys, 0xFFFFFFFFFFFFFFFF)  # kk.NO_KEY
+        clear_keys(self._keys)  # every key kk.NO_KEY
         wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
                   inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided), rule, ch],
                   outputs=[self._keys], device=dev)

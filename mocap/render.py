@@ -54,12 +54,14 @@ def _raster_module():
     return raster
 
 
-def clear_keys(keys: wp.array, value: int):
-    """Fill a contiguous 64-bit key buffer with ``value`` on its device by a kernel
-    (``kernels.raster.clear_keys``): unlike ``fill_`` it allocates nothing, so it may run
-    inside a conditional CUDA graph node (the ICP's stop-rule loop)."""
-    flat = keys.reshape((keys.size,))
-    wp.launch(_raster_module().clear_keys, dim=keys.size, inputs=[flat, wp.uint64(value)], device=keys.device)
+def clear_keys(keys: wp.array):
+    """Empty a contiguous 64-bit key buffer (every bit set: the raster's ``EMPTY_KEY``, the
+    pair search's ``NO_KEY``) on its device by a kernel (``kernels.raster.clear_keys``):
+    unlike ``fill_`` it allocates nothing, so it may run inside a conditional CUDA graph
+    node (the ICP's stop-rule loop)."""
+    raster = _raster_module()
+    wp.launch(raster.clear_keys, dim=keys.size, inputs=[keys.reshape((keys.size,)), raster.EMPTY_KEY],
+              device=keys.device)
 
 
 def _contour_module():
@@ -163,7 +165,7 @@ class NodeBuffer:
         self._bounds = wp.array(np.broadcast_to(box, (self.batch, self.n_cameras, 8)).copy(), dtype=wp.int32,
                                 device=dev)
         if self.use_bounds:
-            clear_keys(self._keys, 0xFFFFFFFFFFFFFFFF)
+            clear_keys(self._keys)
         self._uvz = None  # (B, C, V) vec3, allocated on the first rasterize
         self.vertices4 = None  # (B, V) vec3 view of the last vertices rasterised
         self.faces = None  # (F,) vec3i of the last faces rasterised
@@ -251,7 +253,7 @@ class NodeBuffer:
         B, C, H, W = self.batch, self.n_cameras, self.height, self.width
         dev = self.device
         if not self.use_bounds:
-            clear_keys(self._keys, 0xFFFFFFFFFFFFFFFF)
+            clear_keys(self._keys)
         wp.launch(raster.project_vertices, dim=(B, C, n_vert),
                   inputs=[verts, self.K, self.dist, self.R, self.t], outputs=[self._uvz], device=dev)
         if self.use_bounds:

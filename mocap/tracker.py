@@ -804,7 +804,7 @@ class ScheduleGraph:
         """Upload the levels and launch the schedule's graph (captured on first use);
         returns the iterations run (a read-back where the stop rule can end it early)."""
         self.upload(pts, cnt, active)
-        stop = bool(getattr(wp, "is_conditional_graph_supported", lambda: False)())
+        stop = wp.is_conditional_graph_supported()
         key = (tuple(sched), tuple(floors), stop)
         entry = self.graphs.get(key)
         if entry is None:
@@ -834,33 +834,29 @@ class _IcpState:
     partial model's cut plane, or None), and ``_graph``, ``_schedule``, ``_clip_scratch``
     (None)."""
 
-    def _per_frame(self, bg, key, make, value=None):
-        """What the background model ``bg`` makes of the frame's images (its foreground
-        test, its level-set terms), made once a frame by ``make()``: the rounds of the
-        alternation (Fig. 24) segment the same images against the same model. Kept in
-        ``_frame_cache``, which the owner empties with new images; an update of the model
-        or another model misses it. ``value``: store it instead."""
-        full = (id(bg), bg._updates) + tuple(key)
-        if value is not None:
-            self._frame_cache[full] = value
-        elif full not in self._frame_cache:
-            self._frame_cache[full] = make()
-        return self._frame_cache[full]
+    def _per_frame(self, what, stamp, make):
+        """What the background model makes of the frame's images (``what``: its foreground
+        test, its level-set terms), made by ``make()`` once a frame: the rounds of the
+        alternation (Fig. 24) segment the same images against the same model. One entry of
+        each kind, the latest, kept in ``_frame_cache`` (which the owner empties when it
+        uploads new images into the same buffer); a ``stamp`` that differs (another model,
+        an update of it, other images, other bins) makes it again. One entry also suits the
+        terms, which are the model's own buffer and overwritten by its next call."""
+        entry = self._frame_cache.get(what)
+        if entry is None or entry[0] != stamp:
+            entry = self._frame_cache[what] = (stamp, make())
+        return entry[1]
 
     def _background_inputs(self, bg, seg, images, init):
         """``init`` grown into ``bg``'s foreground of ``images`` (``segment_grow_px``) and
         ``bg``'s level-set terms for segmenter ``seg``, once a frame (:meth:`_per_frame`)."""
-        # keyed by the images' array too: a caller's other images miss the cache
+        stamp = (id(bg), bg._updates, id(images))
         if self.config.segment_grow_px > 0:
             # a limb the prediction lost is inside the start where the background is known
-            fg = self._per_frame(bg, ("foreground", id(images)), lambda: bg.foreground(images))
+            fg = self._per_frame("foreground", stamp, lambda: bg.foreground(images))
             init = grow_into_foreground(init, fg, self.config.segment_grow_px)
-        # the terms are the model's own buffer, which the next call overwrites: one entry
         bins = seg.config.bins
-        entry = self._per_frame(bg, ("terms",), lambda: (bins, id(images), bg.terms(images, bins)))
-        if entry[:2] != (bins, id(images)):
-            entry = self._per_frame(bg, ("terms",), None, (bins, id(images), bg.terms(images, bins)))
-        return init, entry[2]
+        return init, self._per_frame("terms", stamp + (bins,), lambda: bg.terms(images, bins))
 
     def _upload_poses(self, Ms, thetas):
         """Device poses from (B, 4, 4) root motions and (B, J) joint angles."""

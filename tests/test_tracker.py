@@ -886,7 +886,7 @@ def test_rounds_of_a_frame_make_the_background_results_once(tmp_path, monkeypatc
 
             monkeypatch.setattr(bgm, name, counted)
         if not cached:
-            monkeypatch.setattr(tr, "_per_frame", lambda bg, key, make, value=None: make() if value is None else value)
+            monkeypatch.setattr(tr, "_per_frame", lambda what, stamp, make: make())
         M, theta, info = tr.track_frame(gt["M"][1], gt["theta"][1], images=seq.frame(1))
         runs.append((M, theta, calls))
     assert runs[0][2] == {"terms": 1, "foreground": 1} and runs[1][2] == {"terms": 3, "foreground": 3}
