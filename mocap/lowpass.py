@@ -38,6 +38,15 @@ def resample_closed(points, n: int) -> np.ndarray:
     return np.stack([x, y], axis=1)
 
 
+def _frequencies(m: int) -> np.ndarray:
+    """|k| of each bin of an m-point FFT, as integers. Not ``np.fft.fftfreq(m, 1 / m)``: that
+    is ``j * (1 / (m * (1 / m)))``, which for m = 49, 98, 103, 107, ... (286 sizes up to 3000)
+    exceeds j by an ulp, so ``|k| > h`` dropped the kept harmonic k = h itself (a hole of 103
+    pixels at cut-off 1 became one repeated point)."""
+    j = np.arange(m)
+    return np.minimum(j, m - j)
+
+
 def fourier_lowpass(points, n_harmonics: int | None, n_out: int | None = None) -> np.ndarray:
     """Band-limit a closed contour (3.15): resample at equal arc length, keep the Fourier
     coefficients ``p_k`` with ``|k| <= n_harmonics`` and synthesise ``n_out`` points.
@@ -49,8 +58,7 @@ def fourier_lowpass(points, n_harmonics: int | None, n_out: int | None = None) -
     if n_harmonics is None:
         return resample_closed(z, n_out)
     c = np.fft.fft(z[:, 0] + 1j * z[:, 1])
-    k = np.fft.fftfreq(m, d=1.0 / m)
-    c[np.abs(k) > n_harmonics] = 0.0
+    c[_frequencies(m) > n_harmonics] = 0.0
     zs = np.fft.ifft(c)
     out = np.stack([zs.real, zs.imag], axis=1)
     return resample_closed(out, n_out)
@@ -94,7 +102,7 @@ def _levels_of_contour(points, n_out: int, harmonics) -> list:
     for m, idx in groups.items():
         z = resample_closed(p, m)
         c = np.fft.fft(z[:, 0] + 1j * z[:, 1])
-        k = np.abs(np.fft.fftfreq(m, d=1.0 / m))
+        k = _frequencies(m)
         hs = np.array([harmonics[i] for i in idx], float)
         zs = np.fft.ifft(np.where(k[None, :] > hs[:, None], 0.0, c[None, :]), axis=1)
         for i, q in zip(idx, _resample_closed_rows(zs, n_out)):

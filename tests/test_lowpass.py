@@ -78,3 +78,12 @@ def test_contour_levels_equal_one_lowpass_per_level():
         ref = (resample_closed(contours[0], n_first) if h is None else
                fourier_lowpass(contours[0], max(1, int(round(h * lengths[0] / lengths.max()))), n_first))
         np.testing.assert_allclose(pts[li, :n_first], ref, atol=1e-4)
+
+
+def test_lowpass_keeps_the_cut_off_harmonic_itself():
+    """|k| <= h keeps k = h: a circle sampled at 103 points (a size where
+    ``fftfreq(m, 1 / m)`` is an ulp above the integers) is its own first harmonic."""
+    for m in (103, 104, 49):
+        t = 2 * np.pi * np.arange(m) / m
+        circle = np.stack([60 + 9 * np.cos(t), 40 + 9 * np.sin(t)], axis=1)
+        np.testing.assert_allclose(fourier_lowpass(circle, 1, m), circle, atol=1e-9)

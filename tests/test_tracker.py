@@ -50,38 +50,40 @@ def test_tracks_synthetic_sequence_with_given_masks(seq_dir, tmp_path):
     assert e["overall_mm"]["mean"] == pytest.approx(err.mean(), rel=1e-3)
 
 
-def _success_rate(seq, model, lowpass, starts, rng):
-    """Share of ``starts`` random starts (every joint 15 deg off the first frame's pose)
-    that converge to a mean joint error under 30 mm."""
+def _successes(seq, model, lowpass, starts, rng):
+    """Whether each of ``starts`` random starts (every joint 15 deg off the first frame's
+    pose) converges to a mean joint error under 30 mm."""
     cfg = TrackerConfig(iterations=25, lowpass=lowpass, sampling=False)
     tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
     M0, th0 = tr.initial_pose(seq, None, 0)
     masks = seq.masks(0)
     truth = {n: v[0] for n, v in seq.ground_truth_joints.items()}
     names = [n for n in model.centre_names if n in truth]
-    ok = 0
+    ok = []
     lim = model.joint_limits
     for k in range(starts):
         th = np.clip(th0 + np.radians(15.0) * rng.choice([-1.0, 1.0], model.n_joints), lim[:, 0], lim[:, 1])
         M, theta, _ = tr.track_frame(M0, th, masks=masks)
         c = pose(model, M, theta).centres
-        err = np.mean([np.linalg.norm(c[model.centre_names.index(n)] - truth[n]) for n in names])
-        ok += err < 0.03
-    return ok / starts
+        ok.append(np.mean([np.linalg.norm(c[model.centre_names.index(n)] - truth[n]) for n in names]) < 0.03)
+    return np.array(ok)
 
 
 def test_lowpass_schedule_is_not_worse(seq_dir):
     """The low-pass schedule against none, from the same 24 fixed random starts. The two
     rates differ by sampling noise alone (bench/README: 24 % against 20 % over 50 starts at
-    full size, 23 % against 33 % over 30 starts on a re-render of the same frame), so
-    "not worse" is asserted up to two of the 24 starts (about 0.6 standard errors of the
-    difference); a schedule that hurt convergence would fail it."""
+    full size, 23 % against 33 % over 30 starts on a re-render of the same frame; 26 / 72
+    against 25 / 72 over three seeds of this test), so the starts are compared in pairs: the
+    starts only the unfiltered ICP brought home may outnumber those only the schedule did
+    by two standard errors of that difference (McNemar's, sqrt of the discordant pairs); a
+    schedule that hurt convergence (8 such starts against none) would fail it."""
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
     n = 24
-    with_lp = _success_rate(seq, model, True, n, np.random.default_rng(5))
-    without = _success_rate(seq, model, False, n, np.random.default_rng(5))
-    assert with_lp >= without - 2 / n, (with_lp, without)
+    with_lp = _successes(seq, model, True, n, np.random.default_rng(5))
+    without = _successes(seq, model, False, n, np.random.default_rng(5))
+    only_lp, only_none = int(np.sum(with_lp & ~without)), int(np.sum(without & ~with_lp))
+    assert only_none - only_lp <= 2.0 * np.sqrt(only_lp + only_none), (with_lp.mean(), without.mean())
 
 
 def test_corrupted_camera_is_skipped(seq_dir):
@@ -518,14 +520,18 @@ def test_automatic_start_reaches_a_crouch(seq_dir, tmp_path):
     """A first frame crouching, the trunk forward (the dip before a jump): the first-frame
     fit from standing does not reach it (and the scale search, standing, makes the subject
     small); a start posture bent at the hips and knees does. The crouch is none of the
-    start postures."""
+    start postures (it lies between the last two).
+
+    The crouch was (0.5, 0.3, 0.75, 0.5) until the low-pass kept its cut-off harmonic itself
+    (2026-12-21, ``lowpass._frequencies``): with that fix the fit from standing reached it
+    (1.3 mm), so the test crouches deeper, where standing still fails (165 mm)."""
     from mocap import geometry
 
     model = mocap.load_model("full_body", resolution="paper")
     names = list(model.joint_names)
     gt = np.load(seq_dir / "ground_truth" / "pose.npz")
     theta = gt["theta"][0].copy()
-    pitch, spine, thigh, shank = 0.5, 0.3, 0.75, 0.5
+    pitch, spine, thigh, shank = 0.55, 0.35, 0.85, 0.55
     theta[names.index("spine_flex")] = spine
     for side in ("l_", "r_"):
         theta[names.index(side + "hip_flex")] = pitch + thigh
