@@ -11,6 +11,9 @@ background; ``seg``: the noisy images, as in ``bench_tracker.py``).
     PYTHONPATH=/tmp/site     python bench/ab_track.py new results/ 16 upper_torso masks
 
 ``--profile`` also writes a cProfile of the timed run (cumulative and own time).
+``batch``: a ``BatchTracker`` of ``--slots`` windows of the given-mask sequence (each from its
+own first frame, ``frames // 2`` frames each, as ``bench_tracker.py``); the row's times are
+per batch step (one frame of every slot).
 """
 
 from __future__ import annotations
@@ -34,7 +37,9 @@ def main(argv=None):
     ap.add_argument("out", type=Path, help="folder for trab.jsonl, the poses and profiles")
     ap.add_argument("frames", type=int)
     ap.add_argument("model", help="bundled model name (upper_torso, full_body)")
-    ap.add_argument("kind", choices=["masks", "seg"], help="given masks, or segmentation from the images")
+    ap.add_argument("kind", choices=["masks", "seg", "batch"],
+                    help="given masks, segmentation from the images, or a batch of given-mask windows")
+    ap.add_argument("--slots", type=int, default=16, help="sequences of the batch kind")
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args(argv)
@@ -42,8 +47,8 @@ def main(argv=None):
     import mocap
     from mocap.tracker import Tracker, TrackerConfig
 
-    use_masks = args.kind == "masks"
-    seq_dir = Path(tempfile.gettempdir()) / f"mocap-ab-{args.kind}{args.frames}"
+    use_masks = args.kind != "seg"
+    seq_dir = Path(tempfile.gettempdir()) / f"mocap-ab-{'seg' if not use_masks else 'masks'}{args.frames}"
     if not (seq_dir / "meta.json").is_file():
         bvh = Path(mocap.__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
         noise = {} if use_masks else {"noise": 8.0}
@@ -51,6 +56,8 @@ def main(argv=None):
                          **noise)
     seq = mocap.open_sequence(seq_dir, use_masks=use_masks)
     model = mocap.load_model(args.model)
+    if args.kind == "batch":
+        return _batch(args, seq, model)
     tr = Tracker(model, seq.cameras, config=TrackerConfig(), device=args.device)
     t0 = time.perf_counter()
     tr.track(seq, frames=[0])  # module loads, graph captures
@@ -85,6 +92,34 @@ def main(argv=None):
            "mean_joint_mm": e["mean_joint_mm"], "max_joint_mm": e["max_joint_mm"],
            "elbow": {k: v["rms"] for k, v in e["angles_deg"].items() if "elbow" in k}}
     print(json.dumps(row))
+    with open(args.out / "trab.jsonl", "a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _batch(args, seq, model):
+    from mocap.batch import BatchTracker
+    from mocap.tracker import TrackerConfig
+
+    B, n = args.slots, max(2, args.frames // 2)
+    windows = [list(range(i % (args.frames - n + 1), i % (args.frames - n + 1) + n)) for i in range(B)]
+    bt = BatchTracker(model, seq.cameras, slots=B, config=TrackerConfig(), device=args.device)
+    t0 = time.perf_counter()
+    bt.track([seq] * B, frames=[w[:1] for w in windows])  # module loads, graph captures
+    warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = bt.track([seq] * B, frames=windows)
+    wall = time.perf_counter() - t0
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_accuracy import errors
+
+    errs = [errors(r, seq) for r in res]
+    row = {"label": args.label, "model": args.model, "kind": "batch", "slots": B, "frames_each": n,
+           "device": args.device, "warm_s": round(warm, 2), "wall_s": round(wall, 3),
+           "step_ms": round(wall * 1000 / n, 2), "camera_frames_per_s": round(B * n * len(seq.cameras) / wall, 1),
+           "mean_joint_mm": float(np.mean([e["mean_joint_mm"] for e in errs])),
+           "max_joint_mm": float(np.max([e["max_joint_mm"] for e in errs]))}
+    print(json.dumps(row))
+    args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "trab.jsonl", "a") as f:
         f.write(json.dumps(row) + "\n")
 

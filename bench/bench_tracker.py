@@ -126,7 +126,8 @@ def _variant_rows(tr, masks, size, dev):
     from mocap.tracker import clip_contours_reference
 
     rows = []
-    sched, levels, pts0, cnt0 = tr._contour_levels(tr._frame_masks(masks), tr.config.iterations)
+    sched, levels, lv = tr._contour_levels(tr._frame_masks(masks), tr.config.iterations)
+    pts0, cnt0 = (a[:, 0] for a in lv.arrays())
     src_p = wp.array(pts0[:, None], dtype=wp.vec2, device=dev)
     src_c = wp.array(cnt0[:, None], dtype=wp.int32, device=dev)
     work_p, work_c = wp.empty_like(src_p), wp.empty_like(src_c)
@@ -179,7 +180,7 @@ def _variant_rows(tr, masks, size, dev):
 
 def _stage_rows(devices, seq_dir, rows):
     import mocap
-    from mocap.lowpass import contour_levels
+    from mocap.lowpass import ContourLevels, contour_levels
     from mocap.tracker import Tracker, TrackerConfig
 
     seq = mocap.open_sequence(seq_dir, use_masks=True)
@@ -205,7 +206,16 @@ def _stage_rows(devices, seq_dir, rows):
             rows.append({"case": f"stage: {name}", "impl": "warp", "device": dev, "size": size,
                          **time_call(fn, device=dev)})
         rows += _variant_rows(tr, masks, size, dev)
-    sched = list(dict.fromkeys(TrackerConfig().schedule()))
+        # the levels as the tracker makes them on this device (ContourLevels.write: the
+        # boundaries traced on the host, the transforms by kernels) against the host's FFTs
+        sched = list(dict.fromkeys(TrackerConfig().schedule()))
+        g = tr.schedule_graph()
+        frame = tr._frame_masks(masks)[None]
+        rows.append({"case": "stage: contour tracing + Fourier low-pass (per frame, all levels)",
+                     "impl": "cv2 tracing + warp kernels (ContourLevels.write)", "device": dev,
+                     "size": {**size, "levels": len(sched)},
+                     **time_call(lambda: ContourLevels(frame, 600, sched).write(g.pts, g.count, g._scratch),
+                                 device=dev)})
     rows.append({"case": "stage: contour tracing + Fourier low-pass (per frame, all levels)",
                  "impl": "numpy+cv2", "device": "host", "size": {**size, "levels": len(sched)},
                  **time_call(lambda: [contour_levels(m, 600, sched) for m in masks])})

@@ -234,3 +234,162 @@ def write_rim(
                 node[batch, cam, slot] = n
                 segment[batch, cam, slot] = vertex_segment[n]
             rank += 1
+
+
+# --- Fourier low-pass of traced boundaries (mocap.lowpass.ContourLevels, paper 3.15) ------
+#
+# One row of ``table`` per (boundary, level) segment: 0 point offset, 1 closed point count n
+# (the boundary with its first point repeated), 2 samples m (0: the level is unfiltered), 3
+# cut-off h (-1: unfiltered), 4 sample offset, 5 coefficient offset, 6 points out, 7 offset
+# out, 8 level, 9 mask. A filtered level is the boundary resampled at m points of equal arc
+# length, its DFT coefficients |k| <= h (the transform of only the kept harmonics: 2h + 1 sums
+# of m terms), the band-limited curve synthesised at the m samples (and the first again, to
+# close it), and that curve resampled at its share of points of equal arc length; as NumPy's
+# FFT path in mocap.lowpass does, in float64.
+
+TWO_PI = wp.constant(wp.float64(6.283185307179586))
+
+
+@wp.func
+def arc_point(p: wp.array(dtype=wp.vec2d), s: wp.array(dtype=wp.float64), off: int, n: int, q: wp.float64):
+    """The point at arc length q of the closed polyline p[off : off + n] (its last point the
+    first again) with cumulative arc lengths s[off : off + n]: np.interp's rule."""
+    lo = off
+    hi = off + n - 2
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if s[mid] <= q:
+            lo = mid
+        else:
+            hi = mid - 1
+    d = s[lo + 1] - s[lo]
+    t = wp.float64(0.0)
+    if d > wp.float64(0.0):
+        t = (q - s[lo]) / d
+    return p[lo] + (p[lo + 1] - p[lo]) * t
+
+
+@wp.kernel
+def lowpass_resample(
+    p: wp.array(dtype=wp.vec2d),
+    s: wp.array(dtype=wp.float64),
+    table: wp.array2d(dtype=wp.int32),
+    z: wp.array(dtype=wp.vec2d),
+    twiddle: wp.array(dtype=wp.vec2d),
+    out: wp.array3d(dtype=wp.vec2),
+):
+    """Thread (segment, j): sample j of the boundary at equal arc length; for a filtered level
+    one of its m samples and the twiddle (cos, sin)(2 pi j / m), for an unfiltered one the
+    output point itself."""
+    i, j = wp.tid()
+    off = table[i, 0]
+    n = table[i, 1]
+    m = table[i, 2]
+    total = s[off + n - 1]
+    if table[i, 3] < 0:
+        n_out = table[i, 6]
+        if j < n_out:
+            q = wp.float64(j) * (total / wp.float64(n_out))
+            out[table[i, 8], table[i, 9], table[i, 7] + j] = wp.vec2(arc_point(p, s, off, n, q))
+        return
+    if j < m:
+        z[table[i, 4] + j] = arc_point(p, s, off, n, wp.float64(j) * (total / wp.float64(m)))
+        a = TWO_PI * wp.float64(j) / wp.float64(m)
+        twiddle[table[i, 4] + j] = wp.vec2d(wp.cos(a), wp.sin(a))
+
+
+@wp.kernel
+def lowpass_coefficients(
+    z: wp.array(dtype=wp.vec2d),
+    twiddle: wp.array(dtype=wp.vec2d),
+    table: wp.array2d(dtype=wp.int32),
+    coef: wp.array(dtype=wp.vec2d),
+):
+    """Thread (segment, t): the DFT coefficient k = t - h of the m samples,
+    sum_j z_j exp(-2 pi i k j / m) (the forward transform's sign of numpy.fft.fft)."""
+    i, t = wp.tid()
+    h = table[i, 3]
+    if h < 0 or t > 2 * h:
+        return
+    m = table[i, 2]
+    zo = table[i, 4]
+    k = t - h
+    if k < 0:
+        k += m
+    re = wp.float64(0.0)
+    im = wp.float64(0.0)
+    r = int(0)
+    for j in range(m):
+        v = z[zo + j]
+        w = twiddle[zo + r]
+        re += v[0] * w[0] + v[1] * w[1]
+        im += v[1] * w[0] - v[0] * w[1]
+        r += k
+        if r >= m:
+            r -= m
+    coef[table[i, 5] + t] = wp.vec2d(re, im)
+
+
+@wp.kernel
+def lowpass_synthesis(
+    coef: wp.array(dtype=wp.vec2d),
+    twiddle: wp.array(dtype=wp.vec2d),
+    table: wp.array2d(dtype=wp.int32),
+    zs: wp.array(dtype=wp.vec2d),
+):
+    """Thread (segment, j), j <= m: the band-limited curve at sample j (j = m: sample 0 again,
+    which closes it), (1 / m) sum_{|k| <= h} c_k exp(2 pi i k j / m)."""
+    i, j = wp.tid()
+    h = table[i, 3]
+    m = table[i, 2]
+    if h < 0 or j > m:
+        return
+    zo = table[i, 4]
+    co = table[i, 5]
+    jj = j % m
+    # the phase index of k = -h, then stepping k by one adds jj
+    r = (m - (h * jj) % m) % m
+    re = wp.float64(0.0)
+    im = wp.float64(0.0)
+    for t in range(2 * h + 1):
+        c = coef[co + t]
+        w = twiddle[zo + r]
+        re += c[0] * w[0] - c[1] * w[1]
+        im += c[0] * w[1] + c[1] * w[0]
+        r += jj
+        if r >= m:
+            r -= m
+    zs[zo + j] = wp.vec2d(re, im) / wp.float64(m)
+
+
+@wp.kernel
+def lowpass_arc(zs: wp.array(dtype=wp.vec2d), table: wp.array2d(dtype=wp.int32), arc: wp.array(dtype=wp.float64)):
+    """Thread per filtered segment: the cumulative arc length of its closed curve (m + 1)."""
+    i = wp.tid()
+    if table[i, 3] < 0:
+        return
+    zo = table[i, 4]
+    acc = wp.float64(0.0)
+    arc[zo] = acc
+    for j in range(table[i, 2]):
+        acc += wp.length(zs[zo + j + 1] - zs[zo + j])
+        arc[zo + j + 1] = acc
+
+
+@wp.kernel
+def lowpass_output(
+    zs: wp.array(dtype=wp.vec2d),
+    arc: wp.array(dtype=wp.float64),
+    table: wp.array2d(dtype=wp.int32),
+    out: wp.array3d(dtype=wp.vec2),
+):
+    """Thread (filtered segment, j): output point j of the band-limited curve, at equal arc
+    length."""
+    i, j = wp.tid()
+    if table[i, 3] < 0 or j >= table[i, 6]:
+        return
+    m = table[i, 2]
+    zo = table[i, 4]
+    n_out = table[i, 6]
+    q = arc[zo + m] * (wp.float64(j) / wp.float64(n_out))
+    out[table[i, 8], table[i, 9], table[i, 7] + j] = wp.vec2(arc_point(zs, arc, zo, m + 1, q))

@@ -132,12 +132,10 @@ class BatchTracker(_IcpState):
     def _icp(self, masks, n_iter, active):
         """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
         one, B = self.one, self.slots
-        per = [one._contour_levels(masks[b] if active[b] else np.zeros_like(masks[b]), n_iter) for b in range(B)]
-        sched, levels = per[0][0], per[0][1]
-        pts = np.stack([p[2] for p in per], axis=1)  # (L, B, C, NI, 2)
-        cnt = np.stack([p[3] for p in per], axis=1)  # (L, B, C)
+        live = np.asarray(active, bool).reshape(B, 1, 1, 1)
+        sched, levels, lv = one._contour_levels(np.where(live, masks, 0), n_iter)
         # a partial model clips every slot's levels on the device (ScheduleGraph.ops)
-        return self._run_schedule(sched, levels, pts, cnt, active)
+        return self._run_schedule(sched, levels, lv, active)
 
     def _segment(self, images, live, refine=False):
         """Level-set silhouettes (B, C, H, W) of every slot's cameras in one call (slots x

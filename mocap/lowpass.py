@@ -6,8 +6,9 @@ band-limited approximation. The tracker matches the band-limited image contour f
 raises ``N`` over the ICP iterations (coarse to fine, Fig. 12): early iterations see the
 overall shape and are not trapped by small details (fingers, folds, segmentation noise).
 
-This module is host code (NumPy and OpenCV's contour tracing): contours are extracted once
-per frame and level, then uploaded, so the ICP iterations themselves need no host
+The boundaries are traced on the host (OpenCV) once per frame; the levels are made either on
+the host (NumPy's FFT) or, on a GPU, by the ``contour.lowpass_*`` kernels straight into the
+ICP's buffers (:class:`ContourLevels`), so the ICP iterations themselves need no host
 synchronisation.
 """
 
@@ -16,7 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["fourier_lowpass", "resample_closed", "trace_contours", "contour_levels", "harmonic_schedule"]
+__all__ = ["fourier_lowpass", "resample_closed", "trace_contours", "contour_levels", "harmonic_schedule",
+           "ContourLevels"]
 
 
 def resample_closed(points, n: int) -> np.ndarray:
@@ -136,6 +138,40 @@ def harmonic_schedule(n_iterations: int, *, start: int = 4, growth: float = 1.5,
     return out
 
 
+def _shares(lengths, capacity: int) -> np.ndarray:
+    """Points per boundary of one mask: ``capacity`` spread in proportion to length, at least
+    3 each, the rounding remainder handed to the longest boundaries so every slot is used.
+    ``lengths`` must hold at most ``capacity // 3`` boundaries (:func:`_plan` keeps the longest)."""
+    share = np.maximum(3, np.floor(capacity * lengths / lengths.sum())).astype(int)
+    while share.sum() > capacity:
+        share[np.argmax(share)] -= 1
+    order = np.argsort(-lengths)
+    i = 0
+    while share.sum() < capacity:
+        share[order[i % len(order)]] += 1
+        i += 1
+    return share
+
+
+def _plan(mask, capacity: int, harmonics):
+    """The traced boundaries of one mask, their points and each level's cut-off: (contours,
+    shares, cut-offs per boundary and level (None: unfiltered)). A boundary's cut-off is the
+    level's scaled by its length relative to the longest one, so small holes stay small. A mask
+    of more than ``capacity // 3`` boundaries (speckle a segmentation left) keeps the longest."""
+    contours = trace_contours(mask)
+    if not contours:
+        return [], np.zeros(0, int), []
+    lengths = np.array([cv2.arcLength(c.astype(np.float32).reshape(-1, 1, 2), True) for c in contours])
+    keep = max(1, capacity // 3)
+    if len(contours) > keep:
+        idx = np.sort(np.argsort(-lengths, kind="stable")[:keep])
+        contours, lengths = [contours[i] for i in idx], lengths[idx]
+    share = _shares(lengths, capacity)
+    longest = lengths.max()
+    cuts = [[None if h is None else max(1, int(round(h * length / longest))) for h in harmonics] for length in lengths]
+    return contours, share, cuts
+
+
 def contour_levels(mask, capacity: int, harmonics) -> tuple[np.ndarray, np.ndarray]:
     """Sampled image contours of one mask at several cut-offs.
 
@@ -147,28 +183,172 @@ def contour_levels(mask, capacity: int, harmonics) -> tuple[np.ndarray, np.ndarr
     Returns:
         points (L, capacity, 2) float32 pixel coordinates and counts (L,) int32.
     """
-    contours = trace_contours(mask)
-    L = len(harmonics)
+    return _levels_of_plan(_plan(mask, capacity, harmonics), capacity, len(harmonics))
+
+
+def _levels_of_plan(plan, capacity: int, L: int):
+    contours, share, cuts = plan
     pts = np.zeros((L, capacity, 2), np.float32)
     counts = np.zeros(L, np.int32)
     if not contours:
         return pts, counts
-    lengths = np.array([cv2.arcLength(c.astype(np.float32).reshape(-1, 1, 2), True) for c in contours])
-    share = np.maximum(3, np.floor(capacity * lengths / lengths.sum())).astype(int)
-    while share.sum() > capacity:
-        share[np.argmax(share)] -= 1
-    # hand the rounding remainder to the longest boundaries so every slot is used
-    order = np.argsort(-lengths)
-    i = 0
-    while share.sum() < capacity:
-        share[order[i % len(order)]] += 1
-        i += 1
-    longest = lengths.max()
-    per_contour = [_levels_of_contour(cnt, int(n_pts), [None if h is None else max(1, int(round(h * length / longest)))
-                                                        for h in harmonics])
-                   for cnt, n_pts, length in zip(contours, share, lengths)]
+    per_contour = [_levels_of_contour(cnt, int(n_pts), hs) for cnt, n_pts, hs in zip(contours, share, cuts)]
     for li in range(L):
         allp = np.concatenate([levels[li] for levels in per_contour], axis=0)[:capacity]
         pts[li, : len(allp)] = allp
         counts[li] = len(allp)
     return pts, counts
+
+
+class ContourLevels:
+    """The contour levels (:func:`contour_levels`) of a stack of masks, made either on the
+    host (NumPy's FFT, :meth:`arrays`) or by the ``contour.lowpass_*`` kernels on a Warp
+    device (:meth:`write`), straight into the buffers the ICP reads.
+
+    The boundaries are traced on the host (OpenCV) when the object is made, which may run on
+    a read-ahead thread; on the device each level of each boundary is resampled at equal arc
+    length, transformed by a direct DFT of the kept harmonics only (``2h + 1`` of them, at most
+    a few hundred: no FFT is needed), synthesised and resampled to its share of points, all in
+    float64, so the points equal the host's to rounding (tests compare them).
+
+    Args:
+        masks: (..., H, W) binary silhouettes.
+        capacity: points per level and mask.
+        harmonics: cut-off per level (None: unfiltered).
+        host: make the host arrays now (the tracker's CPU path, so that a read-ahead thread
+            does the whole job); else they are made on the first :meth:`arrays`.
+    """
+
+    # the per-segment table's columns (contour.lowpass_* kernels)
+    _COLS = 10
+
+    def __init__(self, masks, capacity: int, harmonics, host: bool = False):
+        masks = np.asarray(masks)
+        if masks.ndim < 2:
+            raise ValueError(f"masks must be (..., H, W), got shape {masks.shape}")
+        self.shape = masks.shape[:-2]
+        self.capacity, self.harmonics = int(capacity), list(harmonics)
+        flat = masks.reshape(-1, *masks.shape[-2:])
+        self._plans = [_plan(m, self.capacity, self.harmonics) for m in flat]
+        self._arrays = None
+        self._kernel_inputs = None
+        if host:
+            self.arrays()
+        else:
+            self._table()
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.harmonics)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Host levels: points (L, ..., capacity, 2) float32 and counts (L, ...) int32."""
+        if self._arrays is None:
+            L, N = self.n_levels, len(self._plans)
+            pts = np.zeros((L, N, self.capacity, 2), np.float32)
+            cnt = np.zeros((L, N), np.int32)
+            for n, plan in enumerate(self._plans):
+                pts[:, n], cnt[:, n] = _levels_of_plan(plan, self.capacity, L)
+            self._arrays = (pts.reshape(L, *self.shape, self.capacity, 2), cnt.reshape(L, *self.shape))
+        return self._arrays
+
+    def counts(self) -> np.ndarray:
+        """(L, ...) points per level and mask (the shares' sum, without making the points)."""
+        cnt = np.array([int(min(self.capacity, p[1].sum())) for p in self._plans], np.int32)
+        return np.broadcast_to(cnt.reshape(self.shape), (self.n_levels, *self.shape)).copy()
+
+    def _table(self):
+        """The kernels' inputs, made once (on the thread that made the object, when the host
+        levels are not wanted): the closed boundaries' points (P, 2) and cumulative arc
+        lengths (P,), float64, and one int32 row per (boundary, level) segment: point offset,
+        closed point count, samples m (0: unfiltered), cut-off h (-1: unfiltered), sample
+        offset, coefficient offset, points out, offset out, level, mask. Returns (points,
+        arcs, table, samples, coefficients, widest m or points out, widest 2h + 1), or None
+        when no mask has a boundary."""
+        if self._kernel_inputs is not None:
+            return self._kernel_inputs or None
+        contours, n_out, out_off, mask_of, cuts = [], [], [], [], []
+        for n, (cs, share, hs) in enumerate(self._plans):
+            if not cs:
+                continue
+            share = np.asarray(share, np.int64)
+            off = np.concatenate([[0], np.cumsum(share)[:-1]])
+            take = np.minimum(share, self.capacity - off)
+            keep = take > 0
+            contours += [c for c, k in zip(cs, keep) if k]
+            n_out.append(take[keep])
+            out_off.append(off[keep])
+            mask_of.append(np.full(int(keep.sum()), n))
+            cuts += [[-1 if h is None else h for h in row] for row, k in zip(hs, keep) if k]
+        if not contours:
+            self._kernel_inputs = ()
+            return None
+        n_out, out_off, mask_of = (np.concatenate(x) for x in (n_out, out_off, mask_of))
+        G, L = len(contours), self.n_levels
+        npix = np.array([len(c) for c in contours])
+        closed = np.vstack([np.vstack([c, c[:1]]) for c in contours]).astype(np.float64)
+        starts = np.concatenate([[0], np.cumsum(npix + 1)[:-1]])
+        step = np.zeros(len(closed))
+        step[1:] = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+        step[starts] = 0.0  # each boundary's arc length starts at its first point
+        arc = np.cumsum(step)
+        arc -= np.repeat(arc[starts], npix + 1)
+        h = np.asarray(cuts, np.int64).reshape(G, L)
+        filtered = h >= 0
+        m = np.where(filtered, np.maximum(np.maximum(npix[:, None], 2 * h + 1), n_out[:, None]), 0)
+        z_size = np.where(filtered, m + 1, 0).ravel()
+        c_size = np.where(filtered, 2 * h + 1, 0).ravel()
+        z_off = np.where(filtered.ravel(), np.cumsum(z_size) - z_size, 0)
+        c_off = np.where(filtered.ravel(), np.cumsum(c_size) - c_size, 0)
+        rep = lambda v: np.repeat(v, L)  # noqa: E731  (per boundary -> per segment)
+        table = np.stack([rep(starts), rep(npix + 1), m.ravel(), h.ravel(), z_off, c_off, rep(n_out), rep(out_off),
+                          np.tile(np.arange(L), G), rep(mask_of)], axis=1).astype(np.int32)
+        wide = int(max(m.max(), n_out.max()))
+        self._kernel_inputs = (closed, arc, table, int(z_size.sum()), int(c_size.sum()), wide,
+                               int(2 * max(int(h.max()), 0) + 1))
+        return self._kernel_inputs
+
+    def write(self, pts, count, scratch: dict | None = None):
+        """Make the levels on ``pts``' device into ``pts`` (L', ..., NI) ``wp.vec2`` and
+        ``count`` (L', ...) int32, L' >= L (levels beyond L are left as they are; so are the
+        points beyond a level's count). ``scratch``: a dict that keeps the kernels' work
+        buffers between calls (grown as needed). Launches and small uploads only."""
+        import warp as wp
+
+        from .kernels import contour as kc
+
+        dev = pts.device
+        L, N = self.n_levels, len(self._plans)
+        NI = pts.shape[-1]
+        if NI != self.capacity or tuple(pts.shape[1:-1]) != self.shape or count.shape[0] < L:
+            raise ValueError(f"level buffers of shape {pts.shape} / {count.shape} do not fit {L} levels of "
+                             f"masks {self.shape} with capacity {self.capacity}")
+        flat_pts = pts.reshape((pts.shape[0], N, NI))
+        flat_count = count.reshape((count.shape[0], N))
+        cnt = np.ascontiguousarray(self.counts().reshape(L, N))
+        wp.copy(flat_count, wp.array(cnt, dtype=wp.int32, device=dev), count=L * N)
+        t = self._table()
+        if t is None:
+            return
+        p, s, table, n_z, n_c, wide, n_k = t
+        scratch = {} if scratch is None else scratch
+
+        def buf(name, n, dtype):
+            a = scratch.get(name)
+            if a is None or a.shape[0] < n or a.device != dev:
+                a = scratch[name] = wp.empty(max(n, 1), dtype=dtype, device=dev)
+            return a
+
+        d_p = wp.array(p, dtype=wp.vec2d, device=dev)
+        d_s = wp.array(s, dtype=wp.float64, device=dev)
+        d_t = wp.array(table, dtype=wp.int32, device=dev)
+        z, zs, tw = buf("z", n_z, wp.vec2d), buf("zs", n_z, wp.vec2d), buf("tw", n_z, wp.vec2d)
+        arc, coef = buf("arc", n_z, wp.float64), buf("coef", n_c, wp.vec2d)
+        G = table.shape[0]
+        wp.launch(kc.lowpass_resample, dim=(G, wide), inputs=[d_p, d_s, d_t], outputs=[z, tw, flat_pts], device=dev)
+        if n_z == 0:
+            return  # every level unfiltered (a later round's tail of the schedule): done
+        wp.launch(kc.lowpass_coefficients, dim=(G, n_k), inputs=[z, tw, d_t], outputs=[coef], device=dev)
+        wp.launch(kc.lowpass_synthesis, dim=(G, wide + 1), inputs=[coef, tw, d_t], outputs=[zs], device=dev)
+        wp.launch(kc.lowpass_arc, dim=G, inputs=[zs, d_t], outputs=[arc], device=dev)
+        wp.launch(kc.lowpass_output, dim=(G, wide), inputs=[zs, arc, d_t], outputs=[flat_pts], device=dev)

@@ -37,7 +37,7 @@ import warp as wp
 from . import geometry
 from .kernels import constraints as ck
 from .kernels import correspond as kk
-from .lowpass import contour_levels, harmonic_schedule
+from .lowpass import ContourLevels, harmonic_schedule
 from .pose import ChainSolver, SolverOptions
 
 __all__ = ["TrackerConfig", "Tracker", "TrackResult", "TrackerError"]
@@ -244,6 +244,13 @@ class TrackerConfig:
             (girth x1.12) gains ~0.013 per 0.06 step on segmented silhouettes.
         cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
             (``ScheduleGraph``) and replay it per frame.
+        levels_on_device: make the low-pass contour levels (3.15) by kernels on the
+            tracker's device, straight into the ICP's buffers (``lowpass.ContourLevels``),
+            instead of NumPy's FFT on the host; the boundaries are traced on the host either
+            way. None (default): on CUDA only, where the host FFTs were a quarter of a
+            segmented frame (4 cameras, 14 levels: ~27 ms a round on an H100's host) and
+            most of a batch step's host time; the Warp CPU device's direct transform is
+            slower than NumPy's FFT. The points agree to float32 rounding.
         seed: random seed of the sampling step.
     """
 
@@ -288,6 +295,7 @@ class TrackerConfig:
     max_joint_speed: float = 25.0
     max_body_speed: float = 12.0
     cuda_graph: bool = True
+    levels_on_device: bool | None = None
     fit_scale: bool = True
     scale_tolerance: float = 0.01
     fit_build: bool = True
@@ -717,6 +725,7 @@ class ScheduleGraph:
         self.count = wp.zeros((n_levels, B, C), dtype=wp.int32, device=dev)
         self._host_pts = np.zeros((n_levels, B, C, NI, 2), np.float32)
         self._host_count = np.zeros((n_levels, B, C), np.int32)
+        self._scratch = {}  # the device levels' work buffers (ContourLevels.write)
         self.graphs = {}
         # a partial model's clipping (_IcpState._clip_levels): scratch
         self.keep = wp.zeros((n_levels, B, C, NI), dtype=wp.int32, device=dev) if owner.cut is not None else None
@@ -725,14 +734,20 @@ class ScheduleGraph:
         self.counter = wp.zeros(1, dtype=wp.int32, device=dev)
         self.go = wp.zeros(1, dtype=wp.int32, device=dev)
 
-    def upload(self, pts, cnt, active=None):
-        """The levels' contours, and the problems whose updates the stop rule waits for
-        (``active``: indices or a (B,) bool mask; default every problem)."""
-        L = pts.shape[0]
-        self._host_pts[:L], self._host_count[:L] = pts, cnt
+    def upload(self, contours, active=None):
+        """The levels' contours (a ``ContourLevels`` of (B, C) masks: made on the device when
+        the owner's ``_levels_on_device()``, else its host arrays uploaded), and the problems
+        whose updates the stop rule waits for (``active``: indices or a (B,) bool mask;
+        default every problem)."""
         dev = self.owner.device
-        self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=dev))
-        self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=dev))
+        if self.owner._levels_on_device():
+            contours.write(self.pts, self.count, self._scratch)
+        else:
+            pts, cnt = contours.arrays()
+            L = pts.shape[0]
+            self._host_pts[:L], self._host_count[:L] = pts, cnt
+            self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=dev))
+            self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=dev))
         mask = np.ones(self.active.shape[0], np.int32)
         if active is not None:
             mask[:] = 0
@@ -800,10 +815,10 @@ class ScheduleGraph:
         """Iterations run by the last :meth:`ops` (or graph) that returned ``k``."""
         return int(self.counter.numpy()[0]) if k else len(sched)
 
-    def run(self, sched, levels, pts, cnt, floors, active=None) -> int:
+    def run(self, sched, levels, contours, floors, active=None) -> int:
         """Upload the levels and launch the schedule's graph (captured on first use);
         returns the iterations run (a read-back where the stop rule can end it early)."""
-        self.upload(pts, cnt, active)
+        self.upload(contours, active)
         stop = wp.is_conditional_graph_supported()
         key = (tuple(sched), tuple(floors), stop)
         entry = self.graphs.get(key)
@@ -985,9 +1000,14 @@ class _IcpState:
             self._schedule = ScheduleGraph(self, len(dict.fromkeys(self.config.schedule())))
         return self._schedule
 
-    def _run_schedule(self, sched, levels, pts, cnt, active, floors=None) -> int:
-        """The ICP iterations of ``sched`` against the level contours ``pts`` (L, B, C, NI, 2),
-        ``cnt`` (L, B, C): one graph launch on CUDA, elsewhere the same launches eagerly;
+    def _levels_on_device(self) -> bool:
+        """Whether the contour levels are made on the device (``TrackerConfig.levels_on_device``)."""
+        on = self.config.levels_on_device
+        return self.device.is_cuda if on is None else bool(on)
+
+    def _run_schedule(self, sched, levels, contours, active, floors=None) -> int:
+        """The ICP iterations of ``sched`` against the level contours (a ``ContourLevels`` of
+        (B, C) masks): one graph launch on CUDA, elsewhere the same launches eagerly;
         stopped once every ``active`` problem's update is below ``tol`` (checked every third
         iteration at the last cut-off, :meth:`ScheduleGraph.first_check`). Returns the
         iterations run."""
@@ -995,8 +1015,8 @@ class _IcpState:
         if floors is None:
             floors = self.config.floors(len(sched))
         if self.device.is_cuda and self.config.cuda_graph:
-            return g.run(sched, levels, pts, cnt, floors, active)
-        g.upload(pts, cnt, active)
+            return g.run(sched, levels, contours, floors, active)
+        g.upload(contours, active)
         return g.iterations(sched, g.ops(sched, levels, floors))
 
 
@@ -1110,22 +1130,22 @@ class Tracker(_IcpState):
         """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run.
         ``contours``: their levels from :meth:`_contour_levels` when already computed;
         ``floors``: the iterations' outlier floors (default ``TrackerConfig.floors``)."""
-        sched, levels, pts, cnt = contours if contours is not None else self._contour_levels(masks, n_iter)
-        return self._run_schedule(sched, levels, pts[:, None], cnt[:, None], [0], floors)
+        sched, levels, lv = contours if contours is not None else self._contour_levels(masks, n_iter)
+        return self._run_schedule(sched, levels, lv, [0], floors)
 
     def _contour_levels(self, masks, n_iter):
         """The low-pass schedule of ``n_iter`` ICP iterations, its distinct cut-offs, and the
-        image contours (C, H, W masks) sampled at each: (sched, levels, pts (L, C, NI, 2),
-        counts (L, C))."""
+        image contours of the masks ((C, H, W), or (B, C, H, W) for a batch) at each:
+        (sched, levels, ``ContourLevels`` of (1, C) or (B, C) masks). The boundaries are
+        traced here (this may run on the read-ahead thread); the host levels too unless they
+        are made on the device (:meth:`_levels_on_device`)."""
         cfg = self.config
         sched = cfg.schedule()[-n_iter:] if n_iter < cfg.iterations else cfg.schedule()
         levels = list(dict.fromkeys(sched))
-        C = len(self.cameras)
-        pts = np.zeros((len(levels), C, cfg.image_capacity, 2), np.float32)
-        cnt = np.zeros((len(levels), C), np.int32)
-        for c in range(C):
-            pts[:, c], cnt[:, c] = contour_levels(masks[c], cfg.image_capacity, levels)
-        return sched, levels, pts, cnt
+        masks = np.asarray(masks)
+        if masks.ndim == 3:
+            masks = masks[None]
+        return sched, levels, ContourLevels(masks, cfg.image_capacity, levels, host=not self._levels_on_device())
 
     def _clip_to_model(self, pts, cnt):
         """Clip host contour levels (L, C, NI, 2), (L, C) in place for the device pose, by

@@ -87,3 +87,51 @@ def test_lowpass_keeps_the_cut_off_harmonic_itself():
         t = 2 * np.pi * np.arange(m) / m
         circle = np.stack([60 + 9 * np.cos(t), 40 + 9 * np.sin(t)], axis=1)
         np.testing.assert_allclose(fourier_lowpass(circle, 1, m), circle, atol=1e-9)
+
+
+def _disc(r, shape=(60, 80), centre=(40, 30)):
+    import cv2
+
+    m = np.zeros(shape, np.uint8)
+    cv2.circle(m, centre, r, 255, -1)
+    return m
+
+
+def test_device_levels_equal_the_host_levels(device):
+    """``ContourLevels.write`` (the contour.lowpass_* kernels) makes the host's points: a
+    mask with a hole (two boundaries share the capacity), an empty one, a small one whose
+    samples are 2h + 1 rather than its pixels, in a (2, 2) stack; levels beyond L untouched."""
+    import cv2
+    import warp as wp
+
+    from mocap.lowpass import ContourLevels
+
+    big = np.zeros((120, 160), np.uint8)
+    cv2.ellipse(big, (80, 60), (50, 30), 20, 0, 360, 255, -1)
+    cv2.rectangle(big, (20, 10), (45, 100), 255, -1)
+    cv2.circle(big, (90, 60), 8, 0, -1)
+    small = np.zeros_like(big)
+    small[:60, :80] = _disc(10)
+    masks = np.stack([[big, np.zeros_like(big)], [small, big[::-1].copy()]])
+    levels = [4, 9, 30, 107, None]
+    cl = ContourLevels(masks, 300, levels)
+    ref_pts, ref_cnt = cl.arrays()
+    assert ref_pts.shape == (5, 2, 2, 300, 2) and ref_cnt[:, 0, 1].sum() == 0 and np.all(ref_cnt[:, 0, 0] == 300)
+    table = cl._table()[2]
+    assert np.any(table[:, 2] > table[:, 1] - 1), "a segment with more samples than pixels"
+    pts = wp.full((6, 2, 2, 300), wp.vec2(-7.0, -7.0), dtype=wp.vec2, device=device)
+    cnt = wp.full((6, 2, 2), 99, dtype=wp.int32, device=device)
+    cl.write(pts, cnt)
+    P, C = pts.numpy(), cnt.numpy()
+    np.testing.assert_array_equal(C[:5], ref_cnt)
+    assert np.all(C[5] == 99) and np.all(P[5] == -7.0)
+    for idx in np.ndindex(*ref_cnt.shape):
+        n = ref_cnt[idx]
+        np.testing.assert_allclose(P[idx][:n], ref_pts[idx][:n], atol=1e-4)
+    # a later round's tail of the schedule may be unfiltered only (no transform to launch)
+    tail = ContourLevels(masks, 300, [None])
+    tail.write(pts, cnt)
+    ref_pts, ref_cnt = tail.arrays()
+    np.testing.assert_array_equal(cnt.numpy()[:1], ref_cnt)
+    for idx in np.ndindex(*ref_cnt.shape):
+        np.testing.assert_allclose(pts.numpy()[idx][: ref_cnt[idx]], ref_pts[idx][: ref_cnt[idx]], atol=1e-4)

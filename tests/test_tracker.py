@@ -164,9 +164,9 @@ def test_schedule_graph_launches_equal_the_iteration_loop(seq_dir, device):
         if path == "loop":
             assert tr._icp(masks, cfg.iterations) == cfg.iterations
         else:
-            sched, levels, pts, cnt = tr._contour_levels(masks, cfg.iterations)
+            sched, levels, lv = tr._contour_levels(masks, cfg.iterations)
             g = tr.schedule_graph()
-            g.upload(pts[:, None], cnt[:, None])
+            g.upload(lv)
             g.ops(sched, levels)
         out.append(pose(model, *tr._download_pose()).centres)
     if device == "cpu":
@@ -188,6 +188,26 @@ def _start_icp(tr, seq):
     tr.theta_prior.assign(tr.theta)
     tr.M_R_prior.assign(tr.M_R)
     tr.M_t_prior.assign(tr.M_t)
+
+
+def test_contour_levels_made_on_the_device_fit_as_the_host_levels(seq_dir):
+    """``levels_on_device`` (the default on CUDA) changes where the low-pass levels are made,
+    not the fit: on the CPU device the kernels' points equal NumPy's, so the same ICP rounds
+    give the same pose."""
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    masks = seq.masks(1)
+    out = []
+    for on in (False, True):
+        cfg = TrackerConfig(iterations=12, sampling=False, levels_on_device=on)
+        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+        assert tr._levels_on_device() is on
+        _start_icp(tr, seq)
+        n = tr._icp(masks, cfg.iterations)
+        out.append((n, tr.theta.numpy()[0].copy(), tr.M_t.numpy()[0].copy()))
+    assert out[0][0] == out[1][0]
+    np.testing.assert_allclose(out[1][1], out[0][1], atol=1e-5)
+    np.testing.assert_allclose(out[1][2], out[0][2], atol=1e-6)
 
 
 def test_icp_stop_rule_on_the_device_equals_the_host_rule(seq_dir, device):
@@ -291,7 +311,8 @@ def test_partial_model_clipping_on_the_device_equals_numpy(seq_dir, device, marg
         tr = Tracker(model, seq.cameras, config=cfg, device=device)
         M0, th0 = tr.initial_pose(seq, None, 1)
         tr._upload_pose(M0, th0)
-        sched, levels, pts, cnt = tr._contour_levels(seq.masks(1), cfg.iterations)
+        sched, levels, lv = tr._contour_levels(seq.masks(1), cfg.iterations)
+        pts, cnt = (a[:, 0].copy() for a in lv.arrays())
         full = cnt.copy()
         ref_pts, ref_cnt = pts.copy(), cnt.copy()
         out = tr._pose_and_render()
