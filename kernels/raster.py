@@ -168,12 +168,18 @@ def raster_faces(
     width: int,
     height: int,
     near: float,  # metres; triangles with a vertex nearer than this are skipped
+    split: int,  # threads per triangle: the launch's fourth dimension
     # outputs
     keys: wp.array4d(dtype=wp.uint64),  # (B, C, H, W) depth bits << 32 | face; EMPTY_KEY cleared
 ):
-    """One thread per (hypothesis, camera, triangle): visit the pixel centres of the
-    triangle's clamped bounding box and atomically keep the minimum (depth, face) key."""
-    hyp, cam, face = wp.tid()
+    """One thread per (hypothesis, camera, triangle, part): visit the pixel centres of the
+    triangle's clamped bounding box and atomically keep the minimum (depth, face) key. With
+    ``split`` > 1 part s takes the box's pixels s, s + split, ... in row-major order: on CUDA
+    a body triangle's box holds ~10-30 pixels, and one thread per triangle (7,000 a camera)
+    walking its box left the card mostly idle. The CPU backend runs split 1 (each box row by
+    row, no index arithmetic). The keys do not depend on split: the atomic minimum makes
+    the order of the writes moot."""
+    hyp, cam, face, part = wp.tid()
     f = faces[face]
     p0 = uvz[hyp, cam, f[0]]
     p1 = uvz[hyp, cam, f[1]]
@@ -192,12 +198,25 @@ def raster_faces(
     row0 = wp.max(int(wp.ceil(vmin)), 0)
     row1 = wp.min(int(wp.floor(vmax)), height - 1)
     face_bits = wp.uint64(face)
-    for row in range(row0, row1 + 1):
-        for col in range(col0, col1 + 1):
-            s = face_sample(p0, p1, p2, float(col), float(row))
-            if s[3] > 0.0:
-                key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
-                wp.atomic_min(keys, hyp, cam, row, col, key)
+    if split == 1:
+        for row in range(row0, row1 + 1):
+            for col in range(col0, col1 + 1):
+                s = face_sample(p0, p1, p2, float(col), float(row))
+                if s[3] > 0.0:
+                    key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
+                    wp.atomic_min(keys, hyp, cam, row, col, key)
+        return
+    ncols = col1 - col0 + 1
+    if ncols <= 0 or row1 < row0:
+        return
+    n = ncols * (row1 - row0 + 1)
+    for k in range(part, n, split):
+        row = row0 + k / ncols
+        col = col0 + k % ncols
+        s = face_sample(p0, p1, p2, float(col), float(row))
+        if s[3] > 0.0:
+            key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
+            wp.atomic_min(keys, hyp, cam, row, col, key)
 
 
 @wp.kernel

@@ -124,6 +124,10 @@ class NodeBuffer:
         silhouette (C, H, W) uint8, 255 on the model, 0 elsewhere.
     """
 
+    # threads per triangle in the raster pass on CUDA (kernels.raster.raster_faces); the
+    # attribute ``split`` of an instance may be changed (the buffers do not depend on it)
+    CUDA_SPLIT = 8
+
     def __init__(self, cameras, *, batch: int = 1, device="cpu", near: float = DEFAULT_NEAR):
         cams = list(cameras)
         if not cams or not all(isinstance(c, Camera) for c in cams):
@@ -161,6 +165,9 @@ class NodeBuffer:
         # current one and the last; both start as the whole image so that the first resolve
         # writes every pixel. Keys start empty and resolve empties the ones it reads.
         self.use_bounds = not dev.is_cuda
+        # threads per triangle of the raster pass (kernels.raster.raster_faces): several on
+        # CUDA, one on the CPU backend
+        self.split = self.CUDA_SPLIT if dev.is_cuda else 1
         box = np.array([0, self.height - 1, 0, self.width - 1] * 2, np.int32)
         self._bounds = wp.array(np.broadcast_to(box, (self.batch, self.n_cameras, 8)).copy(), dtype=wp.int32,
                                 device=dev)
@@ -268,8 +275,10 @@ class NodeBuffer:
                 return self._slices(a, c0, c1, axis=1)
 
             if faces.shape[0] > 0:
-                wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0]),
-                          inputs=[cams(self._uvz), faces, W, H, self.near], outputs=[cams(self._keys)], device=dev)
+                split = self.split
+                wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0], split),
+                          inputs=[cams(self._uvz), faces, W, H, self.near, split], outputs=[cams(self._keys)],
+                          device=dev)
             wp.launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
                       inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
                               int(self.use_bounds)],

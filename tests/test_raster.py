@@ -135,6 +135,24 @@ def test_batch_axis_equals_separate_launches(device, rng):
         assert np.array_equal(out.depth[b], one.depth)
 
 
+def test_triangles_split_over_threads_equal_one_thread_each(device, rng):
+    """The raster pass with several threads per triangle (CUDA's default, NodeBuffer.split)
+    writes the buffers of one thread per triangle bit for bit, boxes that do not divide
+    evenly among the threads included."""
+    V, F = _scene(rng)
+    cams = _cameras(rng, n=2)
+    verts = (V[None] + rng.uniform(-0.1, 0.1, size=(2, 1, 3))).astype(np.float32)
+    out = []
+    for split in (1, 3, 8):
+        nb = NodeBuffer(cams, batch=2, device=device)
+        nb.split = split
+        out.append(nb.rasterize(verts, F).to_numpy())
+    assert (out[0].face_id >= 0).sum() > 100
+    for o in out[1:]:
+        for name in ("face_id", "node_id", "depth", "bary"):
+            assert np.array_equal(getattr(o, name), getattr(out[0], name)), name
+
+
 def test_reused_buffer_equals_fresh_and_whole_image_passes(device, rng):
     """A buffer rasterising a moving scene again and again (the tracker's ICP) holds what a
     fresh buffer holds, and what the whole-image passes give (the CPU backend visits only the
