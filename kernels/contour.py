@@ -364,16 +364,49 @@ def lowpass_synthesis(
 
 @wp.kernel
 def lowpass_arc(zs: wp.array(dtype=wp.vec2d), table: wp.array2d(dtype=wp.int32), arc: wp.array(dtype=wp.float64)):
-    """Thread per filtered segment: the cumulative arc length of its closed curve (m + 1)."""
+    """Thread per filtered segment: the cumulative arc length of its closed curve (m + 1
+    values), summed in order. Eight steps at a time, their nine points loaded before the
+    sums: a loop of one load, add and store per step waits out the memory latency at every
+    step (433 us a launch on an H100 for ~1,200 steps)."""
     i = wp.tid()
     if table[i, 3] < 0:
         return
     zo = table[i, 4]
+    m = table[i, 2]
     acc = wp.float64(0.0)
     arc[zo] = acc
-    for j in range(table[i, 2]):
+    j = int(0)
+    while j + 8 <= m:
+        q0 = zs[zo + j]
+        q1 = zs[zo + j + 1]
+        q2 = zs[zo + j + 2]
+        q3 = zs[zo + j + 3]
+        q4 = zs[zo + j + 4]
+        q5 = zs[zo + j + 5]
+        q6 = zs[zo + j + 6]
+        q7 = zs[zo + j + 7]
+        q8 = zs[zo + j + 8]
+        acc += wp.length(q1 - q0)
+        arc[zo + j + 1] = acc
+        acc += wp.length(q2 - q1)
+        arc[zo + j + 2] = acc
+        acc += wp.length(q3 - q2)
+        arc[zo + j + 3] = acc
+        acc += wp.length(q4 - q3)
+        arc[zo + j + 4] = acc
+        acc += wp.length(q5 - q4)
+        arc[zo + j + 5] = acc
+        acc += wp.length(q6 - q5)
+        arc[zo + j + 6] = acc
+        acc += wp.length(q7 - q6)
+        arc[zo + j + 7] = acc
+        acc += wp.length(q8 - q7)
+        arc[zo + j + 8] = acc
+        j += 8
+    while j < m:
         acc += wp.length(zs[zo + j + 1] - zs[zo + j])
         arc[zo + j + 1] = acc
+        j += 1
 
 
 @wp.kernel
