@@ -129,13 +129,40 @@ class BatchTracker(_IcpState):
         self._bg = None  # BackgroundModel of slots x cameras, when segmenting
         self._frame_cache = {}  # its results for the step's images (_IcpState._per_frame)
 
-    def _icp(self, masks, n_iter, active):
-        """ICP rounds of every slot against its fixed silhouettes (B, C, H, W)."""
+    def _icp(self, masks, n_iter, active, contours=None):
+        """ICP rounds of every slot against its fixed silhouettes (B, C, H, W); ``contours``:
+        their levels when already made (the reading threads', :meth:`_read`)."""
         one, B = self.one, self.slots
         live = np.asarray(active, bool).reshape(B, 1, 1, 1)
-        sched, levels, lv = one._contour_levels(np.where(live, masks, 0), n_iter)
+        if contours is None:
+            sched, levels, lv = one._contour_levels(np.where(live, masks, 0), n_iter)
+        else:
+            sched, levels, lv = contours
         # a partial model clips every slot's levels on the device (ScheduleGraph.ops)
         return self._run_schedule(sched, levels, lv, active)
+
+    def _first_levels(self, contours, live, shape):
+        """The reading threads' levels of the live slots, stacked (B, C); a slot that is not
+        live gets none (no contour: its rows stay empty, as its zeroed masks gave)."""
+        from .lowpass import ContourLevels
+
+        sched = levels = None
+        parts = []
+        for b in range(self.slots):
+            if live[b]:
+                sched, levels, lv = contours[b]
+                parts.append(lv)
+            else:
+                parts.append(None)
+        if sched is None:
+            return None
+        empty = None
+        for b, lv in enumerate(parts):
+            if lv is None:
+                if empty is None:
+                    empty = self.one._contour_levels(np.zeros(shape, np.uint8), self.config.iterations)[2]
+                parts[b] = empty
+        return sched, levels, ContourLevels.stack(parts)
 
     def _segment(self, images, live, refine=False):
         """Level-set silhouettes (B, C, H, W) of every slot's cameras in one call (slots x
@@ -241,10 +268,13 @@ class BatchTracker(_IcpState):
         return self._pool
 
     def _read(self, slot, f):
-        """Masks (C, H, W) or images (C, H, W[, 3]) of one slot's frame at tracking size."""
+        """Masks (C, H, W) or images (C, H, W[, 3]) of one slot's frame at tracking size, and
+        for masks their first round's contour levels (traced here, on the reading thread:
+        64 masks' tracing was ~19 ms of a 16-slot step's main thread on an H200's host)."""
         if slot.use_masks:
-            return self.one._frame_masks(slot.sequence.masks(f))
-        return self.one._prepare_images(slot.sequence.frame(f))
+            masks = self.one._frame_masks(slot.sequence.masks(f))
+            return masks, self.one._contour_levels(masks, self.config.iterations)
+        return self.one._prepare_images(slot.sequence.frame(f)), None
 
     def _frame(self, slots):
         """Track the next frame of every slot in use (``slots``: list of _Slot or None).
@@ -255,6 +285,7 @@ class BatchTracker(_IcpState):
         t0 = time.perf_counter()
         preds = [None] * B
         data = [None] * B
+        contours = [None] * B  # the masks' first-round levels, made by the reading threads
         failed = np.zeros(B, bool)
         active = np.array([s is not None for s in slots])
         # the slots' frames are decoded in parallel (OpenCV's reading releases the
@@ -266,7 +297,7 @@ class BatchTracker(_IcpState):
                 continue
             preds[b] = predict_pose(model, s.poses, cfg.velocity_damping) if s.poses else s.start
             try:
-                data[b] = reads[b].result()
+                data[b], contours[b] = reads[b].result()
             except (OSError, ValueError) as exc:
                 # one unreadable frame must not lose the run: hold the prediction
                 warnings.warn(f"sequence {s.index}, frame {s.frames[s.pos]}: {exc}; holding the predicted pose")
@@ -308,7 +339,10 @@ class BatchTracker(_IcpState):
                 if live.any():
                     if r > 0:  # re-segmented: the partial model's rim rule reads the new silhouettes
                         self._upload_masks(masks)
-                    iters += self._icp(masks, cfg.iterations if r == 0 else max(5, cfg.iterations // 2), live)
+                    first = None
+                    if r == 0 and not segmenting:
+                        first = self._first_levels(contours, live, masks.shape[1:])
+                    iters += self._icp(masks, cfg.iterations if r == 0 else max(5, cfg.iterations // 2), live, first)
                 if r + 1 < rounds and live.any():
                     # Fig. 24: re-segment from the new poses until no silhouette changes
                     new, bad = self._segment(images, live, refine=True)

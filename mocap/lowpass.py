@@ -237,6 +237,26 @@ class ContourLevels:
         else:
             self._table()
 
+    @classmethod
+    def stack(cls, parts) -> "ContourLevels":
+        """The levels of several stacks of masks (each of shape (1, ...), e.g. one batch
+        slot's cameras, made on the slots' reading threads) as one of shape (n, ...)."""
+        parts = list(parts)
+        first = parts[0]
+        if any(p.shape != first.shape or p.shape[:1] != (1,) or p.capacity != first.capacity
+               or p.harmonics != first.harmonics for p in parts):
+            raise ValueError("stack ContourLevels of one shape (1, ...), capacity and cut-offs")
+        out = cls.__new__(cls)
+        out.shape = (len(parts),) + first.shape[1:]
+        out.capacity, out.harmonics = first.capacity, first.harmonics
+        out._plans = [plan for p in parts for plan in p._plans]
+        out._arrays = out._kernel_inputs = None
+        if all(p._arrays is not None for p in parts):
+            out._arrays = tuple(np.concatenate([p._arrays[i] for p in parts], axis=1) for i in range(2))
+        else:
+            out._table()
+        return out
+
     @property
     def n_levels(self) -> int:
         return len(self.harmonics)

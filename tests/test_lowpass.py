@@ -135,3 +135,21 @@ def test_device_levels_equal_the_host_levels(device):
     np.testing.assert_array_equal(cnt.numpy()[:1], ref_cnt)
     for idx in np.ndindex(*ref_cnt.shape):
         np.testing.assert_allclose(pts.numpy()[idx][: ref_cnt[idx]], ref_pts[idx][: ref_cnt[idx]], atol=1e-4)
+
+
+def test_stacked_levels_equal_the_levels_of_the_stack():
+    """``ContourLevels.stack`` (the batch's slots, levels made on their reading threads) is
+    the levels of the stacked masks: the host arrays and the kernels' segment table."""
+    from mocap.lowpass import ContourLevels
+
+    masks = np.stack([_disc(r) for r in (6, 12, 20, 9)]).reshape(2, 2, 60, 80)
+    masks[1, 0] = 0  # a slot's camera with no silhouette
+    levels = [4, 30, None]
+    whole = ContourLevels(masks, 120, levels)
+    for host in (True, False):
+        parts = ContourLevels.stack([ContourLevels(masks[b:b + 1], 120, levels, host=host) for b in range(2)])
+        assert parts.shape == (2, 2)
+        for a, b in zip(parts.arrays(), whole.arrays()):
+            np.testing.assert_array_equal(a, b)
+        for a, b in zip(parts._table(), whole._table()):
+            np.testing.assert_array_equal(a, b)
