@@ -131,7 +131,10 @@ class ChainSolver:
             raise ValueError(f"model {model.name!r} has {n} DOFs; the device solver supports at most 64")
         dev = self.device
         self.n_rows = 3 * C * NP
-        self.chunk = 256
+        # rows per thread of the CUDA normal equations (constraints.normal_equations): 64
+        # gave 4x the threads of 256 and 40.4 against 51.9 us a launch (H200, upper_torso,
+        # 25,200 rows; bench/NOTES.md section 29); the CPU sums its rows sparsely instead
+        self.chunk = 64
         self.n_chunks = (self.n_rows + self.chunk - 1) // self.chunk
         # model constants
         self.faces = wp.array(np.asarray(model.faces, np.int32), dtype=wp.vec3i, device=dev)
