@@ -247,10 +247,11 @@ class TrackerConfig:
         levels_on_device: make the low-pass contour levels (3.15) by kernels on the
             tracker's device, straight into the ICP's buffers (``lowpass.ContourLevels``),
             instead of NumPy's FFT on the host; the boundaries are traced on the host either
-            way. None (default): on CUDA only, where the host FFTs were a quarter of a
-            segmented frame (4 cameras, 14 levels: ~27 ms a round on an H100's host) and
-            most of a batch step's host time; the Warp CPU device's direct transform is
-            slower than NumPy's FFT. The points agree to float32 rounding.
+            way. None (default): on CUDA only (4 cameras, 14 levels: 2.1 ms a round
+            against the host FFTs' 8.1 ms on an H200 machine; a 16-slot batch step's 64
+            masks 12 ms against 121 ms); the Warp CPU device's direct transform is slower
+            than NumPy's FFT (~70-110 ms a frame against 16 ms). The points agree to float32
+            rounding (bit-equal on the CPU device).
         seed: random seed of the sampling step.
     """
 
