@@ -333,7 +333,7 @@ class BatchTracker(_IcpState):
             for b in np.flatnonzero(live):
                 one.history = slots[b].history
                 used[b] = one._plausible_cameras(iou_pred[b])
-            self.cam_weight.assign(wp.array(used.astype(np.float32), dtype=wp.float32, device=self.device))
+            self._upload(self.cam_weight, used)
             rounds = max(1, cfg.segmentation_rounds) if segmenting else 1
             for r in range(rounds):
                 if live.any():
@@ -380,8 +380,7 @@ class BatchTracker(_IcpState):
                     one._upload_pose(Mp[b], thp[b])
                     one._set_prediction()
                     one._upload_pose(Mf, thf)
-                    one.cam_weight.assign(wp.array(used[b][None].astype(np.float32), dtype=wp.float32,
-                                                   device=self.device))
+                    one._upload(one.cam_weight, used[b][None])
                     Mf, thf, iou[b], sampled, extra = one._sampling_step(masks[b], Mf, thf, iou[b], used[b], thp[b])
                     if sampled:
                         cf = pose_numpy(model, Mf, thf).centres

@@ -38,6 +38,7 @@ from . import geometry
 from .kernels import constraints as ck
 from .kernels import correspond as kk
 from .lowpass import ContourLevels, harmonic_schedule
+from .staging import HostUploads
 from .pose import ChainSolver, SolverOptions
 
 __all__ = ["TrackerConfig", "Tracker", "TrackResult", "TrackerError"]
@@ -747,13 +748,13 @@ class ScheduleGraph:
             pts, cnt = contours.arrays()
             L = pts.shape[0]
             self._host_pts[:L], self._host_count[:L] = pts, cnt
-            self.pts.assign(wp.array(self._host_pts, dtype=wp.vec2, device=dev))
-            self.count.assign(wp.array(self._host_count, dtype=wp.int32, device=dev))
+            self.owner._upload(self.pts, self._host_pts)
+            self.owner._upload(self.count, self._host_count)
         mask = np.ones(self.active.shape[0], np.int32)
         if active is not None:
             mask[:] = 0
             mask[np.asarray(active)] = 1
-        self.active.assign(wp.array(mask, dtype=wp.int32, device=dev))
+        self.owner._upload(self.active, mask)
 
     def first_check(self, sched, floors) -> int:
         """The iteration after which the stop rule is first asked: the first third one at
@@ -874,12 +875,20 @@ class _IcpState:
         bins = seg.config.bins
         return init, self._per_frame("terms", stamp + (bins,), lambda: bg.terms(images, bins))
 
+    def _upload(self, dst, src):
+        """``src`` (NumPy) into the device array ``dst`` without a device allocation
+        (:class:`~mocap.staging.HostUploads`, made on first use)."""
+        up = self.__dict__.get("_uploads")
+        if up is None:
+            up = self._uploads = HostUploads()
+        up.copy(dst, src)
+
     def _upload_poses(self, Ms, thetas):
         """Device poses from (B, 4, 4) root motions and (B, J) joint angles."""
         Ms = np.asarray(Ms, np.float64)
-        self.M_R.assign(wp.array(Ms[:, :3, :3].astype(np.float32), dtype=wp.mat33, device=self.device))
-        self.M_t.assign(wp.array(Ms[:, :3, 3].astype(np.float32), dtype=wp.vec3, device=self.device))
-        self.theta.assign(wp.array(np.asarray(thetas, np.float32), dtype=wp.float32, device=self.device))
+        self._upload(self.M_R, Ms[:, :3, :3])
+        self._upload(self.M_t, Ms[:, :3, 3])
+        self._upload(self.theta, np.asarray(thetas, np.float64))
 
     def _download_poses(self):
         """(B, 4, 4) root motions (float32 rotations re-orthonormalised) and (B, J) angles."""
@@ -904,7 +913,7 @@ class _IcpState:
     def _upload_masks(self, masks):
         """The image masks (B, C, H, W) into ``img_mask`` (read by the agreement counts and,
         during the ICP, by the partial model's rim rule)."""
-        self.img_mask.assign(wp.array(np.ascontiguousarray(masks, np.uint8), dtype=wp.uint8, device=self.device))
+        self._upload(self.img_mask, np.asarray(masks, np.uint8))
 
     def _rendered_agreement(self, masks, upload: bool = True) -> np.ndarray:
         """(B, C) agreement (:meth:`_agreement`) of the image masks (B, C, H, W) with what
@@ -1506,7 +1515,7 @@ class Tracker(_IcpState):
         iou_pred = self._silhouette_iou(masks)
         on_device = masks  # what img_mask holds
         used = self._plausible_cameras(iou_pred)
-        self.cam_weight.assign(wp.array(used[None].astype(np.float32), dtype=wp.float32, device=self.device))
+        self._upload(self.cam_weight, used[None])
         iters = 0
         for r in range(rounds):
             n_iter = cfg.iterations if r == 0 else max(5, cfg.iterations // 2)
