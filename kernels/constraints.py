@@ -26,6 +26,10 @@ import warp as wp
 
 from .common import exp_so3
 
+# forward launches only (nothing differentiates through these kernels): no adjoint code
+# to compile, about half of a cold compile
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def point_pose_hat(w: wp.vec3d) -> wp.mat33d:

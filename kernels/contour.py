@@ -35,6 +35,10 @@ its nodes are.
 
 import warp as wp
 
+# forward launches only (nothing differentiates through these kernels): no adjoint code
+# to compile, about half of a cold compile
+wp.set_module_options({"enable_backward": False})
+
 # pixels of one row handled by one thread
 RUN = wp.constant(32)
 # Knuth's multiplicative hash constant of block_pick (mocap.render.kept_ranks uses it too)

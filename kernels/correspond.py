@@ -20,6 +20,10 @@ import warp as wp
 
 from .common import bits_float, float_bits, pixel_ray_n
 
+# forward launches only (nothing differentiates through these kernels): no adjoint code
+# to compile, about half of a cold compile
+wp.set_module_options({"enable_backward": False})
+
 # log-spaced histogram of pair distances in pixels: bin = floor(HIST_SCALE * log2(1 + d))
 HIST_BINS = wp.constant(128)
 HIST_SCALE = wp.constant(12.0)

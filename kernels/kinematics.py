@@ -18,6 +18,10 @@ import warp as wp
 
 from mocap.kernels.common import exp_so3
 
+# forward launches only (nothing differentiates through these kernels): no adjoint code
+# to compile, about half of a cold compile
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.func
 def morph_weight(

@@ -33,6 +33,10 @@ re-initialisation can be captured in a CUDA graph.
 
 import warp as wp
 
+# forward launches only (nothing differentiates through these kernels): no adjoint code
+# to compile, about half of a cold compile
+wp.set_module_options({"enable_backward": False})
+
 PI = wp.constant(3.14159265358979)
 # seed coordinate marking "no seed here" (any real pixel coordinate is >= -1)
 NO_SEED = wp.constant(-1.0e9)

@@ -44,6 +44,10 @@ import warp as wp
 
 from .common import float_bits, project
 
+# forward launches only (nothing differentiates through these kernels): no adjoint code
+# to compile, about half of a cold compile
+wp.set_module_options({"enable_backward": False})
+
 # key of a pixel no triangle covers: every real key is smaller
 EMPTY_KEY = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 # below this image area (px^2) a triangle is degenerate and skipped
