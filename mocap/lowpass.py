@@ -141,7 +141,7 @@ def harmonic_schedule(n_iterations: int, *, start: int = 4, growth: float = 1.5,
 def _shares(lengths, capacity: int) -> np.ndarray:
     """Points per boundary of one mask: ``capacity`` spread in proportion to length, at least
     3 each, the rounding remainder handed to the longest boundaries so every slot is used.
-    ``lengths`` must hold at most ``capacity // 3`` boundaries (:func:`_plan` keeps the longest)."""
+    ``lengths`` holds at most ``capacity // 6`` boundaries (:func:`_plan` keeps the longest)."""
     share = np.maximum(3, np.floor(capacity * lengths / lengths.sum())).astype(int)
     while share.sum() > capacity:
         share[np.argmax(share)] -= 1
@@ -157,12 +157,15 @@ def _plan(mask, capacity: int, harmonics):
     """The traced boundaries of one mask, their points and each level's cut-off: (contours,
     shares, cut-offs per boundary and level (None: unfiltered)). A boundary's cut-off is the
     level's scaled by its length relative to the longest one, so small holes stay small. A mask
-    of more than ``capacity // 3`` boundaries (speckle a segmentation left) keeps the longest."""
+    of more than ``capacity // 6`` boundaries (speckle a segmentation left) keeps the longest,
+    so that their minimum shares of 3 points take at most half of the capacity: with every
+    speck kept, the shares starved the body's outline (3 of 30 points in the test), and past
+    ``capacity`` boundaries some boundaries got none."""
     contours = trace_contours(mask)
     if not contours:
         return [], np.zeros(0, int), []
     lengths = np.array([cv2.arcLength(c.astype(np.float32).reshape(-1, 1, 2), True) for c in contours])
-    keep = max(1, capacity // 3)
+    keep = max(1, capacity // 6)
     if len(contours) > keep:
         idx = np.sort(np.argsort(-lengths, kind="stable")[:keep])
         contours, lengths = [contours[i] for i in idx], lengths[idx]
@@ -187,6 +190,7 @@ def contour_levels(mask, capacity: int, harmonics) -> tuple[np.ndarray, np.ndarr
 
 
 def _levels_of_plan(plan, capacity: int, L: int):
+    """The host levels (L, capacity, 2) points and (L,) counts of one mask's :func:`_plan`."""
     contours, share, cuts = plan
     pts = np.zeros((L, capacity, 2), np.float32)
     counts = np.zeros(L, np.int32)

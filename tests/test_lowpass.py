@@ -153,3 +153,17 @@ def test_stacked_levels_equal_the_levels_of_the_stack():
             np.testing.assert_array_equal(a, b)
         for a, b in zip(parts._table(), whole._table()):
             np.testing.assert_array_equal(a, b)
+
+
+def test_a_speckled_mask_keeps_its_longest_boundaries():
+    """More boundaries than ``capacity // 6`` (speckle a segmentation left) keep the longest
+    ones: the body's outline keeps most of the points (with every speck kept it got 3 of 30)."""
+    mask = np.zeros((120, 160), np.uint8)
+    mask[40:80, 40:120] = 255  # the body: the longest boundary
+    for k in range(24):  # 24 specks of 5 x 5 pixels (arc length 16 each)
+        r, c = 4 + 12 * (k // 12) + 90, 4 + 13 * (k % 12)
+        mask[r:r + 5, c:c + 5] = 255
+    pts, cnt = contour_levels(mask, 30, [4, None])
+    assert cnt.tolist() == [30, 30]
+    on_body = (pts[1, :, 1] > 35) & (pts[1, :, 1] < 85)
+    assert on_body.sum() >= 15  # the body's boundary has the largest share
