@@ -86,23 +86,28 @@ def count_boundary_runs(
     mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) foreground where != 0
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, >= 4) rows [0, 1], columns [2, 3] holding all foreground
     use_bounds: int,  # 1: runs outside that box have no boundary pixel (kernels.raster.model_bounds)
+    per: int,  # runs per thread: 1 on CUDA; a whole row on the CPU backend
     # outputs
     run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) boundary pixels per run, R = ceil(W / RUN)
 ):
-    """One thread per (batch, camera, row, run)."""
-    batch, cam, row, run = wp.tid()
-    n = int(0)
-    col0 = run * RUN
-    col1 = wp.min(col0 + RUN, mask.shape[3])
-    if use_bounds != 0:
-        if row < bounds[batch, cam, 0] or row > bounds[batch, cam, 1]:
-            col1 = col0
-        col0 = wp.max(col0, bounds[batch, cam, 2])
-        col1 = wp.min(col1, bounds[batch, cam, 3] + 1)
-    for col in range(col0, col1):
-        if is_boundary(mask, batch, cam, row, col):
-            n += 1
-    run_count[batch, cam, row, run] = n
+    """One thread per (batch, camera, row, ``per`` runs). The CPU backend runs the grid on one
+    thread, where a thread's dispatch costs about as much as a run outside the model's box:
+    there a thread takes a whole row."""
+    batch, cam, row, t = wp.tid()
+    r1 = wp.min(t * per + per, run_count.shape[3])
+    for run in range(t * per, r1):
+        n = int(0)
+        col0 = run * RUN
+        col1 = wp.min(col0 + RUN, mask.shape[3])
+        if use_bounds != 0:
+            if row < bounds[batch, cam, 0] or row > bounds[batch, cam, 1]:
+                col1 = col0
+            col0 = wp.max(col0, bounds[batch, cam, 2])
+            col1 = wp.min(col1, bounds[batch, cam, 3] + 1)
+        for col in range(col0, col1):
+            if is_boundary(mask, batch, cam, row, col):
+                n += 1
+        run_count[batch, cam, row, run] = n
 
 
 @wp.kernel
@@ -207,37 +212,41 @@ def write_rim(
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
     faces: wp.array(dtype=wp.vec3i),  # (F,)
     vertex_segment: wp.array(dtype=wp.int32),  # (V,) dominant segment of each vertex
+    per: int,  # runs per thread, as count_boundary_runs
     # outputs
     uv: wp.array3d(dtype=wp.vec2),  # (B, C, cap) pixel centres (u, v)
     points: wp.array3d(dtype=wp.vec3),  # (B, C, cap) 3D rim points, world, metres
     node: wp.array3d(dtype=wp.int32),  # (B, C, cap) node (vertex) of each rim pixel
     segment: wp.array3d(dtype=wp.int32),  # (B, C, cap) segment of each rim point
 ):
-    """One thread per (batch, camera, row, run); runs without boundary pixels return at once."""
-    batch, cam, row, run = wp.tid()
-    if run_count[batch, cam, row, run] == 0:
-        return
-    rank = run_offset[batch, cam, row, run] - base[batch, cam]
+    """One thread per (batch, camera, row, ``per`` runs); runs without boundary pixels are
+    skipped at once."""
+    batch, cam, row, t = wp.tid()
     s = stride[batch, cam]
     n_total = total[batch, cam]
-    col0 = run * RUN
-    for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
-        if is_boundary(mask, batch, cam, row, col):
-            slot = keep_slot(rank, n_total, s)
-            if slot >= 0:
-                f = faces[face_id[batch, cam, row, col]]
-                b = bary[batch, cam, row, col]
-                X = (
-                    (1.0 - b[0] - b[1]) * vertices[batch, f[0]]
-                    + b[0] * vertices[batch, f[1]]
-                    + b[1] * vertices[batch, f[2]]
-                )
-                n = node_id[batch, cam, row, col]
-                uv[batch, cam, slot] = wp.vec2(float(col), float(row))
-                points[batch, cam, slot] = X
-                node[batch, cam, slot] = n
-                segment[batch, cam, slot] = vertex_segment[n]
-            rank += 1
+    r1 = wp.min(t * per + per, run_count.shape[3])
+    for run in range(t * per, r1):
+        if run_count[batch, cam, row, run] == 0:
+            continue
+        rank = run_offset[batch, cam, row, run] - base[batch, cam]
+        col0 = run * RUN
+        for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
+            if is_boundary(mask, batch, cam, row, col):
+                slot = keep_slot(rank, n_total, s)
+                if slot >= 0:
+                    f = faces[face_id[batch, cam, row, col]]
+                    b = bary[batch, cam, row, col]
+                    X = (
+                        (1.0 - b[0] - b[1]) * vertices[batch, f[0]]
+                        + b[0] * vertices[batch, f[1]]
+                        + b[1] * vertices[batch, f[2]]
+                    )
+                    n = node_id[batch, cam, row, col]
+                    uv[batch, cam, slot] = wp.vec2(float(col), float(row))
+                    points[batch, cam, slot] = X
+                    node[batch, cam, slot] = n
+                    segment[batch, cam, slot] = vertex_segment[n]
+                rank += 1
 
 
 # --- Fourier low-pass of traced boundaries (mocap.lowpass.ContourLevels, paper 3.15) ------

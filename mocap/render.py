@@ -330,14 +330,19 @@ class _BoundaryScan:
         # scratch at each call, which the ICP's stop-rule loop, a conditional graph node,
         # may not); the CPU keeps Warp's host scan
         self._row_sum = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev) if dev.is_cuda else None
+        # runs per thread of the per-run kernels (contour.count_boundary_runs, write_rim): one
+        # on CUDA, a whole row on the CPU backend, where a thread's dispatch is the cost
+        R = self._run_count.shape[3]
+        self.per = 1 if dev.is_cuda else R
+        self.thread_shape = (batch, n_cameras, height, (R + self.per - 1) // self.per)
 
     def scan(self, mask4: wp.array, bounds: wp.array | None = None):
         """``bounds``: (B, C, >= 4) boxes holding all of the mask's foreground (a node
         buffer's on the CPU backend), or None to scan the whole image."""
         contour = _contour_module()
         use = int(bounds is not None)
-        wp.launch(contour.count_boundary_runs, dim=self._run_count.shape,
-                  inputs=[mask4, bounds if use else self._no_bounds, use],
+        wp.launch(contour.count_boundary_runs, dim=self.thread_shape,
+                  inputs=[mask4, bounds if use else self._no_bounds, use, self.per],
                   outputs=[self._run_count], device=self.device)
         if self._row_sum is None:
             wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
@@ -413,9 +418,9 @@ class RimBuffer:
         contour = _contour_module()
         bufs = nb.batched
         self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
-        wp.launch(contour.write_rim, dim=self._scan._run_count.shape,
+        wp.launch(contour.write_rim, dim=self._scan.thread_shape,
                   inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"],
-                          bufs["bary"], bufs["node_id"], nb.vertices4, nb.faces, vertex_segment],
+                          bufs["bary"], bufs["node_id"], nb.vertices4, nb.faces, vertex_segment, self._scan.per],
                   outputs=[self._uv, self._points, self._node, self._segment], device=nb.device)
         return self
 

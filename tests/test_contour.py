@@ -168,6 +168,25 @@ def test_rim_matches_reference(device, rng, capacity):
         assert len(g["uv"]) <= capacity
 
 
+def test_rim_runs_per_thread_do_not_change_it(device, rng):
+    """The per-run kernels with several runs a thread (the CPU backend's whole row, or a
+    count that does not divide the row) write the rim of one run a thread, bit for bit."""
+    V, F, seg = _scene(rng)
+    nb = NodeBuffer(_cameras(rng), device=device).rasterize(V, F)
+    out = []
+    for per in (1, 3, None):
+        rim = RimBuffer(nb, capacity=200)
+        R = rim._scan._run_count.shape[3]
+        rim._scan.per = R if per is None else per
+        rim._scan.thread_shape = rim._scan._run_count.shape[:3] + (-(-R // rim._scan.per),)
+        out.append(rim.extract(seg).to_numpy())
+    assert sum(len(r["uv"]) for r in out[0]) > 50
+    for got in out[1:]:
+        for g, r in zip(got, out[0]):
+            for name in ("uv", "points", "node", "segment"):
+                assert np.array_equal(g[name], r[name]), name
+
+
 def test_rim_batched_equals_single(device, rng):
     V, F, seg = _scene(rng)
     cams = _cameras(rng, n=2)
