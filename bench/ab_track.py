@@ -31,6 +31,19 @@ from pathlib import Path
 import numpy as np
 
 
+def bench_sequence(use_masks: bool, frames: int):
+    """The bundled jumping jacks, rendered once into a temporary folder: given masks on the
+    noise background, or (``use_masks`` False) the noisy images (pixel noise 8)."""
+    import mocap
+
+    seq_dir = Path(tempfile.gettempdir()) / f"mocap-ab-{'masks' if use_masks else 'seg'}{frames}"
+    if not (seq_dir / "meta.json").is_file():
+        bvh = Path(mocap.__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
+        noise = {} if use_masks else {"noise": 8.0}
+        mocap.synthesize(seq_dir, bvh=bvh, frames=frames, background="noise", seed=0 if use_masks else 1, **noise)
+    return mocap.open_sequence(seq_dir, use_masks=use_masks)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("label", help="name of the tree in the output (old, new, ...)")
@@ -47,14 +60,7 @@ def main(argv=None):
     import mocap
     from mocap.tracker import Tracker, TrackerConfig
 
-    use_masks = args.kind != "seg"
-    seq_dir = Path(tempfile.gettempdir()) / f"mocap-ab-{'seg' if not use_masks else 'masks'}{args.frames}"
-    if not (seq_dir / "meta.json").is_file():
-        bvh = Path(mocap.__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
-        noise = {} if use_masks else {"noise": 8.0}
-        mocap.synthesize(seq_dir, bvh=bvh, frames=args.frames, background="noise", seed=0 if use_masks else 1,
-                         **noise)
-    seq = mocap.open_sequence(seq_dir, use_masks=use_masks)
+    seq = bench_sequence(args.kind != "seg", args.frames)
     model = mocap.load_model(args.model)
     if args.kind == "batch":
         return _batch(args, seq, model)

@@ -21,24 +21,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import tempfile
+import sys
 import time
 from pathlib import Path
 
 STEPS = ["_segment", "_silhouette_iou", "_icp", "_download_pose", "_sampling_step", "_upload_pose", "_upload_masks",
          "_plausible_cameras", "_learn_background", "_remember", "_device_images", "_set_prediction"]
-
-
-def _sequence(kind: str, frames: int):
-    import mocap
-
-    use_masks = kind == "masks"
-    seq_dir = Path(tempfile.gettempdir()) / f"mocap-ab-{kind}{frames}"
-    if not (seq_dir / "meta.json").is_file():
-        bvh = Path(mocap.__file__).parent / "data" / "cmu_14_14_jumping_jacks.bvh"
-        noise = {} if use_masks else {"noise": 8.0}
-        mocap.synthesize(seq_dir, bvh=bvh, frames=frames, background="noise", seed=0 if use_masks else 1, **noise)
-    return mocap.open_sequence(seq_dir, use_masks=use_masks)
 
 
 def phases(tracker, seq, frames: int) -> dict:
@@ -117,7 +105,10 @@ def main(argv=None):
     import mocap
     from mocap.tracker import Tracker, TrackerConfig
 
-    seq = _sequence(args.kind, args.frames)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from ab_track import bench_sequence
+
+    seq = bench_sequence(args.kind == "masks", args.frames)
     model = mocap.load_model(args.model)
     tr = Tracker(model, seq.cameras, config=TrackerConfig(), device=args.device)
     print(f"{args.model}, {args.kind}, {wp.get_device(args.device).name} ({args.device}), Warp {wp.config.version}")

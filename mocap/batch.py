@@ -146,23 +146,11 @@ class BatchTracker(_IcpState):
         live gets none (no contour: its rows stay empty, as its zeroed masks gave)."""
         from .lowpass import ContourLevels
 
-        sched = levels = None
-        parts = []
-        for b in range(self.slots):
-            if live[b]:
-                sched, levels, lv = contours[b]
-                parts.append(lv)
-            else:
-                parts.append(None)
-        if sched is None:
+        if not np.any(live):
             return None
-        empty = None
-        for b, lv in enumerate(parts):
-            if lv is None:
-                if empty is None:
-                    empty = self.one._contour_levels(np.zeros(shape, np.uint8), self.config.iterations)[2]
-                parts[b] = empty
-        return sched, levels, ContourLevels.stack(parts)
+        sched, levels, _ = contours[int(np.flatnonzero(live)[0])]
+        empty = None if np.all(live) else self.one._contour_levels(np.zeros(shape, np.uint8), self.config.iterations)[2]
+        return sched, levels, ContourLevels.stack([contours[b][2] if live[b] else empty for b in range(self.slots)])
 
     def _segment(self, images, live, refine=False):
         """Level-set silhouettes (B, C, H, W) of every slot's cameras in one call (slots x

@@ -223,9 +223,6 @@ class ContourLevels:
             does the whole job); else they are made on the first :meth:`arrays`.
     """
 
-    # the per-segment table's columns (contour.lowpass_* kernels)
-    _COLS = 10
-
     def __init__(self, masks, capacity: int, harmonics, host: bool = False):
         masks = np.asarray(masks)
         if masks.ndim < 2:
@@ -278,7 +275,7 @@ class ContourLevels:
 
     def counts(self) -> np.ndarray:
         """(L, ...) points per level and mask (the shares' sum, without making the points)."""
-        cnt = np.array([int(min(self.capacity, p[1].sum())) for p in self._plans], np.int32)
+        cnt = np.array([int(p[1].sum()) for p in self._plans], np.int32)  # every slot used (_shares)
         return np.broadcast_to(cnt.reshape(self.shape), (self.n_levels, *self.shape)).copy()
 
     def _table(self):
@@ -295,15 +292,12 @@ class ContourLevels:
         for n, (cs, share, hs) in enumerate(self._plans):
             if not cs:
                 continue
-            share = np.asarray(share, np.int64)
-            off = np.concatenate([[0], np.cumsum(share)[:-1]])
-            take = np.minimum(share, self.capacity - off)
-            keep = take > 0
-            contours += [c for c, k in zip(cs, keep) if k]
-            n_out.append(take[keep])
-            out_off.append(off[keep])
-            mask_of.append(np.full(int(keep.sum()), n))
-            cuts += [[-1 if h is None else h for h in row] for row, k in zip(hs, keep) if k]
+            share = np.asarray(share, np.int64)  # >= 3 each, summing to the capacity (_shares)
+            contours += cs
+            n_out.append(share)
+            out_off.append(np.cumsum(share) - share)
+            mask_of.append(np.full(len(cs), n))
+            cuts += [[-1 if h is None else h for h in row] for row in hs]
         if not contours:
             self._kernel_inputs = ()
             return None

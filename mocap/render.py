@@ -332,9 +332,13 @@ class _BoundaryScan:
         self._row_sum = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev) if dev.is_cuda else None
         # runs per thread of the per-run kernels (contour.count_boundary_runs, write_rim): one
         # on CUDA, a whole row on the CPU backend, where a thread's dispatch is the cost
-        R = self._run_count.shape[3]
-        self.per = 1 if dev.is_cuda else R
-        self.thread_shape = (batch, n_cameras, height, (R + self.per - 1) // self.per)
+        self.per = 1 if dev.is_cuda else runs
+
+    @property
+    def thread_shape(self) -> tuple:
+        """The per-run kernels' launch: (batch, camera, row, ``per`` runs)."""
+        B, C, H, R = self._run_count.shape
+        return (B, C, H, -(-R // self.per))
 
     def scan(self, mask4: wp.array, bounds: wp.array | None = None):
         """``bounds``: (B, C, >= 4) boxes holding all of the mask's foreground (a node

@@ -1249,7 +1249,7 @@ class Tracker(_IcpState):
         buf = self._images_buffer
         if buf is None or tuple(buf.shape) != a.shape:
             buf = self._images_buffer = wp.zeros(a.shape, dtype=wp.uint8, device=self.device)
-        buf.assign(a)
+        self._upload(buf, a)
         self._frame_cache = {}  # what was made of the last images (_per_frame)
         return buf
 

@@ -176,9 +176,7 @@ def test_rim_runs_per_thread_do_not_change_it(device, rng):
     out = []
     for per in (1, 3, None):
         rim = RimBuffer(nb, capacity=200)
-        R = rim._scan._run_count.shape[3]
-        rim._scan.per = R if per is None else per
-        rim._scan.thread_shape = rim._scan._run_count.shape[:3] + (-(-R // rim._scan.per),)
+        rim._scan.per = rim._scan._run_count.shape[3] if per is None else per
         out.append(rim.extract(seg).to_numpy())
     assert sum(len(r["uv"]) for r in out[0]) > 50
     for got in out[1:]:
