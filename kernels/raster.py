@@ -165,6 +165,38 @@ def model_bounds(
         bounds[hyp, cam, 3] = wp.min(int(wp.floor(umax)), width - 1)
 
 
+# float32 rounding, the unit of raster_faces' margin below
+EPS32 = wp.constant(wp.float64(5.97e-8))
+
+
+@wp.func
+def _edge(ax: wp.float64, ay: wp.float64, bx: wp.float64, by: wp.float64, s: wp.float64):
+    """The sub-area cross2(a - p, b - p) at pixel centre p = (u, v) as A u + B v + C, times
+    ``s`` = sign(area): (A, B, C, 1 / A or 0). Products of float32 values are exact in
+    float64, so these are the exact sub-areas to ~1e-16 relative."""
+    a = s * (ay - by)
+    inv = wp.float64(0.0)
+    if a != wp.float64(0.0):
+        inv = wp.float64(1.0) / a
+    return wp.vec4d(a, s * (bx - ax), s * (ax * by - ay * bx), inv)
+
+
+@wp.func
+def _clip_span(e: wp.vec4d, v: wp.float64, tol: wp.float64, span: wp.vec2d):
+    """Narrow the columns ``span`` (first, last) of row v to those where edge ``e``'s exact
+    sub-area is >= -tol; an edge parallel to the row empties a row it excludes."""
+    t = -tol - (e[1] * v + e[2])
+    lo = span[0]
+    hi = span[1]
+    if e[0] > wp.float64(0.0):
+        lo = wp.max(lo, wp.ceil(t * e[3]))
+    elif e[0] < wp.float64(0.0):
+        hi = wp.min(hi, wp.floor(t * e[3]))
+    elif t > wp.float64(0.0):
+        hi = lo - wp.float64(1.0)
+    return wp.vec2d(lo, hi)
+
+
 @wp.kernel
 def raster_faces(
     uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
@@ -180,9 +212,16 @@ def raster_faces(
     triangle's clamped bounding box and atomically keep the minimum (depth, face) key. With
     ``split`` > 1 part s takes the box's pixels s, s + split, ... in row-major order: on CUDA
     a body triangle's box holds ~10-30 pixels, and one thread per triangle (7,000 a camera)
-    walking its box left the card mostly idle. The CPU backend runs split 1 (each box row by
-    row, no index arithmetic). The keys do not depend on split: the atomic minimum makes
-    the order of the writes moot."""
+    walking its box left the card mostly idle. The keys do not depend on split: the atomic
+    minimum makes the order of the writes moot.
+
+    The CPU backend runs split 1, and visits in each row of the box only the columns that
+    may be inside: two thirds of a body triangle's box are outside it, and ``face_sample``
+    was most of the pass's time there. The span is cut by each edge's exact sub-area (float64)
+    less ``tol``, a bound on ``face_sample``'s float32 rounding of the same sub-area (products
+    of coordinates within the box's extent D of the pixel, and their subtractions from
+    coordinates up to Mx); ``face_sample`` still decides every pixel visited, so the keys
+    are those of the whole box, bit for bit (a test against split > 1)."""
     hyp, cam, face, part = wp.tid()
     f = faces[face]
     p0 = uvz[hyp, cam, f[0]]
@@ -203,11 +242,35 @@ def raster_faces(
     row1 = wp.min(int(wp.floor(vmax)), height - 1)
     face_bits = wp.uint64(face)
     if split == 1:
+        if col1 < col0 or row1 < row0:
+            return
+        area = cross2(wp.vec2(p1[0], p1[1]) - wp.vec2(p0[0], p0[1]), wp.vec2(p2[0], p2[1]) - wp.vec2(p0[0], p0[1]))
+        if wp.abs(area) < MIN_AREA:  # face_sample rejects every pixel
+            return
+        sgn = wp.float64(1.0)
+        if area < 0.0:
+            sgn = wp.float64(-1.0)
+        x0 = wp.float64(p0[0])
+        y0 = wp.float64(p0[1])
+        x1 = wp.float64(p1[0])
+        y1 = wp.float64(p1[1])
+        x2 = wp.float64(p2[0])
+        y2 = wp.float64(p2[1])
+        e0 = _edge(x1, y1, x2, y2, sgn)
+        e1 = _edge(x2, y2, x0, y0, sgn)
+        e2 = _edge(x0, y0, x1, y1, sgn)
+        D = wp.float64(col1 - col0 + row1 - row0 + 2)
+        Mx = wp.float64(wp.max(wp.max(wp.max(wp.abs(p0[0]), wp.abs(p1[0])), wp.max(wp.abs(p2[0]), wp.abs(p0[1]))),
+                               wp.max(wp.max(wp.abs(p1[1]), wp.abs(p2[1])), wf + hf)))
+        tol = wp.float64(8.0) * EPS32 * (D * D + Mx * D)
         for row in range(row0, row1 + 1):
-            for col in range(col0, col1 + 1):
-                s = face_sample(p0, p1, p2, float(col), float(row))
-                if s[3] > 0.0:
-                    key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
+            v = wp.float64(row)
+            span = wp.vec2d(wp.float64(col0), wp.float64(col1))
+            span = _clip_span(e2, v, tol, _clip_span(e1, v, tol, _clip_span(e0, v, tol, span)))
+            for col in range(int(span[0]), int(span[1]) + 1):
+                s4 = face_sample(p0, p1, p2, float(col), float(row))
+                if s4[3] > 0.0:
+                    key = (wp.uint64(float_bits(s4[3])) << wp.uint64(32)) | face_bits
                     wp.atomic_min(keys, hyp, cam, row, col, key)
         return
     ncols = col1 - col0 + 1

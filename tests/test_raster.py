@@ -153,6 +153,50 @@ def test_triangles_split_over_threads_equal_one_thread_each(device, rng):
             assert np.array_equal(getattr(o, name), getattr(out[0], name)), name
 
 
+def test_cpu_row_spans_keep_every_pixel_of_the_box_walk(device, rng):
+    """The CPU's raster pass visits only each row's span of columns that may be inside a
+    triangle (``raster_faces``, split 1); the box walk (split > 1) visits every pixel of the
+    box. Their keys agree bit for bit on the cases where the span's float64 edges and
+    ``face_sample``'s float32 ones could disagree: vertices on pixel centres and on half
+    pixels (edges through centres), edges along rows and columns, slivers, and vertices far
+    outside the image."""
+    from mocap.kernels import raster
+
+    W, H = 48, 40
+    n = 300
+    pts = []
+    pts.append(rng.integers(-2, 50, size=(n, 3, 2)).astype(np.float32))  # on pixel centres
+    pts.append(rng.integers(-4, 100, size=(n, 3, 2)).astype(np.float32) / 2)  # half pixels
+    axis = rng.uniform(0, 45, size=(n, 3, 2)).astype(np.float32)
+    axis[:, 1, 1] = axis[:, 0, 1]  # an edge along a row
+    axis[:, 2, 0] = axis[:, 0, 0]  # and one along a column
+    pts.append(axis)
+    sliver = rng.uniform(0, 45, size=(n, 3, 2)).astype(np.float32)
+    sliver[:, 2] = sliver[:, 0] + rng.normal(0, 1e-3, size=(n, 2)).astype(np.float32)
+    pts.append(sliver)
+    far = rng.uniform(0, 45, size=(n, 3, 2)).astype(np.float32)
+    far[:, 0] = rng.uniform(-3e4, 3e4, size=(n, 2)).astype(np.float32)  # one vertex far off
+    pts.append(far)
+    uv = np.concatenate(pts).reshape(-1, 2)
+    z = rng.uniform(1.0, 5.0, size=(len(uv), 1)).astype(np.float32)
+    uvz = wp.array(np.concatenate([uv, z], axis=1)[None, None], dtype=wp.vec3, device=device)
+    faces = wp.array(np.arange(len(uv), dtype=np.int32).reshape(-1, 3), dtype=wp.vec3i, device=device)
+    keys = []
+    for split in (1, 2):
+        k = wp.full((1, 1, H, W), value=raster.EMPTY_KEY, dtype=wp.uint64, device=device)
+        # one triangle at a time: the keys of each, not only the front-most
+        per_face = []
+        for f0 in range(0, faces.shape[0], 50):
+            k.fill_(raster.EMPTY_KEY)
+            wp.launch(raster.raster_faces, dim=(1, 1, 50, split), inputs=[uvz, faces[f0:f0 + 50], W, H, 0.1, split],
+                      outputs=[k], device=device)
+            per_face.append(k.numpy().copy())
+        keys.append(np.stack(per_face))
+    covered = keys[0] != np.uint64(0xFFFFFFFFFFFFFFFF)
+    assert covered.sum() > 1000
+    assert np.array_equal(keys[0], keys[1])
+
+
 def test_reused_buffer_equals_fresh_and_whole_image_passes(device, rng):
     """A buffer rasterising a moving scene again and again (the tracker's ICP) holds what a
     fresh buffer holds, and what the whole-image passes give (the CPU backend visits only the
