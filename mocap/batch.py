@@ -126,6 +126,7 @@ class BatchTracker(_IcpState):
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
         self._clip_scratch = None  # the partial model's clipping scratch (_clip_buffers)
         self._pool = None  # threads decoding the slots' frames (_reader_pool)
+        self._ahead = {}  # (sequence index, frame position) -> future of its read, made a step early
         self._bg = None  # BackgroundModel of slots x cameras, when segmenting
         self._frame_cache = {}  # its results for the step's images (_IcpState._per_frame)
 
@@ -264,6 +265,22 @@ class BatchTracker(_IcpState):
             return masks, self.one._contour_levels(masks, self.config.iterations)
         return self.one._prepare_images(slot.sequence.frame(f)), None
 
+    def _reads(self, slots) -> dict:
+        """{slot index: future of :meth:`_read`} of every slot's current frame: the one read
+        ahead in the previous step where there was one. The slots' next frames are submitted
+        too, so that they are read while this step tracks (as :meth:`Tracker.track` reads
+        ahead one frame)."""
+        pool, ahead = self._reader_pool(), self._ahead
+        reads = {}
+        for b, s in enumerate(slots):
+            if s is not None:
+                fut = ahead.pop((s.index, s.pos), None)
+                reads[b] = fut if fut is not None else pool.submit(self._read, s, s.frames[s.pos])
+        for s in slots:
+            if s is not None and s.pos + 1 < len(s.frames):
+                ahead[(s.index, s.pos + 1)] = pool.submit(self._read, s, s.frames[s.pos + 1])
+        return reads
+
     def _frame(self, slots):
         """Track the next frame of every slot in use (``slots``: list of _Slot or None).
         Slots without a sequence, or whose frame could not be read, shadow a live slot
@@ -277,9 +294,9 @@ class BatchTracker(_IcpState):
         failed = np.zeros(B, bool)
         active = np.array([s is not None for s in slots])
         # the slots' frames are decoded in parallel (OpenCV's reading releases the
-        # interpreter lock; the batch's host time is mostly this and the contours)
-        pool = self._reader_pool()
-        reads = {b: pool.submit(self._read, s, s.frames[s.pos]) for b, s in enumerate(slots) if s is not None}
+        # interpreter lock; the batch's host time is mostly this and the contours), and each
+        # slot's next frame is read while this step's device work runs (:meth:`_reads`)
+        reads = self._reads(slots)
         for b, s in enumerate(slots):
             if s is None:
                 continue
@@ -510,4 +527,8 @@ class BatchTracker(_IcpState):
                 if s is not None and s.out is not None and s.rec["frames"]:
                     self._result(s).save(s.out)
             raise
+        finally:
+            for fut in self._ahead.values():  # reads ahead of an interrupted run
+                fut.cancel()
+            self._ahead.clear()
         return results

@@ -61,7 +61,11 @@ def test_batch_equals_tracking_one_by_one(seq_dir, device, tmp_path):
     # two slots for three sequences: the third starts in the slot the first frees
     bt = BatchTracker(model, seq.cameras, slots=2, config=cfg, device=device)
     seen = []
-    res = bt.track([seq] * 3, frames=WINDOWS, outs=outs, progress=lambda i, n: seen.append((i, n)))
+    # each step reads its slots' next frames ahead (the reads pending when it ends)
+    res = bt.track([seq] * 3, frames=WINDOWS, outs=outs, progress=lambda i, n: seen.append((i, n, sorted(bt._ahead))))
+    assert seen[0][2] == [(0, 1), (1, 1)]
+    assert seen[-1][2] == [] and not bt._ahead
+    seen = [s[:2] for s in seen]
     assert len(res) == 3
     for a, b, a2 in zip(one, res, again):
         _close(a, b, seq, device, a2)
