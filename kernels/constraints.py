@@ -135,6 +135,7 @@ def chain_rows(
     skin_index: wp.array2d(dtype=wp.int32),  # (V, K) segment per skin slot (K = 1 rigid)
     skin_weight: wp.array2d(dtype=wp.float32),  # (V, K)
     chain: wp.array2d(dtype=wp.int32),  # (S, max_chain) joints root first, -1 padded
+    on_chain: wp.array2d(dtype=wp.int32),  # (S, J) 1 where the joint is on the segment's chain
     axis_w: wp.array2d(dtype=wp.vec3),  # (B, J) solver axes at the current pose, world
     point_w: wp.array2d(dtype=wp.vec3),  # (B, J) joint points at the current pose, world
     M_R: wp.array(dtype=wp.mat33),  # (B,) root rotation
@@ -142,16 +143,23 @@ def chain_rows(
     pivot_rest: wp.vec3,  # centre of the root rotation in the model frame (conditioning)
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices (for the rim's surface normal)
     tangent_weight: float,  # weight of the residual along the contour (1 = isotropic (3.2))
+    parts: int,  # threads per pair: 1, or J + 1 (the launch's fourth dimension)
     # outputs
     A: wp.array3d(dtype=wp.float32),  # (B, 3 * C * NP, n_dofs) constraint rows
     rhs: wp.array2d(dtype=wp.float32),  # (B, 3 * C * NP) -(X x n - m)
     n_used: wp.array(dtype=wp.int32),  # (B,) correspondences used (accumulated)
 ):
-    """Three constraint rows per correspondence. One thread per (problem, camera, pair).
+    """Three constraint rows per correspondence. One thread per (problem, camera, pair,
+    part): with one part (the launch's fourth dimension 1, the CPU backend) a thread writes
+    the pair's whole rows; with J + 1 parts (CUDA) part 0 writes the right-hand side and the
+    root's six columns and part 1 + j joint j's column (``on_chain`` tells which corners'
+    segments it moves). Each entry is the same sum in the same order either way: 8,400
+    threads a camera rig walking every corner's skin slots and chain one after another
+    left the card mostly idle (68 us a launch on an H200).
     ``A`` and ``rhs`` must be zeroed by the caller (one memset: a thread zeroing its own
     3 x n entries wrote 312-byte strided blocks, the kernel's largest cost on CUDA); the rows
     of a rejected or absent pair stay zero."""
-    b, c, p = wp.tid()
+    b, c, p, part = wp.tid()
     n_pairs = pair_rim.shape[2]
     row = (c * n_pairs + p) * 3
     j = pair_rim[b, c, p]
@@ -183,40 +191,71 @@ def chain_rows(
     if ln > 1.0e-12:
         N = N / ln
         Wm = Wm - (1.0 - tangent_weight) * wp.outer(N, N)
-    res = Wm @ (wp.cross(X, n) - pair_m[b, c, p])
-    for r in range(3):
-        rhs[b, row + r] = -w * res[r]
-    # root twist about the pivot
-    Xc = X - (M_R[b] @ pivot_rest + M_t[b])
-    for k in range(3):
-        e = wp.vec3(0.0)
-        e[k] = 1.0
-        colr = Wm @ wp.cross(wp.cross(e, Xc), n)
-        colt = Wm @ wp.cross(e, n)
+    if part == 0:
+        res = Wm @ (wp.cross(X, n) - pair_m[b, c, p])
         for r in range(3):
-            A[b, row + r, k] = w * colr[r]
-            A[b, row + r, 3 + k] = w * colt[r]
+            rhs[b, row + r] = -w * res[r]
+        # root twist about the pivot
+        Xc = X - (M_R[b] @ pivot_rest + M_t[b])
+        for k in range(3):
+            e = wp.vec3(0.0)
+            e[k] = 1.0
+            colr = Wm @ wp.cross(wp.cross(e, Xc), n)
+            colt = Wm @ wp.cross(e, n)
+            for r in range(3):
+                A[b, row + r, k] = w * colr[r]
+                A[b, row + r, 3 + k] = w * colt[r]
+        wp.atomic_add(n_used, b, 1)
+        if parts > 1:
+            return
     b12 = bary[b, c, py, px]
     bw = wp.vec3(1.0 - b12[0] - b12[1], b12[0], b12[1])
+    if parts == 1:
+        for corner in range(3):
+            v = fv[corner]
+            for s in range(skin_index.shape[1]):
+                ws = skin_weight[v, s] * bw[corner] * w
+                if ws > 0.0:
+                    seg = skin_index[v, s]
+                    # the vertex as this segment carries it: the lever arm of its joints
+                    sj = segment_joint[seg]
+                    Xs = M_R[b] @ rest_vertices[v] + M_t[b]
+                    if sj >= 0:
+                        Xs = R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
+                    for k in range(chain.shape[1]):
+                        jj = chain[seg, k]
+                        if jj < 0:
+                            break
+                        col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
+                        for r in range(3):
+                            A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
+        return
+    # one joint's column: the same terms, corner by corner and slot by slot, from zero
+    jj = part - 1
+    a0 = float(0.0)
+    a1 = float(0.0)
+    a2 = float(0.0)
+    hit = int(0)
     for corner in range(3):
         v = fv[corner]
         for s in range(skin_index.shape[1]):
             ws = skin_weight[v, s] * bw[corner] * w
             if ws > 0.0:
                 seg = skin_index[v, s]
-                # the vertex as this segment carries it: the lever arm of its joints
-                sj = segment_joint[seg]
-                Xs = M_R[b] @ rest_vertices[v] + M_t[b]
-                if sj >= 0:
-                    Xs = R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
-                for k in range(chain.shape[1]):
-                    jj = chain[seg, k]
-                    if jj < 0:
-                        break
+                if on_chain[seg, jj] != 0:
+                    sj = segment_joint[seg]
+                    Xs = M_R[b] @ rest_vertices[v] + M_t[b]
+                    if sj >= 0:
+                        Xs = R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
                     col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
-                    for r in range(3):
-                        A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
-    wp.atomic_add(n_used, b, 1)
+                    a0 = a0 + ws * col[0]
+                    a1 = a1 + ws * col[1]
+                    a2 = a2 + ws * col[2]
+                    hit = 1
+    if hit != 0:
+        A[b, row, 6 + jj] = a0
+        A[b, row + 1, 6 + jj] = a1
+        A[b, row + 2, 6 + jj] = a2
 
 
 @wp.kernel

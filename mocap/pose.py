@@ -143,6 +143,10 @@ class ChainSolver:
         self.skin_index, self.skin_weight = poser.skin_index, poser.skin_weight
         self.segment_joint = poser.segment_joint
         self.chain = wp.array(np.asarray(model.chain, np.int32), dtype=wp.int32, device=dev)
+        self.on_chain = wp.array(_on_chain(model.chain, model.n_joints), dtype=wp.int32, device=dev)
+        # chain_rows' threads a pair: CUDA one per joint column (and one for the rest), the
+        # CPU backend one (a thread's dispatch is its cost there)
+        self.row_parts = model.n_joints + 1 if dev.is_cuda else 1
         self.joint_axis, self.joint_group = poser.joint_axis, poser.joint_group
         self.joint_limits = wp.array(np.asarray(model.joint_limits, np.float32), dtype=wp.float32, device=dev)
         self.prior_weight = wp.full(model.n_joints, self.options.prior_weight, dtype=wp.float32, device=dev)
@@ -226,8 +230,8 @@ class ChainSolver:
                   inputs=[self.hist, float(o.k_median), float(o.floor_px if floor_px is None else floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
         shared = [self.faces, self.face_open, self.rest_vertices, self.segment_joint, R_post, t_post,
-                  self.skin_index, self.skin_weight, self.chain, axis_w, point_w, M_R, M_t, wp.vec3(*pivot_rest),
-                  vertices, float(o.tangent_weight)]
+                  self.skin_index, self.skin_weight, self.chain, self.on_chain, axis_w, point_w, M_R, M_t,
+                  wp.vec3(*pivot_rest), vertices, float(o.tangent_weight), self.row_parts]
         per_camera = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold, cam_weight, rim_point,
                       rim_uv, face_id, bary]
         # a camera's rows are its own block of A and rhs; the count of used pairs, one atomic
@@ -240,7 +244,7 @@ class ChainSolver:
 
         def group(g, c0, c1):
             r0, r1 = 3 * c0 * NP, 3 * c1 * NP
-            wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP), inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
+            wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP, self.row_parts), inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
                       outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
                       device=dev)
 
@@ -345,6 +349,15 @@ class ChainSolver:
         wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta], block_dim=T,
                         device=dev)
         return delta
+
+def _on_chain(chain, n_joints: int) -> np.ndarray:
+    """(S, J) int32: 1 where joint j is on segment s's chain (``chain``: (S, D), -1 padded)."""
+    chain = np.asarray(chain, np.int64)
+    out = np.zeros((chain.shape[0], n_joints), np.int32)
+    s, d = np.nonzero(chain >= 0)
+    out[s, chain[s, d]] = 1
+    return out
+
 
 def _balanced_rows(n: int, parts: int) -> list[tuple[int, int]]:
     """``parts`` ranges of the n rows of the upper-triangular H of near-equal work, for

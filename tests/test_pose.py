@@ -146,12 +146,20 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     pivot = model.rest_vertices.mean(axis=0).astype(np.float64)
     pivot_w = geometry.transform_points(M, pivot)
     n_dofs = model.n_dofs
-    A = wp.zeros((1, 3 * C * n, n_dofs), dtype=wp.float32, device=device)
-    rhs = wp.zeros((1, 3 * C * n), dtype=wp.float32, device=device)
-    used = wp.zeros(1, dtype=wp.int32, device=device)
     Mf = M.astype(np.float32)
     Tseg = posed.T_segment
-    wp.launch(kc.chain_rows, dim=(1, C, n), inputs=[
+    from mocap.pose import _on_chain
+
+    def rows(parts):
+        A = wp.zeros((1, 3 * C * n, n_dofs), dtype=wp.float32, device=device)
+        rhs = wp.zeros((1, 3 * C * n), dtype=wp.float32, device=device)
+        used = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(kc.chain_rows, dim=(1, C, n, parts), inputs=[
+            *row_inputs[:19], _wp(_on_chain(model.chain, model.n_joints), wp.int32, device), *row_inputs[19:], parts,
+        ], outputs=[A, rhs, used], device=device)
+        return A, rhs, used
+
+    row_inputs = [
         _wp(np.arange(n, dtype=np.int32)[None, None], wp.int32, device),
         _wp(n_dir[None, None].astype(np.float32), wp.vec3, device),
         _wp(m[None, None].astype(np.float32), wp.vec3, device),
@@ -171,7 +179,13 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
         _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
         wp.vec3(*pivot.astype(np.float32)),
         _wp(posed.vertices[None].astype(np.float32), wp.vec3, device), 0.3,
-    ], outputs=[A, rhs, used], device=device)
+    ]
+    # one thread a pair (the CPU's launch) and one a joint column (CUDA's): the same rows,
+    # each entry the same sum in the same order
+    A, rhs, used = rows(1)
+    A2, rhs2, used2 = rows(model.n_joints + 1)
+    assert np.array_equal(A.numpy(), A2.numpy()) and np.array_equal(rhs.numpy(), rhs2.numpy())
+    assert int(used2.numpy()[0]) == int(used.numpy()[0])
     A_ref, r_ref, used_ref = chain_rows_numpy(
         np.arange(n)[None], n_dir[None], m[None], pair_dist[None], thr[0], np.ones(1), X[None],
         faces[None], bary[None], model.faces, model.face_open, model.rest_vertices, Tseg, idx, w,
