@@ -1,7 +1,9 @@
 """Posing along kinematic chains (paper 3.9-3.11, 4.21) with pose-steered morphs (4.23-4.28).
 
-Three kernels, all batched over poses ``B``:
+Four kernels, all batched over poses ``B``:
 
+* :func:`morph_weights` -- one thread per (pose, morph): the morphs' weights (4.26), read by
+  the three below.
 * :func:`joint_transforms` -- one thread per (pose, joint): walks the joint's chain from the
   root motion, ``T_post[j] = M exp(theta_1 xi_1) ... exp(theta_j xi_j)``, and writes the
   world axis / point of the joint (4.21) and the axis a solver uses for three-axis groups.
@@ -41,22 +43,38 @@ def morph_weight(
     return t
 
 
+@wp.kernel
+def morph_weights(
+    theta: wp.array2d(dtype=wp.float32),  # (B, J) radians
+    n_morph: int,
+    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
+    morph_range: wp.array(dtype=wp.vec2),  # (nM,) radians
+    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    # outputs
+    weights: wp.array2d(dtype=wp.float32),  # (B, slots) omega of each morph, 0 past n_morph
+):
+    """One thread per (pose, morph slot): the morph's weight (4.26), once for every joint
+    and vertex that reads it (each chain step of ``joint_transforms`` made its own, four
+    dependent loads a morph, ~37 us a launch on an H200 for 20 threads)."""
+    pose, m = wp.tid()
+    w = float(0.0)
+    if m < n_morph:
+        w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
+    weights[pose, m] = w
+
+
 @wp.func
 def morphed_point(
     joint_point: wp.array(dtype=wp.vec3),  # (J,) metres
     joint: int,
-    theta: wp.array2d(dtype=wp.float32),  # (B, J)
+    weights: wp.array2d(dtype=wp.float32),  # (B, slots) from morph_weights
     pose: int,
     n_morph: int,
-    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
-    morph_range: wp.array(dtype=wp.vec2),  # (nM,)
-    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
     morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J)
 ) -> wp.vec3:
     q = joint_point[joint]
     for m in range(n_morph):
-        w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
-        q = q + w * morph_joint_offset[m, joint]
+        q = q + weights[pose, m] * morph_joint_offset[m, joint]
     return q
 
 
@@ -70,9 +88,7 @@ def joint_transforms(
     joint_chain: wp.array2d(dtype=wp.int32),  # (J, D) root .. joint, -1 padded
     joint_group: wp.array(dtype=wp.int32),  # (J,) first joint of the joint's group
     n_morph: int,
-    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
-    morph_range: wp.array(dtype=wp.vec2),  # (nM,) radians
-    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    weights: wp.array2d(dtype=wp.float32),  # (B, slots) from morph_weights
     morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J) metres
     # outputs
     R_post: wp.array2d(dtype=wp.mat33),  # (B, J) rotation after the joint
@@ -95,8 +111,7 @@ def joint_transforms(
         if k >= 0:
             if k == first:
                 R_first = R
-            q = morphed_point(joint_point, k, theta, pose, n_morph, morph_dof, morph_range,
-                              morph_weighting, morph_joint_offset)
+            q = morphed_point(joint_point, k, weights, pose, n_morph, morph_joint_offset)
             if k == joint:
                 R_pre = R
                 t_pre = t
@@ -122,11 +137,8 @@ def pose_vertices(
     M_t: wp.array(dtype=wp.vec3),  # (B,)
     R_post: wp.array2d(dtype=wp.mat33),  # (B, J)
     t_post: wp.array2d(dtype=wp.vec3),  # (B, J)
-    theta: wp.array2d(dtype=wp.float32),  # (B, J) radians (steers the morphs)
     n_morph: int,
-    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
-    morph_range: wp.array(dtype=wp.vec2),  # (nM,)
-    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    weights: wp.array2d(dtype=wp.float32),  # (B, slots) from morph_weights
     morph_vertex_offset: wp.array2d(dtype=wp.vec3),  # (nM, V) metres
     # outputs
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) world, metres
@@ -135,8 +147,7 @@ def pose_vertices(
     pose, vertex = wp.tid()
     x = rest[vertex]
     for m in range(n_morph):
-        w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
-        x = x + w * morph_vertex_offset[m, vertex]
+        x = x + weights[pose, m] * morph_vertex_offset[m, vertex]
     out = wp.vec3(0.0, 0.0, 0.0)
     for k in range(skin_index.shape[1]):
         wk = skin_weight[vertex, k]
@@ -160,11 +171,8 @@ def pose_centres(
     M_t: wp.array(dtype=wp.vec3),  # (B,)
     R_post: wp.array2d(dtype=wp.mat33),  # (B, J)
     t_post: wp.array2d(dtype=wp.vec3),  # (B, J)
-    theta: wp.array2d(dtype=wp.float32),  # (B, J)
     n_morph: int,
-    morph_dof: wp.array(dtype=wp.int32),  # (nM,)
-    morph_range: wp.array(dtype=wp.vec2),  # (nM,)
-    morph_weighting: wp.array(dtype=wp.int32),  # (nM,)
+    weights: wp.array2d(dtype=wp.float32),  # (B, slots) from morph_weights
     morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J)
     # outputs
     centres: wp.array2d(dtype=wp.vec3),  # (B, N) world, metres
@@ -174,8 +182,7 @@ def pose_centres(
     c = centre_rest[centre]
     jc = centre_joint[centre]
     if jc >= 0:
-        c = morphed_point(joint_point, jc, theta, pose, n_morph, morph_dof, morph_range,
-                          morph_weighting, morph_joint_offset)
+        c = morphed_point(joint_point, jc, weights, pose, n_morph, morph_joint_offset)
     j = segment_joint[centre_segment[centre]]
     if j < 0:
         centres[pose, centre] = M_R[pose] @ c + M_t[pose]

@@ -2,7 +2,7 @@
 
 ``Poser(model, device)`` uploads the model once; ``pose(M, theta)`` takes host arrays,
 ``pose_device(M_R, M_t, theta)`` takes Warp arrays already on the device and writes into
-preallocated outputs, so a tracker can pose without host round trips (three launches,
+preallocated outputs, so a tracker can pose without host round trips (four launches,
 no synchronisation). Kernels: ``mocap.kernels.kinematics``; NumPy reference:
 ``mocap.model.body.pose``.
 """
@@ -79,6 +79,7 @@ class Poser:
         self.morph_weighting = wp.array(kind, dtype=wp.int32, device=d)
         self.morph_vertex_offset = wp.array(voff, dtype=wp.vec3, device=d)  # (nM, V)
         self.morph_joint_offset = wp.array(joff, dtype=wp.vec3, device=d)  # (nM, J)
+        self._weights = {}  # batch size -> (B, slots) morph weights (kinematics.morph_weights)
         self._alloc(batch)
 
     def _alloc(self, batch: int):
@@ -132,19 +133,25 @@ class Poser:
                 self._alloc(B)
             out = self.out
         d = self.device
-        morph_in = [self.n_morph, self.morph_dof, self.morph_range, self.morph_weighting]
+        weights = self._weights.get(B)
+        if weights is None:
+            weights = self._weights[B] = wp.zeros((B, self.morph_dof.shape[0]), dtype=wp.float32, device=d)
+        wp.launch(_k.morph_weights, dim=weights.shape,
+                  inputs=[theta, self.n_morph, self.morph_dof, self.morph_range, self.morph_weighting],
+                  outputs=[weights], device=d)
+        morph_in = [self.n_morph, weights]
         wp.launch(_k.joint_transforms, dim=(B, self._J),
                   inputs=[M_R, M_t, theta, self.joint_axis, self.joint_point, self.joint_chain,
                           self.joint_group, *morph_in, self.morph_joint_offset],
                   outputs=[out.R_post, out.t_post, out.axes, out.points, out.solver_axes], device=d)
         wp.launch(_k.pose_vertices, dim=(B, self._V),
                   inputs=[self.rest, self.skin_index, self.skin_weight, self.segment_joint, M_R, M_t,
-                          out.R_post, out.t_post, theta, *morph_in, self.morph_vertex_offset],
+                          out.R_post, out.t_post, *morph_in, self.morph_vertex_offset],
                   outputs=[out.vertices], device=d)
         if self._N:
             wp.launch(_k.pose_centres, dim=(B, self._N),
                       inputs=[self.centre_rest, self.centre_segment, self.centre_joint, self.segment_joint,
-                              self.joint_point, M_R, M_t, out.R_post, out.t_post, theta, *morph_in,
+                              self.joint_point, M_R, M_t, out.R_post, out.t_post, *morph_in,
                               self.morph_joint_offset],
                       outputs=[out.centres], device=d)
         return out
