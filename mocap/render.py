@@ -127,6 +127,9 @@ class NodeBuffer:
     # threads per triangle in the raster pass on CUDA (kernels.raster.raster_faces); the
     # attribute ``split`` of an instance may be changed (the buffers do not depend on it)
     CUDA_SPLIT = 8
+    # whether CUDA buffers visit only the model's boxes too (``use_bounds``, the CPU's way:
+    # no key clear, resolve and the rim scan inside the boxes); the buffers are the same
+    CUDA_BOUNDS = False
 
     def __init__(self, cameras, *, batch: int = 1, device="cpu", near: float = DEFAULT_NEAR):
         cams = list(cameras)
@@ -164,7 +167,7 @@ class NodeBuffer:
         # CPU backend: per-view pixel boxes of the model (kernels.raster.model_bounds), the
         # current one and the last; both start as the whole image so that the first resolve
         # writes every pixel. Keys start empty and resolve empties the ones it reads.
-        self.use_bounds = not dev.is_cuda
+        self.use_bounds = self.CUDA_BOUNDS or not dev.is_cuda
         # threads per triangle of the raster pass (kernels.raster.raster_faces): several on
         # CUDA, one on the CPU backend
         self.split = self.CUDA_SPLIT if dev.is_cuda else 1
