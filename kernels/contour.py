@@ -35,6 +35,8 @@ its nodes are.
 
 import warp as wp
 
+from .raster import face_sample, nearest_corner
+
 # forward launches only (nothing differentiates through these kernels): no adjoint code
 # to compile, about half of a cold compile
 wp.set_module_options({"enable_backward": False})
@@ -207,8 +209,7 @@ def write_rim(
     total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels before subsampling
     stride: wp.array2d(dtype=wp.int32),  # (B, C)
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) from kernels.raster.resolve
-    bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2)
-    node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W)
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) projected vertices of that raster pass
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
     faces: wp.array(dtype=wp.vec3i),  # (F,)
     vertex_segment: wp.array(dtype=wp.int32),  # (V,) dominant segment of each vertex
@@ -218,9 +219,14 @@ def write_rim(
     points: wp.array3d(dtype=wp.vec3),  # (B, C, cap) 3D rim points, world, metres
     node: wp.array3d(dtype=wp.int32),  # (B, C, cap) node (vertex) of each rim pixel
     segment: wp.array3d(dtype=wp.int32),  # (B, C, cap) segment of each rim point
+    bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) node buffer (b1, b2), written at the rim's pixels
+    node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) node buffer nodes, written likewise
 ):
     """One thread per (batch, camera, row, ``per`` runs); runs without boundary pixels are
-    skipped at once."""
+    skipped at once. A kept rim pixel's barycentrics and node are computed here, by the
+    functions of ``kernels.raster.resolve`` (so bit for bit its values), and written into the
+    node buffer at that pixel too: a buffer made without per-pixel attributes
+    (``NodeBuffer.attributes`` off) then holds them where the constraint rows read them."""
     batch, cam, row, t = wp.tid()
     s = stride[batch, cam]
     n_total = total[batch, cam]
@@ -235,13 +241,16 @@ def write_rim(
                 slot = keep_slot(rank, n_total, s)
                 if slot >= 0:
                     f = faces[face_id[batch, cam, row, col]]
-                    b = bary[batch, cam, row, col]
-                    X = (
-                        (1.0 - b[0] - b[1]) * vertices[batch, f[0]]
-                        + b[0] * vertices[batch, f[1]]
-                        + b[1] * vertices[batch, f[2]]
-                    )
-                    n = node_id[batch, cam, row, col]
+                    sm = face_sample(uvz[batch, cam, f[0]], uvz[batch, cam, f[1]], uvz[batch, cam, f[2]],
+                                     float(col), float(row))
+                    b = wp.vec2(sm[1], sm[2])
+                    X0 = vertices[batch, f[0]]
+                    X1 = vertices[batch, f[1]]
+                    X2 = vertices[batch, f[2]]
+                    X = (1.0 - b[0] - b[1]) * X0 + b[0] * X1 + b[1] * X2
+                    n = nearest_corner(sm, f, X0, X1, X2)
+                    bary[batch, cam, row, col] = b
+                    node_id[batch, cam, row, col] = n
                     uv[batch, cam, slot] = wp.vec2(float(col), float(row))
                     points[batch, cam, slot] = X
                     node[batch, cam, slot] = n

@@ -88,6 +88,22 @@ def face_sample(p0: wp.vec3, p1: wp.vec3, p2: wp.vec3, u: float, v: float) -> wp
     return wp.vec4(w0 * depth, w1 * depth, w2 * depth, depth)
 
 
+@wp.func
+def nearest_corner(s: wp.vec4, f: wp.vec3i, X0: wp.vec3, X1: wp.vec3, X2: wp.vec3) -> int:
+    """The vertex of face ``f`` (posed corners X0..X2) nearest in 3D to the point of the
+    face seen at a pixel (``s``: its ``face_sample``), the first of equals: the node C(F(x, y))."""
+    X = s[0] * X0 + s[1] * X1 + s[2] * X2
+    d0 = wp.length_sq(X - X0)
+    d1 = wp.length_sq(X - X1)
+    d2 = wp.length_sq(X - X2)
+    node = f[0]
+    if d1 < d0 and d1 <= d2:
+        node = f[1]
+    elif d2 < d0 and d2 < d1:
+        node = f[2]
+    return node
+
+
 @wp.kernel
 def clear_keys(
     keys: wp.array(dtype=wp.uint64),  # flat view of a key buffer
@@ -295,6 +311,7 @@ def resolve(
     run: int,  # columns per thread
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) from model_bounds
     use_bounds: int,  # 1: visit only the union of the current and previous box, emptying keys
+    attributes: int,  # 1: bary, depth and node_id at every pixel; 0: face_id and mask only
     # outputs
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) front-most face, -1 = background
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2); (0, 0) on background
@@ -323,28 +340,19 @@ def resolve(
             keys[hyp, cam, row, col] = EMPTY_KEY
         if key == EMPTY_KEY:
             face_id[hyp, cam, row, col] = -1
-            bary[hyp, cam, row, col] = wp.vec2(0.0, 0.0)
-            depth[hyp, cam, row, col] = -1.0
-            node_id[hyp, cam, row, col] = -1
             mask[hyp, cam, row, col] = wp.uint8(0)
+            if attributes != 0:
+                bary[hyp, cam, row, col] = wp.vec2(0.0, 0.0)
+                depth[hyp, cam, row, col] = -1.0
+                node_id[hyp, cam, row, col] = -1
             continue
         face = int(key & wp.uint64(0xFFFFFFFF))
-        f = faces[face]
-        s = face_sample(uvz[hyp, cam, f[0]], uvz[hyp, cam, f[1]], uvz[hyp, cam, f[2]], float(col), float(row))
-        X0 = vertices[hyp, f[0]]
-        X1 = vertices[hyp, f[1]]
-        X2 = vertices[hyp, f[2]]
-        X = s[0] * X0 + s[1] * X1 + s[2] * X2
-        d0 = wp.length_sq(X - X0)
-        d1 = wp.length_sq(X - X1)
-        d2 = wp.length_sq(X - X2)
-        node = f[0]
-        if d1 < d0 and d1 <= d2:
-            node = f[1]
-        elif d2 < d0 and d2 < d1:
-            node = f[2]
         face_id[hyp, cam, row, col] = face
-        bary[hyp, cam, row, col] = wp.vec2(s[1], s[2])
-        depth[hyp, cam, row, col] = s[3]
-        node_id[hyp, cam, row, col] = node
         mask[hyp, cam, row, col] = wp.uint8(255)
+        if attributes != 0:
+            f = faces[face]
+            s = face_sample(uvz[hyp, cam, f[0]], uvz[hyp, cam, f[1]], uvz[hyp, cam, f[2]], float(col), float(row))
+            bary[hyp, cam, row, col] = wp.vec2(s[1], s[2])
+            depth[hyp, cam, row, col] = s[3]
+            node_id[hyp, cam, row, col] = nearest_corner(s, f, vertices[hyp, f[0]], vertices[hyp, f[1]],
+                                                         vertices[hyp, f[2]])

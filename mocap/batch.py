@@ -105,6 +105,7 @@ class BatchTracker(_IcpState):
         self.slots = B
         self.poser = Poser(model, device=dev, batch=B)
         self.nb = NodeBuffer(self.cameras, batch=B, device=dev)
+        self.nb.attributes = False  # as the single tracker's: bary and node_id at the rim only
         self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
         self.solver = ChainSolver(self.poser, n_problems=B, n_cameras=C, image_capacity=cfg.image_capacity,

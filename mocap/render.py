@@ -122,6 +122,10 @@ class NodeBuffer:
         bary (C, H, W) vec2 (b1, b2); depth (C, H, W) float32 camera z, -1 = background;
         node_id (C, H, W) int32 vertex index, -1 = background;
         silhouette (C, H, W) uint8, 255 on the model, 0 elsewhere.
+
+    With ``attributes`` set False (a tracker's buffers) bary, depth and node_id are not
+    written by the raster pass; a ``RimBuffer`` extraction writes bary and node_id at the
+    rim pixels it keeps, and every other pixel holds stale values (``to_numpy`` refuses).
     """
 
     # threads per triangle in the raster pass on CUDA (kernels.raster.raster_faces); the
@@ -168,6 +172,10 @@ class NodeBuffer:
         # current one and the last; both start as the whole image so that the first resolve
         # writes every pixel. Keys start empty and resolve empties the ones it reads.
         self.use_bounds = self.CUDA_BOUNDS or not dev.is_cuda
+        # whether resolve writes bary, depth and node_id at every pixel (True), or face_id and
+        # the mask only (False: a tracker's buffer, whose rim extraction computes them at the
+        # rim's pixels, the only ones its constraint rows read; ~2/3 of resolve's time)
+        self.attributes = True
         # threads per triangle of the raster pass (kernels.raster.raster_faces): several on
         # CUDA, one on the CPU backend
         self.split = self.CUDA_SPLIT if dev.is_cuda else 1
@@ -284,7 +292,7 @@ class NodeBuffer:
                           device=dev)
             wp.launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
                       inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
-                              int(self.use_bounds)],
+                              int(self.use_bounds), int(self.attributes)],
                       outputs=[cams(self._face_id), cams(self._bary), cams(self._depth), cams(self._node_id),
                                cams(self._mask)],
                       device=dev)
@@ -301,6 +309,9 @@ class NodeBuffer:
 
     def to_numpy(self) -> NodeBufferArrays:
         """Host copies of the buffers (synchronises)."""
+        if not self.attributes:
+            raise RenderError("this node buffer keeps face_id and the mask only (attributes=False): "
+                              "set attributes = True and rasterise again for bary, depth and node_id")
         return NodeBufferArrays(
             face_id=self.face_id.numpy(),
             bary=self.bary.numpy(),
@@ -426,9 +437,10 @@ class RimBuffer:
         bufs = nb.batched
         self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
         wp.launch(contour.write_rim, dim=self._scan.thread_shape,
-                  inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"],
-                          bufs["bary"], bufs["node_id"], nb.vertices4, nb.faces, vertex_segment, self._scan.per],
-                  outputs=[self._uv, self._points, self._node, self._segment], device=nb.device)
+                  inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"], nb._uvz, nb.vertices4, nb.faces,
+                          vertex_segment, self._scan.per],
+                  outputs=[self._uv, self._points, self._node, self._segment, bufs["bary"], bufs["node_id"]],
+                  device=nb.device)
         return self
 
     def to_numpy(self) -> list[dict[str, np.ndarray]]:

@@ -1063,6 +1063,7 @@ class Tracker(_IcpState):
         dev = self.device
         cfg = self.config
         self.nb = NodeBuffer(self.cameras, batch=1, device=dev)
+        self.nb.attributes = False  # the rim extraction writes bary and node_id where they are read
         self.dcams = self.nb.device_cameras
         self.rim = RimBuffer(self.nb, capacity=cfg.rim_capacity)
         self._images_buffer = None  # the segmented frame's images on the device (_device_images)
@@ -1355,8 +1356,9 @@ class Tracker(_IcpState):
             w, h = self.size
             f = min(1.0, self.config.hypothesis_size / max(w, h))
             cams = [c.scaled(f) for c in self.cameras] if f < 1.0 else self.cameras
-            self._hyp = (Poser(self.model, device=self.device, batch=H),
-                         NodeBuffer(cams, batch=H, device=self.device),
+            nb = NodeBuffer(cams, batch=H, device=self.device)
+            nb.attributes = False  # scored by their silhouettes (face_id) alone
+            self._hyp = (Poser(self.model, device=self.device, batch=H), nb,
                          wp.zeros((H, len(cams), 3), dtype=wp.int32, device=self.device))
         return self._hyp
 

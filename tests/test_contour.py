@@ -168,6 +168,38 @@ def test_rim_matches_reference(device, rng, capacity):
         assert len(g["uv"]) <= capacity
 
 
+@pytest.mark.parametrize("capacity", [4000, 53])
+def test_rim_of_a_buffer_without_attributes_equals_a_full_one(device, rng, capacity):
+    """A tracker's node buffer resolves face_id and the mask only (``attributes`` off); its
+    rim extraction computes the barycentrics and nodes at the rim's pixels, so the rim, and
+    the buffer's bary and node_id at those pixels (read by the constraint rows), are the full
+    buffer's bit for bit, subsampled rims included."""
+    V, F, seg = _scene(rng)
+    cams = _cameras(rng)
+    segw = wp.array(seg, dtype=wp.int32, device=device)
+    full = NodeBuffer(cams, device=device).rasterize(V, F)
+    ref = full.to_numpy()
+    want = RimBuffer(full, capacity=capacity).extract(segw).to_numpy()
+    lazy = NodeBuffer(cams, device=device)
+    lazy.attributes = False
+    # twice: the second raster pass leaves the first one's attributes in place
+    for shift in (0.05, 0.0):
+        lazy.rasterize((V + shift).astype(np.float32), F)
+        got = RimBuffer(lazy, capacity=capacity).extract(segw).to_numpy()
+    assert np.array_equal(lazy.face_id.numpy(), ref.face_id)
+    assert np.array_equal(lazy.mask(), full.mask())
+    bary, node = lazy.bary.numpy(), lazy.node_id.numpy()
+    assert sum(len(r["uv"]) for r in got) > 50
+    for c, (g, r) in enumerate(zip(got, want)):
+        for name in ("uv", "points", "node", "segment"):
+            assert np.array_equal(g[name], r[name]), name
+        cols, rows = g["uv"][:, 0].astype(int), g["uv"][:, 1].astype(int)
+        assert np.array_equal(bary[c, rows, cols], ref.bary[c, rows, cols])
+        assert np.array_equal(node[c, rows, cols], ref.node_id[c, rows, cols])
+    with pytest.raises(RenderError, match="attributes"):
+        lazy.to_numpy()
+
+
 def test_rim_runs_per_thread_do_not_change_it(device, rng):
     """The per-run kernels with several runs a thread (the CPU backend's whole row, or a
     count that does not divide the row) write the rim of one run a thread, bit for bit."""
