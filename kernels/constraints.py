@@ -422,8 +422,10 @@ def solve_damped(
         delta[b, i] = wp.clamp(delta[b, i], -max_step, max_step)
 
 
-# padded size of the tiled solve (CUDA): models of up to TILE_DOFS degrees of freedom
-TILE_DOFS = wp.constant(64)
+# padded sizes of the tiled solve (CUDA): the smallest that holds the model's degrees of
+# freedom (upper_torso's 26 in 32, full_body's 38 in 64); models of up to TILE_DOFS
+TILE_SIZES = (32, 64)
+TILE_DOFS = wp.constant(TILE_SIZES[-1])
 
 
 @wp.kernel
@@ -442,21 +444,22 @@ def assemble_damped(
     pivot_rest: wp.vec3,
     root_weight: wp.vec2,
     # outputs
-    A: wp.array3d(dtype=wp.float32),  # (B, TILE_DOFS, TILE_DOFS) the damped system, padded by identity
-    g: wp.array2d(dtype=wp.float32),  # (B, TILE_DOFS) its right-hand side, padded by 0
+    A: wp.array3d(dtype=wp.float32),  # (B, T, T) the damped system, padded by identity (T: a TILE_SIZES)
+    g: wp.array2d(dtype=wp.float32),  # (B, T) its right-hand side, padded by 0
 ):
     """The system that ``solve_damped`` factors (same terms, full symmetric matrix), for the
     tiled solve. One thread per (problem, row)."""
     b, i = wp.tid()
     n = H.shape[1]
+    T = A.shape[2]
     if i >= n:
-        for j in range(TILE_DOFS):
+        for j in range(T):
             A[b, i, j] = 0.0
         A[b, i, i] = 1.0
         g[b, i] = 0.0
         return
     scale = 1.0 / float(wp.max(n_used[b], 1))
-    for j in range(TILE_DOFS):
+    for j in range(T):
         v = float(0.0)
         if j < i:
             v = H[b, j, i] * scale
@@ -488,23 +491,34 @@ def _clamp_abs(v: float, m: float) -> float:
     return wp.clamp(v, -m, m)
 
 
-@wp.kernel
-def solve_tiled(
-    A: wp.array3d(dtype=wp.float32),  # (B, TILE_DOFS, TILE_DOFS) from assemble_damped
-    g: wp.array2d(dtype=wp.float32),  # (B, TILE_DOFS)
-    max_step: float,
-    # outputs
-    delta: wp.array2d(dtype=wp.float32),  # (B, TILE_DOFS) update (padding 0)
-):
-    """Cholesky solve of the damped system by one thread block per problem (cooperative
-    tile Cholesky: cuSolverDx where Warp has it). Launched with ``wp.launch_tiled``."""
-    b = wp.tid()
-    a = wp.tile_load(A[b], shape=(TILE_DOFS, TILE_DOFS))
-    r = wp.tile_load(g[b], shape=TILE_DOFS)
-    L = wp.tile_cholesky(a)
-    x = wp.tile_cholesky_solve(L, r)
-    m = wp.tile_ones(shape=TILE_DOFS, dtype=float) * max_step
-    wp.tile_store(delta[b], wp.tile_map(_clamp_abs, x, m))
+def _tiled_solver(T: int):
+    """The tiled solve of a T x T padded system (the tile shape is a compile-time constant)."""
+
+    @wp.kernel
+    def solve_tiled(
+        A: wp.array3d(dtype=wp.float32),  # (B, T, T) from assemble_damped
+        g: wp.array2d(dtype=wp.float32),  # (B, T)
+        max_step: float,
+        # outputs
+        delta: wp.array2d(dtype=wp.float32),  # (B, T) update (padding 0)
+    ):
+        """Cholesky solve of the damped system by one thread block per problem (cooperative
+        tile Cholesky: cuSolverDx where Warp has it). Launched with ``wp.launch_tiled``."""
+        b = wp.tid()
+        a = wp.tile_load(A[b], shape=(T, T))
+        r = wp.tile_load(g[b], shape=T)
+        L = wp.tile_cholesky(a)
+        x = wp.tile_cholesky_solve(L, r)
+        m = wp.tile_ones(shape=T, dtype=float) * max_step
+        wp.tile_store(delta[b], wp.tile_map(_clamp_abs, x, m))
+
+    return solve_tiled
+
+
+# one kernel per tile size: a 64-wide tile for upper_torso's 26 unknowns was 50 us a solve on
+# an H200, most of it the factorisation's 64 column steps
+solve_tiled_by_size = {T: _tiled_solver(T) for T in TILE_SIZES}
+solve_tiled = solve_tiled_by_size[TILE_SIZES[-1]]
 
 
 @wp.func

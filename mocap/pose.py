@@ -327,7 +327,7 @@ class ChainSolver:
     def solve(self, theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest) -> wp.array:
         """The damped normal equations ``H`` with the temporal and root priors, solved on the
         device (one thread per problem, or with ``tiled`` one block per problem). Returns the
-        (B, n) or (B, TILE_DOFS) update (zero padding), bounded by ``max_step``."""
+        (B, n) or (B, T) update (T: the tile size, zero padding), bounded by ``max_step``."""
         B = self.shape[0]
         o, dev = self.options, self.device
         root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
@@ -338,7 +338,7 @@ class ChainSolver:
                               float(o.damping_abs), float(o.max_step), M_R, M_t, prior_R, prior_t, piv, root_w],
                       outputs=[self.L, self.delta], device=dev)
             return self.delta
-        T = int(kc.TILE_DOFS)
+        T = min(t for t in kc.TILE_SIZES if t >= self.model.n_dofs)
         if self._tile is None:
             self._tile = tuple(wp.zeros(shape, dtype=wp.float32, device=dev) for shape in ((B, T, T), (B, T), (B, T)))
         A, g, delta = self._tile
@@ -346,7 +346,7 @@ class ChainSolver:
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
                           float(o.damping_abs), M_R, M_t, prior_R, prior_t, piv, root_w],
                   outputs=[A, g], device=dev)
-        wp.launch_tiled(kc.solve_tiled, dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta], block_dim=T,
+        wp.launch_tiled(kc.solve_tiled_by_size[T], dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta], block_dim=T,
                         device=dev)
         return delta
 

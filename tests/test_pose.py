@@ -236,23 +236,27 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     ref = solve_damped_numpy(A_ref, r_ref, used_ref, theta, prior[0], pw, 0.01, 1e-6, 10.0,
                              root_residual=root_res, root_weight=rw)
     np.testing.assert_allclose(delta.numpy()[0], ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
-    # the tiled solve (CUDA's default): the same system padded to TILE_DOFS, one block
-    T = int(kc.TILE_DOFS)
-    A_t = wp.zeros((1, T, T), dtype=wp.float32, device=device)
-    g_t = wp.zeros((1, T), dtype=wp.float32, device=device)
-    d_t = wp.zeros((1, T), dtype=wp.float32, device=device)
-    wp.launch(kc.assemble_damped, dim=(1, T), inputs=[
-        Hn, used, _wp(th32, wp.float32, device), _wp(prior, wp.float32, device), _wp(pw, wp.float32, device),
-        0.01, 1e-6, _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
-        _wp(Mpf[None, :3, :3], wp.mat33, device), _wp(Mpf[None, :3, 3], wp.vec3, device),
-        wp.vec3(*pivot.astype(np.float32)), wp.vec2(*rw)], outputs=[A_t, g_t], device=device)
-    wp.launch_tiled(kc.solve_tiled, dim=1, inputs=[A_t, g_t, 10.0], outputs=[d_t], block_dim=T, device=device)
-    d = d_t.numpy()[0]
-    np.testing.assert_allclose(d[:n_dofs], ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
-    assert np.all(d[n_dofs:] == 0.0)
-    # the step bound applies as in solve_damped
-    wp.launch_tiled(kc.solve_tiled, dim=1, inputs=[A_t, g_t, 1e-3], outputs=[d_t], block_dim=T, device=device)
-    np.testing.assert_allclose(d_t.numpy()[0][:n_dofs], np.clip(ref, -1e-3, 1e-3), rtol=2e-3, atol=1e-7)
+    # the tiled solve (CUDA's default): the same system padded to each tile size that holds
+    # it (the solver takes the smallest), one block
+    sizes = [T for T in kc.TILE_SIZES if T >= n_dofs]
+    assert len(sizes) == 2  # upper_torso's 26 fit both
+    for T in sizes:
+        A_t = wp.zeros((1, T, T), dtype=wp.float32, device=device)
+        g_t = wp.zeros((1, T), dtype=wp.float32, device=device)
+        d_t = wp.zeros((1, T), dtype=wp.float32, device=device)
+        wp.launch(kc.assemble_damped, dim=(1, T), inputs=[
+            Hn, used, _wp(th32, wp.float32, device), _wp(prior, wp.float32, device), _wp(pw, wp.float32, device),
+            0.01, 1e-6, _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
+            _wp(Mpf[None, :3, :3], wp.mat33, device), _wp(Mpf[None, :3, 3], wp.vec3, device),
+            wp.vec3(*pivot.astype(np.float32)), wp.vec2(*rw)], outputs=[A_t, g_t], device=device)
+        solve = kc.solve_tiled_by_size[T]
+        wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 10.0], outputs=[d_t], block_dim=T, device=device)
+        d = d_t.numpy()[0]
+        np.testing.assert_allclose(d[:n_dofs], ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
+        assert np.all(d[n_dofs:] == 0.0)
+        # the step bound applies as in solve_damped
+        wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 1e-3], outputs=[d_t], block_dim=T, device=device)
+        np.testing.assert_allclose(d_t.numpy()[0][:n_dofs], np.clip(ref, -1e-3, 1e-3), rtol=2e-3, atol=1e-7)
 
 
 def test_update_pose_warp_equals_reference(device, rng):
