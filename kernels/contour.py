@@ -138,10 +138,30 @@ def scan_add_rows(
     """One thread per (batch, camera, row): add the boundary pixels of the camera's earlier
     rows. The result is each camera's own exclusive scan (its first run at 0), which is all
     that ``finish_boundary_scan`` and the writers use: offsets relative to the camera's
-    first run. The threads of a camera read the same row sums in step (a broadcast)."""
+    first run. The threads of a camera read the same row sums in step (a broadcast), eight
+    at a time into separate sums: one sum walking the rows waited out each load in turn (the
+    last row's thread 489 of them, 25 us a launch on an H200)."""
     batch, cam, row = wp.tid()
-    s = int(0)
-    for k in range(row):
+    s0 = int(0)
+    s1 = int(0)
+    s2 = int(0)
+    s3 = int(0)
+    s4 = int(0)
+    s5 = int(0)
+    s6 = int(0)
+    s7 = int(0)
+    k8 = row - row % 8
+    for k in range(0, k8, 8):
+        s0 += row_sum[batch, cam, k]
+        s1 += row_sum[batch, cam, k + 1]
+        s2 += row_sum[batch, cam, k + 2]
+        s3 += row_sum[batch, cam, k + 3]
+        s4 += row_sum[batch, cam, k + 4]
+        s5 += row_sum[batch, cam, k + 5]
+        s6 += row_sum[batch, cam, k + 6]
+        s7 += row_sum[batch, cam, k + 7]
+    s = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+    for k in range(k8, row):
         s += row_sum[batch, cam, k]
     for k in range(run_offset.shape[3]):
         run_offset[batch, cam, row, k] = run_offset[batch, cam, row, k] + s
