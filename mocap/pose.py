@@ -170,6 +170,8 @@ class ChainSolver:
         # problem (solve_tiled); the single-thread solve_damped took 152 us of a 0.7 ms ICP
         # iteration on an H100 (bench/NOTES.md section 8). The CPU keeps solve_damped.
         self.tiled = bool(self.device.is_cuda and n <= kc.TILE_DOFS) if tiled is None else bool(tiled)
+        # the smallest tile size that holds the unknowns (kernels.constraints.TILE_SIZES)
+        self.tile = next(t for t in kc.TILE_SIZES if t >= n) if self.tiled else None
         self._tile = None  # (A, g, delta) of the tiled solve, made on first use
         self.step_norm = wp.zeros(B, dtype=wp.float32, device=dev)
         # which rim points get a rim -> image pair (correspond._rim_pulls): the tracker points
@@ -338,8 +340,8 @@ class ChainSolver:
                               float(o.damping_abs), float(o.max_step), M_R, M_t, prior_R, prior_t, piv, root_w],
                       outputs=[self.L, self.delta], device=dev)
             return self.delta
-        T = min(t for t in kc.TILE_SIZES if t >= self.model.n_dofs)
-        if self._tile is None:
+        T = self.tile
+        if self._tile is None or self._tile[1].shape[1] != T:
             self._tile = tuple(wp.zeros(shape, dtype=wp.float32, device=dev) for shape in ((B, T, T), (B, T), (B, T)))
         A, g, delta = self._tile
         wp.launch(kc.assemble_damped, dim=(B, T),
