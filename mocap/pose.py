@@ -246,7 +246,8 @@ class ChainSolver:
 
         def group(g, c0, c1):
             r0, r1 = 3 * c0 * NP, 3 * c1 * NP
-            wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP, self.row_parts), inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
+            wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP, self.row_parts),
+                      inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
                       outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
                       device=dev)
 
@@ -348,9 +349,10 @@ class ChainSolver:
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
                           float(o.damping_abs), M_R, M_t, prior_R, prior_t, piv, root_w],
                   outputs=[A, g], device=dev)
-        wp.launch_tiled(kc.solve_tiled_by_size[T], dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta], block_dim=T,
-                        device=dev)
+        wp.launch_tiled(kc.solve_tiled_by_size[T], dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta],
+                        block_dim=T, device=dev)
         return delta
+
 
 def _on_chain(chain, n_joints: int) -> np.ndarray:
     """(S, J) int32: 1 where joint j is on segment s's chain (``chain``: (S, D), -1 padded)."""
