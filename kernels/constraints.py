@@ -114,6 +114,17 @@ def point_pose_normal_equations(
 MAX_DOFS = wp.constant(64)
 
 
+@wp.func
+def _carried(M_R: wp.array(dtype=wp.mat33), M_t: wp.array(dtype=wp.vec3), R_post: wp.array2d(dtype=wp.mat33),
+             t_post: wp.array2d(dtype=wp.vec3), rest_vertices: wp.array(dtype=wp.vec3),
+             segment_joint: wp.array(dtype=wp.int32), b: int, v: int, seg: int) -> wp.vec3:
+    """Vertex v as segment ``seg`` carries it (the lever arm of the segment's joints)."""
+    sj = segment_joint[seg]
+    if sj >= 0:
+        return R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
+    return M_R[b] @ rest_vertices[v] + M_t[b]
+
+
 @wp.kernel
 def chain_rows(
     pair_rim: wp.array3d(dtype=wp.int32),  # (B, C, NP) rim index, -1 = none
@@ -217,11 +228,7 @@ def chain_rows(
                 ws = skin_weight[v, s] * bw[corner] * w
                 if ws > 0.0:
                     seg = skin_index[v, s]
-                    # the vertex as this segment carries it: the lever arm of its joints
-                    sj = segment_joint[seg]
-                    Xs = M_R[b] @ rest_vertices[v] + M_t[b]
-                    if sj >= 0:
-                        Xs = R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
+                    Xs = _carried(M_R, M_t, R_post, t_post, rest_vertices, segment_joint, b, v, seg)
                     for k in range(chain.shape[1]):
                         jj = chain[seg, k]
                         if jj < 0:
@@ -243,10 +250,7 @@ def chain_rows(
             if ws > 0.0:
                 seg = skin_index[v, s]
                 if on_chain[seg, jj] != 0:
-                    sj = segment_joint[seg]
-                    Xs = M_R[b] @ rest_vertices[v] + M_t[b]
-                    if sj >= 0:
-                        Xs = R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
+                    Xs = _carried(M_R, M_t, R_post, t_post, rest_vertices, segment_joint, b, v, seg)
                     col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
                     a0 = a0 + ws * col[0]
                     a1 = a1 + ws * col[1]
