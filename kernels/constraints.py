@@ -221,24 +221,9 @@ def chain_rows(
             return
     b12 = bary[b, c, py, px]
     bw = wp.vec3(1.0 - b12[0] - b12[1], b12[0], b12[1])
-    if parts == 1:
-        for corner in range(3):
-            v = fv[corner]
-            for s in range(skin_index.shape[1]):
-                ws = skin_weight[v, s] * bw[corner] * w
-                if ws > 0.0:
-                    seg = skin_index[v, s]
-                    Xs = _carried(M_R, M_t, R_post, t_post, rest_vertices, segment_joint, b, v, seg)
-                    for k in range(chain.shape[1]):
-                        jj = chain[seg, k]
-                        if jj < 0:
-                            break
-                        col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
-                        for r in range(3):
-                            A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
-        return
-    # one joint's column: the same terms, corner by corner and slot by slot, from zero
-    jj = part - 1
+    # parts 1: every joint of each slot's chain, added into A; else the one joint ``own``'s
+    # column, the same terms corner by corner and slot by slot, summed from zero
+    own = wp.max(part - 1, 0)
     a0 = float(0.0)
     a1 = float(0.0)
     a2 = float(0.0)
@@ -249,17 +234,26 @@ def chain_rows(
             ws = skin_weight[v, s] * bw[corner] * w
             if ws > 0.0:
                 seg = skin_index[v, s]
-                if on_chain[seg, jj] != 0:
+                if parts == 1 or on_chain[seg, own] != 0:
                     Xs = _carried(M_R, M_t, R_post, t_post, rest_vertices, segment_joint, b, v, seg)
-                    col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
-                    a0 = a0 + ws * col[0]
-                    a1 = a1 + ws * col[1]
-                    a2 = a2 + ws * col[2]
-                    hit = 1
+                    if parts == 1:
+                        for k in range(chain.shape[1]):
+                            jj = chain[seg, k]
+                            if jj < 0:
+                                break
+                            col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
+                            for r in range(3):
+                                A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
+                    else:
+                        col = Wm @ wp.cross(wp.cross(axis_w[b, own], Xs - point_w[b, own]), n)
+                        a0 = a0 + ws * col[0]
+                        a1 = a1 + ws * col[1]
+                        a2 = a2 + ws * col[2]
+                        hit = 1
     if hit != 0:
-        A[b, row, 6 + jj] = a0
-        A[b, row + 1, 6 + jj] = a1
-        A[b, row + 2, 6 + jj] = a2
+        A[b, row, 6 + own] = a0
+        A[b, row + 1, 6 + own] = a1
+        A[b, row + 2, 6 + own] = a2
 
 
 @wp.kernel
