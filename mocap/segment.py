@@ -522,6 +522,8 @@ class SegmentState:
         if self._grid is None:
             self._grid = np.mgrid[:H, :W].astype(np.float32)
             self._box5 = np.ones((5, 5), np.uint8)
+            # the 3 x 3 neighbours in the order the unit pass tries them: the pixel itself first
+            self._steps3 = [(0, 0)] + [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
         rows, cols = self._grid
         cfg = self.config
         # beyond this distance from the contour every use of Phi is saturated: H'(Phi) ~ 0,
@@ -531,34 +533,35 @@ class SegmentState:
         R = int(math.ceil(reach))
         for c in range(C):
             valid_full = seed[c, :, :, 0] > -1.0e8
-            if not valid_full.any():
+            on_rows = np.flatnonzero(valid_full.any(axis=1))
+            if on_rows.size == 0:
                 p[c] = np.where(p[c] > 0.0, cap, -cap)
                 continue
+            on_cols = np.flatnonzero(valid_full.any(axis=0))
             # work in the box of the contour grown by R; outside it Phi = +-cap
-            ys, xs = np.nonzero(valid_full)
-            y0, y1 = max(int(ys.min()) - R, 0), min(int(ys.max()) + R + 1, H)
-            x0, x1 = max(int(xs.min()) - R, 0), min(int(xs.max()) + R + 1, W)
+            y0, y1 = max(int(on_rows[0]) - R, 0), min(int(on_rows[-1]) + R + 1, H)
+            x0, x1 = max(int(on_cols[0]) - R, 0), min(int(on_cols[-1]) + R + 1, W)
             valid = valid_full[y0:y1, x0:x1]
-            sc = seed[c, y0:y1, x0:x1]
             h, w = valid.shape
             iy, ix = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-            near = sc[iy, ix]
+            # the nearest seed pixel's seed, gathered by flat index from the camera's seeds
+            flat = seed[c].reshape(H * W, 2)
+            near = np.take(flat, (iy + y0) * W + (ix + x0), axis=0)
             # next to the contour the nearest seed pixel need not hold the nearest sub-pixel
             # crossing (a pixel is its own nearest seed pixel): also try the seeds of the 8
-            # neighbours there, as the unit pass of the jump flooding does
+            # neighbours there, as the unit pass of the jump flooding does; the first of the
+            # nearest wins, the pixel's own seed before its neighbours' (argmin's first minimum)
             ry, rx = np.nonzero(cv2.dilate(valid.view(np.uint8), self._box5))
             here = np.stack([ry + y0, rx + x0], axis=-1).astype(np.float32)
-            best = near[ry, rx]
-            bd = ((best - here) ** 2).sum(-1)
-            for dy in (-1, 0, 1):
-                for dx in (-1, 0, 1):
-                    if dy or dx:
-                        cand = near[np.clip(ry + dy, 0, h - 1), np.clip(rx + dx, 0, w - 1)]
-                        cd = ((cand - here) ** 2).sum(-1)
-                        better = cd < bd
-                        best[better] = cand[better]
-                        bd = np.where(better, cd, bd)
-            near[ry, rx] = best
+            near2 = near.reshape(h * w, 2)
+            cand = np.stack([np.take(near2, np.clip(ry + dy, 0, h - 1) * w + np.clip(rx + dx, 0, w - 1), axis=0)
+                             for dy, dx in self._steps3])
+            diff = cand - here
+            # the squared distance as dy^2 + dx^2 in float32 (a sum over the last axis is the
+            # same two-term sum, but many times slower)
+            k = np.argmin(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1], axis=0)
+            n_ring = k.size
+            near2[ry * w + rx] = np.take(cand.reshape(-1, 2), k * n_ring + np.arange(n_ring), axis=0)
             d = np.minimum(np.hypot(near[..., 0] - rows[y0:y1, x0:x1], near[..., 1] - cols[y0:y1, x0:x1]), cap)
             inside = p[c] > 0.0
             p[c] = np.where(inside, cap, -cap)
@@ -809,13 +812,19 @@ class Segmenter:
         mix = np.zeros(C, np.int32)
         if cfg.local_background and background is not None:
             mix[:] = background.empty_scene
-        for (c0, c1), state in zip(groups, states):
+
+        def start(state, c0, c1):
             state.set_images(full[c0:c1])
             state.init_from_mask(wp.array(init[c0:c1], dtype=wp.uint8, device=dev))
             if prior is not None:
                 state.set_prior(wp.array(prior[c0:c1], dtype=wp.uint8, device=dev))
             state.set_background(None if terms is None else terms[c0:c1])
             state.local.background.assign(wp.array(mix[c0:c1], dtype=wp.int32, device=dev))
+
+        # the groups' states are independent: on the CPU their set-up (the initial signed
+        # distances above all, host work that releases the interpreter lock) runs side by
+        # side like their iterations
+        run_parallel([lambda st=st, g=g: start(st, *g) for g, st in zip(groups, states)])
         done = 0
         converged = False
         while done < cfg.iterations:
