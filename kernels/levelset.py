@@ -93,34 +93,42 @@ def curvature(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int, k
 def image_bins_rgb(
     image: wp.array4d(dtype=wp.uint8),  # (C, H, W, 3) RGB
     bins: int,  # histogram bins per channel
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W) joint RGB bin in [0, bins**3)
     colour: wp.array3d(dtype=wp.vec3),  # (C, H, W) RGB - 128, grey levels (the local statistics')
 ):
-    """Joint colour bin and centred colour of each pixel. One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    ri = int(image[cam, row, col, 0])
-    gi = int(image[cam, row, col, 1])
-    bi = int(image[cam, row, col, 2])
-    bin_index[cam, row, col] = ((ri * bins // 256) * bins + gi * bins // 256) * bins + bi * bins // 256
-    colour[cam, row, col] = wp.vec3(float(ri) - 128.0, float(gi) - 128.0, float(bi) - 128.0)
+    """Joint colour bin and centred colour of each pixel. One thread per (camera, row, run of
+    ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, image.shape[2])):
+        ri = int(image[cam, row, col, 0])
+        gi = int(image[cam, row, col, 1])
+        bi = int(image[cam, row, col, 2])
+        bin_index[cam, row, col] = ((ri * bins // 256) * bins + gi * bins // 256) * bins + bi * bins // 256
+        colour[cam, row, col] = wp.vec3(float(ri) - 128.0, float(gi) - 128.0, float(bi) - 128.0)
 
 
 @wp.kernel
 def image_bins_grey(
     image: wp.array3d(dtype=wp.uint8),  # (C, H, W) grey
     bins: int,  # histogram bins
+    run: int,  # columns per thread, as in image_bins_rgb
     # outputs
     bin_index: wp.array3d(dtype=wp.int32),  # (C, H, W) grey bin in [0, bins)
     colour: wp.array3d(dtype=wp.vec3),  # (C, H, W) (grey - 128, 0, 0)
 ):
     """Grey-value bin and centred grey value of each pixel (in the first channel; the other
     two are 0, so that a local Gaussian is the grey value's times N(0; 0, reg)^2, a constant
-    that ``LocalStats.log_bin`` takes out). One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    v = int(image[cam, row, col])
-    bin_index[cam, row, col] = v * bins // 256
-    colour[cam, row, col] = wp.vec3(float(v) - 128.0, 0.0, 0.0)
+    that ``LocalStats.log_bin`` takes out). One thread per (camera, row, run of ``run``
+    columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, image.shape[2])):
+        v = int(image[cam, row, col])
+        bin_index[cam, row, col] = v * bins // 256
+        colour[cam, row, col] = wp.vec3(float(v) - 128.0, 0.0, 0.0)
 
 
 @wp.kernel
@@ -951,21 +959,36 @@ def background_update(
     image: wp.array4d(dtype=wp.uint8),  # (C, H, W, ch)
     free: wp.array3d(dtype=wp.uint8),  # (C, H, W) 1 = learn this pixel
     max_count: int,
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # in and out
     mean: wp.array4d(dtype=wp.float32),  # (C, H, W, ch)
     count: wp.array3d(dtype=wp.int32),  # (C, H, W)
 ):
     """Running mean of each free pixel's colour, weighing a new observation at least
-    1 / max_count. One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    if free[cam, row, col] == wp.uint8(0):
-        return
-    n = wp.min(count[cam, row, col] + 1, max_count)
-    rate = 1.0 / float(n)
-    for k in range(image.shape[3]):
-        m = mean[cam, row, col, k]
-        mean[cam, row, col, k] = m + rate * (float(image[cam, row, col, k]) - m)
-    count[cam, row, col] = n
+    1 / max_count. One thread per (camera, row, run of ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, free.shape[2])):
+        if free[cam, row, col] != wp.uint8(0):
+            n = wp.min(count[cam, row, col] + 1, max_count)
+            rate = 1.0 / float(n)
+            for k in range(image.shape[3]):
+                m = mean[cam, row, col, k]
+                mean[cam, row, col, k] = m + rate * (float(image[cam, row, col, k]) - m)
+            count[cam, row, col] = n
+
+
+@wp.func
+def _background_term(image: wp.array4d(dtype=wp.uint8), mean: wp.array4d(dtype=wp.float32), n: int, s: float,
+                     log_weight: float, log_bin: float, cam: int, row: int, col: int) -> float:
+    """x of :func:`background_terms` at a learnt pixel (``n`` observations, noise ``s``)."""
+    ch = image.shape[3]
+    var = s * s * (1.0 + 1.0 / float(n))
+    d2 = float(0.0)
+    for k in range(ch):
+        d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
+        d2 += d * d
+    return log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var) - 0.5 * d2 / var
 
 
 @wp.kernel
@@ -978,26 +1001,54 @@ def background_terms(
     log_weight: float,  # log w
     log_rest: float,  # log (1 - w)
     log_bin: float,  # log of a histogram bin's volume, ch log(256 / bins)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     terms: wp.array3d(dtype=wp.vec2),  # (C, H, W) the (x, y) of log_p2
 ):
     """The per-pixel terms of :func:`log_p2`: x = log(w N(I; B, sigma^2 (1 + 1/n)) |bin|),
     the model's weighted probability of the pixel's colour bin, y = log(1 - w); (-1e4, 0)
-    where the pixel is not learnt (the histogram alone). One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    n = count[cam, row, col]
-    if n < min_count:
-        terms[cam, row, col] = wp.vec2(-1.0e4, 0.0)
-        return
-    ch = image.shape[3]
+    where the pixel is not learnt (the histogram alone). One thread per (camera, row, run
+    of ``run`` columns)."""
+    cam, row, chunk = wp.tid()
     s = sigma[cam]
-    var = s * s * (1.0 + 1.0 / float(n))
-    d2 = float(0.0)
-    for k in range(ch):
-        d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
-        d2 += d * d
-    lg = log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var) - 0.5 * d2 / var
-    terms[cam, row, col] = wp.vec2(lg, log_rest)
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, count.shape[2])):
+        n = count[cam, row, col]
+        if n < min_count:
+            terms[cam, row, col] = wp.vec2(-1.0e4, 0.0)
+        else:
+            terms[cam, row, col] = wp.vec2(_background_term(image, mean, n, s, log_weight, log_bin, cam, row, col),
+                                           log_rest)
+
+
+@wp.func
+def _clearly_foreground(image: wp.array4d(dtype=wp.uint8), mean: wp.array4d(dtype=wp.float32), s: float, k: float,
+                        min_diff: float, shadow_lo: float, shadow_hi: float, shadow_chroma: float, cam: int, row: int,
+                        col: int) -> bool:
+    """:func:`background_foreground`'s test of a learnt pixel (camera noise ``s``)."""
+    ch = image.shape[3]
+    diff = float(0.0)
+    ib = float(0.0)
+    bb = float(0.0)
+    for c in range(ch):
+        v = float(image[cam, row, col, c])
+        b = mean[cam, row, col, c]
+        diff = wp.max(diff, wp.abs(v - b))
+        ib += v * b
+        bb += b * b
+    if diff <= wp.max(k * s, min_diff):
+        return False
+    if ch == 3:
+        bb = wp.max(bb, 1.0)
+        a = ib / bb
+        r2 = float(0.0)
+        for c in range(3):
+            d = float(image[cam, row, col, c]) - a * mean[cam, row, col, c]
+            r2 += d * d
+        chroma = wp.sqrt(r2) / wp.sqrt(wp.max(a * a * bb, 1.0))
+        if a >= shadow_lo and a <= shadow_hi and chroma < shadow_chroma:
+            return False
+    return True
 
 
 @wp.kernel
@@ -1012,36 +1063,19 @@ def background_foreground(
     shadow_lo: float,  # a shadow darkens the background to a in [shadow_lo, shadow_hi]
     shadow_hi: float,
     shadow_chroma: float,  # ... with a chromatic distortion below this (RGB only)
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     fg: wp.array3d(dtype=wp.uint8),  # (C, H, W) 1 = clearly not the background
 ):
     """The learnt pixels that are clearly not their background and not a shadow cast on it
     (``BackgroundModel.foreground``; ``BackgroundModel.foreground_reference`` is the NumPy
-    statement). One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    fg[cam, row, col] = wp.uint8(0)
-    if count[cam, row, col] < min_count:
-        return
-    ch = image.shape[3]
-    diff = float(0.0)
-    ib = float(0.0)
-    bb = float(0.0)
-    for c in range(ch):
-        v = float(image[cam, row, col, c])
-        b = mean[cam, row, col, c]
-        diff = wp.max(diff, wp.abs(v - b))
-        ib += v * b
-        bb += b * b
-    if diff <= wp.max(k * sigma[cam], min_diff):
-        return
-    if ch == 3:
-        bb = wp.max(bb, 1.0)
-        a = ib / bb
-        r2 = float(0.0)
-        for c in range(3):
-            d = float(image[cam, row, col, c]) - a * mean[cam, row, col, c]
-            r2 += d * d
-        chroma = wp.sqrt(r2) / wp.sqrt(wp.max(a * a * bb, 1.0))
-        if a >= shadow_lo and a <= shadow_hi and chroma < shadow_chroma:
-            return
-    fg[cam, row, col] = wp.uint8(1)
+    statement). One thread per (camera, row, run of ``run`` columns)."""
+    cam, row, chunk = wp.tid()
+    s = sigma[cam]
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, count.shape[2])):
+        out = wp.uint8(0)
+        if count[cam, row, col] >= min_count:
+            if _clearly_foreground(image, mean, s, k, min_diff, shadow_lo, shadow_hi, shadow_chroma, cam, row, col):
+                out = wp.uint8(1)
+        fg[cam, row, col] = out

@@ -444,7 +444,7 @@ class SegmentState:
         wp.copy(self.image, images)
         self._force_stale = True
         kernel = K.image_bins_rgb if self.channels == 3 else K.image_bins_grey
-        wp.launch(kernel, dim=self.shape, inputs=[self.image, self.config.bins],
+        wp.launch(kernel, dim=self._run_dim, inputs=[self.image, self.config.bins, self._run],
                   outputs=[self.bin_index, self.colour], device=self.device)
 
     def init_from_mask(self, mask: wp.array):
