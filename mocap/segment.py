@@ -422,6 +422,7 @@ class SegmentState:
         b = config.bins
         self._blur_axes = [(b, b * b), (b, b), (b, 1)] if channels == 3 else [(b, 1)]
         self._grid = None  # pixel coordinates of the host distance transform, made on first use
+        self._box_views = {}  # views of the buffers on the steps' box (_band_box)
         self._jfa_steps = []
         step = 1 << max(0, int(math.ceil(math.log2(max(H, W)))) - 1)
         while step >= 1:
@@ -634,14 +635,51 @@ class SegmentState:
                               float(cfg.local_min_weight)],
                       outputs=[self.local.mean, self.local.inv, self.local.norm], device=self.device)
 
-    def step(self):
-        """One step of (4.20) (Phi -> Phi), without the schedule of :meth:`run`."""
+    def step(self, box=None):
+        """One step of (4.20) (Phi -> Phi), without the schedule of :meth:`run`. ``box``:
+        the step's pixels from :meth:`_band_box` (None: every pixel)."""
         cfg = self.config
         force = self._data_force()
-        wp.launch(K.evolve_step, dim=self._run_dim,
-                  inputs=[self.phi, force, cfg.dt, cfg.nu, cfg.eps, self.band, self._run],
-                  outputs=[self._phi_tmp], device=self.device)
+        if box is None:
+            wp.launch(K.evolve_step, dim=self._run_dim,
+                      inputs=[self.phi, force, cfg.dt, cfg.nu, cfg.eps, self.band, self._run],
+                      outputs=[self._phi_tmp], device=self.device)
+        elif box[1] > box[0] and box[3] > box[2]:
+            y0, y1, x0, x1 = box
+            view = self._box_views
+            for a in (self.phi, self._phi_tmp, force):
+                if id(a) not in view:
+                    view[id(a)] = a[:, y0:y1, x0:x1]
+            wp.launch(K.evolve_step, dim=(self.shape[0], y1 - y0, (x1 - x0 + self._run - 1) // self._run),
+                      inputs=[view[id(self.phi)], view[id(force)], cfg.dt, cfg.nu, cfg.eps, self.band, self._run],
+                      outputs=[view[id(self._phi_tmp)]], device=self.device)
         self.phi, self._phi_tmp = self._phi_tmp, self.phi
+
+    def _band_box(self):
+        """The pixels the steps until the next re-initialisation (or hole opening) can
+        change, on the CPU device: the rows and columns of every camera's pixels with
+        |Phi| <= band, grown by one pixel, as (y0, y1, x0, x1); None for every pixel (CUDA,
+        whose steps are graph replays, or no narrow band).
+
+        A step copies a pixel with |Phi| > band unchanged, so such a pixel stays one until Phi
+        is reset, and the band only shrinks. With both buffers made equal here (one copy),
+        a step over the box leaves every pixel outside it as it is in both, and the
+        evolution is the same, bit for bit, at a fraction of the pixels (the person's box
+        with the band around it). The pixel ring grown around the band's pixels keeps their
+        stencils inside the box's views, whose borders (clamped as the image's) are then
+        only those of the image or pixels that are copied."""
+        self._box_views = {}
+        if not self.device.is_cpu or self.band <= 0.0:
+            return None
+        wp.copy(self._phi_tmp, self.phi)
+        active = ~(np.abs(self.phi.numpy()) > self.band)  # NaN steps, as in evolve_step
+        rows = np.flatnonzero(active.any(axis=(0, 2)))
+        if rows.size == 0:
+            return (0, 0, 0, 0)
+        cols = np.flatnonzero(active.any(axis=(0, 1)))
+        C, H, W = self.shape
+        return (max(int(rows[0]) - 1, 0), min(int(rows[-1]) + 2, H), max(int(cols[0]) - 1, 0),
+                min(int(cols[-1]) + 2, W))
 
     def record_energy(self, row: int):
         cfg = self.config
@@ -686,14 +724,18 @@ class SegmentState:
     def _run_launches(self, n_iterations: int, record_energy: bool, check: bool):
         cfg = self.config
         start_buffer = self.phi
+        box = False  # the steps' box (_band_box), made before the first step after a reset
         for _ in range(n_iterations):
             it = self.iteration
             if it % cfg.hist_every == 0:
                 self.update_histograms()
-            self.step()
+            if box is False:
+                box = self._band_box()
+            self.step(box)
             if (it + 1) % cfg.reinit_every == 0:
                 self.open_holes()
                 self.reinitialise()
+                box = False
             if record_energy and it < cfg.iterations:
                 self.record_energy(it)
             self.iteration += 1

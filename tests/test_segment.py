@@ -788,3 +788,41 @@ def test_camera_groups_in_threads_give_the_single_state_result(rng):
     assert a.iterations == b.iterations
     with pytest.raises(SegmentError, match="threads"):
         Segmenter(threads=0)
+
+
+def test_cpu_steps_over_the_band_box_equal_steps_over_every_pixel(rng, monkeypatch):
+    """On the CPU the steps between two re-initialisations run over the box of the narrow
+    band's pixels only (``SegmentState._band_box``): Phi, the masks and the energies are
+    those of steps over every pixel, bit for bit, also for a subject at the image's border."""
+    from mocap.segment import SegmentState
+
+    C, H, W = 2, 90, 120
+    rows, cols = np.mgrid[:H, :W]
+    # the subject in the left half: an ellipse, and one cut by the image's left border
+    truth = np.stack([((rows - 45) / 30.0) ** 2 + ((cols - 35) / 18.0) ** 2 < 1.0,
+                      ((rows - 40) / 25.0) ** 2 + ((cols - 5) / 20.0) ** 2 < 1.0])
+    fg = np.array([210.0, 150.0, 40.0]) + rng.normal(0, 15, (C, H, W, 3))
+    bg = rng.uniform(0, 120, (C, H, W, 3))
+    img = np.clip(np.where(truth[..., None], fg, bg), 0, 255).astype(np.uint8)
+    init = np.zeros_like(truth)
+    init[:, 2:, :-3] = truth[:, :-2, 3:]  # shifted down 2 and left 3
+    cfg = SegmentConfig(iterations=35, tol=0.0)
+    boxes = []
+    real = SegmentState._band_box
+
+    def recorded(self):
+        box = real(self)
+        boxes.append(box)
+        return box
+
+    monkeypatch.setattr(SegmentState, "_band_box", recorded)
+    a = Segmenter(cfg, threads=1).segment(img, init, extended_output=True)
+    assert boxes and all(b is not None for b in boxes)
+    assert all((b[1] - b[0]) * (b[3] - b[2]) < H * W for b in boxes)  # fewer pixels than the image
+    assert any(b[2] == 0 for b in boxes)  # ... up to the border
+    monkeypatch.setattr(SegmentState, "_band_box", lambda self: None)
+    b = Segmenter(cfg, threads=1).segment(img, init, extended_output=True)
+    assert a.iterations == b.iterations == 35
+    np.testing.assert_array_equal(a.phi, b.phi)
+    np.testing.assert_array_equal(a.masks, b.masks)
+    np.testing.assert_array_equal(a.energy, b.energy)
