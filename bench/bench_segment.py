@@ -414,7 +414,7 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
             k[0] += 1
             wp.launch(K.force_map, dim=dim,
                       inputs=[bi, state.log_p, pr, state.bg, 0, local, cfg.clip, cfg.shape_lambda, p, level,
-                              int(cfg.hole_radius), run_len], outputs=[force], device=d)
+                              int(cfg.hole_radius), run_len, 0, 0], outputs=[force], device=d)
 
         t = time_call(force_map, device=d, repeats=50 if cuda else 10)
         mapped = float(np.mean(phi >= level))  # (the runs' windows map a few pixels more)

@@ -744,6 +744,8 @@ def force_map(
     level: float,  # map the pixels within ``radius`` of a pixel with Phi >= level
     radius: int,  # nucleate_holes' window radius
     run: int,  # columns per thread, as in evolve_step
+    row0: int,  # the launch's first row and column (a box of the image; 0, 0: all of it)
+    col0: int,  # ... a multiple of run, so the runs are those of a launch over the image
     # outputs
     force: wp.array3d(dtype=wp.float32),  # (C, H, W)
 ):
@@ -754,11 +756,13 @@ def force_map(
     only ones a step changes until the next re-initialisation, and every pixel inside the
     contour when the holes open was inside or in the band when the map was made, so one map
     serves every step and the hole opening between two re-estimations. One thread per
-    (camera, row, run of ``run`` columns)."""
-    cam, row, chunk = wp.tid()
+    (camera, row, run of ``run`` columns) of the box from ``row0``, ``col0``: the CPU's
+    launches skip the rows and runs that no pixel with Phi >= ``level`` is near."""
+    cam, r0, chunk = wp.tid()
+    row = row0 + r0
     h = phi.shape[1]
     w = phi.shape[2]
-    c0 = chunk * run
+    c0 = col0 + chunk * run
     c1 = wp.min(c0 + run, w)
     near = int(0)
     for r in range(wp.max(row - radius, 0), wp.min(row + radius + 1, h)):

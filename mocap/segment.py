@@ -581,12 +581,33 @@ class SegmentState:
             cfg = self.config
             # the band's pixels are the only ones the steps change; without a band, all
             level = -self.band if self.band > 0.0 else -3.0e38
-            wp.launch(K.force_map, dim=self._run_dim,
-                      inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
-                              cfg.clip, cfg.shape_lambda, self.phi, level, int(max(cfg.hole_radius, 0)), self._run],
-                      outputs=[self._force], device=self.device)
+            radius = int(max(cfg.hole_radius, 0))
+            box = self._near_box(level, radius)
+            if box[1] > box[0]:
+                y0, y1, x0, x1 = box
+                wp.launch(K.force_map, dim=(self.shape[0], y1 - y0, (x1 - x0 + self._run - 1) // self._run),
+                          inputs=[self.bin_index, self.log_p, self.prior_phi, self.bg, self.use_background, self.local,
+                                  cfg.clip, cfg.shape_lambda, self.phi, level, radius, self._run, y0, x0],
+                          outputs=[self._force], device=self.device)
             self._force_stale = False
         return self._force
+
+    def _near_box(self, level: float, radius: int):
+        """The rows and columns :func:`levelset.force_map` maps, as (y0, y1, x0, x1) with x0 a
+        multiple of the run: on the CPU device the box of every camera's pixels with
+        Phi >= ``level``, grown by ``radius`` (no run outside it has such a pixel near; an
+        empty box when none has); on CUDA (a graph replays the launch) the whole image."""
+        C, H, W = self.shape
+        if not self.device.is_cpu:
+            return (0, H, 0, W)
+        near = self.phi.numpy() >= level
+        rows = np.flatnonzero(near.any(axis=(0, 2)))
+        if rows.size == 0:
+            return (0, 0, 0, 0)
+        cols = np.flatnonzero(near.any(axis=(0, 1)))
+        x0 = max(int(cols[0]) - radius, 0) // self._run * self._run
+        return (max(int(rows[0]) - radius, 0), min(int(rows[-1]) + radius + 1, H), x0,
+                min(int(cols[-1]) + radius + 1, W))
 
     def open_holes(self):
         """Open holes where the data say background (``SegmentConfig.hole_threshold``)."""

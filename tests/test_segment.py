@@ -390,7 +390,7 @@ def test_evolve_step_matches_numpy(device, rng):
                   inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
                           wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
                           _local_struct(device, *local) if use_local else none, clip, lam, phi_wp,
-                          -band if band else -3.0e38, 0, run],
+                          -band if band else -3.0e38, 0, run, 0, 0],
                   outputs=[force], device=device)
         assert np.isnan(force.numpy()).any() == (band > 0)
         wp.launch(K.evolve_step, dim=dim, inputs=[phi_wp, force, dt, nu, eps, band, run], outputs=[out],
@@ -430,7 +430,7 @@ def test_nucleate_holes_matches_numpy(device, rng):
                   inputs=[wp.array(bin_index, device=device), wp.array(log_p, device=device),
                           wp.array(prior, device=device), wp.array(bg, dtype=wp.vec2, device=device), use_bg,
                           _local_struct(device, *local) if use_local else _no_local(device, C, H, W), clip, lam,
-                          out, 0.0, radius, run],
+                          out, 0.0, radius, run, 0, 0],
                   outputs=[force], device=device)
         assert np.isnan(force.numpy()).any()  # some run was far from every inside pixel
         wp.launch(K.nucleate_holes, dim=dim, inputs=[force, threshold, radius, run], outputs=[out], device=device)
@@ -790,22 +790,63 @@ def test_camera_groups_in_threads_give_the_single_state_result(rng):
         Segmenter(threads=0)
 
 
+def _left_half_scene(rng, C=2, H=90, W=120, shift=0):
+    """A subject in the left half of each image: an ellipse, and one cut by the left border
+    (``shift`` columns to the right of that); the images, the truth and an initial mask
+    shifted down 2 and left 3 pixels."""
+    rows, cols = np.mgrid[:H, :W]
+    truth = np.stack([((rows - 45) / 30.0) ** 2 + ((cols - 35 - shift) / 18.0) ** 2 < 1.0,
+                      ((rows - 40) / 25.0) ** 2 + ((cols - 5 - shift) / 20.0) ** 2 < 1.0])
+    fg = np.array([210.0, 150.0, 40.0]) + rng.normal(0, 15, (C, H, W, 3))
+    bg = rng.uniform(0, 120, (C, H, W, 3))
+    img = np.clip(np.where(truth[..., None], fg, bg), 0, 255).astype(np.uint8)
+    init = np.zeros_like(truth)
+    init[:, 2:, :-3] = truth[:, :-2, 3:]
+    return img, truth, init
+
+
+@pytest.mark.parametrize("band, shift", [(True, 0), (True, 37), (False, 0)])
+def test_cpu_force_map_over_its_box_equals_the_whole_image(rng, band, shift):
+    """On the CPU the data force is mapped over the box of the pixels it is needed near
+    (``SegmentState._near_box``): the force array, every pixel of it, is a launch's over the
+    whole image, also where nothing is near (an empty box), for a box at the image's border
+    or away from it, and without a narrow band."""
+    img, truth, init = _left_half_scene(rng, shift=shift)
+    C, H, W = truth.shape
+    state = Segmenter(SegmentConfig(narrow_band=band), threads=1).bind(C, H, W)
+    state.set_images(wp.array(img, dtype=wp.uint8))
+    for mask in (init, np.zeros_like(init)):
+        state.init_from_mask(wp.array(mask.astype(np.uint8) * 255, dtype=wp.uint8))
+        state.update_histograms()
+        box = state._near_box(-state.band if band else -3.0e38, 2)
+        assert (box == (0, H, 0, W)) == (not band)
+        assert (box[1] == box[0]) == (not mask.any() and band)
+        out = {}
+        for whole in (False, True):
+            state._force.fill_(float("nan"))
+            if whole:
+                cfg = state.config
+                wp.launch(K.force_map, dim=state._run_dim,
+                          inputs=[state.bin_index, state.log_p, state.prior_phi, state.bg, state.use_background,
+                                  state.local, cfg.clip, cfg.shape_lambda, state.phi,
+                                  -state.band if band else -3.0e38, 2, state._run, 0, 0],
+                          outputs=[state._force])
+            else:
+                state._force_stale = True
+                state._data_force()
+            out[whole] = state._force.numpy().copy()
+        np.testing.assert_array_equal(out[False], out[True])
+        assert np.isnan(out[True]).any() == band
+
+
 def test_cpu_steps_over_the_band_box_equal_steps_over_every_pixel(rng, monkeypatch):
     """On the CPU the steps between two re-initialisations run over the box of the narrow
     band's pixels only (``SegmentState._band_box``): Phi, the masks and the energies are
     those of steps over every pixel, bit for bit, also for a subject at the image's border."""
     from mocap.segment import SegmentState
 
-    C, H, W = 2, 90, 120
-    rows, cols = np.mgrid[:H, :W]
-    # the subject in the left half: an ellipse, and one cut by the image's left border
-    truth = np.stack([((rows - 45) / 30.0) ** 2 + ((cols - 35) / 18.0) ** 2 < 1.0,
-                      ((rows - 40) / 25.0) ** 2 + ((cols - 5) / 20.0) ** 2 < 1.0])
-    fg = np.array([210.0, 150.0, 40.0]) + rng.normal(0, 15, (C, H, W, 3))
-    bg = rng.uniform(0, 120, (C, H, W, 3))
-    img = np.clip(np.where(truth[..., None], fg, bg), 0, 255).astype(np.uint8)
-    init = np.zeros_like(truth)
-    init[:, 2:, :-3] = truth[:, :-2, 3:]  # shifted down 2 and left 3
+    img, truth, init = _left_half_scene(rng)
+    C, H, W = truth.shape
     cfg = SegmentConfig(iterations=35, tol=0.0)
     boxes = []
     real = SegmentState._band_box
