@@ -357,6 +357,11 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
       counted: 4 (Phi) per pixel, and at a mapped pixel 4 (bin) + 4 (prior) + 4 (write),
       and 12 (colour) with the local statistics;
     - ``signed distance``: one re-initialisation by jump flooding and (CPU) by the host EDT.
+
+    On CUDA the bandwidths come from the device's own time of the kernels and copies
+    (``device_time``; ``time_basis`` "device"), as the issue asks (device events after a
+    warm-up): a launch's wall time holds ~20-30 us of host launch and synchronisation, as long
+    as the step itself at this size. The wall-time keys stay in the rows beside them.
     """
     import sys
 
@@ -366,7 +371,16 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
     from mocap.segment import SegmentConfig, Segmenter
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from run import time_call
+    from run import device_time, time_call
+
+    def timed(fn, d, repeats):
+        """time_call's wall-time keys, and on CUDA the device's own time (``device_time``);
+        with the milliseconds the bandwidths are computed from and which of the two they are."""
+        t = time_call(fn, device=d, repeats=repeats)
+        dev_t = device_time(fn, d, repeats=repeats)
+        if dev_t is None:
+            return {**t, "time_basis": "wall"}, t["median_ms"]
+        return {**t, **dev_t, "time_basis": "device"}, dev_t["device_median_ms"]
 
     # the photo scene needs the lab videos; the texture scene stands in without them
     scene = "photo" if (VIDEOS / "cam01.mp4").is_file() else "texture"
@@ -378,8 +392,8 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
         n_copy = 64 * 2**20  # float32 elements: 256 MiB
         a = wp.zeros(n_copy, dtype=wp.float32, device=d)
         b = wp.zeros(n_copy, dtype=wp.float32, device=d)
-        t = time_call(lambda: wp.copy(b, a), device=d, repeats=20 if cuda else 3)
-        copy_gbs = 2 * 4 * n_copy / (t["median_ms"] * 1e-3) / 1e9
+        t, ms = timed(lambda: wp.copy(b, a), d, 20 if cuda else 3)
+        copy_gbs = 2 * 4 * n_copy / (ms * 1e-3) / 1e9
         rows.append(dict(case="device copy 256 MiB", impl="wp.copy", device=d, size=dict(bytes=4 * n_copy),
                          gb_per_s=copy_gbs, **t))
         del a, b
@@ -416,10 +430,10 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
                       inputs=[bi, state.log_p, pr, state.bg, 0, local, cfg.clip, cfg.shape_lambda, p, level,
                               int(cfg.hole_radius), run_len, 0, 0], outputs=[force], device=d)
 
-        t = time_call(force_map, device=d, repeats=50 if cuda else 10)
+        t, ms = timed(force_map, d, 50 if cuda else 10)
         mapped = float(np.mean(phi >= level))  # (the runs' windows map a few pixels more)
         nbytes = C * H * W * (4 + mapped * (12 + (12 if local_on else 0)))
-        gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
+        gbs = nbytes / (ms * 1e-3) / 1e9
         rows.append(dict(case="level-set data force (once per re-estimation)", impl="warp force_map", device=d,
                          size=dict(cameras=C, width=W, height=H, mapped_fraction=mapped, rotating_sets=n_sets,
                                    scene=scene),
@@ -433,9 +447,9 @@ def _kernel_rows(devices, cfg, rotate_mb: float = 400.0):
                 wp.launch(K.evolve_step, dim=dim, inputs=[p, force, cfg.dt, cfg.nu, cfg.eps, bnd, run_len],
                           outputs=[out], device=d)
 
-            t = time_call(step, device=d, repeats=50 if cuda else 10)
+            t, ms = timed(step, d, 50 if cuda else 10)
             nbytes = C * H * W * (12 * frac + 8 * (1 - frac))
-            gbs = nbytes / (t["median_ms"] * 1e-3) / 1e9
+            gbs = nbytes / (ms * 1e-3) / 1e9
             rows.append(dict(case=f"level-set step ({label})", impl="warp evolve_step", device=d,
                              size=dict(cameras=C, width=W, height=H, band_fraction=frac, rotating_sets=n_sets,
                                        scene=scene),

@@ -52,7 +52,7 @@ import traceback
 from pathlib import Path
 from typing import Callable, Iterable
 
-__all__ = ["time_call", "default_devices", "environment", "print_table", "standalone", "main"]
+__all__ = ["time_call", "device_time", "default_devices", "environment", "print_table", "standalone", "main"]
 
 BENCH_DIR = Path(__file__).resolve().parent
 RESULTS_DIR = BENCH_DIR / "results"
@@ -104,6 +104,34 @@ def time_call(
         "min_ms": 1e3 * min(times),
         "repeats": len(times),
     }
+
+
+def device_time(fn: Callable[[], object], device: str, *, warmup: int = 3, repeats: int = 30) -> dict | None:
+    """The device's own time of ``fn()``'s kernels and copies on a CUDA ``device``, from
+    Warp's CUDA activity timer (``wp.timing_begin``): ``warmup`` untimed calls, then
+    ``repeats`` calls timed together, each call's activities summed. Returns
+    ``{"device_median_ms", "device_min_ms", "device_repeats"}``, or None on the CPU (or when
+    the calls recorded no activity). Unlike :func:`time_call`'s wall time it leaves out the
+    host's launch and synchronisation (~20-30 us a call), which at the level set's sizes is
+    as long as the kernel itself (bench/NOTES.md section 5)."""
+    import warp as wp
+
+    if not wp.get_device(device).is_cuda:
+        return None
+    for _ in range(warmup):
+        fn()
+    wp.synchronize_device(device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_MEMCPY | getattr(wp, "TIMING_MEMSET", 0))
+    for _ in range(repeats):
+        fn()
+    wp.synchronize_device(device)
+    records = wp.timing_end()
+    if not records or len(records) % repeats:
+        return None
+    k = len(records) // repeats  # each call's activities, in launch order
+    per_call = [sum(r.elapsed for r in records[i * k:(i + 1) * k]) for i in range(repeats)]
+    return {"device_median_ms": statistics.median(per_call), "device_min_ms": min(per_call),
+            "device_repeats": repeats}
 
 
 def _synchroniser(device: str | None) -> Callable[[], None]:
