@@ -283,65 +283,6 @@ def normal_equations(
         wp.atomic_add(H, b, i, j, acc)
 
 
-# a constraint row's non-zero columns in normal_equations_sparse (at most 64 DOFs)
-_vec64i = wp.types.vector(length=64, dtype=wp.int32)
-_vec64f = wp.types.vector(length=64, dtype=wp.float32)
-
-
-@wp.kernel
-def normal_equations_sparse(
-    A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows
-    rhs: wp.array2d(dtype=wp.float32),  # (B, R)
-    # outputs
-    H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1): [A^T A | A^T rhs], upper triangle (accumulated)
-    i0: int,  # rows i0 <= i < i1 of H (the whole of it: 0, n)
-    i1: int,
-):
-    """The same sums as :func:`normal_equations`, one thread per problem walking its rows
-    and skipping zero entries: a correspondence's row is non-zero only for the root and the
-    joints of its chain (about half the columns), and the rows of rejected or absent pairs
-    are all zero. For the CPU backend, where threads run one after another and the dense kernel's
-    per-(i, j) loops over all rows cost ~4x more; CUDA keeps the parallel kernel. A row's
-    non-zero columns are gathered once, so the products run over them alone (the same
-    products in the same order as testing every column).
-
-    A row is skipped at once when its root-translation entries are zero: every column of a
-    correspondence's row r is row r of W [n]x applied to some vector (:func:`chain_rows`),
-    and its translation entries are that row itself, so they vanish only when the whole row
-    does (a rejected or absent pair). The sums are the same, bit for bit (summing the rows
-    three at a time, one read-modify-write of H per correspondence, was 1.5-1.8x faster but
-    changed float32 rounding enough to flip the build fit's greedy search on a test subject:
-    arms x1.06 long instead of x1.00).
-
-    ``i0``, ``i1``: only rows ``i0 <= i < i1`` of H. Every entry is summed over the rows of A
-    in the same order whatever the range, so launches of disjoint ranges on host threads
-    give the whole H bit for bit (``ChainSolver`` does so on the CPU device)."""
-    b = wp.tid()
-    n = A.shape[2]
-    col = _vec64i()  # the row's non-zero columns, ascending, and their values
-    val = _vec64f()
-    for r in range(A.shape[1]):
-        if A[b, r, 3] == 0.0 and A[b, r, 4] == 0.0 and A[b, r, 5] == 0.0:
-            continue
-        rr = rhs[b, r]
-        nz = int(0)
-        for j in range(n):
-            aj = A[b, r, j]
-            if aj != 0.0:
-                col[nz] = j
-                val[nz] = aj
-                nz += 1
-        for q in range(nz):
-            i = col[q]
-            if i >= i1:
-                break
-            if i >= i0:
-                ai = val[q]
-                H[b, i, n] = H[b, i, n] + ai * rr
-                for q2 in range(q, nz):
-                    H[b, i, col[q2]] = H[b, i, col[q2]] + ai * val[q2]
-
-
 @wp.kernel
 def solve_damped(
     H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1) upper triangle + rhs column

@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .hostpool import ViewCache, camera_groups, cpu_threads, run_parallel
+from .hostpool import ViewCache, camera_groups, run_parallel
 from .kernels import constraints as kc
 from .kernels import correspond as kk
 from .render import clear_keys
@@ -133,7 +133,7 @@ class ChainSolver:
         self.n_rows = 3 * C * NP
         # rows per thread of the CUDA normal equations (constraints.normal_equations): 64
         # gave 4x the threads of 256 and 40.4 against 51.9 us a launch (H200, upper_torso,
-        # 25,200 rows; bench/NOTES.md section 29); the CPU sums its rows sparsely instead
+        # 25,200 rows; bench/NOTES.md section 29); the CPU takes NumPy's BLAS instead
         self.chunk = 64
         self.n_chunks = (self.n_rows + self.chunk - 1) // self.chunk
         # model constants
@@ -192,7 +192,6 @@ class ChainSolver:
         # the CPU device: the pair search (one thread per pair) of a group of cameras per core
         self._groups = camera_groups(dev, C)
         self._slices = ViewCache()  # the groups' sliced views, made once
-        self._h_rows = _balanced_rows(n, cpu_threads()) if dev.is_cpu else [(0, n)]  # ... and of H's rows
         self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
         # (B,) counters of chain_rows' used pairs: n_used itself for one group
         self._used_rows = ([self.n_used] if len(self._groups) == 1
@@ -224,7 +223,6 @@ class ChainSolver:
         n = self.model.n_dofs
         self.hist.zero_()
         self.n_used.zero_()
-        self.H.zero_()
         self.A.zero_()  # chain_rows writes only the rows of used pairs
         self.rhs.zero_()
         self.match(cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t)
@@ -254,20 +252,37 @@ class ChainSolver:
         run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
         if len(self._groups) > 1:
             self.n_used.numpy()[:] = self._used_per_group.numpy().sum(axis=0)  # host views of the CPU's memory
-        if dev.is_cpu:
-            # threads run one after another on the CPU: walk the rows once, skipping zeros;
-            # disjoint row ranges of H side by side on the cores (the same sums, bit for bit)
-            run_parallel([lambda r=r: wp.launch(kc.normal_equations_sparse, dim=B, inputs=[self.A, self.rhs],
-                                                outputs=[self.H, r[0], r[1]], device=dev)
-                          for r in self._h_rows])
-        else:
-            wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
-                      inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=dev)
+        self.normal_equations()
         delta = self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest)
         wp.launch(kc.update_pose, dim=B,
                   inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
                           self.joint_limits],
                   outputs=[M_R, M_t, theta, self.step_norm], device=dev)
+
+    def normal_equations(self):
+        """``H = [A^T A | A^T rhs]`` (eq. 12's least squares over the stacked rows) of every
+        problem, from the rows ``chain_rows`` wrote.
+
+        CUDA: ``constraints.normal_equations``, chunks of rows summed in parallel (upper
+        triangle). The CPU: NumPy's BLAS (``A`` and ``rhs`` are host memory there, viewed
+        without a copy), the whole symmetric matrix. A kernel walking the rows and skipping
+        zeros took 4.1 ms a call on this 2-core machine against 0.7 ms for the two products
+        (upper_torso's 25,200 x 26 rows, half of them used; bench/NOTES.md section 39), and
+        its float32 running sums over ~12,000 rows were 20x less exact (relative error
+        4e-6 against 2e-7 of the blocked sums, from a float64 reference). BLAS runs on one
+        thread here (:func:`_one_blas_thread`)."""
+        B = self.shape[0]
+        n = self.model.n_dofs
+        if self.device.is_cpu:
+            a, r, h = self.A.numpy(), self.rhs.numpy(), self.H.numpy()
+            at = a.transpose(0, 2, 1)
+            with _one_blas_thread():
+                np.matmul(at, a, out=h[:, :, :n])
+                np.matmul(at, r[:, :, None], out=h[:, :, n:])
+        else:
+            self.H.zero_()
+            wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
+                      inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram
@@ -354,6 +369,24 @@ class ChainSolver:
         return delta
 
 
+_BLAS = None
+
+
+def _one_blas_thread():
+    """A context in which NumPy's BLAS uses one thread (the setting before is restored).
+
+    The CPU tracker's kernels run on host threads of their own (``mocap.hostpool``) right
+    after each ICP step's products; OpenBLAS's threads spin for a while after a call, and on
+    the 2-core machine they took the cores from those kernels: two BLAS threads made the
+    segmented frame 20-60 % slower, one made it faster (bench/NOTES.md section 39)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api="blas")
+
+
 def _on_chain(chain, n_joints: int) -> np.ndarray:
     """(S, J) int32: 1 where joint j is on segment s's chain (``chain``: (S, D), -1 padded)."""
     chain = np.asarray(chain, np.int64)
@@ -361,19 +394,6 @@ def _on_chain(chain, n_joints: int) -> np.ndarray:
     s, d = np.nonzero(chain >= 0)
     out[s, chain[s, d]] = 1
     return out
-
-
-def _balanced_rows(n: int, parts: int) -> list[tuple[int, int]]:
-    """``parts`` ranges of the n rows of the upper-triangular H of near-equal work, for
-    ``normal_equations_sparse``: row i holds n - i + 1 sums (with its right-hand side), and
-    the six of the root twist take a term from every used constraint row, a joint's only
-    from the rows of its chain (weighed 1/2; measured, upper_torso on the CPU: rows 0-4
-    9.6 ms, 5-25 11.0 ms, 2.5 ms of each the walk over the rows)."""
-    i = np.arange(n, dtype=np.float64)
-    work = np.cumsum((n - i + 1) * np.where(i < 6, 1.0, 0.5))
-    cuts = [0] + [int(np.searchsorted(work, work[-1] * k / parts)) + 1 for k in range(1, parts)] + [n]
-    cuts = sorted({min(max(c, 0), n) for c in cuts})
-    return [(a, b) for a, b in zip(cuts[:-1], cuts[1:]) if b > a]
 
 
 # ------------------------------------------------------------------------------------

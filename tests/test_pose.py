@@ -9,7 +9,7 @@ import warp as wp
 from mocap import geometry
 from mocap.kernels import constraints as kc
 from mocap.model import apply_update, load_model, pose
-from mocap.pose import _balanced_rows, chain_rows_numpy, solve_damped_numpy, update_root_numpy
+from mocap.pose import chain_rows_numpy, solve_damped_numpy, update_root_numpy
 
 # finite differences of float64 residuals: relative 1e-3 is the issue's bound
 _FD_REL = 1e-3
@@ -205,16 +205,6 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     iu = np.triu_indices(n_dofs)
     np.testing.assert_allclose(Hd[:, :n_dofs][iu], Href[iu], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(Hd[:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
-    # the row-walking variant of the CPU backend gives the same sums
-    Hs = wp.zeros((1, n_dofs, n_dofs + 1), dtype=wp.float32, device=device)
-    wp.launch(kc.normal_equations_sparse, dim=1, inputs=[A, rhs], outputs=[Hs, 0, n_dofs], device=device)
-    np.testing.assert_allclose(Hs.numpy()[0][:, :n_dofs][iu], Href[iu], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(Hs.numpy()[0][:, n_dofs], A_ref.T @ r_ref, rtol=1e-4, atol=1e-5)
-    # ... and launched over disjoint row ranges of H (the CPU's host threads), bit for bit
-    Hp = wp.zeros_like(Hs)
-    for i0, i1 in _balanced_rows(n_dofs, 3):
-        wp.launch(kc.normal_equations_sparse, dim=1, inputs=[A, rhs], outputs=[Hp, i0, i1], device=device)
-    np.testing.assert_array_equal(Hp.numpy(), Hs.numpy())
     th32 = theta.astype(np.float32)[None]
     prior = (th32 + 0.01).astype(np.float32)
     pw = np.full(model.n_joints, 1e-3, np.float32)
@@ -257,6 +247,42 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
         # the step bound applies as in solve_damped
         wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 1e-3], outputs=[d_t], block_dim=T, device=device)
         np.testing.assert_allclose(d_t.numpy()[0][:n_dofs], np.clip(ref, -1e-3, 1e-3), rtol=2e-3, atol=1e-7)
+
+
+@pytest.mark.parametrize("problems", [1, 3])
+def test_solver_normal_equations_equal_float64_reference(device, rng, problems):
+    """``ChainSolver.normal_equations`` (CUDA: the chunked kernel; the CPU: NumPy's BLAS on
+    one thread) over rows shaped as ``chain_rows`` leaves them: about half of them zero
+    (rejected or absent pairs), the rest non-zero in the root's six columns and a chain's.
+    The BLAS thread setting outside the call is left as it was."""
+    from threadpoolctl import threadpool_info
+
+    from mocap.model import Poser
+    from mocap.pose import ChainSolver
+
+    model = load_model("upper_torso")
+    solver = ChainSolver(Poser(model, device=device, batch=problems), n_problems=problems, n_cameras=2,
+                         image_capacity=40, rim_capacity=60)
+    B, R, n = solver.A.shape
+    A = np.zeros((B, R, n), np.float32)
+    used = rng.random((B, R)) < 0.5
+    for b, r in zip(*np.nonzero(used)):
+        cols = np.r_[0:6, 6 + np.sort(rng.choice(n - 6, 7, replace=False))]
+        A[b, r, cols] = rng.normal(size=cols.size)
+    rhs = (rng.normal(size=(B, R)) * used).astype(np.float32)
+    solver.A.assign(A)
+    solver.rhs.assign(rhs)
+    solver.H.fill_(7.0)  # stale sums of a previous step must not leak into this one
+    before = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    solver.normal_equations()
+    assert [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"] == before
+    A64 = A.astype(np.float64)
+    ref = np.concatenate([A64.transpose(0, 2, 1) @ A64, (A64.transpose(0, 2, 1) @ rhs[:, :, None])], axis=2)
+    H = solver.H.numpy()
+    upper = np.triu(np.ones((n, n + 1), bool))
+    upper[:, n] = True
+    for b in range(B):
+        np.testing.assert_allclose(H[b][upper], ref[b][upper], rtol=1e-5, atol=1e-4)
 
 
 def test_update_pose_warp_equals_reference(device, rng):

@@ -272,8 +272,9 @@ def test_icp_stop_rule_inside_the_cuda_graph(seq_dir):
 
 
 def test_camera_groups_on_host_threads_give_the_same_icp(seq_dir, monkeypatch):
-    """On the CPU device the render, the pair search and the normal equations run in groups
-    (of cameras, of the rows of H) on host threads: the same ICP, bit for bit."""
+    """On the CPU device the render and the pair search run in groups of cameras on host
+    threads (and the normal equations' BLAS on one thread whatever their number): the same
+    ICP, bit for bit."""
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
     cfg = TrackerConfig(iterations=10, tol=0.0, sampling=False)
@@ -283,7 +284,6 @@ def test_camera_groups_on_host_threads_give_the_same_icp(seq_dir, monkeypatch):
         monkeypatch.setenv("MOCAP_THREADS", threads)
         tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
         assert len(tr.nb._groups) == min(int(threads), len(seq.cameras))
-        assert len(tr.solver._h_rows) == int(threads)
         M0, th0 = tr.initial_pose(seq, None, 0)
         tr._upload_pose(M0, th0)
         tr.theta_prior.assign(tr.theta)
