@@ -12,15 +12,20 @@ frame's launches are captured in a graph); the callers keep their single launch 
 
 ``camera_groups(device, cameras, threads=None)`` gives the ranges; ``run_parallel(fns)``
 runs callables side by side (the first on the calling thread) and re-raises the first error.
+``launch(kernel, dim, inputs, outputs, device)`` is ``wp.launch``, on the CPU device replaying
+a recorded launch when the same arrays and values come again (:class:`LaunchCache`).
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 
-__all__ = ["cpu_threads", "camera_groups", "run_parallel", "ViewCache"]
+import warp as wp
+
+__all__ = ["cpu_threads", "camera_groups", "run_parallel", "ViewCache", "LaunchCache", "launch"]
 
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
@@ -120,3 +125,93 @@ class ViewCache:
                 del self._views[next(iter(self._views))]
             self._views[key] = (a, v)
         return v
+
+
+class LaunchCache:
+    """``cache(kernel, dim, inputs, outputs, device)``: ``wp.launch``, replaying a recorded
+    launch (``record_cmd=True``) when the kernel, the grid and every argument come again.
+
+    On the CPU device a launch of a dozen arguments costs ~30 us of packing in Python, a
+    replay ~6 us, and an ICP iteration makes ~30 launches (bench/NOTES.md section 40).
+    A recorded launch holds raw pointers, so an entry is only ever replayed with the very
+    arrays it was recorded with: arrays are matched by identity through weak references
+    (an array freed since, whose id a new one may reuse, never matches, and the cache keeps
+    no array alive); numbers, vectors and matrices by value. A launch with any other
+    argument (a struct, whose fields can change in place) is launched plainly, never
+    recorded. At most ``maxsize`` entries, the oldest dropped first.
+
+    The recorded command's entry points are taken from the module executable it keeps
+    loaded: ``wp.launch`` records the hooks of the executable it loaded, the command then
+    loads its own, and when two host threads made a module's first launches together these
+    were two executables, the hooks' one released (a crash on the first replay, section 40).
+    Recordings are made one at a time."""
+
+    def __init__(self, maxsize: int = 512):
+        self.maxsize = int(maxsize)
+        self._entries: dict = {}
+        self._lock = threading.Lock()
+        self._record = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def _key(args):
+        key, arrays = [], []
+        for a in args:
+            if isinstance(a, wp.array):
+                key.append(("a", id(a)))
+                arrays.append(a)
+            elif isinstance(a, (bool, int, float)):
+                key.append((type(a), a))
+            elif wp.types.type_is_scalar(type(a)) and hasattr(a, "value"):  # wp.uint64(...) and the like
+                key.append((type(a), a.value))
+            elif wp.types.type_is_vector(type(a)):
+                key.append((type(a), tuple(a)))
+            elif wp.types.type_is_matrix(type(a)):
+                key.append((type(a), tuple(tuple(r) for r in a)))
+            else:
+                return None, None
+        return tuple(key), arrays
+
+    def __call__(self, kernel, dim, inputs, outputs=(), device=None):
+        device = wp.get_device(device)
+        key, arrays = self._key(list(inputs) + list(outputs))
+        if key is None:
+            wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device)
+            return
+        dim = tuple(dim) if isinstance(dim, (tuple, list)) else (int(dim),)
+        key = (id(kernel), dim, device.alias, len(inputs), key)
+        with self._lock:
+            hit = self._entries.get(key)
+        if hit is not None and hit[0] is kernel and all(r() is a for r, a in zip(hit[2], arrays)):
+            self.hits += 1
+            hit[1].launch()
+            return
+        self.misses += 1
+        with self._record:
+            cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, record_cmd=True)
+            # the entry points of the module executable the command keeps loaded (see above)
+            cmd.hooks = cmd.module_exec.get_kernel_hooks(kernel)
+        cmd.fwd_args = cmd.adj_args = None  # (kept for a CPU capture only) the entry holds no array
+        cmd.launch()
+        with self._lock:
+            if len(self._entries) >= self.maxsize:
+                del self._entries[next(iter(self._entries))]
+            self._entries[key] = (kernel, cmd, [weakref.ref(a) for a in arrays])
+
+
+_LAUNCHES = LaunchCache()
+
+
+def launch(kernel, dim, inputs, outputs=(), device=None) -> None:
+    """``wp.launch`` of ``kernel`` (``inputs``, ``outputs`` as lists): on the CPU device
+    through the shared :class:`LaunchCache` (``MOCAP_LAUNCH_CACHE=0`` for plain launches),
+    elsewhere plain (CUDA's frames replay as graphs)."""
+    device = wp.get_device(device)
+    if device.is_cpu and _CACHE_ON:
+        _LAUNCHES(kernel, dim, inputs, outputs, device)
+    else:
+        wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device)
+
+
+_CACHE_ON = os.environ.get("MOCAP_LAUNCH_CACHE", "1").strip() not in ("0", "off", "false", "no")

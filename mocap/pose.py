@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .hostpool import ViewCache, camera_groups, run_parallel
+from .hostpool import ViewCache, camera_groups, launch, run_parallel
 from .kernels import constraints as kc
 from .kernels import correspond as kk
 from .render import clear_keys
@@ -208,7 +208,7 @@ class ChainSolver:
     def set_image_points(self, cams, img_pts, img_count):
         """Rays of the sampled image contours (B, C, NI) for the coming steps (3.1.1)."""
         B, C, NI, _ = self.shape
-        wp.launch(kk.contour_rays, dim=(B, C, NI),
+        launch(kk.contour_rays, dim=(B, C, NI),
                   inputs=[img_pts, img_count, cams["K"], cams["dist"], cams["R"], cams["center"]],
                   outputs=[self.img_n, self.img_m], device=self.device)
 
@@ -226,7 +226,7 @@ class ChainSolver:
         self.A.zero_()  # chain_rows writes only the rows of used pairs
         self.rhs.zero_()
         self.match(cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t)
-        wp.launch(kk.pair_thresholds, dim=(B, C),
+        launch(kk.pair_thresholds, dim=(B, C),
                   inputs=[self.hist, float(o.k_median), float(o.floor_px if floor_px is None else floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
         shared = [self.faces, self.face_open, self.rest_vertices, self.segment_joint, R_post, t_post,
@@ -244,7 +244,7 @@ class ChainSolver:
 
         def group(g, c0, c1):
             r0, r1 = 3 * c0 * NP, 3 * c1 * NP
-            wp.launch(kc.chain_rows, dim=(B, c1 - c0, NP, self.row_parts),
+            launch(kc.chain_rows, dim=(B, c1 - c0, NP, self.row_parts),
                       inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
                       outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
                       device=dev)
@@ -254,7 +254,7 @@ class ChainSolver:
             self.n_used.numpy()[:] = self._used_per_group.numpy().sum(axis=0)  # host views of the CPU's memory
         self.normal_equations()
         delta = self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest)
-        wp.launch(kc.update_pose, dim=B,
+        launch(kc.update_pose, dim=B,
                   inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
                           self.joint_limits],
                   outputs=[M_R, M_t, theta, self.step_norm], device=dev)
@@ -281,7 +281,7 @@ class ChainSolver:
                 np.matmul(at, r[:, :, None], out=h[:, :, n:])
         else:
             self.H.zero_()
-            wp.launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
+            launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                       inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
@@ -319,11 +319,11 @@ class ChainSolver:
                     r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
                     r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
                 ins = [cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count)]
-                wp.launch(kk.rim_order, dim=(B, c1 - c0), inputs=[cv(rim_uv), cv(rim_count)],
+                launch(kk.rim_order, dim=(B, c1 - c0), inputs=[cv(rim_uv), cv(rim_count)],
                           outputs=[cv(keys), cv(tmp), cv(counts), cv(order)], device=dev)
-                wp.launch(kk.match_bounds, dim=(B, c1 - c0, n_bound), inputs=ins + [cv(order), cv(cams["center"], 0)],
+                launch(kk.match_bounds, dim=(B, c1 - c0, n_bound), inputs=ins + [cv(order), cv(cams["center"], 0)],
                           outputs=[cv(a) for a in bounds], device=dev)
-                wp.launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
+                launch(kk.match_pairs, dim=(B, c1 - c0, NI + NR),
                           inputs=ins + [cv(cams["R"], 0), cv(cams["t"], 0), cv(cams["focal"], 0),
                                         cv(cams["center"], 0), cv(order)] + [cv(a) for a in bounds]
                           + [int(o.two_sided), r],
@@ -335,10 +335,10 @@ class ChainSolver:
         if self._keys is None:
             self._keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
         clear_keys(self._keys)  # every key kk.NO_KEY
-        wp.launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
+        launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
                   inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided), rule, ch],
                   outputs=[self._keys], device=dev)
-        wp.launch(kk.match_finish, dim=(B, C, NI + NR),
+        launch(kk.match_finish, dim=(B, C, NI + NR),
                   inputs=[self._keys, self.img_n, self.img_m, rim_point, cams["R"], cams["t"], cams["focal"]],
                   outputs=outs, device=dev)
 
@@ -351,7 +351,7 @@ class ChainSolver:
         root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
         piv = wp.vec3(*pivot_rest)
         if not self.tiled:
-            wp.launch(kc.solve_damped, dim=B,
+            launch(kc.solve_damped, dim=B,
                       inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
                               float(o.damping_abs), float(o.max_step), M_R, M_t, prior_R, prior_t, piv, root_w],
                       outputs=[self.L, self.delta], device=dev)
@@ -360,7 +360,7 @@ class ChainSolver:
         if self._tile is None or self._tile[1].shape[1] != T:
             self._tile = tuple(wp.zeros(shape, dtype=wp.float32, device=dev) for shape in ((B, T, T), (B, T), (B, T)))
         A, g, delta = self._tile
-        wp.launch(kc.assemble_damped, dim=(B, T),
+        launch(kc.assemble_damped, dim=(B, T),
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
                           float(o.damping_abs), M_R, M_t, prior_R, prior_t, piv, root_w],
                   outputs=[A, g], device=dev)

@@ -26,7 +26,7 @@ import numpy as np
 import warp as wp
 
 from .camera import Camera, device_cameras
-from .hostpool import ViewCache, camera_groups, run_parallel
+from .hostpool import ViewCache, camera_groups, launch, run_parallel
 
 __all__ = [
     "RenderError",
@@ -272,10 +272,10 @@ class NodeBuffer:
         dev = self.device
         if not self.use_bounds:
             clear_keys(self._keys)
-        wp.launch(raster.project_vertices, dim=(B, C, n_vert),
+        launch(raster.project_vertices, dim=(B, C, n_vert),
                   inputs=[verts, self.K, self.dist, self.R, self.t], outputs=[self._uvz], device=dev)
         if self.use_bounds:
-            wp.launch(raster.model_bounds, dim=(B, C), inputs=[self._uvz, W, H, self.near],
+            launch(raster.model_bounds, dim=(B, C), inputs=[self._uvz, W, H, self.near],
                       outputs=[self._bounds], device=dev)
         run = 1 if dev.is_cuda else 32  # columns per thread (see kernels.raster.resolve)
 
@@ -287,10 +287,10 @@ class NodeBuffer:
 
             if faces.shape[0] > 0:
                 split = self.split
-                wp.launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0], split),
+                launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0], split),
                           inputs=[cams(self._uvz), faces, W, H, self.near, split], outputs=[cams(self._keys)],
                           device=dev)
-            wp.launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
+            launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
                       inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
                               int(self.use_bounds), int(self.attributes)],
                       outputs=[cams(self._face_id), cams(self._bary), cams(self._depth), cams(self._node_id),
@@ -359,17 +359,17 @@ class _BoundaryScan:
         buffer's on the CPU backend), or None to scan the whole image."""
         contour = _contour_module()
         use = int(bounds is not None)
-        wp.launch(contour.count_boundary_runs, dim=self.thread_shape,
+        launch(contour.count_boundary_runs, dim=self.thread_shape,
                   inputs=[mask4, bounds if use else self._no_bounds, use, self.per],
                   outputs=[self._run_count], device=self.device)
         if self._row_sum is None:
             wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
         else:
-            wp.launch(contour.scan_rows, dim=self._row_sum.shape, inputs=[self._run_count],
+            launch(contour.scan_rows, dim=self._row_sum.shape, inputs=[self._run_count],
                       outputs=[self._run_offset, self._row_sum], device=self.device)
-            wp.launch(contour.scan_add_rows, dim=self._row_sum.shape, inputs=[self._row_sum],
+            launch(contour.scan_add_rows, dim=self._row_sum.shape, inputs=[self._row_sum],
                       outputs=[self._run_offset], device=self.device)
-        wp.launch(contour.finish_boundary_scan, dim=self._base.shape,
+        launch(contour.finish_boundary_scan, dim=self._base.shape,
                   inputs=[self._run_count, self._run_offset, self.capacity],
                   outputs=[self._base, self._total, self._stride, self._count], device=self.device)
 
@@ -436,7 +436,7 @@ class RimBuffer:
         contour = _contour_module()
         bufs = nb.batched
         self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
-        wp.launch(contour.write_rim, dim=self._scan.thread_shape,
+        launch(contour.write_rim, dim=self._scan.thread_shape,
                   inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"], nb._uvz, nb.vertices4, nb.faces,
                           vertex_segment, self._scan.per],
                   outputs=[self._uv, self._points, self._node, self._segment, bufs["bary"], bufs["node_id"]],

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from mocap.hostpool import launch
 from mocap.kernels import kinematics as _k
 from mocap.model.body import MORPH_WEIGHTINGS, BodyModel, PoseError
 
@@ -136,20 +137,20 @@ class Poser:
         weights = self._weights.get(B)
         if weights is None:
             weights = self._weights[B] = wp.zeros((B, self.morph_dof.shape[0]), dtype=wp.float32, device=d)
-        wp.launch(_k.morph_weights, dim=weights.shape,
+        launch(_k.morph_weights, dim=weights.shape,
                   inputs=[theta, self.n_morph, self.morph_dof, self.morph_range, self.morph_weighting],
                   outputs=[weights], device=d)
         morph_in = [self.n_morph, weights]
-        wp.launch(_k.joint_transforms, dim=(B, self._J),
+        launch(_k.joint_transforms, dim=(B, self._J),
                   inputs=[M_R, M_t, theta, self.joint_axis, self.joint_point, self.joint_chain,
                           self.joint_group, *morph_in, self.morph_joint_offset],
                   outputs=[out.R_post, out.t_post, out.axes, out.points, out.solver_axes], device=d)
-        wp.launch(_k.pose_vertices, dim=(B, self._V),
+        launch(_k.pose_vertices, dim=(B, self._V),
                   inputs=[self.rest, self.skin_index, self.skin_weight, self.segment_joint, M_R, M_t,
                           out.R_post, out.t_post, *morph_in, self.morph_vertex_offset],
                   outputs=[out.vertices], device=d)
         if self._N:
-            wp.launch(_k.pose_centres, dim=(B, self._N),
+            launch(_k.pose_centres, dim=(B, self._N),
                       inputs=[self.centre_rest, self.centre_segment, self.centre_joint, self.segment_joint,
                               self.joint_point, M_R, M_t, out.R_post, out.t_post, *morph_in,
                               self.morph_joint_offset],
