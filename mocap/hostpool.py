@@ -175,7 +175,7 @@ class LaunchCache:
 
     def __call__(self, kernel, dim, inputs, outputs=(), device=None):
         device = wp.get_device(device)
-        key, arrays = self._key(list(inputs) + list(outputs))
+        key, arrays = self._key(list(inputs) + list(outputs)) if self.maxsize > 0 else (None, None)
         if key is None:
             wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device)
             return
@@ -190,8 +190,14 @@ class LaunchCache:
         self.misses += 1
         with self._record:
             cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device, record_cmd=True)
+            kept = getattr(cmd, "module_exec", None)
+            if kept is None or not hasattr(kept, "get_kernel_hooks"):
+                # a Warp whose commands keep no executable of their own: launch plainly
+                self.maxsize = 0
+                wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=device)
+                return
             # the entry points of the module executable the command keeps loaded (see above)
-            cmd.hooks = cmd.module_exec.get_kernel_hooks(kernel)
+            cmd.hooks = kept.get_kernel_hooks(kernel)
         cmd.fwd_args = cmd.adj_args = None  # (kept for a CPU capture only) the entry holds no array
         cmd.launch()
         with self._lock:
