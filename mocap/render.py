@@ -272,11 +272,6 @@ class NodeBuffer:
         dev = self.device
         if not self.use_bounds:
             clear_keys(self._keys)
-        launch(raster.project_vertices, dim=(B, C, n_vert),
-                  inputs=[verts, self.K, self.dist, self.R, self.t], outputs=[self._uvz], device=dev)
-        if self.use_bounds:
-            launch(raster.model_bounds, dim=(B, C), inputs=[self._uvz, W, H, self.near],
-                      outputs=[self._bounds], device=dev)
         run = 1 if dev.is_cuda else 32  # columns per thread (see kernels.raster.resolve)
 
         def draw(c0, c1):
@@ -285,6 +280,15 @@ class NodeBuffer:
             def cams(a):
                 return self._slices(a, c0, c1, axis=1)
 
+            def rig(a):  # the cameras' own (C, ...) arrays
+                return self._slices(a, c0, c1, axis=0)
+
+            launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
+                   inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
+                   device=dev)
+            if self.use_bounds:
+                launch(raster.model_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), W, H, self.near],
+                       outputs=[cams(self._bounds)], device=dev)
             if faces.shape[0] > 0:
                 split = self.split
                 launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0], split),
@@ -347,21 +351,37 @@ class _BoundaryScan:
         # runs per thread of the per-run kernels (contour.count_boundary_runs, write_rim): one
         # on CUDA, a whole row on the CPU backend, where a thread's dispatch is the cost
         self.per = 1 if dev.is_cuda else runs
+        # the per-run kernels touch only their camera's slices: on the CPU device, groups of
+        # cameras side by side on the host threads (mocap.hostpool; one group on CUDA)
+        self.groups = camera_groups(dev, n_cameras)
+        self.slices = ViewCache()
 
-    @property
-    def thread_shape(self) -> tuple:
-        """The per-run kernels' launch: (batch, camera, row, ``per`` runs)."""
+    def thread_shape(self, cameras: int | None = None) -> tuple:
+        """The per-run kernels' launch: (batch, camera, row, ``per`` runs), for ``cameras``
+        of them (default all)."""
         B, C, H, R = self._run_count.shape
-        return (B, C, H, -(-R // self.per))
+        return (B, C if cameras is None else int(cameras), H, -(-R // self.per))
+
+    def per_group(self, fn) -> None:
+        """``fn(cams, n)`` for each camera group, side by side: ``cams(a)`` slices a per-camera
+        array (B, C, ...) to the group's cameras, ``n`` is their number."""
+        def group(c0, c1):
+            fn(lambda a: self.slices(a, c0, c1, axis=1), c1 - c0)
+
+        run_parallel([lambda g=g: group(*g) for g in self.groups])
 
     def scan(self, mask4: wp.array, bounds: wp.array | None = None):
         """``bounds``: (B, C, >= 4) boxes holding all of the mask's foreground (a node
         buffer's on the CPU backend), or None to scan the whole image."""
         contour = _contour_module()
         use = int(bounds is not None)
-        launch(contour.count_boundary_runs, dim=self.thread_shape,
-                  inputs=[mask4, bounds if use else self._no_bounds, use, self.per],
-                  outputs=[self._run_count], device=self.device)
+
+        def count(cams, n):
+            launch(contour.count_boundary_runs, dim=self.thread_shape(n),
+                   inputs=[cams(mask4), cams(bounds) if use else self._no_bounds, use, self.per],
+                   outputs=[cams(self._run_count)], device=self.device)
+
+        self.per_group(count)
         if self._row_sum is None:
             wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
         else:
@@ -436,11 +456,16 @@ class RimBuffer:
         contour = _contour_module()
         bufs = nb.batched
         self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
-        launch(contour.write_rim, dim=self._scan.thread_shape,
-                  inputs=[bufs["mask"], *self._scan.offsets(), bufs["face_id"], nb._uvz, nb.vertices4, nb.faces,
-                          vertex_segment, self._scan.per],
-                  outputs=[self._uv, self._points, self._node, self._segment, bufs["bary"], bufs["node_id"]],
-                  device=nb.device)
+
+        def write(cams, n):
+            launch(contour.write_rim, dim=self._scan.thread_shape(n),
+                   inputs=[cams(bufs["mask"]), *[cams(a) for a in self._scan.offsets()], cams(bufs["face_id"]),
+                           cams(nb._uvz), nb.vertices4, nb.faces, vertex_segment, self._scan.per],
+                   outputs=[cams(a) for a in (self._uv, self._points, self._node, self._segment, bufs["bary"],
+                                              bufs["node_id"])],
+                   device=nb.device)
+
+        self._scan.per_group(write)
         return self
 
     def to_numpy(self) -> list[dict[str, np.ndarray]]:
