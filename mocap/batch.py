@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from .hostpool import ViewCache
 from .tracker import (FrameHistory, _folder_frame, Tracker, TrackerConfig, TrackerError, TrackResult, _IcpState,
                       failed_frame_info, predict_pose)
 
@@ -126,6 +127,7 @@ class BatchTracker(_IcpState):
         self._graph = None
         self._schedule = None  # the frame's ICP of all slots as one CUDA graph
         self._clip_scratch = None  # the partial model's clipping scratch (_clip_buffers)
+        self._clip_slices = ViewCache()  # its per-camera views for the camera groups (_clip_levels)
         self._pool = None  # threads decoding the slots' frames (_reader_pool)
         self._ahead = {}  # (sequence index, frame position) -> future of its read, made a step early
         self._bg = None  # BackgroundModel of slots x cameras, when segmenting

@@ -98,7 +98,7 @@ def run_parallel(fns) -> None:
 
 
 class ViewCache:
-    """``cache(a, start, stop, axis=0)``: ``a[start:stop]`` along ``axis`` (0 or 1) of a Warp
+    """``cache(a, start, stop, axis=0)``: ``a[start:stop]`` along ``axis`` (0, 1 or 2) of a Warp
     array, kept for the next call with the same array. Making a view costs ~40 us in
     Python, and the grouped ICP slices the same buffers every iteration. Each owner (a node
     buffer, a solver, a background model) keeps its own cache, freed with it; at most
@@ -119,7 +119,7 @@ class ViewCache:
             hit = self._views.get(key)
         if hit is not None and hit[0] is a:
             return hit[1]
-        v = a[start:stop] if axis == 0 else a[:, start:stop]
+        v = a[start:stop] if axis == 0 else a[:, start:stop] if axis == 1 else a[:, :, start:stop]
         with self._lock:
             if len(self._views) >= self.maxsize:
                 del self._views[next(iter(self._views))]

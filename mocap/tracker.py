@@ -35,6 +35,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
+from .hostpool import ViewCache, run_parallel
 from .kernels import constraints as ck
 from .kernels import correspond as kk
 from .lowpass import ContourLevels, harmonic_schedule
@@ -964,11 +965,23 @@ class _IcpState:
                   inputs=[out.vertices, self.faces, self.M_R, self.M_t, float(z_cut), float(side), float(cfg.cut_margin)],
                   outputs=[beyond], device=self.device)
         n_far.zero_()
-        wp.launch(kk.clip_to_cut, dim=(L, B, C, NI),
-                  inputs=[pts, count, dc["K"], dc["dist"], dc["R"], dc["center"], self.M_R, self.M_t,
-                          float(z_cut), float(side), float(cfg.cut_margin), float(cfg.cut_absent_depth),
-                          self.nb.batched["face_id"], beyond, int(round(cfg.cut_keep_px))],
-                  outputs=[keep, n_far], device=self.device)
+        sl = self._clip_slices
+
+        def clip(c0, c1):
+            # a camera's threads touch only its own points, pixels and far count: groups of
+            # cameras side by side on the CPU's host threads (one group on CUDA)
+            def on(axis):
+                return lambda a: sl(a, c0, c1, axis=axis)
+
+            rig, cams, lev = on(0), on(1), on(2)
+            wp.launch(kk.clip_to_cut, dim=(L, B, c1 - c0, NI),
+                      inputs=[lev(pts), lev(count), rig(dc["K"]), rig(dc["dist"]), rig(dc["R"]), rig(dc["center"]),
+                              self.M_R, self.M_t, float(z_cut), float(side), float(cfg.cut_margin),
+                              float(cfg.cut_absent_depth), cams(self.nb.batched["face_id"]), beyond,
+                              int(round(cfg.cut_keep_px))],
+                      outputs=[lev(keep), cams(n_far)], device=self.device)
+
+        run_parallel([lambda g=g: clip(*g) for g in self.nb._groups])
         wp.launch(kk.compact_clipped, dim=(L, B, C), inputs=[keep, n_far, float(cfg.cut_absent_share)],
                   outputs=[pts, count, self.solver.unmodelled], device=self.device)
 
@@ -1120,6 +1133,7 @@ class Tracker(_IcpState):
         self._graph = None
         self._schedule = None  # the frame's ICP as one CUDA graph (schedule_graph)
         self._clip_scratch = None  # faces beyond the cut, far-point counts (_clip_buffers)
+        self._clip_slices = ViewCache()  # its per-camera views for the camera groups (_clip_levels)
         self._hyp = None  # poser, node buffer and counts of the sampling step, made on first use
 
     # ----------------------------------------------------------------------------------
