@@ -7,9 +7,10 @@ and prints
 - the wall time of ``Tracker.track_frame``'s steps (its direct calls of the Tracker's methods:
   the segmentation, the ICP rounds, the silhouette agreements, the uploads, ...), in ms a
   frame with calls a frame, over ``--frames`` frames after a first one;
-- with ``--kernels`` (CUDA), each kernel's and copy's device time a frame, from Warp's CUDA
+- with ``--kernels``, on CUDA each kernel's and copy's device time a frame, from Warp's CUDA
   activity timer over 4 frames launched eagerly (``cuda_graph=False``: the graph replays the
-  same kernels).
+  same kernels); on the CPU each kernel's thread time a frame (every ``wp.launch`` timed,
+  the launch cache off).
 
     python bench/profile_frame.py masks --device cuda:0 --kernels
     python bench/profile_frame.py seg --model full_body
@@ -91,14 +92,54 @@ def kernels(tracker, seq) -> tuple[float, list]:
     return sum(r[1] for r in rows), rows
 
 
+def cpu_kernels(tracker, seq, frames: int) -> tuple[float, list]:
+    """Thread time a frame of every ``wp.launch`` on the CPU over frames 1..``frames``-1 (each
+    launch timed on the thread that made it: two camera groups' launches overlap in wall
+    time, so the total can exceed the frame). Needs ``MOCAP_LAUNCH_CACHE=0`` (``main`` sets
+    it), or the cached replays pass by ``wp.launch``."""
+    import threading
+
+    import warp as wp
+
+    agg = collections.defaultdict(lambda: [0.0, 0])
+    lock = threading.Lock()
+    plain = wp.launch
+
+    def timed_launch(kernel, *a, **k):
+        t0 = time.perf_counter()
+        try:
+            return plain(kernel, *a, **k)
+        finally:
+            dt = time.perf_counter() - t0
+            with lock:
+                row = agg[getattr(kernel, "key", str(kernel))]
+                row[0] += dt
+                row[1] += 1
+
+    tracker.track(seq, frames=[0])
+    wp.launch = timed_launch
+    try:
+        tracker.track(seq, frames=list(range(1, frames)))
+    finally:
+        wp.launch = plain
+    n = max(frames - 1, 1)
+    rows = sorted(((name, 1000 * t / n, c / n, 1e6 * t / c) for name, (t, c) in agg.items()), key=lambda r: -r[1])
+    return sum(r[1] for r in rows), rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("kind", choices=["masks", "seg"], help="given masks, or segmentation from the images")
     ap.add_argument("--model", default="upper_torso")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--frames", type=int, default=16)
-    ap.add_argument("--kernels", action="store_true", help="also the CUDA kernels' device time (CUDA only)")
+    ap.add_argument("--kernels", action="store_true",
+                    help="also each kernel's time a frame: device time on CUDA, thread time on the CPU")
     args = ap.parse_args(argv)
+    if args.kernels and args.device.startswith("cpu"):
+        import os
+
+        os.environ["MOCAP_LAUNCH_CACHE"] = "0"  # before mocap's import: every launch through wp.launch
 
     import warp as wp
 
@@ -115,9 +156,13 @@ def main(argv=None):
     print(f"{'track_frame step':28s} {'ms a frame':>11s} {'calls':>7s}")
     for name, (ms, calls) in phases(tr, seq, args.frames).items():
         print(f"{name:28s} {ms:11.2f} {calls:7.2f}")
-    if args.kernels:
-        if not wp.get_device(args.device).is_cuda:
-            raise SystemExit("--kernels needs a CUDA device")
+    if args.kernels and not wp.get_device(args.device).is_cuda:
+        total, rows = cpu_kernels(Tracker(model, seq.cameras, config=TrackerConfig(), device=args.device), seq,
+                                  args.frames)
+        print(f"\nkernel thread time {total:.2f} ms a frame (frames 1-{args.frames - 1}, plain launches)")
+        for name, ms, n, us in rows[:30]:
+            print(f"  {name[:44]:44s} {ms:8.3f} ms a frame {n:7.1f} a frame {us:8.1f} us each")
+    elif args.kernels:
         eager = Tracker(model, seq.cameras, config=TrackerConfig(cuda_graph=False, fit_build=False), device=args.device)
         total, rows = kernels(eager, seq)
         print(f"\ndevice activities {total:.2f} ms a frame (eager launches, frames 1-4)")
