@@ -221,13 +221,19 @@ def chain_rows(
             return
     b12 = bary[b, c, py, px]
     bw = wp.vec3(1.0 - b12[0] - b12[1], b12[0], b12[1])
-    # parts 1: every joint of each slot's chain, added into A; else the one joint ``own``'s
-    # column, the same terms corner by corner and slot by slot, summed from zero
+    # A joint's column is linear in the carried point: sum_k ws_k Wm ((a x (Xs_k - p)) x n)
+    # = Wm ((a x T) x n) with T = sum_k ws_k (Xs_k - p) over the corners' skin slots whose
+    # chain holds the joint. So each slot adds only its weighted offset from the joint's
+    # point, and every joint's column is made once from its T. Parts 1: the offsets are
+    # summed in the rows' own entries (three per joint column), then each touched column
+    # replaces its T; else the one joint ``own``'s T, the same terms corner by corner and slot by
+    # slot, summed from zero
     own = wp.max(part - 1, 0)
     a0 = float(0.0)
     a1 = float(0.0)
     a2 = float(0.0)
     hit = int(0)
+    touched = wp.uint64(0)  # parts 1: the joints (below 64) whose T some slot added to
     for corner in range(3):
         v = fv[corner]
         for s in range(skin_index.shape[1]):
@@ -241,19 +247,32 @@ def chain_rows(
                             jj = chain[seg, k]
                             if jj < 0:
                                 break
-                            col = Wm @ wp.cross(wp.cross(axis_w[b, jj], Xs - point_w[b, jj]), n)
-                            for r in range(3):
-                                A[b, row + r, 6 + jj] = A[b, row + r, 6 + jj] + ws * col[r]
+                            if jj < 64:
+                                touched = touched | (wp.uint64(1) << wp.uint64(jj))
+                            d = Xs - point_w[b, jj]
+                            A[b, row, 6 + jj] = A[b, row, 6 + jj] + ws * d[0]
+                            A[b, row + 1, 6 + jj] = A[b, row + 1, 6 + jj] + ws * d[1]
+                            A[b, row + 2, 6 + jj] = A[b, row + 2, 6 + jj] + ws * d[2]
                     else:
-                        col = Wm @ wp.cross(wp.cross(axis_w[b, own], Xs - point_w[b, own]), n)
-                        a0 = a0 + ws * col[0]
-                        a1 = a1 + ws * col[1]
-                        a2 = a2 + ws * col[2]
+                        d = Xs - point_w[b, own]
+                        a0 = a0 + ws * d[0]
+                        a1 = a1 + ws * d[1]
+                        a2 = a2 + ws * d[2]
                         hit = 1
-    if hit != 0:
-        A[b, row, 6 + own] = a0
-        A[b, row + 1, 6 + own] = a1
-        A[b, row + 2, 6 + own] = a2
+    if parts == 1:
+        # a column where some slot added (as ``hit`` for one part); joints from 64 on are
+        # not in the mask and are all visited (an untouched one's T is zero, its column too)
+        for jj in range(axis_w.shape[1]):
+            if jj >= 64 or ((touched >> wp.uint64(jj)) & wp.uint64(1)) != wp.uint64(0):
+                T = wp.vec3(A[b, row, 6 + jj], A[b, row + 1, 6 + jj], A[b, row + 2, 6 + jj])
+                col = Wm @ wp.cross(wp.cross(axis_w[b, jj], T), n)
+                for r in range(3):
+                    A[b, row + r, 6 + jj] = col[r]
+    elif hit != 0:
+        col = Wm @ wp.cross(wp.cross(axis_w[b, own], wp.vec3(a0, a1, a2)), n)
+        A[b, row, 6 + own] = col[0]
+        A[b, row + 1, 6 + own] = col[1]
+        A[b, row + 2, 6 + own] = col[2]
 
 
 @wp.kernel
