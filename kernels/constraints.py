@@ -115,14 +115,16 @@ MAX_DOFS = wp.constant(64)
 
 
 @wp.func
-def _carried(M_R: wp.array(dtype=wp.mat33), M_t: wp.array(dtype=wp.vec3), R_post: wp.array2d(dtype=wp.mat33),
-             t_post: wp.array2d(dtype=wp.vec3), rest_vertices: wp.array(dtype=wp.vec3),
-             segment_joint: wp.array(dtype=wp.int32), b: int, v: int, seg: int) -> wp.vec3:
-    """Vertex v as segment ``seg`` carries it (the lever arm of the segment's joints)."""
+def _carried_sum(M_R: wp.array(dtype=wp.mat33), M_t: wp.array(dtype=wp.vec3), R_post: wp.array2d(dtype=wp.mat33),
+                 t_post: wp.array2d(dtype=wp.vec3), segment_joint: wp.array(dtype=wp.int32), b: int, seg: int,
+                 rest_sum: wp.vec3, weight: float) -> wp.vec3:
+    """sum_k w_k (T_seg x_k) for rest points x_k with weights w_k, given their weighted sum
+    ``rest_sum`` and ``weight`` = sum_k w_k: segment ``seg``'s transform is affine, so it
+    carries the weighted points at the cost of one (the lever arms of its joints)."""
     sj = segment_joint[seg]
     if sj >= 0:
-        return R_post[b, sj] @ rest_vertices[v] + t_post[b, sj]
-    return M_R[b] @ rest_vertices[v] + M_t[b]
+        return R_post[b, sj] @ rest_sum + weight * t_post[b, sj]
+    return M_R[b] @ rest_sum + weight * M_t[b]
 
 
 @wp.kernel
@@ -143,8 +145,8 @@ def chain_rows(
     segment_joint: wp.array(dtype=wp.int32),  # (S,) last joint moving the segment, -1 = root
     R_post: wp.array2d(dtype=wp.mat33),  # (B, J) rotation after each joint (segment transforms)
     t_post: wp.array2d(dtype=wp.vec3),  # (B, J) translation after each joint
-    skin_index: wp.array2d(dtype=wp.int32),  # (V, K) segment per skin slot (K = 1 rigid)
-    skin_weight: wp.array2d(dtype=wp.float32),  # (V, K)
+    face_seg: wp.array2d(dtype=wp.int32),  # (F, G) distinct skin segments of a face's corners, -1 padded
+    face_seg_w: wp.array2d(dtype=wp.vec3),  # (F, G) each one's skin weight at the three corners
     chain: wp.array2d(dtype=wp.int32),  # (S, max_chain) joints root first, -1 padded
     on_chain: wp.array2d(dtype=wp.int32),  # (S, J) 1 where the joint is on the segment's chain
     axis_w: wp.array2d(dtype=wp.vec3),  # (B, J) solver axes at the current pose, world
@@ -223,44 +225,54 @@ def chain_rows(
     bw = wp.vec3(1.0 - b12[0] - b12[1], b12[0], b12[1])
     # A joint's column is linear in the carried point: sum_k ws_k Wm ((a x (Xs_k - p)) x n)
     # = Wm ((a x T) x n) with T = sum_k ws_k (Xs_k - p) over the corners' skin slots whose
-    # chain holds the joint. So each slot adds only its weighted offset from the joint's
-    # point, and every joint's column is made once from its T. Parts 1: the offsets are
-    # summed in the rows' own entries (three per joint column), then each touched column
-    # replaces its T; else the one joint ``own``'s T, the same terms corner by corner and slot by
-    # slot, summed from zero
+    # chain holds the joint, and a segment's slots together add S - W p, with W their
+    # weights' sum and S their carried points' weighted sum (one product, _carried_sum). So
+    # each of the face's distinct segments (``face_seg``: ~1.5 a face against ~4 weighted
+    # slots) walks its chain once, adding its offset, and each joint's column is made once
+    # from its T. Parts 1: the offsets are summed in the rows' own entries (three per joint
+    # column), then each touched column replaces its T; else the one joint ``own``'s T, the
+    # same terms segment by segment, summed from zero
     own = wp.max(part - 1, 0)
     a0 = float(0.0)
     a1 = float(0.0)
     a2 = float(0.0)
     hit = int(0)
-    touched = wp.uint64(0)  # parts 1: the joints (below 64) whose T some slot added to
-    for corner in range(3):
-        v = fv[corner]
-        for s in range(skin_index.shape[1]):
-            ws = skin_weight[v, s] * bw[corner] * w
-            if ws > 0.0:
-                seg = skin_index[v, s]
-                if parts == 1 or on_chain[seg, own] != 0:
-                    Xs = _carried(M_R, M_t, R_post, t_post, rest_vertices, segment_joint, b, v, seg)
-                    if parts == 1:
-                        for k in range(chain.shape[1]):
-                            jj = chain[seg, k]
-                            if jj < 0:
-                                break
-                            if jj < 64:
-                                touched = touched | (wp.uint64(1) << wp.uint64(jj))
-                            d = Xs - point_w[b, jj]
-                            A[b, row, 6 + jj] = A[b, row, 6 + jj] + ws * d[0]
-                            A[b, row + 1, 6 + jj] = A[b, row + 1, 6 + jj] + ws * d[1]
-                            A[b, row + 2, 6 + jj] = A[b, row + 2, 6 + jj] + ws * d[2]
-                    else:
-                        d = Xs - point_w[b, own]
-                        a0 = a0 + ws * d[0]
-                        a1 = a1 + ws * d[1]
-                        a2 = a2 + ws * d[2]
-                        hit = 1
+    touched = wp.uint64(0)  # parts 1: the joints (below 64) whose T some segment added to
+    x0 = rest_vertices[fv[0]]
+    x1 = rest_vertices[fv[1]]
+    x2 = rest_vertices[fv[2]]
+    for g in range(face_seg.shape[1]):
+        seg = face_seg[f, g]
+        if seg < 0:
+            break
+        if parts == 1 or on_chain[seg, own] != 0:
+            cw = face_seg_w[f, g]
+            # a corner's weight as the slot's ws; those not above zero add nothing
+            w0 = wp.max(cw[0] * bw[0] * w, 0.0)
+            w1 = wp.max(cw[1] * bw[1] * w, 0.0)
+            w2 = wp.max(cw[2] * bw[2] * w, 0.0)
+            W = w0 + w1 + w2
+            if W > 0.0:
+                S = _carried_sum(M_R, M_t, R_post, t_post, segment_joint, b, seg, w0 * x0 + w1 * x1 + w2 * x2, W)
+                if parts == 1:
+                    for k in range(chain.shape[1]):
+                        jj = chain[seg, k]
+                        if jj < 0:
+                            break
+                        if jj < 64:
+                            touched = touched | (wp.uint64(1) << wp.uint64(jj))
+                        d = S - W * point_w[b, jj]
+                        A[b, row, 6 + jj] = A[b, row, 6 + jj] + d[0]
+                        A[b, row + 1, 6 + jj] = A[b, row + 1, 6 + jj] + d[1]
+                        A[b, row + 2, 6 + jj] = A[b, row + 2, 6 + jj] + d[2]
+                else:
+                    d = S - W * point_w[b, own]
+                    a0 = a0 + d[0]
+                    a1 = a1 + d[1]
+                    a2 = a2 + d[2]
+                    hit = 1
     if parts == 1:
-        # a column where some slot added (as ``hit`` for one part); joints from 64 on are
+        # a column where some segment added (as ``hit`` for one part); joints from 64 on are
         # not in the mask and are all visited (an untouched one's T is zero, its column too)
         for jj in range(axis_w.shape[1]):
             if jj >= 64 or ((touched >> wp.uint64(jj)) & wp.uint64(1)) != wp.uint64(0):

@@ -144,6 +144,9 @@ class ChainSolver:
         self.segment_joint = poser.segment_joint
         self.chain = wp.array(np.asarray(model.chain, np.int32), dtype=wp.int32, device=dev)
         self.on_chain = wp.array(_on_chain(model.chain, model.n_joints), dtype=wp.int32, device=dev)
+        seg, seg_w = _face_segments(model.faces, poser.skin_index.numpy(), poser.skin_weight.numpy())
+        self.face_seg = wp.array(seg, dtype=wp.int32, device=dev)
+        self.face_seg_w = wp.array(seg_w, dtype=wp.vec3, device=dev)
         # chain_rows' threads a pair: CUDA one per joint column (and one for the rest), the
         # CPU backend one (a thread's dispatch is its cost there)
         self.row_parts = model.n_joints + 1 if dev.is_cuda else 1
@@ -230,7 +233,7 @@ class ChainSolver:
                   inputs=[self.hist, float(o.k_median), float(o.floor_px if floor_px is None else floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
         shared = [self.faces, self.face_open, self.rest_vertices, self.segment_joint, R_post, t_post,
-                  self.skin_index, self.skin_weight, self.chain, self.on_chain, axis_w, point_w, M_R, M_t,
+                  self.face_seg, self.face_seg_w, self.chain, self.on_chain, axis_w, point_w, M_R, M_t,
                   wp.vec3(*pivot_rest), vertices, float(o.tangent_weight), self.row_parts]
         per_camera = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.threshold, cam_weight, rim_point,
                       rim_uv, face_id, bary]
@@ -385,6 +388,36 @@ def _one_blas_thread():
 
         _BLAS = ThreadpoolController()
     return _BLAS.limit(limits=1, user_api="blas")
+
+
+def _face_segments(faces, skin_index, skin_weight) -> tuple[np.ndarray, np.ndarray]:
+    """Each face's distinct skin segments for ``constraints.chain_rows``: (F, G) int32, the
+    segments of its corners' slots with a weight above zero in order of first appearance
+    (corner by corner, slot by slot), -1 padded; and (F, G, 3) float32, each one's skin
+    weight at the three corners (summed over a corner's slots of that segment, 0 where it
+    has none). G is the most any face has (at least 1)."""
+    faces = np.asarray(faces, np.int64)
+    F = faces.shape[0]
+    K = np.asarray(skin_index).shape[1]
+    seg = np.asarray(skin_index, np.int64)[faces].reshape(F, 3 * K)  # slots corner by corner
+    w = np.asarray(skin_weight, np.float32)[faces].reshape(F, 3 * K)
+    valid = w > 0.0
+    pos = np.arange(3 * K)
+    same = (seg[:, :, None] == seg[:, None, :]) & valid[:, :, None] & valid[:, None, :]  # (F, p, q)
+    # a slot's group is that of the first slot of its segment; a segment's rank among the
+    # face's first slots is its group index
+    first_of = np.argmax(same, axis=2)  # the first q with the same segment (p itself at most)
+    is_first = valid & (first_of == pos[None])
+    rank = np.cumsum(is_first, axis=1) - 1
+    group = np.take_along_axis(rank, first_of, axis=1)
+    G = max(int(is_first.sum(axis=1).max(initial=0)), 1)
+    out_seg = -np.ones((F, G), np.int32)
+    out_w = np.zeros((F, G, 3), np.float32)
+    f_i, p_i = np.nonzero(is_first)
+    out_seg[f_i, rank[f_i, p_i]] = seg[f_i, p_i]
+    f_i, p_i = np.nonzero(valid)
+    np.add.at(out_w, (f_i, group[f_i, p_i], p_i // K), w[f_i, p_i])
+    return out_seg, out_w
 
 
 def _on_chain(chain, n_joints: int) -> np.ndarray:

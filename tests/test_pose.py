@@ -148,7 +148,9 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
     n_dofs = model.n_dofs
     Mf = M.astype(np.float32)
     Tseg = posed.T_segment
-    from mocap.pose import _on_chain
+    from mocap.pose import _face_segments, _on_chain
+
+    face_seg, face_seg_w = _face_segments(model.faces, idx, w)
 
     def rows(parts):
         A = wp.zeros((1, 3 * C * n, n_dofs), dtype=wp.float32, device=device)
@@ -172,7 +174,7 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
         _wp(model.segment_joint.astype(np.int32), wp.int32, device),
         _wp(posed.T_post[None, :, :3, :3].astype(np.float32), wp.mat33, device),
         _wp(posed.T_post[None, :, :3, 3].astype(np.float32), wp.vec3, device),
-        _wp(idx.astype(np.int32), wp.int32, device), _wp(w.astype(np.float32), wp.float32, device),
+        _wp(face_seg, wp.int32, device), _wp(face_seg_w, wp.vec3, device),
         _wp(model.chain.astype(np.int32), wp.int32, device),
         _wp(posed.solver_axes[None].astype(np.float32), wp.vec3, device),
         _wp(posed.points[None].astype(np.float32), wp.vec3, device),
