@@ -327,3 +327,18 @@ def test_outlier_floor_holds_over_the_lowpass_then_falls():
     full = cfg.floors()
     assert len(full) == cfg.iterations and cfg.floors(10) == full[-10:]
     assert TrackerConfig(solver=o, lowpass=False).floors() == full
+
+
+def test_face_segments_groups_weighted_slots_by_segment():
+    """chain_rows' per-face table: the distinct segments with a weight above zero in order of
+    first appearance, each one's weights at the corners (a corner's slots of one segment
+    summed); padded with -1 and zeros to the most any face has."""
+    from mocap.pose import _face_segments
+
+    faces = np.array([[0, 1, 2], [2, 3, 3]])
+    skin_index = np.array([[4, 1], [1, 4], [7, 7], [2, 0]])
+    skin_weight = np.array([[0.75, 0.25], [1.0, 0.0], [0.5, 0.5], [0.0, 1.0]], np.float32)
+    seg, seg_w = _face_segments(faces, skin_index, skin_weight)
+    assert seg.tolist() == [[4, 1, 7], [7, 0, -1]]
+    np.testing.assert_array_equal(seg_w[0], [[0.75, 0, 0], [0.25, 1.0, 0], [0, 0, 1.0]])
+    np.testing.assert_array_equal(seg_w[1], [[1.0, 0, 0], [0, 1.0, 1.0], [0, 0, 0]])
