@@ -196,6 +196,10 @@ class ChainSolver:
         self._groups = camera_groups(dev, C)
         self._slices = ViewCache()  # the groups' sliced views, made once
         self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
+        # the CPU: each group's share of H and its scratch (_group_products)
+        G = len(self._groups)
+        self._H_parts = np.zeros((G, B, n, n + 1), np.float32) if dev.is_cpu else None
+        self._H_tmp = np.zeros((G, B, n, n + 1), np.float32) if dev.is_cpu else None
         # (B,) counters of chain_rows' used pairs: n_used itself for one group
         self._used_rows = ([self.n_used] if len(self._groups) == 1
                            else [self._used_per_group[g] for g in range(len(self._groups))])
@@ -251,11 +255,18 @@ class ChainSolver:
                       inputs=[sl(a, c0, c1, axis=1) for a in per_camera] + shared,
                       outputs=[sl(self.A, r0, r1, axis=1), sl(self.rhs, r0, r1, axis=1), self._used_rows[g]],
                       device=dev)
+            if dev.is_cpu:
+                self._group_products(g, c0, c1, img_count, rim_count)
 
-        run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
+        if dev.is_cpu:
+            with _one_blas_thread():
+                run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
+            np.sum(self._H_parts, axis=0, out=self.H.numpy())  # the groups' products, summed
+        else:
+            run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
+            self.normal_equations()
         if len(self._groups) > 1:
             self.n_used.numpy()[:] = self._used_per_group.numpy().sum(axis=0)  # host views of the CPU's memory
-        self.normal_equations()
         delta = self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest)
         launch(kc.update_pose, dim=B,
                   inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
@@ -286,6 +297,33 @@ class ChainSolver:
             self.H.zero_()
             launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                       inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)
+
+    def _group_products(self, g: int, c0: int, c1: int, img_count, rim_count):
+        """The CPU: group ``g``'s share of :meth:`normal_equations` (cameras c0..c1-1) into
+        ``_H_parts[g]``, on the group's own thread right after its rows (the groups' products
+        run side by side; one product of all rows was ~1 ms of each ~11 ms ICP iteration on
+        one core while the other waited, bench/NOTES.md section 44). Only the row ranges that
+        can hold a pair are multiplied: a camera's image slots below its image count and
+        rim slots below its rim count (every other row is zero, ``match_pairs`` pairs none
+        of those slots), the largest count over the problems."""
+        B, C, NI, NR = self.shape
+        NP = NI + NR
+        n = self.model.n_dofs
+        a, r = self.A.numpy(), self.rhs.numpy()
+        ic, rc = img_count.numpy(), rim_count.numpy()
+        hp, tmp = self._H_parts[g], self._H_tmp[g]
+        hp.fill(0.0)
+        for c in range(c0, c1):
+            base = 3 * c * NP
+            for lo, count in ((0, int(ic[:, c].max(initial=0))), (NI, int(rc[:, c].max(initial=0)))):
+                r0 = base + 3 * lo
+                r1 = r0 + 3 * min(count, NI if lo == 0 else NR)
+                if r1 > r0:
+                    blk = a[:, r0:r1]
+                    bt = blk.transpose(0, 2, 1)
+                    np.matmul(bt, blk, out=tmp[:, :, :n])
+                    np.matmul(bt, r[:, r0:r1, None], out=tmp[:, :, n:])
+                    hp += tmp
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram

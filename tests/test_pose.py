@@ -287,6 +287,47 @@ def test_solver_normal_equations_equal_float64_reference(device, rng, problems):
         np.testing.assert_allclose(H[b][upper], ref[b][upper], rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("problems", [1, 3])
+def test_group_products_equal_normal_equations(rng, problems):
+    """The CPU step's normal equations, made by each camera group over the row ranges that
+    can hold a pair (image slots below the image count, rim slots below the rim count; the
+    largest count over the problems) and summed, equal those of every row."""
+    from mocap.model import Poser
+    from mocap.pose import ChainSolver
+
+    model = load_model("upper_torso")
+    C, NI, NR = 4, 40, 60
+    solver = ChainSolver(Poser(model, device="cpu", batch=problems), n_problems=problems, n_cameras=C,
+                         image_capacity=NI, rim_capacity=NR)
+    B, R, n = solver.A.shape
+    img_count = rng.integers(0, NI + 1, (B, C)).astype(np.int32)
+    img_count[:, 0] = NI  # a full camera
+    rim_count = rng.integers(0, NR + 1, (B, C)).astype(np.int32)
+    rim_count[:, 1] = 0  # a camera without rim
+    A = np.zeros((B, R, n), np.float32)
+    rhs = np.zeros((B, R), np.float32)
+    NP = NI + NR
+    for b in range(B):
+        for c in range(C):
+            for lo, cnt in ((0, img_count[b, c]), (NI, rim_count[b, c])):
+                r0 = 3 * (c * NP + lo)
+                rows = slice(r0, r0 + 3 * cnt)
+                A[b, rows] = rng.normal(size=(3 * cnt, n)) * (rng.random((3 * cnt, 1)) < 0.7)
+                rhs[b, rows] = rng.normal(size=3 * cnt)
+    solver.A.assign(A)
+    solver.rhs.assign(rhs)
+    solver.normal_equations()
+    full = solver.H.numpy().copy()
+    ic = wp.array(img_count, dtype=wp.int32, device="cpu")
+    rc = wp.array(rim_count, dtype=wp.int32, device="cpu")
+    assert len(solver._groups) >= 1
+    solver._H_parts.fill(7.0)  # stale sums of a previous step must not leak into this one
+    for g, (c0, c1) in enumerate(solver._groups):
+        solver._group_products(g, c0, c1, ic, rc)
+    parts = solver._H_parts.sum(axis=0)
+    np.testing.assert_allclose(parts, full, rtol=1e-5, atol=1e-4)
+
+
 def test_update_pose_warp_equals_reference(device, rng):
     model = load_model("upper_torso")
     M, theta = _random_pose(model, rng, spread=0.4)
