@@ -113,8 +113,10 @@ def _rim_pulls(b: int, c: int, j: int, rule: RimRule, rim_point: wp.array3d(dtyp
 
 # partners per chunk of the pruned search (match_pairs): rim points in the Z-order of their
 # pixels (rim_order), image points along the contour
-RIM_CHUNK = wp.constant(16)
+RIM_CHUNK = wp.constant(8)
 LINE_CHUNK = wp.constant(16)
+# rim chunks per super-chunk: the image -> rim search bounds these first (match_pairs)
+RIM_SUPER = wp.constant(8)
 # relative slack of the chunks' lower bounds, far above float32 rounding (~1e-6 relative)
 BOUND_SLACK = wp.constant(1.0e-4)
 
@@ -188,10 +190,13 @@ def match_bounds(
     rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, ceil(NR / RIM_CHUNK))
     rim_radius: wp.array3d(dtype=wp.float32),  # (B, C, ceil(NR / RIM_CHUNK))
     line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, ceil(NI / LINE_CHUNK))
+    super_centre: wp.array3d(dtype=wp.vec3),  # (B, C, ceil(NR / (RIM_CHUNK RIM_SUPER)))
+    super_radius: wp.array3d(dtype=wp.float32),  # (B, C, ceil(NR / (RIM_CHUNK RIM_SUPER)))
 ):
     """Bounds of the chunks of partners for :func:`match_pairs`. A rim chunk (``RIM_CHUNK``
     consecutive rim points of ``order``): its centroid and its radius (the largest distance
-    of a point from the centroid). A line chunk (``LINE_CHUNK`` consecutive image rays
+    of a point from the centroid); a rim super-chunk (``RIM_SUPER`` consecutive chunks) the
+    same over its points. A line chunk (``LINE_CHUNK`` consecutive image rays
     (n_i, m_i), first ray i0): ``(a, b)`` with a = max |n_i - n_i0| and
     b = max |c x (n_i - n_i0) - (m_i - m_i0)| for the camera centre c (~0: every ray's moment
     is c x n). Each is widened by ``BOUND_SLACK`` of itself and of the magnitudes its float32
@@ -210,6 +215,19 @@ def match_bounds(
                 r = wp.max(r, wp.length(rim_point[b, c, order[b, c, q]] - ctr))
             rim_centre[b, c, k] = ctr
             rim_radius[b, c, k] = r * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(ctr)
+    if k < super_centre.shape[2]:
+        j0 = k * RIM_CHUNK * RIM_SUPER
+        j1 = wp.min(j0 + RIM_CHUNK * RIM_SUPER, rim_count[b, c])
+        if j0 < j1:
+            s = wp.vec3(0.0)
+            for q in range(j0, j1):
+                s += rim_point[b, c, order[b, c, q]]
+            ctr = s / float(j1 - j0)
+            r = float(0.0)
+            for q in range(j0, j1):
+                r = wp.max(r, wp.length(rim_point[b, c, order[b, c, q]] - ctr))
+            super_centre[b, c, k] = ctr
+            super_radius[b, c, k] = r * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(ctr)
     if k < line_spread.shape[2]:
         i0 = k * LINE_CHUNK
         i1 = wp.min(i0 + LINE_CHUNK, img_count[b, c])
@@ -242,6 +260,8 @@ def match_pairs(
     rim_centre: wp.array3d(dtype=wp.vec3),  # (B, C, NR / RIM_CHUNK) from match_bounds
     rim_radius: wp.array3d(dtype=wp.float32),  # (B, C, NR / RIM_CHUNK) from match_bounds
     line_spread: wp.array3d(dtype=wp.vec2),  # (B, C, NI / LINE_CHUNK) from match_bounds
+    super_centre: wp.array3d(dtype=wp.vec3),  # (B, C, NR / (RIM_CHUNK RIM_SUPER)) from match_bounds
+    super_radius: wp.array3d(dtype=wp.float32),  # (B, C, NR / (RIM_CHUNK RIM_SUPER)) from match_bounds
     two_sided: int,  # 1: also rim -> image pairs
     rule: RimRule,  # which rim points get a rim -> image pair (_rim_pulls)
     # outputs
@@ -259,11 +279,12 @@ def match_pairs(
     The search skips chunks of partners that cannot hold a nearer one (``match_bounds``):
     the distance is 1-Lipschitz in X, so no rim point of a chunk is nearer to a ray than its
     centroid's distance less its radius; and for a point X and rays i of a chunk,
-    ``|X x n_i - m_i| >= |X x n_i0 - m_i0| - |X - c| a - b``. It first takes every chunk's
-    first partner, then searches each chunk whose bound (less a slack far above rounding) is
-    below the nearest distance so far, comparing squares (no root per chunk) and ranking by
-    (distance, index) so that the order of the search does not matter. On the tracker's
-    contours it reads ~1/3 of the partners."""
+    ``|X x n_i - m_i| >= |X x n_i0 - m_i0| - |X - c| a - b``. It first takes a first
+    nearest distance (image -> rim: from the first points of the chunks of the super-chunk
+    whose centroid is nearest; rim -> image: from every chunk's first ray), then searches each
+    chunk (image -> rim: of each super-chunk) whose bound (less a slack far above rounding)
+    is below the nearest distance so far, comparing squares (no root per chunk) and ranking
+    by (distance, index) so that the order of the search does not matter."""
     b, c, p = wp.tid()
     ni = img_n.shape[2]
     nr_count = rim_count[b, c]
@@ -278,26 +299,41 @@ def match_pairs(
             m = img_m[b, c, p]
             slack = BOUND_SLACK * wp.length(m)
             n_chunks = (nr_count + RIM_CHUNK - 1) // RIM_CHUNK
-            # a first nearest distance from each chunk's first point
-            for k in range(n_chunks):
+            n_super = (n_chunks + RIM_SUPER - 1) // RIM_SUPER
+            # a first nearest distance from the first points of the chunks of the super-chunk
+            # whose centroid is nearest
+            near_s = int(0)
+            near_d = float(1.0e30)
+            for s in range(n_super):
+                d = wp.length_sq(wp.cross(super_centre[b, c, s], n) - m)
+                if d < near_d:
+                    near_d = d
+                    near_s = s
+            for k in range(near_s * RIM_SUPER, wp.min(near_s * RIM_SUPER + RIM_SUPER, n_chunks)):
                 j = order[b, c, k * RIM_CHUNK]
                 d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
                 if d < best_d or (d == best_d and j < best):
                     best_d = d
                     best = j
             best_dist = wp.sqrt(best_d)
-            for k in range(n_chunks):
-                # skip when |c x n - m| > radius + slack + nearest distance (squared: no root)
-                reach = rim_radius[b, c, k] + slack + best_dist
-                if wp.length_sq(wp.cross(rim_centre[b, c, k], n) - m) > reach * reach:
+            for s in range(n_super):
+                # a super-chunk, then a chunk, is skipped when |c x n - m| > its radius +
+                # slack + the nearest distance so far (squared: no root)
+                reach = super_radius[b, c, s] + slack + best_dist
+                if wp.length_sq(wp.cross(super_centre[b, c, s], n) - m) > reach * reach:
                     continue
-                for q in range(k * RIM_CHUNK + 1, wp.min(k * RIM_CHUNK + RIM_CHUNK, nr_count)):
-                    j = order[b, c, q]
-                    d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
-                    if d < best_d or (d == best_d and j < best):
-                        best_d = d
-                        best = j
-                        best_dist = wp.sqrt(best_d)
+                for k in range(s * RIM_SUPER, wp.min(s * RIM_SUPER + RIM_SUPER, n_chunks)):
+                    reach = rim_radius[b, c, k] + slack + best_dist
+                    if wp.length_sq(wp.cross(rim_centre[b, c, k], n) - m) > reach * reach:
+                        continue
+                    # from the chunk's first point: only the nearest super-chunk's were tried
+                    for q in range(k * RIM_CHUNK, wp.min(k * RIM_CHUNK + RIM_CHUNK, nr_count)):
+                        j = order[b, c, q]
+                        d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
+                        if d < best_d or (d == best_d and j < best):
+                            best_d = d
+                            best = j
+                            best_dist = wp.sqrt(best_d)
     else:
         j = p - ni
         if two_sided != 0 and j < nr_count and _rim_pulls(b, c, j, rule, rim_point):

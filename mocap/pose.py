@@ -339,9 +339,12 @@ class ChainSolver:
             if self._bounds is None:
                 ncr = (NR + kk.RIM_CHUNK - 1) // kk.RIM_CHUNK
                 nci = (NI + kk.LINE_CHUNK - 1) // kk.LINE_CHUNK
+                ncs = (ncr + kk.RIM_SUPER - 1) // kk.RIM_SUPER
                 self._bounds = (wp.zeros((B, C, ncr), dtype=wp.vec3, device=dev),
                                 wp.zeros((B, C, ncr), dtype=wp.float32, device=dev),
-                                wp.zeros((B, C, nci), dtype=wp.vec2, device=dev))
+                                wp.zeros((B, C, nci), dtype=wp.vec2, device=dev),
+                                wp.zeros((B, C, ncs), dtype=wp.vec3, device=dev),
+                                wp.zeros((B, C, ncs), dtype=wp.float32, device=dev))
                 self._order = [wp.zeros((B, C, NR), dtype=wp.int32, device=dev) for _ in range(3)]
                 self._order.append(wp.zeros((B, C, 128), dtype=wp.int32, device=dev))
             bounds = self._bounds

@@ -25,9 +25,12 @@ def _match_pairs(img_n, img_m, icount, X, rc, dc, two_sided, rule, outs, hist, d
     order."""
     B, C, NI = img_n.shape
     NR = X.shape[2]
+    n_super = -(-(-(-NR // kk.RIM_CHUNK)) // kk.RIM_SUPER)
     bounds = (wp.zeros((B, C, -(-NR // kk.RIM_CHUNK)), dtype=wp.vec3, device=device),
               wp.zeros((B, C, -(-NR // kk.RIM_CHUNK)), dtype=wp.float32, device=device),
-              wp.zeros((B, C, -(-NI // kk.LINE_CHUNK)), dtype=wp.vec2, device=device))
+              wp.zeros((B, C, -(-NI // kk.LINE_CHUNK)), dtype=wp.vec2, device=device),
+              wp.zeros((B, C, n_super), dtype=wp.vec3, device=device),
+              wp.zeros((B, C, n_super), dtype=wp.float32, device=device))
     keys, tmp, order = (wp.zeros((B, C, NR), dtype=wp.int32, device=device) for _ in range(3))
     wp.launch(kk.rim_order, dim=(B, C), inputs=[rule.uv, rc],
               outputs=[keys, tmp, wp.zeros((B, C, 128), dtype=wp.int32, device=device), order], device=device)
