@@ -136,9 +136,12 @@ class LaunchCache:
     A recorded launch holds raw pointers, so an entry is only ever replayed with the very
     arrays it was recorded with: arrays are matched by identity through weak references
     (an array freed since, whose id a new one may reuse, never matches, and the cache keeps
-    no array alive); numbers, vectors and matrices by value. A launch with any other
-    argument (a struct, whose fields can change in place) is launched plainly, never
-    recorded. At most ``maxsize`` entries, the oldest dropped first.
+    no array alive); numbers, vectors and matrices by value. A struct is matched by its
+    identity (weakly, as an array) and the values of its fields, its arrays by identity:
+    the recorded launch holds the struct's own ctypes value, which its fields write in
+    place, so a replay finds the fields as the key has them (and a struct freed since, or
+    one of its arrays, never matches). A launch with any other argument is launched
+    plainly, never recorded. At most ``maxsize`` entries, the oldest dropped first.
 
     The recorded command's entry points are taken from the module executable it keeps
     loaded: ``wp.launch`` records the hooks of the executable it loaded, the command then
@@ -155,8 +158,11 @@ class LaunchCache:
         self.misses = 0
 
     @staticmethod
-    def _key(args):
-        key, arrays = [], []
+    def _key(args, arrays=None):
+        """(key, the arrays and structs to match by identity) of launch arguments ``args``,
+        or (None, None) for an argument of another kind."""
+        key = []
+        arrays = [] if arrays is None else arrays
         for a in args:
             if isinstance(a, wp.array):
                 key.append(("a", id(a)))
@@ -169,6 +175,12 @@ class LaunchCache:
                 key.append((type(a), tuple(a)))
             elif wp.types.type_is_matrix(type(a)):
                 key.append((type(a), tuple(tuple(r) for r in a)))
+            elif _is_struct(a):
+                fields, _ = LaunchCache._key([getattr(a, name) for name in a._cls.vars], arrays)
+                if fields is None:
+                    return None, None
+                key.append(("s", id(a), fields))
+                arrays.append(a)
             else:
                 return None, None
         return tuple(key), arrays
@@ -204,6 +216,14 @@ class LaunchCache:
             if len(self._entries) >= self.maxsize:
                 del self._entries[next(iter(self._entries))]
             self._entries[key] = (kernel, cmd, [weakref.ref(a) for a in arrays])
+
+
+def _is_struct(a) -> bool:
+    """Whether ``a`` is a Warp struct instance (``wp.types.is_struct`` where this Warp has it)."""
+    test = getattr(wp.types, "is_struct", None)
+    if test is not None:
+        return bool(test(a))
+    return hasattr(a, "_cls") and hasattr(a, "__ctype__") and hasattr(getattr(a, "_cls"), "vars")
 
 
 _LAUNCHES = LaunchCache()

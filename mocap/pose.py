@@ -181,6 +181,7 @@ class ChainSolver:
         # the mask at its image silhouettes and the contour clipping writes ``unmodelled``
         self.unmodelled = wp.zeros((B, C), dtype=wp.int32, device=dev)
         self.rule = kk.RimRule()
+        self._group_rules = {}  # (c0, c1): the rule of a camera group's slices (match)
         self.rule.mask = wp.zeros((B, C, 1, 1), dtype=wp.uint8, device=dev)
         self.rule.unmodelled = self.unmodelled
         self.rule.inside_px = int(self.options.rim_inside_px)
@@ -359,7 +360,11 @@ class ChainSolver:
 
                 r = rule
                 if len(self._groups) > 1:  # the rule's per-camera arrays, sliced alike
-                    r = kk.RimRule()
+                    # one struct a group, kept: the CPU's launch cache replays a launch whose
+                    # struct is the same one with the same fields (mocap.hostpool.LaunchCache)
+                    r = self._group_rules.get((c0, c1))
+                    if r is None:
+                        r = self._group_rules[(c0, c1)] = kk.RimRule()
                     r.uv, r.mask, r.unmodelled = cv(rule.uv), cv(rule.mask), cv(rule.unmodelled)
                     r.inside_px, r.M_R, r.M_t, r.cut = rule.inside_px, rule.M_R, rule.M_t, rule.cut
                 ins = [cv(self.img_n), cv(self.img_m), cv(img_count), cv(rim_point), cv(rim_count)]

@@ -96,7 +96,55 @@ def test_launch_cache_replays_only_for_the_same_arrays_and_values():
         assert cache.misses == m + 1 and _filled(other, 7)
     from mocap.kernels import levelset as K
 
-    assert LaunchCache._key([keys, 3, K.LocalStats()]) == (None, None)  # launched plainly
+    assert LaunchCache._key([keys, 3, K.LocalStats()]) == (None, None)  # a struct with unset arrays: plainly
+
+
+def test_launch_cache_replays_a_struct_with_its_fields_as_they_are():
+    """A struct argument is matched by identity and field values: a changed field is a new
+    entry, the old values again replay the first entry (whose recorded struct is the same
+    one, so it reads the fields as they are now), another struct with equal fields is new."""
+    from mocap.kernels import correspond as kk
+
+    dev = "cpu"
+    NI, NR, H, W = 2, 3, 16, 16
+    img_n = wp.array(np.tile([0.0, 0.0, 1.0], (1, 1, NI, 1)).astype(np.float32), dtype=wp.vec3, device=dev)
+    img_m = wp.array(np.array([[[[0.1, 0.0, 0.0], [0.0, 0.2, 0.0]]]], np.float32), dtype=wp.vec3, device=dev)
+    img_count = wp.array([[NI]], dtype=wp.int32, device=dev)
+    rim_point = wp.array(np.random.default_rng(0).normal(size=(1, 1, NR, 3)).astype(np.float32), dtype=wp.vec3,
+                         device=dev)
+    rim_count = wp.array([[NR]], dtype=wp.int32, device=dev)
+
+    def rule_struct(inside_px):
+        r = kk.RimRule()
+        r.uv = wp.array(np.full((1, 1, NR, 2), 8.0, np.float32), dtype=wp.vec2, device=dev)
+        r.mask = mask
+        r.unmodelled = unmodelled
+        r.inside_px = inside_px
+        r.M_R = wp.array(np.eye(3, dtype=np.float32)[None], dtype=wp.mat33, device=dev)
+        r.M_t = wp.zeros(1, dtype=wp.vec3, device=dev)
+        r.cut = wp.vec3(0.0, 0.0, 1.0)  # no rim point is far from the cut
+        return r
+
+    mask = wp.array(np.ones((1, 1, H, W), np.uint8), dtype=wp.uint8, device=dev)  # rim inside the silhouette
+    unmodelled = wp.array([[1]], dtype=wp.int32, device=dev)
+    keys = wp.zeros((1, 1, NI + NR), dtype=wp.uint64, device=dev)
+    cache = LaunchCache()
+
+    def pulled(rule):
+        keys.fill_(kk.NO_KEY)
+        cache(kk.match_partial, (1, 1, NI + NR, 1), [img_n, img_m, img_count, rim_point, rim_count, 1, rule, 8],
+              [keys], device=dev)
+        return keys.numpy()[0, 0, NI:] != np.uint64(kk.NO_KEY)
+
+    rule = rule_struct(3)
+    assert not pulled(rule).any() and (cache.misses, cache.hits) == (1, 0)  # the rule holds every pull
+    rule.inside_px = 0  # the rule off: every rim point pulls
+    assert pulled(rule).all() and (cache.misses, cache.hits) == (2, 0)
+    rule.inside_px = 3
+    assert not pulled(rule).any() and (cache.misses, cache.hits) == (2, 1)
+    rule.inside_px = 0
+    assert pulled(rule).all() and (cache.misses, cache.hits) == (2, 2)
+    assert not pulled(rule_struct(3)).any() and cache.misses == 3  # another struct, equal fields
 
 
 def test_launch_cache_first_launches_from_two_threads_then_replays():
