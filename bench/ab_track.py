@@ -3,8 +3,9 @@
 Run it once per tree, alternating (old, new, old, new) on the same warm machine, with
 ``PYTHONPATH`` pointing at that tree's installed package; each run appends one JSON line
 to ``OUT/trab.jsonl``: the median and mean ``track_frame`` time (the first frame left out),
-the ICP iterations of every frame, and the errors against the ground truth. The sequence
-is the bundled jumping jacks rendered once into a temporary folder (given masks: the noise
+the ICP iterations of every frame, the errors against the ground truth, and the process's
+CPU time over the run (``cpu_s``: every thread, the first frame's build fit included;
+steadier than the wall clock where the machine is shared). The sequence is the bundled jumping jacks rendered once into a temporary folder (given masks: the noise
 background; ``seg``: the noisy images, as in ``bench_tracker.py``).
 
     PYTHONPATH=/tmp/site_old python bench/ab_track.py old results/ 16 upper_torso masks
@@ -69,13 +70,13 @@ def main(argv=None):
     tr.track(seq, frames=[0])  # module loads, graph captures
     warm = time.perf_counter() - t0
     prof = cProfile.Profile() if args.profile else None
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     if prof:
         prof.enable()
     res = tr.track(seq, frames=list(range(args.frames)))
     if prof:
         prof.disable()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     args.out.mkdir(parents=True, exist_ok=True)
     tag = f"{args.label}_{args.model}_{args.kind}"
     if prof:
@@ -92,7 +93,7 @@ def main(argv=None):
 
     e = errors(res, seq)
     row = {"label": args.label, "model": args.model, "kind": args.kind, "frames": args.frames, "device": args.device,
-           "warm_s": round(warm, 2), "wall_s": round(wall, 3),
+           "warm_s": round(warm, 2), "wall_s": round(wall, 3), "cpu_s": round(cpu, 3),
            "median_ms": round(float(np.median(secs[1:]) * 1000), 2), "mean_ms": round(float(np.mean(secs[1:]) * 1000), 2),
            "iterations": np.asarray(res.diagnostics["iterations"]).tolist(), "secs": np.round(secs, 4).tolist(),
            "mean_joint_mm": e["mean_joint_mm"], "max_joint_mm": e["max_joint_mm"],

@@ -394,6 +394,8 @@ class SegmentState:
         self.mask = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self._labels = wp.zeros(self.shape, dtype=wp.uint8, device=dev)
         self.counts = wp.zeros((C, 2), dtype=wp.int32, device=dev)
+        self._inside_buf = None  # the CPU device's scratch of _write_mask and check_launch
+        self._edge_buf = None
         self.bg = wp.zeros(self.shape, dtype=wp.vec2, device=dev)
         self.use_background = 0
         self.colour = wp.zeros(self.shape, dtype=wp.vec3, device=dev)
@@ -769,12 +771,41 @@ class SegmentState:
             self.check_launch()
 
     def _write_mask(self):
+        if self.device.is_cpu:
+            # the CPU device: NumPy over the host memory, ~16x faster than the kernel's
+            # ~3 ns a pixel here (bench/NOTES.md section 47); the same values
+            inside = self._inside()
+            np.multiply(inside, np.uint8(255), out=self.mask.numpy())
+            return
         wp.launch(K.phi_to_mask, dim=self._run_dim, inputs=[self.phi, self._run], outputs=[self.mask],
                   device=self.device)
 
+    def _inside(self) -> np.ndarray:
+        """The CPU device: Phi > 0 (a NaN is outside) as a (C, H, W) bool scratch array."""
+        if self._inside_buf is None:
+            self._inside_buf = np.zeros(self.shape, bool)
+        np.greater(self.phi.numpy(), 0.0, out=self._inside_buf)
+        return self._inside_buf
+
     def check_launch(self):
         """Count the pixels that changed side since the last check, and the contour length,
-        into :attr:`counts` (device only)."""
+        into :attr:`counts` (device only; the CPU device counts with NumPy what
+        ``levelset.label_changes`` counts, ~4x faster there)."""
+        if self.device.is_cpu:
+            inside = self._inside()
+            labels = self._labels.numpy()
+            lab = inside.view(np.uint8)
+            counts = self.counts.numpy()
+            counts[:, 0] = np.count_nonzero(labels != lab, axis=(1, 2))
+            labels[:] = lab
+            if self._edge_buf is None:
+                self._edge_buf = np.zeros(self.shape, bool)
+            edge = self._edge_buf
+            edge[:, :, -1] = False
+            np.not_equal(inside[:, :, 1:], inside[:, :, :-1], out=edge[:, :, :-1])
+            edge[:, :-1, :] |= inside[:, 1:, :] != inside[:, :-1, :]
+            counts[:, 1] = np.count_nonzero(edge, axis=(1, 2))
+            return
         self.counts.zero_()
         wp.launch(K.label_changes, dim=self._run_dim, inputs=[self.phi, self._run],
                   outputs=[self._labels, self.counts], device=self.device)

@@ -649,6 +649,34 @@ def test_label_changes_counts(device, rng):
     np.testing.assert_array_equal(counts[:, 1], edge.reshape(C, -1).sum(1))
 
 
+def test_cpu_mask_and_label_changes_equal_their_kernels(rng):
+    """The CPU device writes the mask and counts the changes with NumPy; the kernels (the
+    CUDA path) give the same mask, labels and counts on the CPU device, NaN pixels (outside)
+    included."""
+    from mocap.kernels import levelset as K
+
+    C, H, W = 3, 23, 41
+    state = Segmenter(device="cpu").bind(C, H, W)
+    a = _blobs(rng, C, H, W)
+    state.init_from_mask(wp.array(a.astype(np.uint8) * 255, dtype=wp.uint8, device="cpu"))
+    phi = rng.normal(size=(C, H, W)).astype(np.float32)
+    phi[0, 3, 5] = np.nan
+    phi[1, 0, :] = np.nan
+    labels0 = state._labels.numpy().copy()
+    wp.copy(state.phi, wp.array(phi, device="cpu"))
+    state._write_mask()
+    state.check_launch()
+    mask_k = wp.zeros((C, H, W), dtype=wp.uint8, device="cpu")
+    labels_k = wp.array(labels0, dtype=wp.uint8, device="cpu")
+    counts_k = wp.zeros((C, 2), dtype=wp.int32, device="cpu")
+    wp.launch(K.phi_to_mask, dim=(C, H, W), inputs=[state.phi, 1], outputs=[mask_k], device="cpu")
+    wp.launch(K.label_changes, dim=(C, H, W), inputs=[state.phi, 1], outputs=[labels_k, counts_k], device="cpu")
+    np.testing.assert_array_equal(state.mask.numpy(), mask_k.numpy())
+    np.testing.assert_array_equal(state._labels.numpy(), labels_k.numpy())
+    np.testing.assert_array_equal(state.counts.numpy(), counts_k.numpy())
+    assert state.counts.numpy()[:, 0].sum() > 0 and state.mask.numpy()[1, 0].max() == 0
+
+
 # -- the segmenter ------------------------------------------------------------------------------
 @pytest.mark.parametrize("grey", [False, True])
 def test_segment_recovers_shifted_and_dilated_masks(rng, grey):
