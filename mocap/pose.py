@@ -306,7 +306,8 @@ class ChainSolver:
         one core while the other waited, bench/NOTES.md section 44). Only the row ranges that
         can hold a pair are multiplied: a camera's image slots below its image count and
         rim slots below its rim count (every other row is zero, ``match_pairs`` pairs none
-        of those slots), the largest count over the problems."""
+        of those slots). Each problem by its own counts, so that a problem's sums do not
+        depend on the others' (a batch tracks as the sequences one by one)."""
         B, C, NI, NR = self.shape
         NP = NI + NR
         n = self.model.n_dofs
@@ -314,17 +315,18 @@ class ChainSolver:
         ic, rc = img_count.numpy(), rim_count.numpy()
         hp, tmp = self._H_parts[g], self._H_tmp[g]
         hp.fill(0.0)
-        for c in range(c0, c1):
-            base = 3 * c * NP
-            for lo, count in ((0, int(ic[:, c].max(initial=0))), (NI, int(rc[:, c].max(initial=0)))):
-                r0 = base + 3 * lo
-                r1 = r0 + 3 * min(count, NI if lo == 0 else NR)
-                if r1 > r0:
-                    blk = a[:, r0:r1]
-                    bt = blk.transpose(0, 2, 1)
-                    np.matmul(bt, blk, out=tmp[:, :, :n])
-                    np.matmul(bt, r[:, r0:r1, None], out=tmp[:, :, n:])
-                    hp += tmp
+        for b in range(B):
+            for c in range(c0, c1):
+                base = 3 * c * NP
+                for lo, count, cap in ((0, int(ic[b, c]), NI), (NI, int(rc[b, c]), NR)):
+                    r0 = base + 3 * lo
+                    r1 = r0 + 3 * max(min(count, cap), 0)
+                    if r1 > r0:
+                        blk = a[b, r0:r1]
+                        bt = blk.T
+                        np.matmul(bt, blk, out=tmp[b, :, :n])
+                        np.matmul(bt, r[b, r0:r1], out=tmp[b, :, n])
+                        hp[b] += tmp[b]
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram

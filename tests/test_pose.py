@@ -290,8 +290,8 @@ def test_solver_normal_equations_equal_float64_reference(device, rng, problems):
 @pytest.mark.parametrize("problems", [1, 3])
 def test_group_products_equal_normal_equations(rng, problems):
     """The CPU step's normal equations, made by each camera group over the row ranges that
-    can hold a pair (image slots below the image count, rim slots below the rim count; the
-    largest count over the problems) and summed, equal those of every row."""
+    can hold a pair (image slots below the image count, rim slots below the rim count, each
+    problem's own) and summed, equal those of every row."""
     from mocap.model import Poser
     from mocap.pose import ChainSolver
 
