@@ -197,10 +197,9 @@ class ChainSolver:
         self._groups = camera_groups(dev, C)
         self._slices = ViewCache()  # the groups' sliced views, made once
         self._used_per_group = wp.zeros((len(self._groups), B), dtype=wp.int32, device=dev)
-        # the CPU: each group's share of H and its scratch (_group_products)
-        G = len(self._groups)
-        self._H_parts = np.zeros((G, B, n, n + 1), np.float32) if dev.is_cpu else None
-        self._H_tmp = np.zeros((G, B, n, n + 1), np.float32) if dev.is_cpu else None
+        # the CPU: each camera's share of H, and each group's scratch (_group_products)
+        self._H_cam = np.zeros((C, B, n, n + 1), np.float32) if dev.is_cpu else None
+        self._H_tmp = np.zeros((len(self._groups), n, n + 1), np.float32) if dev.is_cpu else None
         # (B,) counters of chain_rows' used pairs: n_used itself for one group
         self._used_rows = ([self.n_used] if len(self._groups) == 1
                            else [self._used_per_group[g] for g in range(len(self._groups))])
@@ -262,7 +261,7 @@ class ChainSolver:
         if dev.is_cpu:
             with _one_blas_thread():
                 run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
-            np.sum(self._H_parts, axis=0, out=self.H.numpy())  # the groups' products, summed
+            self._sum_products()
         else:
             run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
             self.normal_equations()
@@ -300,33 +299,43 @@ class ChainSolver:
                       inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)
 
     def _group_products(self, g: int, c0: int, c1: int, img_count, rim_count):
-        """The CPU: group ``g``'s share of :meth:`normal_equations` (cameras c0..c1-1) into
-        ``_H_parts[g]``, on the group's own thread right after its rows (the groups' products
-        run side by side; one product of all rows was ~1 ms of each ~11 ms ICP iteration on
-        one core while the other waited, bench/NOTES.md section 44). Only the row ranges that
-        can hold a pair are multiplied: a camera's image slots below its image count and
-        rim slots below its rim count (every other row is zero, ``match_pairs`` pairs none
-        of those slots). Each problem by its own counts, so that a problem's sums do not
-        depend on the others' (a batch tracks as the sequences one by one)."""
+        """The CPU: cameras c0..c1-1's shares of :meth:`normal_equations` into
+        ``_H_cam[c]``, on the camera group's own thread right after its rows (the groups'
+        products run side by side; one product of all rows was ~1 ms of each ~11 ms ICP
+        iteration on one core while the other waited, bench/NOTES.md section 44). Only the
+        row ranges that can hold a pair are multiplied: a camera's image slots below its
+        image count and rim slots below its rim count (every other row is zero,
+        ``match_pairs`` pairs none of those slots), each problem by its own counts. A
+        camera's share does not depend on the grouping or on the other problems, and
+        :meth:`_sum_products` adds them in camera order: the same H whatever the number of
+        groups, and a batch's problem as the sequence alone."""
         B, C, NI, NR = self.shape
         NP = NI + NR
         n = self.model.n_dofs
         a, r = self.A.numpy(), self.rhs.numpy()
         ic, rc = img_count.numpy(), rim_count.numpy()
-        hp, tmp = self._H_parts[g], self._H_tmp[g]
-        hp.fill(0.0)
-        for b in range(B):
-            for c in range(c0, c1):
-                base = 3 * c * NP
+        tmp = self._H_tmp[g]
+        for c in range(c0, c1):
+            hc = self._H_cam[c]
+            hc.fill(0.0)
+            base = 3 * c * NP
+            for b in range(B):
                 for lo, count, cap in ((0, int(ic[b, c]), NI), (NI, int(rc[b, c]), NR)):
                     r0 = base + 3 * lo
                     r1 = r0 + 3 * max(min(count, cap), 0)
                     if r1 > r0:
                         blk = a[b, r0:r1]
                         bt = blk.T
-                        np.matmul(bt, blk, out=tmp[b, :, :n])
-                        np.matmul(bt, r[b, r0:r1], out=tmp[b, :, n])
-                        hp[b] += tmp[b]
+                        np.matmul(bt, blk, out=tmp[:, :n])
+                        np.matmul(bt, r[b, r0:r1], out=tmp[:, n])
+                        hc[b] += tmp
+
+    def _sum_products(self):
+        """H of the step: the cameras' shares (:meth:`_group_products`) added in camera order."""
+        h = self.H.numpy()
+        h[:] = self._H_cam[0]
+        for c in range(1, self._H_cam.shape[0]):
+            h += self._H_cam[c]
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram

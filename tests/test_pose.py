@@ -321,11 +321,18 @@ def test_group_products_equal_normal_equations(rng, problems):
     ic = wp.array(img_count, dtype=wp.int32, device="cpu")
     rc = wp.array(rim_count, dtype=wp.int32, device="cpu")
     assert len(solver._groups) >= 1
-    solver._H_parts.fill(7.0)  # stale sums of a previous step must not leak into this one
+    solver._H_cam.fill(7.0)  # stale sums of a previous step must not leak into this one
+    solver.H.fill_(7.0)
     for g, (c0, c1) in enumerate(solver._groups):
         solver._group_products(g, c0, c1, ic, rc)
-    parts = solver._H_parts.sum(axis=0)
-    np.testing.assert_allclose(parts, full, rtol=1e-5, atol=1e-4)
+    solver._sum_products()
+    np.testing.assert_allclose(solver.H.numpy(), full, rtol=1e-5, atol=1e-4)
+    # the cameras in one group: the same H, bit for bit
+    grouped = solver.H.numpy().copy()
+    solver._H_cam.fill(7.0)
+    solver._group_products(0, 0, C, ic, rc)
+    solver._sum_products()
+    np.testing.assert_array_equal(solver.H.numpy(), grouped)
 
 
 def test_update_pose_warp_equals_reference(device, rng):
