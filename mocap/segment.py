@@ -331,6 +331,60 @@ def _gaussian_taps(sigma: float) -> np.ndarray:
     return (w / w.sum()).astype(np.float32)
 
 
+def contour_seeds(phi: np.ndarray):
+    """``levelset.jfa_seed`` in NumPy, at the contour's pixels only (the CPU device's
+    signed distance): for each pixel with a 4-neighbour on the other side (inside = Phi > 0;
+    a NaN is outside), the sub-pixel zero crossing, from the same float32 operations in the
+    same order as the kernel (the first of equal crossings, the left and upper neighbour
+    before the right and lower). ``phi``: (C, H, W) float32. Returns (cams, rows, cols,
+    seeds (K, 2) float32 (row, col)) of the pixels with a seed, in C order; the kernel's
+    other pixels hold NO_SEED."""
+    phi = np.asarray(phi, np.float32)
+    inside = phi > 0.0
+    C, H, W = phi.shape
+    right = np.zeros(phi.shape, bool)  # the right neighbour on the other side
+    np.not_equal(inside[:, :, :-1], inside[:, :, 1:], out=right[:, :, :-1])
+    down = np.zeros(phi.shape, bool)
+    np.not_equal(inside[:, :-1, :], inside[:, 1:, :], out=down[:, :-1, :])
+    left = np.zeros(phi.shape, bool)
+    left[:, :, 1:] = right[:, :, :-1]
+    up = np.zeros(phi.shape, bool)
+    up[:, 1:, :] = down[:, :-1, :]
+    cam, row, col = np.nonzero(left | right | up | down)
+    p = phi[cam, row, col]
+    two = np.float32(2.0)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    tx = np.full(p.shape, two, np.float32)
+    ty = np.full(p.shape, two, np.float32)
+    sx = np.zeros(p.shape, np.float32)
+    sy = np.zeros(p.shape, np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for d, crosses_x, crosses_y in ((-1, left, up), (1, right, down)):
+            m = crosses_x[cam, row, col]
+            q = phi[cam, row, np.clip(col + d, 0, W - 1)]
+            t = p / (p - q)
+            take = m & (t < tx)
+            tx = np.where(take, t, tx)
+            sx = np.where(take, np.float32(d), sx)
+            m = crosses_y[cam, row, col]
+            q = phi[cam, np.clip(row + d, 0, H - 1), col]
+            t = p / (p - q)
+            take = m & (t < ty)
+            ty = np.where(take, t, ty)
+            sy = np.where(take, np.float32(d), sy)
+        both = (sx != zero) & (sy != zero)
+        ix = one / tx
+        iy = one / ty
+        den = ix * ix + iy * iy
+        near = (tx < np.float32(1.0e-6)) | (ty < np.float32(1.0e-6))
+        off_r = np.where(both, np.where(near, zero, sy * iy / den), np.where(sy != zero, sy * ty, zero))
+        off_c = np.where(both, np.where(near, zero, sx * ix / den), np.where(sx != zero, sx * tx, zero))
+    found = (sx != zero) | (sy != zero)
+    seeds = np.stack([row.astype(np.float32) + off_r, col.astype(np.float32) + off_c], axis=-1)[found]
+    return cam[found], row[found], col[found], seeds
+
+
 class SegmentState:
     """Preallocated device buffers of a segmentation of C cameras of H x W pixels.
 
@@ -492,11 +546,11 @@ class SegmentState:
     # -- stages --------------------------------------------------------------------------
     def _signed_distance(self, phi: wp.array):
         C, H, W = self.shape
-        wp.launch(K.jfa_seed, dim=self._run_dim, inputs=[phi, self._run], outputs=[self._seed[0]],
-                  device=self.device)
         if self.distance == "edt":
             self._signed_distance_host(phi)
             return
+        wp.launch(K.jfa_seed, dim=self._run_dim, inputs=[phi, self._run], outputs=[self._seed[0]],
+                  device=self.device)
         src = 0
         for step in self._jfa_steps:
             wp.launch(K.jfa_pass, dim=self._run_dim, inputs=[self._seed[src], step, self._run],
@@ -507,7 +561,8 @@ class SegmentState:
                   device=self.device)
 
     def _signed_distance_host(self, phi: wp.array):
-        """The CPU variant of the jump flooding: the same sub-pixel seeds (``jfa_seed``); each
+        """The CPU variant of the jump flooding: the same sub-pixel seeds (``jfa_seed``'s, made
+        by :func:`contour_seeds` at the contour's pixels only); each
         pixel takes the seed of its nearest seed pixel, found by SciPy's exact Euclidean
         distance transform (``return_indices``), or near the contour the nearest of those of
         its 3 x 3 neighbours, and Phi becomes the distance to that seed,
@@ -520,8 +575,9 @@ class SegmentState:
 
         C, H, W = self.shape
         cap = float(H + W)
-        seed = self._seed[0].numpy()  # views of the device (host) memory
-        p = phi.numpy()
+        p = phi.numpy()  # a view of the device (host) memory
+        cams, seed_rows, seed_cols, seeds = contour_seeds(p)
+        starts = np.searchsorted(cams, np.arange(C + 1))
         if self._grid is None:
             self._grid = np.mgrid[:H, :W].astype(np.float32)
             self._box5 = np.ones((5, 5), np.uint8)
@@ -535,21 +591,23 @@ class SegmentState:
                     2.0 * self.band)
         R = int(math.ceil(reach))
         for c in range(C):
-            valid_full = seed[c, :, :, 0] > -1.0e8
-            on_rows = np.flatnonzero(valid_full.any(axis=1))
-            if on_rows.size == 0:
+            sy, sx, sd = (a[starts[c]:starts[c + 1]] for a in (seed_rows, seed_cols, seeds))
+            if sy.size == 0:
                 p[c] = np.where(p[c] > 0.0, cap, -cap)
                 continue
-            on_cols = np.flatnonzero(valid_full.any(axis=0))
             # work in the box of the contour grown by R; outside it Phi = +-cap
-            y0, y1 = max(int(on_rows[0]) - R, 0), min(int(on_rows[-1]) + R + 1, H)
-            x0, x1 = max(int(on_cols[0]) - R, 0), min(int(on_cols[-1]) + R + 1, W)
-            valid = valid_full[y0:y1, x0:x1]
-            h, w = valid.shape
+            y0, y1 = max(int(sy.min()) - R, 0), min(int(sy.max()) + R + 1, H)
+            x0, x1 = max(int(sx.min()) - R, 0), min(int(sx.max()) + R + 1, W)
+            h, w = y1 - y0, x1 - x0
+            at = (sy - y0) * w + (sx - x0)  # the seed pixels, flat in the box
+            valid = np.zeros(h * w, bool)
+            valid[at] = True
+            valid = valid.reshape(h, w)
             iy, ix = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-            # the nearest seed pixel's seed, gathered by flat index from the camera's seeds
-            flat = seed[c].reshape(H * W, 2)
-            near = np.take(flat, (iy + y0) * W + (ix + x0), axis=0)
+            # the nearest seed pixel's seed, gathered by flat index from the box's seeds
+            flat = np.empty((h * w, 2), np.float32)
+            flat[at] = sd
+            near = np.take(flat, iy * w + ix, axis=0)
             # next to the contour the nearest seed pixel need not hold the nearest sub-pixel
             # crossing (a pixel is its own nearest seed pixel): also try the seeds of the 8
             # neighbours there, as the unit pass of the jump flooding does; the first of the

@@ -649,6 +649,29 @@ def test_label_changes_counts(device, rng):
     np.testing.assert_array_equal(counts[:, 1], edge.reshape(C, -1).sum(1))
 
 
+def test_contour_seeds_equal_the_seed_kernel(rng):
+    """The CPU signed distance's seeds (NumPy, at the contour's pixels) are the jfa_seed
+    kernel's, bit for bit: noise, a disc, NaN pixels, an exact zero, the image border."""
+    from mocap.kernels import levelset as K
+    from mocap.segment import contour_seeds
+
+    C, H, W = 3, 41, 67
+    yy, xx = np.mgrid[:H, :W]
+    for phi in ((rng.normal(size=(C, H, W)) * 3).astype(np.float32),
+                (15.5 - np.hypot(yy - 20.3, xx - 2.7))[None].repeat(C, 0).astype(np.float32)
+                + rng.normal(0.0, 0.3, (C, H, W)).astype(np.float32)):
+        phi[0, 5, 7] = np.nan
+        phi[1, 0, :] = np.nan
+        phi[2, 10, 10] = 0.0
+        out = wp.zeros((C, H, W), dtype=wp.vec2, device="cpu")
+        wp.launch(K.jfa_seed, dim=(C, H, W), inputs=[wp.array(phi, device="cpu"), 1], outputs=[out], device="cpu")
+        cams, rows, cols, seeds = contour_seeds(phi)
+        mine = np.full((C, H, W, 2), K.NO_SEED, np.float32)
+        mine[cams, rows, cols] = seeds
+        np.testing.assert_array_equal(mine, out.numpy())
+        assert len(cams) > 0 and np.all(np.diff(cams) >= 0)
+
+
 def test_cpu_mask_and_label_changes_equal_their_kernels(rng):
     """The CPU device writes the mask and counts the changes with NumPy; the kernels (the
     CUDA path) give the same mask, labels and counts on the CPU device, NaN pixels (outside)
