@@ -165,10 +165,10 @@ def chain_rows(
     """Three constraint rows per correspondence. One thread per (problem, camera, pair,
     part): with one part (the launch's fourth dimension 1, the CPU backend) a thread writes
     the pair's whole rows; with J + 1 parts (CUDA) part 0 writes the right-hand side and the
-    root's six columns and part 1 + j joint j's column (``on_chain`` tells which corners'
-    segments it moves). Each entry is the same sum in the same order either way: 8,400
-    threads a camera rig walking every corner's skin slots and chain one after another
-    left the card mostly idle (68 us a launch on an H200).
+    root's six columns and part 1 + j joint j's column (``on_chain`` tells which of the
+    face's segments it moves). Each entry is the same sum in the same order either way:
+    8,400 threads a camera rig walking every skin segment's chain one after another left
+    the card mostly idle (68 us a launch on an H200).
     ``A`` and ``rhs`` must be zeroed by the caller (one memset: a thread zeroing its own
     3 x n entries wrote 312-byte strided blocks, the kernel's largest cost on CUDA); the rows
     of a rejected or absent pair stay zero."""
