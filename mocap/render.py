@@ -20,6 +20,7 @@ the rasteriser, ``boundary_reference`` and ``rim_reference`` (NumPy) for the con
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -294,17 +295,46 @@ class NodeBuffer:
                 launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0], split),
                           inputs=[cams(self._uvz), faces, W, H, self.near, split], outputs=[cams(self._keys)],
                           device=dev)
-            launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
-                      inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
-                              int(self.use_bounds), int(self.attributes)],
-                      outputs=[cams(self._face_id), cams(self._bary), cams(self._depth), cams(self._node_id),
-                               cams(self._mask)],
-                      device=dev)
+            if dev.is_cpu and self.use_bounds and not self.attributes and sys.byteorder == "little":
+                self._resolve_host(c0, c1)
+            else:
+                launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
+                          inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
+                                  int(self.use_bounds), int(self.attributes)],
+                          outputs=[cams(self._face_id), cams(self._bary), cams(self._depth), cams(self._node_id),
+                                   cams(self._mask)],
+                          device=dev)
 
         # CUDA: one group, one launch each over all cameras (graph-capturable); the CPU
         # device: a group of cameras per core (mocap.hostpool)
         run_parallel([lambda g=g: draw(*g) for g in self._groups])
         return self
+
+    def _resolve_host(self, c0: int, c1: int):
+        """``raster.resolve`` without attributes (face id and mask only) over the boxes, for
+        cameras c0..c1-1 on the CPU device, in NumPy over the host memory: the kernel's
+        ~4 ns a pixel is mostly its thread's and loop's cost (bench/NOTES.md section 50).
+        The same values: each camera's union of its current and previous box (clipped to
+        the image) gets the key's face (low 32 bits) and 255, or -1 and 0 where the key is
+        empty, and its keys are emptied."""
+        keys, face_id, mask = self._keys.numpy(), self._face_id.numpy(), self._mask.numpy()
+        bounds = self._bounds.numpy()
+        H, W = self.height, self.width
+        empty_key = np.uint64(0xFFFFFFFFFFFFFFFF)
+        for b in range(self.batch):
+            for c in range(c0, c1):
+                bx = bounds[b, c]
+                r0, r1 = max(int(min(bx[0], bx[4])), 0), min(int(max(bx[1], bx[5])), H - 1)
+                x0, x1 = max(int(min(bx[2], bx[6])), 0), min(int(max(bx[3], bx[7])) + 1, W)
+                if r0 > r1 or x0 >= x1:
+                    continue
+                k = keys[b, c, r0:r1 + 1, x0:x1]
+                fid = face_id[b, c, r0:r1 + 1, x0:x1]
+                # a key's low 32 bits (little-endian: the first word) are its face, as int32;
+                # an empty key's are all set, i.e. -1, and a face id is never that
+                np.copyto(fid, k.view(np.int32)[:, ::2])
+                np.multiply(fid >= 0, np.uint8(255), out=mask[b, c, r0:r1 + 1, x0:x1])
+                k.fill(empty_key)
 
     # --- host helpers ----------------------------------------------------------------------
     def mask(self) -> np.ndarray:
