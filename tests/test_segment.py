@@ -672,6 +672,22 @@ def test_contour_seeds_equal_the_seed_kernel(rng):
         assert len(cams) > 0 and np.all(np.diff(cams) >= 0)
 
 
+def test_cpu_mask_signs_equal_the_kernel(rng):
+    """The CPU device signs a mask (any nonzero byte inside) with NumPy: the kernel's values."""
+    from mocap.kernels import levelset as K
+
+    C, H, W = 2, 13, 37
+    state = Segmenter(device="cpu").bind(C, H, W)
+    mask = (rng.random((C, H, W)) < 0.4).astype(np.uint8) * rng.integers(1, 256, (C, H, W)).astype(np.uint8)
+    mask.reshape(-1)[:3] = [0, 1, 255]
+    mask = wp.array(mask, dtype=wp.uint8, device="cpu")
+    phi_k = wp.zeros((C, H, W), dtype=wp.float32, device="cpu")
+    wp.launch(K.mask_to_sign, dim=(C, H, W), inputs=[mask, 1], outputs=[phi_k], device="cpu")
+    state._mask_to_sign(mask, state.prior_phi)
+    np.testing.assert_array_equal(state.prior_phi.numpy(), phi_k.numpy())
+    assert set(np.unique(phi_k.numpy())) == {-1.0, 1.0}
+
+
 def test_cpu_mask_and_label_changes_equal_their_kernels(rng):
     """The CPU device writes the mask and counts the changes with NumPy; the kernels (the
     CUDA path) give the same mask, labels and counts on the CPU device, NaN pixels (outside)
