@@ -177,6 +177,21 @@ def rim_order(
             order[b, c, s] = tmp[b, c, s]
 
 
+@wp.func
+def _rim_ball(rim_point: wp.array3d(dtype=wp.vec3), order: wp.array3d(dtype=wp.int32), b: int, c: int, j0: int,
+              j1: int) -> wp.vec4:
+    """The centroid of the rim points ``order[b, c, j0:j1]`` and their largest distance from
+    it, widened by ``BOUND_SLACK`` of itself and of the centroid's magnitude: (centre, radius)."""
+    s = wp.vec3(0.0)
+    for q in range(j0, j1):
+        s += rim_point[b, c, order[b, c, q]]
+    ctr = s / float(j1 - j0)
+    r = float(0.0)
+    for q in range(j0, j1):
+        r = wp.max(r, wp.length(rim_point[b, c, order[b, c, q]] - ctr))
+    return wp.vec4(ctr[0], ctr[1], ctr[2], r * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(ctr))
+
+
 @wp.kernel
 def match_bounds(
     img_n: wp.array3d(dtype=wp.vec3),  # (B, C, NI)
@@ -206,28 +221,16 @@ def match_bounds(
         j0 = k * RIM_CHUNK
         j1 = wp.min(j0 + RIM_CHUNK, rim_count[b, c])
         if j0 < j1:
-            s = wp.vec3(0.0)
-            for q in range(j0, j1):
-                s += rim_point[b, c, order[b, c, q]]
-            ctr = s / float(j1 - j0)
-            r = float(0.0)
-            for q in range(j0, j1):
-                r = wp.max(r, wp.length(rim_point[b, c, order[b, c, q]] - ctr))
-            rim_centre[b, c, k] = ctr
-            rim_radius[b, c, k] = r * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(ctr)
+            ball = _rim_ball(rim_point, order, b, c, j0, j1)
+            rim_centre[b, c, k] = wp.vec3(ball[0], ball[1], ball[2])
+            rim_radius[b, c, k] = ball[3]
     if k < super_centre.shape[2]:
         j0 = k * RIM_CHUNK * RIM_SUPER
         j1 = wp.min(j0 + RIM_CHUNK * RIM_SUPER, rim_count[b, c])
         if j0 < j1:
-            s = wp.vec3(0.0)
-            for q in range(j0, j1):
-                s += rim_point[b, c, order[b, c, q]]
-            ctr = s / float(j1 - j0)
-            r = float(0.0)
-            for q in range(j0, j1):
-                r = wp.max(r, wp.length(rim_point[b, c, order[b, c, q]] - ctr))
-            super_centre[b, c, k] = ctr
-            super_radius[b, c, k] = r * (1.0 + BOUND_SLACK) + BOUND_SLACK * wp.length(ctr)
+            ball = _rim_ball(rim_point, order, b, c, j0, j1)
+            super_centre[b, c, k] = wp.vec3(ball[0], ball[1], ball[2])
+            super_radius[b, c, k] = ball[3]
     if k < line_spread.shape[2]:
         i0 = k * LINE_CHUNK
         i1 = wp.min(i0 + LINE_CHUNK, img_count[b, c])
