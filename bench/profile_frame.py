@@ -30,8 +30,14 @@ STEPS = ["_segment", "_silhouette_iou", "_icp", "_download_pose", "_sampling_ste
          "_plausible_cameras", "_learn_background", "_remember", "_device_images", "_set_prediction"]
 
 
-def phases(tracker, seq, frames: int) -> dict:
-    """{step: (ms a frame, calls a frame)} of ``track_frame``'s direct calls, and its total."""
+BATCH_STEPS = ["_reads", "_upload_poses", "_set_prediction", "_segment", "_pose_and_render", "_rendered_agreement",
+               "_upload", "_first_levels", "_icp", "_download_poses", "_learn_background"]
+
+
+def phases(tracker, seq, frames: int, *, steps=STEPS, frame_fn="track_frame", warm=None, timed_run=None) -> dict:
+    """{step: (ms a frame, calls a frame)} of ``track_frame``'s direct calls, and its total
+    (``frame_fn``, ``steps``, ``warm`` and ``timed_run``: the same for another frame method,
+    such as the batch's ``_frame``)."""
     acc, cnt = collections.defaultdict(float), collections.defaultdict(int)
     state = {"depth": 0, "inside": False}
 
@@ -43,31 +49,38 @@ def phases(tracker, seq, frames: int) -> dict:
                 return fn(*a, **k)
             finally:
                 state["depth"] -= 1
-                if name == "track_frame" or (state["inside"] and state["depth"] == 1):
+                if name == frame_name or (state["inside"] and state["depth"] == 1):
                     acc[name] += time.perf_counter() - t0
                     cnt[name] += 1
         return call
 
-    frame_fn = tracker.track_frame
+    frame_name = frame_fn
+    plain_frame = getattr(tracker, frame_name)
 
-    def track_frame(*a, **k):
+    def frame(*a, **k):
         state["inside"] = True
         try:
-            return frame_fn(*a, **k)
+            return plain_frame(*a, **k)
         finally:
             state["inside"] = False
 
-    for name in STEPS:
+    for name in steps:
         setattr(tracker, name, timed(name, getattr(tracker, name)))
-    tracker.track_frame = timed("track_frame", track_frame)
+    setattr(tracker, frame_name, timed(frame_name, frame))
     try:
-        tracker.track(seq, frames=[0])  # module loads, graph captures, the first frame's fits
+        if warm is None:
+            tracker.track(seq, frames=[0])  # module loads, graph captures, the first frame's fits
+        else:
+            warm()
         acc.clear(), cnt.clear()
-        tracker.track(seq, frames=list(range(frames)))
+        if timed_run is None:
+            tracker.track(seq, frames=list(range(frames)))
+        else:
+            timed_run()
     finally:
-        for name in STEPS + ["track_frame"]:
+        for name in list(steps) + [frame_name]:
             tracker.__dict__.pop(name, None)
-    n = max(cnt["track_frame"], 1)
+    n = max(cnt[frame_name], 1)
     return {k: (1000 * v / n, cnt[k] / n) for k, v in sorted(acc.items(), key=lambda kv: -kv[1])}
 
 
@@ -89,6 +102,29 @@ def kernels(tracker, seq) -> tuple[float, list]:
         agg[r.name][0] += r.elapsed
         agg[r.name][1] += 1
     rows = sorted(((name, t / 4, n / 4, 1000 * t / n) for name, (t, n) in agg.items()), key=lambda r: -r[1])
+    return sum(r[1] for r in rows), rows
+
+
+def batch_windows(slots: int, frames: int) -> list:
+    """``ab_track.py``'s batch windows: ``frames // 2`` frames each, from staggered starts."""
+    n = max(2, frames // 2)
+    return [list(range(i % (frames - n + 1), i % (frames - n + 1) + n)) for i in range(slots)]
+
+
+def batch_kernels(bt, seq, windows) -> tuple[float, list]:
+    """Device time a batch step of every CUDA activity over two steps (eager launches)."""
+    import warp as wp
+
+    bt.track([seq] * bt.slots, frames=[w[:1] for w in windows])
+    wp.synchronize()
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    bt.track([seq] * bt.slots, frames=[w[1:3] for w in windows])
+    wp.synchronize()
+    agg = collections.defaultdict(lambda: [0.0, 0])
+    for r in wp.timing_end():
+        agg[r.name][0] += r.elapsed
+        agg[r.name][1] += 1
+    rows = sorted(((name, t / 2, n / 2, 1000 * t / n) for name, (t, n) in agg.items()), key=lambda r: -r[1])
     return sum(r[1] for r in rows), rows
 
 
@@ -129,7 +165,10 @@ def cpu_kernels(tracker, seq, frames: int) -> tuple[float, list]:
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("kind", choices=["masks", "seg"], help="given masks, or segmentation from the images")
+    ap.add_argument("kind", choices=["masks", "seg", "batch"],
+                    help="given masks, segmentation from the images, or a batch of given-mask windows")
+    ap.add_argument("--slots", type=int, default=16, help="sequences of the batch kind")
+    ap.add_argument("--top", type=int, default=30, help="kernels listed")
     ap.add_argument("--model", default="upper_torso")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--frames", type=int, default=16)
@@ -149,8 +188,10 @@ def main(argv=None):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from ab_track import bench_sequence
 
-    seq = bench_sequence(args.kind == "masks", args.frames)
+    seq = bench_sequence(args.kind != "seg", args.frames)
     model = mocap.load_model(args.model)
+    if args.kind == "batch":
+        return _batch(args, seq, model)
     tr = Tracker(model, seq.cameras, config=TrackerConfig(), device=args.device)
     print(f"{args.model}, {args.kind}, {wp.get_device(args.device).name} ({args.device}), Warp {wp.config.version}")
     print(f"{'track_frame step':28s} {'ms a frame':>11s} {'calls':>7s}")
@@ -160,14 +201,40 @@ def main(argv=None):
         total, rows = cpu_kernels(Tracker(model, seq.cameras, config=TrackerConfig(), device=args.device), seq,
                                   args.frames)
         print(f"\nkernel thread time {total:.2f} ms a frame (frames 1-{args.frames - 1}, plain launches)")
-        for name, ms, n, us in rows[:30]:
+        for name, ms, n, us in rows[:args.top]:
             print(f"  {name[:44]:44s} {ms:8.3f} ms a frame {n:7.1f} a frame {us:8.1f} us each")
     elif args.kernels:
         eager = Tracker(model, seq.cameras, config=TrackerConfig(cuda_graph=False, fit_build=False), device=args.device)
         total, rows = kernels(eager, seq)
         print(f"\ndevice activities {total:.2f} ms a frame (eager launches, frames 1-4)")
-        for name, ms, n, us in rows[:30]:
+        for name, ms, n, us in rows[:args.top]:
             print(f"  {name[:44]:44s} {ms:8.3f} ms a frame {n:7.1f} a frame {us:8.1f} us each")
+
+
+def _batch(args, seq, model):
+    """The batch kind: ``BatchTracker._frame``'s steps a batch step, then its kernels."""
+    import warp as wp
+
+    from mocap.batch import BatchTracker
+    from mocap.tracker import TrackerConfig
+
+    windows = batch_windows(args.slots, args.frames)
+    bt = BatchTracker(model, seq.cameras, slots=args.slots, config=TrackerConfig(), device=args.device)
+    print(f"{args.model}, batch of {args.slots} x {len(windows[0])} frames, {wp.get_device(args.device).name} "
+          f"({args.device}), Warp {wp.config.version}")
+    print(f"{'_frame step':28s} {'ms a step':>11s} {'calls':>7s}")
+    steps = phases(bt, seq, args.frames, steps=BATCH_STEPS, frame_fn="_frame",
+                   warm=lambda: bt.track([seq] * bt.slots, frames=[w[:1] for w in windows]),
+                   timed_run=lambda: bt.track([seq] * bt.slots, frames=windows))
+    for name, (ms, calls) in steps.items():
+        print(f"{name:28s} {ms:11.2f} {calls:7.2f}")
+    if args.kernels and wp.get_device(args.device).is_cuda:
+        eager = BatchTracker(model, seq.cameras, slots=args.slots, config=TrackerConfig(cuda_graph=False),
+                             device=args.device)
+        total, rows = batch_kernels(eager, seq, windows)
+        print(f"\ndevice activities {total:.2f} ms a step (eager launches, steps 2-3)")
+        for name, ms, n, us in rows[:args.top]:
+            print(f"  {name[:44]:44s} {ms:8.3f} ms a step {n:7.1f} a step {us:8.1f} us each")
 
 
 if __name__ == "__main__":
