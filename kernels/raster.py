@@ -181,6 +181,102 @@ def model_bounds(
         bounds[hyp, cam, 3] = wp.min(int(wp.floor(umax)), width - 1)
 
 
+# threads a block of model_bounds_blocks; the neutral values of its running extremes
+BOUNDS_BLOCK = 256
+FAR_INT = wp.constant(1 << 30)
+
+
+@wp.kernel
+def model_bounds_blocks(
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
+    width: int,
+    height: int,
+    near: float,  # vertices nearer than this belong to skipped triangles
+    # in and out
+    extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) running min row, max row, min col, max col,
+    # any vertex, any non-finite one (FAR_INT, -FAR_INT, FAR_INT, -FAR_INT, 0, 0 when empty)
+):
+    """``model_bounds``' box in parallel: one thread per (hypothesis, camera, vertex), the
+    launch's last dimension padded to whole blocks of BOUNDS_BLOCK (a block's vertices are
+    one view's). Each block reduces its vertices' pixel extremes (the ceiling of the clamped
+    coordinate for a minimum, its floor for a maximum: both monotone, so the extremes are
+    model_bounds' ceil(min) and floor(max)) and its first thread adds them atomically;
+    ``finish_bounds`` then writes the box. model_bounds' one thread a view walking every
+    vertex took ~0.5 ms a call on an H100 (bench/NOTES.md section 42). On the CPU (block
+    width 1) every thread is its own block."""
+    hyp, cam, i = wp.tid()
+    r0 = FAR_INT
+    r1 = -FAR_INT
+    c0 = FAR_INT
+    c1 = -FAR_INT
+    seen = int(0)
+    bad = int(0)
+    if i < uvz.shape[2]:
+        p = uvz[hyp, cam, i]
+        if not (p[2] < near):
+            if wp.isnan(p[0]) or wp.isnan(p[1]) or wp.isnan(p[2]):
+                bad = 1
+            else:
+                u = wp.clamp(p[0], -1.0, float(width))
+                v = wp.clamp(p[1], -1.0, float(height))
+                r0 = int(wp.ceil(v))
+                r1 = int(wp.floor(v))
+                c0 = int(wp.ceil(u))
+                c1 = int(wp.floor(u))
+                seen = 1
+    t_r0 = wp.tile_min(wp.tile(r0))
+    t_r1 = wp.tile_max(wp.tile(r1))
+    t_c0 = wp.tile_min(wp.tile(c0))
+    t_c1 = wp.tile_max(wp.tile(c1))
+    t_seen = wp.tile_max(wp.tile(seen))
+    t_bad = wp.tile_max(wp.tile(bad))
+    if i % wp.block_dim() == 0:
+        if t_seen[0] != 0:
+            wp.atomic_min(extent, hyp, cam, 0, t_r0[0])
+            wp.atomic_max(extent, hyp, cam, 1, t_r1[0])
+            wp.atomic_min(extent, hyp, cam, 2, t_c0[0])
+            wp.atomic_max(extent, hyp, cam, 3, t_c1[0])
+            wp.atomic_max(extent, hyp, cam, 4, 1)
+        if t_bad[0] != 0:
+            wp.atomic_max(extent, hyp, cam, 5, 1)
+
+
+@wp.kernel
+def finish_bounds(
+    width: int,
+    height: int,
+    # in and out
+    extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) from model_bounds_blocks; emptied for the next call
+    bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) as model_bounds'
+):
+    """One thread per (hypothesis, camera): ``model_bounds``' box from the extremes of
+    ``model_bounds_blocks`` (the same box, the previous one moved to slots 4-7)."""
+    hyp, cam = wp.tid()
+    for k in range(4):
+        bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
+    if extent[hyp, cam, 5] != 0:  # a non-finite projection: the whole image
+        bounds[hyp, cam, 0] = 0
+        bounds[hyp, cam, 1] = height - 1
+        bounds[hyp, cam, 2] = 0
+        bounds[hyp, cam, 3] = width - 1
+    elif extent[hyp, cam, 4] == 0:  # no vertex at depth >= near
+        bounds[hyp, cam, 0] = height
+        bounds[hyp, cam, 1] = -1
+        bounds[hyp, cam, 2] = width
+        bounds[hyp, cam, 3] = -1
+    else:
+        bounds[hyp, cam, 0] = wp.max(extent[hyp, cam, 0], 0)
+        bounds[hyp, cam, 1] = wp.min(extent[hyp, cam, 1], height - 1)
+        bounds[hyp, cam, 2] = wp.max(extent[hyp, cam, 2], 0)
+        bounds[hyp, cam, 3] = wp.min(extent[hyp, cam, 3], width - 1)
+    extent[hyp, cam, 0] = FAR_INT
+    extent[hyp, cam, 1] = -FAR_INT
+    extent[hyp, cam, 2] = FAR_INT
+    extent[hyp, cam, 3] = -FAR_INT
+    extent[hyp, cam, 4] = 0
+    extent[hyp, cam, 5] = 0
+
+
 # float32 rounding, the unit of raster_faces' margin below
 EPS32 = wp.constant(wp.float64(5.97e-8))
 

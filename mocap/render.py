@@ -133,8 +133,10 @@ class NodeBuffer:
     # attribute ``split`` of an instance may be changed (the buffers do not depend on it)
     CUDA_SPLIT = 8
     # whether CUDA buffers visit only the model's boxes too (``use_bounds``, the CPU's way:
-    # no key clear, resolve and the rim scan inside the boxes); the buffers are the same
-    CUDA_BOUNDS = False
+    # no key clear, resolve and the rim scan inside the boxes); the buffers are the same.
+    # CUDA finds the boxes by a block reduction (kernels.raster.model_bounds_blocks): with
+    # the CPU's one thread a view it doubled the frame (bench/NOTES.md sections 42, 51)
+    CUDA_BOUNDS = True
 
     def __init__(self, cameras, *, batch: int = 1, device="cpu", near: float = DEFAULT_NEAR):
         cams = list(cameras)
@@ -185,6 +187,11 @@ class NodeBuffer:
                                 device=dev)
         if self.use_bounds:
             clear_keys(self._keys)
+        # CUDA's running extremes of the projected vertices (kernels.raster.model_bounds_blocks),
+        # emptied again by each finish_bounds
+        far = 1 << 30
+        self._extent = wp.array(np.broadcast_to(np.array([far, -far, far, -far, 0, 0], np.int32),
+                                                (self.batch, self.n_cameras, 6)).copy(), dtype=wp.int32, device=dev)
         self._uvz = None  # (B, C, V) vec3, allocated on the first rasterize
         self.vertices4 = None  # (B, V) vec3 view of the last vertices rasterised
         self.faces = None  # (F,) vec3i of the last faces rasterised
@@ -287,7 +294,16 @@ class NodeBuffer:
             launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
                    inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
                    device=dev)
-            if self.use_bounds:
+            if self.use_bounds and dev.is_cuda:
+                # one block of vertices a thread block, reduced in shared memory (a thread a
+                # view walking every vertex, the CPU's way, cost CUDA ~0.5 ms a call)
+                blk = raster.BOUNDS_BLOCK
+                wp.launch(raster.model_bounds_blocks, dim=(B, c1 - c0, -(-n_vert // blk) * blk),
+                          inputs=[cams(self._uvz), W, H, self.near], outputs=[cams(self._extent)], device=dev,
+                          block_dim=blk)
+                launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H],
+                       outputs=[cams(self._extent), cams(self._bounds)], device=dev)
+            elif self.use_bounds:
                 launch(raster.model_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), W, H, self.near],
                        outputs=[cams(self._bounds)], device=dev)
             if faces.shape[0] > 0:

@@ -315,3 +315,41 @@ def test_camera_groups_on_host_threads_equal_one_launch(rng, monkeypatch):
     for name in ("face_id", "bary", "depth", "node_id"):
         assert np.array_equal(getattr(a1, name), getattr(a3, name)), name
     assert np.array_equal(m1, m3) and m1.any()
+
+
+def test_block_bounds_equal_model_bounds(device, rng):
+    """CUDA's boxes of the projected vertices (``model_bounds_blocks``, a block reduction,
+    then ``finish_bounds``) are ``model_bounds``' (one thread a view), call after call (the
+    previous box moved along, the running extremes emptied again): a view inside the image,
+    one partly outside, one whose vertices are all nearer than the near plane (empty), one
+    with a non-finite projection (the whole image), one of a single point (a degenerate box),
+    over several blocks of vertices."""
+    from mocap.kernels import raster as kr
+
+    B, C, V, W, H = 2, 3, 2 * kr.BOUNDS_BLOCK + 37, 656, 490
+    uvz = rng.uniform([-50.0, -40.0, 0.5], [700.0, 520.0, 5.0], size=(B, C, V, 3)).astype(np.float32)
+    uvz[0, 0, :, :2] = rng.uniform(100.0, 300.0, size=(V, 2))
+    uvz[0, 1, :, 2] = 0.01
+    uvz[1, 0, 5, 0] = np.nan
+    uvz[1, 2] = [3.5, 7.2, 2.0]
+    far = 1 << 30
+    start = np.tile(np.arange(8, dtype=np.int32), (B, C, 1))
+    ref = wp.array(start, dtype=wp.int32, device=device)
+    got = wp.array(start, dtype=wp.int32, device=device)
+    extent = wp.array(np.broadcast_to(np.array([far, -far, far, -far, 0, 0], np.int32), (B, C, 6)).copy(),
+                      dtype=wp.int32, device=device)
+    blk = kr.BOUNDS_BLOCK
+    for k in range(3):
+        pts = uvz.copy()
+        pts[..., :2] += 7.0 * k  # the model moves: the previous box differs from the current
+        u = wp.array(pts, dtype=wp.vec3, device=device)
+        wp.launch(kr.model_bounds, dim=(B, C), inputs=[u, W, H, 0.1], outputs=[ref], device=device)
+        wp.launch(kr.model_bounds_blocks, dim=(B, C, -(-V // blk) * blk), inputs=[u, W, H, 0.1],
+                  outputs=[extent], device=device, block_dim=blk)
+        wp.launch(kr.finish_bounds, dim=(B, C), inputs=[W, H], outputs=[extent, got], device=device)
+        assert np.array_equal(got.numpy(), ref.numpy()), k
+        assert np.all(extent.numpy() == [far, -far, far, -far, 0, 0])
+    box = ref.numpy()[:, :, :4]
+    assert box[0, 1, 0] > box[0, 1, 1]  # empty
+    assert list(box[1, 0]) == [0, H - 1, 0, W - 1]  # non-finite: the whole image
+    assert 0 < box[0, 0, 0] <= box[0, 0, 1] < H - 1  # inside
