@@ -314,6 +314,95 @@ def normal_equations(
         wp.atomic_add(H, b, i, j, acc)
 
 
+# rows of A that one block of ``normal_equations_tiled`` stages in shared memory
+NE_ROWS = 128
+# columns of [A | rhs] one thread of it sums (its accumulators, unrolled)
+NE_COLS = 8
+_vec_ne = wp.types.vector(length=NE_COLS, dtype=wp.float32)
+
+
+@wp.func
+def _rows_live(img_count: wp.array2d(dtype=wp.int32), rim_count: wp.array2d(dtype=wp.int32), b: int,
+               n_img: int, n_rim: int, r0: int, r1: int) -> bool:
+    """Whether rows r0..r1-1 of problem b's A can hold a pair: camera c's rows are 3 (NI + NR)
+    from 3 c (NI + NR), three a pair, its NI image slots first, and ``chain_rows`` writes only
+    slots below the camera's image count and rim count (every other row stays zero).
+    n_img = n_rim = 0: no counts, every row may."""
+    live = bool(False)
+    if n_img + n_rim == 0:
+        live = True
+    else:
+        blk = 3 * (n_img + n_rim)
+        for c in range(r0 / blk, (r1 - 1) / blk + 1):
+            base = c * blk
+            top = base + 3 * wp.clamp(img_count[b, c], 0, n_img)
+            if wp.max(base, r0) < wp.min(top, r1):
+                live = True
+            lo = base + 3 * n_img
+            top = lo + 3 * wp.clamp(rim_count[b, c], 0, n_rim)
+            if wp.max(lo, r0) < wp.min(top, r1):
+                live = True
+    return live
+
+
+def _tiled_products(T: int):
+    """``normal_equations`` for n <= T unknowns by blocks of NE_ROWS rows staged in shared
+    memory (the tile shape is a compile-time constant)."""
+    NJ = (T + 1 + NE_COLS - 1) // NE_COLS  # column blocks of [A | rhs]
+    ROLES = NJ * T
+
+    @wp.kernel
+    def normal_equations_tiled(
+        A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows, n <= T
+        rhs: wp.array2d(dtype=wp.float32),  # (B, R)
+        img_count: wp.array2d(dtype=wp.int32),  # (B, C) image slots in use (with n_img > 0)
+        rim_count: wp.array2d(dtype=wp.int32),  # (B, C) rim slots in use
+        n_img: int,  # image slots a camera (NI); 0 with n_rim 0: every row may be used
+        n_rim: int,  # rim slots a camera (NR)
+        # outputs
+        H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1): [A^T A | A^T rhs], upper triangle (accumulated)
+    ):
+        """One block per (problem, NE_ROWS rows), launched by ``wp.launch_tiled``: the rows and
+        their right-hand sides are loaded into shared memory once (one coalesced load, where
+        ``normal_equations``' thread per (i, j) read every row of columns i and j from global
+        memory: 41 us a launch on an H100 for one problem, 497 us for 16, bench/NOTES.md
+        section 51), then each thread sums NE_COLS columns j >= i of one row i of the upper
+        triangle over them and adds its sums atomically. A block whose rows cannot hold a
+        pair (``_rows_live``) returns before loading them; inside a block every row is summed,
+        so rows of slots past the counts must be zero (as ``chain_rows`` leaves them). On the
+        CPU (block width 1) the one thread takes every (i, column block) in turn."""
+        b, ch, lane = wp.tid()
+        n = A.shape[2]
+        r0 = ch * NE_ROWS
+        r1 = wp.min(r0 + NE_ROWS, A.shape[1])
+        if not _rows_live(img_count, rim_count, b, n_img, n_rim, r0, r1):
+            return
+        a = wp.tile_load(A[b], shape=(NE_ROWS, T), offset=(r0, 0), storage="shared")
+        g = wp.tile_load(rhs[b], shape=NE_ROWS, offset=r0, storage="shared")
+        for role in range(lane, ROLES, wp.block_dim()):
+            i = role % T
+            j0 = (role / T) * NE_COLS
+            if i < n and j0 + NE_COLS > i and j0 <= n:
+                acc = _vec_ne()
+                for r in range(r1 - r0):
+                    ai = a[r, i]
+                    if ai != 0.0:
+                        for k in range(NE_COLS):
+                            j = j0 + k
+                            v = float(0.0)
+                            if j < n:
+                                v = a[r, j]
+                            elif j == n:
+                                v = g[r]
+                            acc[k] = acc[k] + ai * v
+                for k in range(NE_COLS):
+                    j = j0 + k
+                    if j >= i and j <= n and acc[k] != 0.0:
+                        wp.atomic_add(H, b, i, j, acc[k])
+
+    return normal_equations_tiled
+
+
 @wp.kernel
 def solve_damped(
     H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1) upper triangle + rhs column
@@ -418,24 +507,27 @@ def assemble_damped(
     g: wp.array2d(dtype=wp.float32),  # (B, T) its right-hand side, padded by 0
 ):
     """The system that ``solve_damped`` factors (same terms, full symmetric matrix), for the
-    tiled solve. One thread per (problem, row)."""
-    b, i = wp.tid()
+    tiled solve. One thread per (problem, row, column): a thread per row walking its T
+    columns waited out each load of H in turn (18 us a launch on an H100 for 32 x 32,
+    bench/NOTES.md section 51); the diagonal's thread also writes the right-hand side."""
+    b, i, j = wp.tid()
     n = H.shape[1]
-    T = A.shape[2]
     if i >= n:
-        for j in range(T):
-            A[b, i, j] = 0.0
-        A[b, i, i] = 1.0
-        g[b, i] = 0.0
+        v = float(0.0)
+        if j == i:
+            v = 1.0
+            g[b, i] = 0.0
+        A[b, i, j] = v
         return
     scale = 1.0 / float(wp.max(n_used[b], 1))
-    for j in range(T):
+    if j != i:
         v = float(0.0)
         if j < i:
             v = H[b, j, i] * scale
         elif j < n:
             v = H[b, i, j] * scale
         A[b, i, j] = v
+        return
     diag = H[b, i, i] * scale * (1.0 + damping) + damping_abs
     rhs = H[b, i, n] * scale
     if i >= 6:
@@ -489,6 +581,8 @@ def _tiled_solver(T: int):
 # an H200, most of it the factorisation's 64 column steps
 solve_tiled_by_size = {T: _tiled_solver(T) for T in TILE_SIZES}
 solve_tiled = solve_tiled_by_size[TILE_SIZES[-1]]
+# the normal equations by blocks of rows in shared memory, one kernel per tile size
+normal_equations_by_size = {T: _tiled_products(T) for T in TILE_SIZES}
 
 
 @wp.func
@@ -512,50 +606,63 @@ def update_pose(
     """Apply one linear step: root M <- exp(xi^) M about the pivot (3.9), revolute joints
     theta + dtheta clamped to their limits, three-axis groups by a rotation increment about
     their rest axes re-expressed as the group's three angles (no gimbal lock in the solve).
-    One thread per problem."""
-    b = wp.tid()
-    w = wp.vec3(delta[b, 0], delta[b, 1], delta[b, 2])
-    v = wp.vec3(delta[b, 3], delta[b, 4], delta[b, 5])
-    Rw = exp_so3(w)
-    c = M_R[b] @ pivot_rest + M_t[b]
-    M_R[b] = Rw @ M_R[b]
-    M_t[b] = Rw @ (M_t[b] - c) + c + v
-    mx = float(0.0)
-    for i in range(delta.shape[1]):
-        mx = wp.max(mx, wp.abs(delta[b, i]))
-    step_norm[b] = mx
+    One thread per (problem, joint + 1): thread J takes the root and the step's norm, thread
+    j < J joint j when it is a single joint or the first of a three-axis group (the group's
+    other members return). One thread a problem walking every joint waited out each joint's
+    loads in turn (17 us a launch on an H100, bench/NOTES.md section 51)."""
+    b, j = wp.tid()
     J = theta.shape[1]
-    for j in range(J):
-        g = joint_group[j]
-        if g != j:
-            continue  # members 2 and 3 are handled with their group's first joint
-        is_group = int(0)
-        if j + 2 < J:
-            if joint_group[j + 1] == j and joint_group[j + 2] == j:
-                is_group = 1
-        if is_group == 0:
-            theta[b, j] = wp.clamp(
-                theta[b, j] + delta[b, 6 + j], joint_limits[j, 0], joint_limits[j, 1]
-            )
-            continue
-        a1 = joint_axis[j]
-        a2 = joint_axis[j + 1]
-        a3 = joint_axis[j + 2]
-        Rl = (
-            _axis_rotation(a1, theta[b, j])
-            @ _axis_rotation(a2, theta[b, j + 1])
-            @ _axis_rotation(a3, theta[b, j + 2])
-        )
-        inc = a1 * delta[b, 6 + j] + a2 * delta[b, 7 + j] + a3 * delta[b, 8 + j]
-        Rn = exp_so3(inc) @ Rl
-        Bm = wp.matrix_from_cols(a1, a2, a3)
-        Rp = wp.transpose(Bm) @ Rn @ Bm  # = Rx(t1) Ry(t2) Rz(t3)
-        t2 = wp.asin(wp.clamp(Rp[0, 2], -1.0, 1.0))
-        t1 = wp.atan2(-Rp[1, 2], Rp[2, 2])
-        t3 = wp.atan2(-Rp[0, 1], Rp[0, 0])
-        theta[b, j] = wp.clamp(t1, joint_limits[j, 0], joint_limits[j, 1])
-        theta[b, j + 1] = wp.clamp(t2, joint_limits[j + 1, 0], joint_limits[j + 1, 1])
-        theta[b, j + 2] = wp.clamp(t3, joint_limits[j + 2, 0], joint_limits[j + 2, 1])
+    if j == J:
+        w = wp.vec3(delta[b, 0], delta[b, 1], delta[b, 2])
+        v = wp.vec3(delta[b, 3], delta[b, 4], delta[b, 5])
+        Rw = exp_so3(w)
+        c = M_R[b] @ pivot_rest + M_t[b]
+        M_R[b] = Rw @ M_R[b]
+        M_t[b] = Rw @ (M_t[b] - c) + c + v
+        # four running maxima, so that four loads are in flight at a time (max is exact:
+        # the same norm as one running maximum)
+        n = delta.shape[1]
+        m0 = float(0.0)
+        m1 = float(0.0)
+        m2 = float(0.0)
+        m3 = float(0.0)
+        n4 = n - n % 4
+        for i in range(0, n4, 4):
+            m0 = wp.max(m0, wp.abs(delta[b, i]))
+            m1 = wp.max(m1, wp.abs(delta[b, i + 1]))
+            m2 = wp.max(m2, wp.abs(delta[b, i + 2]))
+            m3 = wp.max(m3, wp.abs(delta[b, i + 3]))
+        for i in range(n4, n):
+            m0 = wp.max(m0, wp.abs(delta[b, i]))
+        step_norm[b] = wp.max(wp.max(m0, m1), wp.max(m2, m3))
+        return
+    if joint_group[j] != j:
+        return  # members 2 and 3 are handled with their group's first joint
+    is_group = int(0)
+    if j + 2 < J:
+        if joint_group[j + 1] == j and joint_group[j + 2] == j:
+            is_group = 1
+    if is_group == 0:
+        theta[b, j] = wp.clamp(theta[b, j] + delta[b, 6 + j], joint_limits[j, 0], joint_limits[j, 1])
+        return
+    a1 = joint_axis[j]
+    a2 = joint_axis[j + 1]
+    a3 = joint_axis[j + 2]
+    Rl = (
+        _axis_rotation(a1, theta[b, j])
+        @ _axis_rotation(a2, theta[b, j + 1])
+        @ _axis_rotation(a3, theta[b, j + 2])
+    )
+    inc = a1 * delta[b, 6 + j] + a2 * delta[b, 7 + j] + a3 * delta[b, 8 + j]
+    Rn = exp_so3(inc) @ Rl
+    Bm = wp.matrix_from_cols(a1, a2, a3)
+    Rp = wp.transpose(Bm) @ Rn @ Bm  # = Rx(t1) Ry(t2) Rz(t3)
+    t2 = wp.asin(wp.clamp(Rp[0, 2], -1.0, 1.0))
+    t1 = wp.atan2(-Rp[1, 2], Rp[2, 2])
+    t3 = wp.atan2(-Rp[0, 1], Rp[0, 0])
+    theta[b, j] = wp.clamp(t1, joint_limits[j, 0], joint_limits[j, 1])
+    theta[b, j + 1] = wp.clamp(t2, joint_limits[j + 1, 0], joint_limits[j + 1, 1])
+    theta[b, j + 2] = wp.clamp(t3, joint_limits[j + 2, 0], joint_limits[j + 2, 1])
 
 
 @wp.kernel

@@ -493,11 +493,20 @@ def pair_thresholds(
     threshold: wp.array2d(dtype=wp.float32),  # (B, C) pixels
     n_pairs: wp.array2d(dtype=wp.int32),  # (B, C) pairs with a partner
 ):
-    """Outlier threshold from the median pair distance. One thread per (problem, camera)."""
+    """Outlier threshold from the median pair distance. One thread per (problem, camera).
+    The total is summed in four running sums, so that four loads are in flight at a time
+    (one sum waited out each of the 128 loads in turn)."""
     b, c = wp.tid()
-    total = int(0)
-    for i in range(HIST_BINS):
-        total += hist[b, c, i]
+    s0 = int(0)
+    s1 = int(0)
+    s2 = int(0)
+    s3 = int(0)
+    for i in range(0, HIST_BINS, 4):
+        s0 += hist[b, c, i]
+        s1 += hist[b, c, i + 1]
+        s2 += hist[b, c, i + 2]
+        s3 += hist[b, c, i + 3]
+    total = (s0 + s1) + (s2 + s3)
     n_pairs[b, c] = total
     half = (total + 1) / 2
     acc = int(0)

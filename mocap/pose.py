@@ -167,6 +167,7 @@ class ChainSolver:
         self.rhs = wp.zeros((B, self.n_rows), dtype=wp.float32, device=dev)
         self.n_used = wp.zeros(B, dtype=wp.int32, device=dev)
         self.H = wp.zeros((B, n, n + 1), dtype=wp.float32, device=dev)
+        self._zero_counts = wp.zeros((1, 1), dtype=wp.int32, device=dev)  # normal_equations without counts
         self.L = wp.zeros((B, n, n), dtype=wp.float32, device=dev)
         self.delta = wp.zeros((B, n), dtype=wp.float32, device=dev)
         # CUDA: the damped system padded to the tile size and solved by one block per
@@ -264,22 +265,27 @@ class ChainSolver:
             self._sum_products()
         else:
             run_parallel([lambda g=g, c=c: group(g, *c) for g, c in enumerate(self._groups)])
-            self.normal_equations()
+            self.normal_equations(img_count, rim_count)
         if len(self._groups) > 1:
             self.n_used.numpy()[:] = self._used_per_group.numpy().sum(axis=0)  # host views of the CPU's memory
         delta = self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest)
-        launch(kc.update_pose, dim=B,
+        launch(kc.update_pose, dim=(B, theta.shape[1] + 1),
                   inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
                           self.joint_limits],
                   outputs=[M_R, M_t, theta, self.step_norm], device=dev)
 
-    def normal_equations(self):
+    def normal_equations(self, img_count=None, rim_count=None):
         """``H = [A^T A | A^T rhs]`` (eq. 12's least squares over the stacked rows) of every
-        problem, from the rows ``chain_rows`` wrote.
+        problem, from the rows ``chain_rows`` wrote; ``img_count`` and ``rim_count`` (B, C),
+        when given, the slots in use, whose rows alone can be non-zero.
 
-        CUDA: ``constraints.normal_equations``, chunks of rows summed in parallel (upper
-        triangle). The CPU: NumPy's BLAS (``A`` and ``rhs`` are host memory there, viewed
-        without a copy), the whole symmetric matrix. A kernel walking the rows and skipping
+        CUDA: with ``tiled`` (n <= ``kernels.constraints.TILE_DOFS``)
+        ``constraints.normal_equations_tiled``, blocks of rows staged in shared memory, the
+        blocks whose rows hold no slot in use skipped (the other rows past the counts are
+        zero: ``step`` zeroes ``A`` and ``chain_rows`` writes used pairs' rows only); else ``constraints.normal_equations``,
+        chunks of rows summed by a thread per entry (upper triangle). The CPU: NumPy's BLAS
+        (``A`` and ``rhs`` are host memory there, viewed without a copy), the whole symmetric
+        matrix. A kernel walking the rows and skipping
         zeros took 4.1 ms a call on this 2-core machine against 0.7 ms for the two products
         (upper_torso's 25,200 x 26 rows, half of them used; bench/NOTES.md section 39), and
         its float32 running sums over ~12,000 rows were 20x less exact (relative error
@@ -293,10 +299,23 @@ class ChainSolver:
             with _one_blas_thread():
                 np.matmul(at, a, out=h[:, :, :n])
                 np.matmul(at, r[:, :, None], out=h[:, :, n:])
-        else:
-            self.H.zero_()
-            launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
-                      inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)
+            return
+        self.H.zero_()
+        if self.tiled:
+            T = self.tile
+            counted = img_count is not None and rim_count is not None
+            if counted:
+                _, _, NI, NR = self.shape
+            else:
+                img_count = rim_count = self._zero_counts
+                NI = NR = 0
+            roles = ((T + kc.NE_COLS) // kc.NE_COLS) * T
+            wp.launch_tiled(kc.normal_equations_by_size[T], dim=(B, -(-self.n_rows // kc.NE_ROWS)),
+                            inputs=[self.A, self.rhs, img_count, rim_count, int(NI), int(NR)], outputs=[self.H],
+                            block_dim=roles, device=self.device)
+            return
+        launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
+               inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)
 
     def _group_products(self, g: int, c0: int, c1: int, img_count, rim_count):
         """The CPU: cameras c0..c1-1's shares of :meth:`normal_equations` into
@@ -420,7 +439,7 @@ class ChainSolver:
         if self._tile is None or self._tile[1].shape[1] != T:
             self._tile = tuple(wp.zeros(shape, dtype=wp.float32, device=dev) for shape in ((B, T, T), (B, T), (B, T)))
         A, g, delta = self._tile
-        launch(kc.assemble_damped, dim=(B, T),
+        launch(kc.assemble_damped, dim=(B, T, T),
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
                           float(o.damping_abs), M_R, M_t, prior_R, prior_t, piv, root_w],
                   outputs=[A, g], device=dev)

@@ -236,7 +236,7 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
         A_t = wp.zeros((1, T, T), dtype=wp.float32, device=device)
         g_t = wp.zeros((1, T), dtype=wp.float32, device=device)
         d_t = wp.zeros((1, T), dtype=wp.float32, device=device)
-        wp.launch(kc.assemble_damped, dim=(1, T), inputs=[
+        wp.launch(kc.assemble_damped, dim=(1, T, T), inputs=[
             Hn, used, _wp(th32, wp.float32, device), _wp(prior, wp.float32, device), _wp(pw, wp.float32, device),
             0.01, 1e-6, _wp(Mf[None, :3, :3], wp.mat33, device), _wp(Mf[None, :3, 3], wp.vec3, device),
             _wp(Mpf[None, :3, :3], wp.mat33, device), _wp(Mpf[None, :3, 3], wp.vec3, device),
@@ -285,6 +285,55 @@ def test_solver_normal_equations_equal_float64_reference(device, rng, problems):
     upper[:, n] = True
     for b in range(B):
         np.testing.assert_allclose(H[b][upper], ref[b][upper], rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("T,n", [(32, 26), (64, 38)])
+def test_tiled_normal_equations_equal_float64_reference(device, rng, T, n):
+    """CUDA's normal equations by blocks of rows in shared memory
+    (``normal_equations_tiled``) against float64 sums. Rows of slots past a camera's image
+    and rim counts are zero, as ``chain_rows`` leaves them, except in the blocks of
+    NE_ROWS rows that hold no slot in use: there they hold values that would show, and with
+    the counts those blocks are skipped; without them every row counts. The lower triangle
+    is left alone."""
+    B, C, NI, NR = 2, 3, 50, 70
+    NP = NI + NR
+    R = 3 * C * NP
+    img_count = rng.integers(0, NI + 1, (B, C)).astype(np.int32)
+    rim_count = rng.integers(0, NR + 1, (B, C)).astype(np.int32)
+    img_count[0, 0], rim_count[1, 1], img_count[1, 2] = NI, 0, 0
+    live = np.zeros((B, R), bool)
+    for b in range(B):
+        for c in range(C):
+            live[b, 3 * c * NP:3 * (c * NP + img_count[b, c])] = True
+            live[b, 3 * (c * NP + NI):3 * (c * NP + NI + rim_count[b, c])] = True
+    blocks = -(-R // kc.NE_ROWS)
+    dead_block = ~np.pad(live, ((0, 0), (0, blocks * kc.NE_ROWS - R))).reshape(B, blocks, -1).any(axis=2)
+    shown = live | np.repeat(dead_block, kc.NE_ROWS, axis=1)[:, :R]
+    assert dead_block.any() and not dead_block.all()
+    A = (rng.normal(size=(B, R, n)) * (rng.random((B, R, 1)) < 0.7) * shown[:, :, None]).astype(np.float32)
+    rhs = (rng.normal(size=(B, R)) * shown).astype(np.float32)
+    upper = np.triu(np.ones((n, n + 1), bool))
+    upper[:, n] = True
+    kernel = kc.normal_equations_by_size[T]
+    roles = ((T + kc.NE_COLS) // kc.NE_COLS) * T
+    for counted in (True, False):
+        H = wp.full((B, n, n + 1), 0.0, dtype=wp.float32, device=device)
+        if counted:
+            counts = [_wp(img_count, wp.int32, device), _wp(rim_count, wp.int32, device), NI, NR]
+        else:
+            z = wp.zeros((1, 1), dtype=wp.int32, device=device)
+            counts = [z, z, 0, 0]
+        wp.launch_tiled(kernel, dim=(B, blocks),
+                        inputs=[_wp(A, wp.float32, device), _wp(rhs, wp.float32, device)] + counts, outputs=[H],
+                        block_dim=roles, device=device)
+        keep = live if counted else np.ones_like(live)
+        A64 = np.where(keep[:, :, None], A, 0.0).astype(np.float64)
+        r64 = np.where(keep, rhs, 0.0).astype(np.float64)
+        ref = np.concatenate([A64.transpose(0, 2, 1) @ A64, A64.transpose(0, 2, 1) @ r64[:, :, None]], axis=2)
+        h = H.numpy()
+        for b in range(B):
+            np.testing.assert_allclose(h[b][upper], ref[b][upper], rtol=1e-5, atol=1e-3)
+            assert np.all(h[b][~upper] == 0.0)
 
 
 @pytest.mark.parametrize("problems", [1, 3])
@@ -344,7 +393,7 @@ def test_update_pose_warp_equals_reference(device, rng):
     M_t = _wp(M[None, :3, 3].astype(np.float32), wp.vec3, device)
     th = _wp(theta[None].astype(np.float32), wp.float32, device)
     step = wp.zeros(1, dtype=wp.float32, device=device)
-    wp.launch(kc.update_pose, dim=1, inputs=[
+    wp.launch(kc.update_pose, dim=(1, model.n_joints + 1), inputs=[
         _wp(delta[None].astype(np.float32), wp.float32, device), wp.vec3(*pivot.astype(np.float32)),
         _wp(model.joint_axis, wp.vec3, device), _wp(model.joint_group.astype(np.int32), wp.int32, device),
         _wp(model.joint_limits, wp.float32, device)], outputs=[M_R, M_t, th, step], device=device)
