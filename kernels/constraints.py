@@ -314,8 +314,10 @@ def normal_equations(
         wp.atomic_add(H, b, i, j, acc)
 
 
-# rows of A that one block of ``normal_equations_tiled`` stages in shared memory
-NE_ROWS = 128
+# rows of A that one block of ``normal_equations_tiled`` stages in shared memory: each
+# thread walks them in turn, so a block's time grows with them (128: 66 us a launch for one
+# problem on an H100, the blocks' row walks the time; bench/NOTES.md section 51)
+NE_ROWS = 32
 # columns of [A | rhs] one thread of it sums (its accumulators, unrolled)
 NE_COLS = 8
 _vec_ne = wp.types.vector(length=NE_COLS, dtype=wp.float32)

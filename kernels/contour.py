@@ -91,15 +91,19 @@ def count_boundary_runs(
     per: int,  # runs per thread: 1 on CUDA; a whole row on the CPU backend
     # outputs
     run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) boundary pixels per run, R = ceil(W / RUN)
+    run_bits: wp.array4d(dtype=wp.uint32),  # (B, C, H, R) bit k: the run's pixel k is a boundary pixel
 ):
     """One thread per (batch, camera, row, ``per`` runs). The CPU backend runs the grid on one
     thread, where a thread's dispatch costs about as much as a run outside the model's box:
-    there a thread takes a whole row."""
+    there a thread takes a whole row. ``run_bits`` lets ``write_rim_pixels`` rank a pixel
+    without walking its run."""
     batch, cam, row, t = wp.tid()
     r1 = wp.min(t * per + per, run_count.shape[3])
     for run in range(t * per, r1):
         n = int(0)
+        bits = wp.uint32(0)
         col0 = run * RUN
+        start = col0
         col1 = wp.min(col0 + RUN, mask.shape[3])
         if use_bounds != 0:
             if row < bounds[batch, cam, 0] or row > bounds[batch, cam, 1]:
@@ -109,7 +113,9 @@ def count_boundary_runs(
         for col in range(col0, col1):
             if is_boundary(mask, batch, cam, row, col):
                 n += 1
+                bits = bits | (wp.uint32(1) << wp.uint32(col - start))
         run_count[batch, cam, row, run] = n
+        run_bits[batch, cam, row, run] = bits
 
 
 @wp.kernel
@@ -276,6 +282,67 @@ def write_rim(
                     node[batch, cam, slot] = n
                     segment[batch, cam, slot] = vertex_segment[n]
                 rank += 1
+
+
+@wp.func
+def popcount32(x: wp.uint32) -> int:
+    """Set bits of x (the SWAR sum of bit pairs, nibbles and bytes)."""
+    x = x - ((x >> wp.uint32(1)) & wp.uint32(0x55555555))
+    x = (x & wp.uint32(0x33333333)) + ((x >> wp.uint32(2)) & wp.uint32(0x33333333))
+    x = (x + (x >> wp.uint32(4))) & wp.uint32(0x0F0F0F0F)
+    return int((x * wp.uint32(0x01010101)) >> wp.uint32(24))
+
+
+@wp.kernel
+def write_rim_pixels(
+    run_bits: wp.array4d(dtype=wp.uint32),  # (B, C, H, R) from count_boundary_runs
+    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
+    base: wp.array2d(dtype=wp.int32),  # (B, C)
+    total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels before subsampling
+    stride: wp.array2d(dtype=wp.int32),  # (B, C)
+    face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) from kernels.raster.resolve
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) projected vertices of that raster pass
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
+    faces: wp.array(dtype=wp.vec3i),  # (F,)
+    vertex_segment: wp.array(dtype=wp.int32),  # (V,) dominant segment of each vertex
+    # outputs
+    uv: wp.array3d(dtype=wp.vec2),  # (B, C, cap) pixel centres (u, v)
+    points: wp.array3d(dtype=wp.vec3),  # (B, C, cap) 3D rim points, world, metres
+    node: wp.array3d(dtype=wp.int32),  # (B, C, cap) node (vertex) of each rim pixel
+    segment: wp.array3d(dtype=wp.int32),  # (B, C, cap) segment of each rim point
+    bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) node buffer (b1, b2), written at the rim's pixels
+    node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) node buffer nodes, written likewise
+):
+    """``write_rim`` one thread per pixel (CUDA): a pixel's rank is its run's offset plus the
+    boundary pixels before it in the run (the set bits of ``run_bits`` below its own), so no
+    thread walks a run; the same slots and values as ``write_rim``. A warp's 32 threads are
+    one run's pixels and read one word; the others return at once. write_rim's thread a
+    run, walking its pixels in turn, took 43 us a launch on an H100 (bench/NOTES.md
+    section 51)."""
+    batch, cam, row, col = wp.tid()
+    run = col / RUN
+    bits = run_bits[batch, cam, row, run]
+    k = wp.uint32(col - run * RUN)
+    if ((bits >> k) & wp.uint32(1)) == wp.uint32(0):
+        return
+    rank = run_offset[batch, cam, row, run] - base[batch, cam] + popcount32(bits & ((wp.uint32(1) << k) - wp.uint32(1)))
+    slot = keep_slot(rank, total[batch, cam], stride[batch, cam])
+    if slot < 0:
+        return
+    f = faces[face_id[batch, cam, row, col]]
+    sm = face_sample(uvz[batch, cam, f[0]], uvz[batch, cam, f[1]], uvz[batch, cam, f[2]], float(col), float(row))
+    b = wp.vec2(sm[1], sm[2])
+    X0 = vertices[batch, f[0]]
+    X1 = vertices[batch, f[1]]
+    X2 = vertices[batch, f[2]]
+    X = (1.0 - b[0] - b[1]) * X0 + b[0] * X1 + b[1] * X2
+    n = nearest_corner(sm, f, X0, X1, X2)
+    bary[batch, cam, row, col] = b
+    node_id[batch, cam, row, col] = n
+    uv[batch, cam, slot] = wp.vec2(float(col), float(row))
+    points[batch, cam, slot] = X
+    node[batch, cam, slot] = n
+    segment[batch, cam, slot] = vertex_segment[n]
 
 
 # --- Fourier low-pass of traced boundaries (mocap.lowpass.ContourLevels, paper 3.15) ------

@@ -385,6 +385,7 @@ class _BoundaryScan:
         runs = -(-int(width) // int(_contour_module().RUN))
         self._run_count = wp.zeros((batch, n_cameras, height, runs), dtype=wp.int32, device=dev)
         self._run_offset = wp.zeros((batch, n_cameras, height, runs), dtype=wp.int32, device=dev)
+        self._run_bits = wp.zeros((batch, n_cameras, height, runs), dtype=wp.uint32, device=dev)
         self._base = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._total = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
@@ -425,7 +426,7 @@ class _BoundaryScan:
         def count(cams, n):
             launch(contour.count_boundary_runs, dim=self.thread_shape(n),
                    inputs=[cams(mask4), cams(bounds) if use else self._no_bounds, use, self.per],
-                   outputs=[cams(self._run_count)], device=self.device)
+                   outputs=[cams(self._run_count), cams(self._run_bits)], device=self.device)
 
         self.per_group(count)
         if self._row_sum is None:
@@ -502,6 +503,16 @@ class RimBuffer:
         contour = _contour_module()
         bufs = nb.batched
         self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
+
+        if nb.device.is_cuda:
+            # a thread per pixel, ranked by its run's bits (contour.write_rim_pixels)
+            sc = self._scan
+            launch(contour.write_rim_pixels, dim=bufs["mask"].shape,
+                   inputs=[sc._run_bits, sc._run_offset, sc._base, sc._total, sc._stride, bufs["face_id"], nb._uvz,
+                           nb.vertices4, nb.faces, vertex_segment],
+                   outputs=[self._uv, self._points, self._node, self._segment, bufs["bary"], bufs["node_id"]],
+                   device=nb.device)
+            return self
 
         def write(cams, n):
             launch(contour.write_rim, dim=self._scan.thread_shape(n),
