@@ -8,8 +8,8 @@ with a device-side count, without a host round trip. The image is cut into runs 
 pixels of one row, so that every stage is parallel over (batch, camera, row, run):
 
 1. ``count_boundary_runs`` — boundary pixels per run.
-2. An exclusive prefix sum over all runs of all cameras (``wp.utils.array_scan``, a device
-   scan that CUDA graphs can capture).
+2. An exclusive prefix sum over all runs of all cameras (``wp.utils.array_scan`` on the CPU;
+   on CUDA each camera's own, ``scan_camera_runs``, which allocates nothing).
 3. ``finish_boundary_scan`` — one thread per (batch, camera): the camera's base offset, its
    total, and a stride ``s = ceil(total / cap)`` (1 when everything fits). The ranks are cut
    into blocks of s (the last one may be shorter) and block k keeps one pixel, at slot k: the
@@ -118,59 +118,33 @@ def count_boundary_runs(
         run_bits[batch, cam, row, run] = bits
 
 
+# runs one step of scan_camera_runs scans (its tile), and the threads of its block
+SCAN_CHUNK = 2048
+SCAN_BLOCK = 256
+
+
 @wp.kernel
-def scan_rows(
-    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
+def scan_camera_runs(
+    run_count: wp.array2d(dtype=wp.int32),  # (B * C, H * R) from count_boundary_runs, a view a row
     # outputs
-    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R) exclusive scan within the row
-    row_sum: wp.array3d(dtype=wp.int32),  # (B, C, H) boundary pixels of the row
+    run_offset: wp.array2d(dtype=wp.int32),  # (B * C, H * R) each view's exclusive scan
 ):
-    """One thread per (batch, camera, row): first half of a camera's exclusive scan of its
-    runs in row-major order, the allocation-free one of the CUDA path (``scan_add_rows``)."""
-    batch, cam, row = wp.tid()
-    s = int(0)
-    for k in range(run_count.shape[3]):
-        run_offset[batch, cam, row, k] = s
-        s += run_count[batch, cam, row, k]
-    row_sum[batch, cam, row] = s
-
-
-@wp.kernel
-def scan_add_rows(
-    row_sum: wp.array3d(dtype=wp.int32),  # (B, C, H) from scan_rows
-    # in and out
-    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
-):
-    """One thread per (batch, camera, row): add the boundary pixels of the camera's earlier
-    rows. The result is each camera's own exclusive scan (its first run at 0), which is all
-    that ``finish_boundary_scan`` and the writers use: offsets relative to the camera's
-    first run. The threads of a camera read the same row sums in step (a broadcast), eight
-    at a time into separate sums: one sum walking the rows waited out each load in turn (the
-    last row's thread 489 of them, 25 us a launch on an H200)."""
-    batch, cam, row = wp.tid()
-    s0 = int(0)
-    s1 = int(0)
-    s2 = int(0)
-    s3 = int(0)
-    s4 = int(0)
-    s5 = int(0)
-    s6 = int(0)
-    s7 = int(0)
-    k8 = row - row % 8
-    for k in range(0, k8, 8):
-        s0 += row_sum[batch, cam, k]
-        s1 += row_sum[batch, cam, k + 1]
-        s2 += row_sum[batch, cam, k + 2]
-        s3 += row_sum[batch, cam, k + 3]
-        s4 += row_sum[batch, cam, k + 4]
-        s5 += row_sum[batch, cam, k + 5]
-        s6 += row_sum[batch, cam, k + 6]
-        s7 += row_sum[batch, cam, k + 7]
-    s = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
-    for k in range(k8, row):
-        s += row_sum[batch, cam, k]
-    for k in range(run_offset.shape[3]):
-        run_offset[batch, cam, row, k] = run_offset[batch, cam, row, k] + s
+    """One block per (batch, camera) view, launched by ``wp.launch_tiled``: the view's runs
+    in row-major order in tiles of SCAN_CHUNK, each tile's exclusive scan plus the runs
+    before it. The result is each camera's own exclusive scan (its first run at 0), which
+    is all that ``finish_boundary_scan`` and the writers use, and it allocates nothing (CUB's
+    scan, ``wp.utils.array_scan``, allocates scratch at each call, which the ICP's stop-rule
+    loop, a conditional graph node, may not). It replaces a thread per row summing the rows
+    before it and walking its runs (37 us for two launches on an H100, bench/NOTES.md
+    section 51)."""
+    view = wp.tid()
+    n = run_count.shape[1]
+    carry = int(0)
+    for c0 in range(0, n, SCAN_CHUNK):
+        t = wp.tile_load(run_count[view], shape=SCAN_CHUNK, offset=c0)
+        ex = wp.tile_scan_exclusive(t) + wp.tile_ones(shape=SCAN_CHUNK, dtype=wp.int32) * carry
+        wp.tile_store(run_offset[view], ex, offset=c0)
+        carry += wp.tile_sum(t)[0]
 
 
 @wp.kernel

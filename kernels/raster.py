@@ -181,29 +181,34 @@ def model_bounds(
         bounds[hyp, cam, 3] = wp.min(int(wp.floor(umax)), width - 1)
 
 
-# threads a block of model_bounds_blocks; the neutral values of its running extremes
+# threads a block of project_vertices_bounds; the neutral values of its running extremes
 BOUNDS_BLOCK = 256
 FAR_INT = wp.constant(1 << 30)
 
 
 @wp.kernel
-def model_bounds_blocks(
-    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
+def project_vertices_bounds(
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
+    K: wp.array(dtype=wp.mat33),  # (C,)
+    dist: wp.array2d(dtype=wp.float32),  # (C, 5)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    t: wp.array(dtype=wp.vec3),  # (C,)
     width: int,
     height: int,
     near: float,  # vertices nearer than this belong to skipped triangles
-    # in and out
+    # outputs
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) as project_vertices
     extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) running min row, max row, min col, max col,
     # any vertex, any non-finite one (FAR_INT, -FAR_INT, FAR_INT, -FAR_INT, 0, 0 when empty)
 ):
-    """``model_bounds``' box in parallel: one thread per (hypothesis, camera, vertex), the
-    launch's last dimension padded to whole blocks of BOUNDS_BLOCK (a block's vertices are
-    one view's). Each block reduces its vertices' pixel extremes (the ceiling of the clamped
-    coordinate for a minimum, its floor for a maximum: both monotone, so the extremes are
-    model_bounds' ceil(min) and floor(max)) and its first thread adds them atomically;
-    ``finish_bounds`` then writes the box. model_bounds' one thread a view walking every
-    vertex took ~0.5 ms a call on an H100 (bench/NOTES.md section 42). On the CPU (block
-    width 1) every thread is its own block."""
+    """``project_vertices`` and ``model_bounds``' box in parallel (CUDA): one thread per
+    (hypothesis, camera, vertex), the launch's last dimension padded to whole blocks of
+    BOUNDS_BLOCK (a block's vertices are one view's). Each block reduces its vertices' pixel
+    extremes (the ceiling of the clamped coordinate for a minimum, its floor for a maximum:
+    both monotone, so the extremes are model_bounds' ceil(min) and floor(max)) and its
+    first thread adds them atomically; ``finish_bounds`` then writes the box.
+    model_bounds' one thread a view walking every vertex took ~0.5 ms a call on an H100
+    (bench/NOTES.md section 42). On the CPU (block width 1) every thread is its own block."""
     hyp, cam, i = wp.tid()
     r0 = FAR_INT
     r1 = -FAR_INT
@@ -212,7 +217,8 @@ def model_bounds_blocks(
     seen = int(0)
     bad = int(0)
     if i < uvz.shape[2]:
-        p = uvz[hyp, cam, i]
+        p = project(vertices[hyp, i], K, dist, R, t, cam)
+        uvz[hyp, cam, i] = p
         if not (p[2] < near):
             if wp.isnan(p[0]) or wp.isnan(p[1]) or wp.isnan(p[2]):
                 bad = 1
@@ -246,11 +252,11 @@ def finish_bounds(
     width: int,
     height: int,
     # in and out
-    extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) from model_bounds_blocks; emptied for the next call
+    extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) from project_vertices_bounds; emptied for the next call
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) as model_bounds'
 ):
     """One thread per (hypothesis, camera): ``model_bounds``' box from the extremes of
-    ``model_bounds_blocks`` (the same box, the previous one moved to slots 4-7)."""
+    ``project_vertices_bounds`` (the same box, the previous one moved to slots 4-7)."""
     hyp, cam = wp.tid()
     for k in range(4):
         bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]

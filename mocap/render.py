@@ -134,7 +134,7 @@ class NodeBuffer:
     CUDA_SPLIT = 8
     # whether CUDA buffers visit only the model's boxes too (``use_bounds``, the CPU's way:
     # no key clear, resolve and the rim scan inside the boxes); the buffers are the same.
-    # CUDA finds the boxes by a block reduction (kernels.raster.model_bounds_blocks): with
+    # CUDA finds the boxes by a block reduction (kernels.raster.project_vertices_bounds): with
     # the CPU's one thread a view it doubled the frame (bench/NOTES.md sections 42, 51)
     CUDA_BOUNDS = True
 
@@ -187,7 +187,7 @@ class NodeBuffer:
                                 device=dev)
         if self.use_bounds:
             clear_keys(self._keys)
-        # CUDA's running extremes of the projected vertices (kernels.raster.model_bounds_blocks),
+        # CUDA's running extremes of the projected vertices (kernels.raster.project_vertices_bounds),
         # emptied again by each finish_bounds
         far = 1 << 30
         self._extent = wp.array(np.broadcast_to(np.array([far, -far, far, -far, 0, 0], np.int32),
@@ -291,19 +291,21 @@ class NodeBuffer:
             def rig(a):  # the cameras' own (C, ...) arrays
                 return self._slices(a, c0, c1, axis=0)
 
-            launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
-                   inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
-                   device=dev)
             if self.use_bounds and dev.is_cuda:
-                # one block of vertices a thread block, reduced in shared memory (a thread a
-                # view walking every vertex, the CPU's way, cost CUDA ~0.5 ms a call)
+                # the projection and the boxes in one launch, a block of vertices reduced in
+                # shared memory (a thread a view walking every vertex, the CPU's way, cost CUDA
+                # ~0.5 ms a call)
                 blk = raster.BOUNDS_BLOCK
-                wp.launch(raster.model_bounds_blocks, dim=(B, c1 - c0, -(-n_vert // blk) * blk),
-                          inputs=[cams(self._uvz), W, H, self.near], outputs=[cams(self._extent)], device=dev,
-                          block_dim=blk)
+                wp.launch(raster.project_vertices_bounds, dim=(B, c1 - c0, -(-n_vert // blk) * blk),
+                          inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t), W, H, self.near],
+                          outputs=[cams(self._uvz), cams(self._extent)], device=dev, block_dim=blk)
                 launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H],
                        outputs=[cams(self._extent), cams(self._bounds)], device=dev)
-            elif self.use_bounds:
+            else:
+                launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
+                       inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
+                       device=dev)
+            if self.use_bounds and not dev.is_cuda:
                 launch(raster.model_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), W, H, self.near],
                        outputs=[cams(self._bounds)], device=dev)
             if faces.shape[0] > 0:
@@ -391,10 +393,12 @@ class _BoundaryScan:
         self._stride = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._count = wp.zeros((batch, n_cameras), dtype=wp.int32, device=dev)
         self._no_bounds = wp.zeros((1, 1, 4), dtype=wp.int32, device=dev)  # unused when scanning all
-        # CUDA: the scan by two launches of our own (wp.utils.array_scan allocates CUB's
-        # scratch at each call, which the ICP's stop-rule loop, a conditional graph node,
-        # may not); the CPU keeps Warp's host scan
-        self._row_sum = wp.zeros((batch, n_cameras, height), dtype=wp.int32, device=dev) if dev.is_cuda else None
+        # CUDA: the scan by a launch of our own (wp.utils.array_scan allocates CUB's scratch
+        # at each call, which the ICP's stop-rule loop, a conditional graph node, may not);
+        # the CPU keeps Warp's host scan
+        self._scan_views = ((self._run_count.reshape((batch * n_cameras, height * runs)),
+                             self._run_offset.reshape((batch * n_cameras, height * runs)))
+                            if dev.is_cuda else None)
         # runs per thread of the per-run kernels (contour.count_boundary_runs, write_rim): one
         # on CUDA, a whole row on the CPU backend, where a thread's dispatch is the cost
         self.per = 1 if dev.is_cuda else runs
@@ -429,13 +433,12 @@ class _BoundaryScan:
                    outputs=[cams(self._run_count), cams(self._run_bits)], device=self.device)
 
         self.per_group(count)
-        if self._row_sum is None:
+        if self._scan_views is None:
             wp.utils.array_scan(self._run_count.flatten(), self._run_offset.flatten(), inclusive=False)
         else:
-            launch(contour.scan_rows, dim=self._row_sum.shape, inputs=[self._run_count],
-                      outputs=[self._run_offset, self._row_sum], device=self.device)
-            launch(contour.scan_add_rows, dim=self._row_sum.shape, inputs=[self._row_sum],
-                      outputs=[self._run_offset], device=self.device)
+            counts, offsets = self._scan_views
+            wp.launch_tiled(contour.scan_camera_runs, dim=(counts.shape[0],), inputs=[counts], outputs=[offsets],
+                            block_dim=contour.SCAN_BLOCK, device=self.device)
         launch(contour.finish_boundary_scan, dim=self._base.shape,
                   inputs=[self._run_count, self._run_offset, self.capacity],
                   outputs=[self._base, self._total, self._stride, self._count], device=self.device)

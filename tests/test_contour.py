@@ -76,21 +76,20 @@ def test_subsample_keeps_both_edges_of_every_span(device, stride):
 
 
 def test_per_camera_run_scan_equals_numpy(device, rng):
-    """The CUDA path's scan of the boundary runs (``scan_rows`` + ``scan_add_rows``, which
-    allocate nothing) is each camera's exclusive cumulative sum in row-major order."""
+    """The CUDA path's scan of the boundary runs (``scan_camera_runs``, which allocates
+    nothing) is each camera's exclusive cumulative sum in row-major order, over several of
+    its tiles."""
     from mocap.kernels import contour as kc
 
-    counts = rng.integers(0, 5, (2, 3, 17, 6)).astype(np.int32)
+    counts = rng.integers(0, 5, (2, 3, 170, 29)).astype(np.int32)  # 4930 runs a view: three tiles
     counts[1, 2] = 0  # an empty camera
-    run_count = wp.array(counts, dtype=wp.int32, device=device)
-    run_offset = wp.zeros(counts.shape, dtype=wp.int32, device=device)
-    row_sum = wp.zeros(counts.shape[:3], dtype=wp.int32, device=device)
-    wp.launch(kc.scan_rows, dim=row_sum.shape, inputs=[run_count], outputs=[run_offset, row_sum], device=device)
-    wp.launch(kc.scan_add_rows, dim=row_sum.shape, inputs=[row_sum], outputs=[run_offset], device=device)
-    flat = counts.reshape(2, 3, -1)
-    expected = (np.cumsum(flat, axis=-1) - flat).reshape(counts.shape)
-    np.testing.assert_array_equal(run_offset.numpy(), expected)
-    np.testing.assert_array_equal(row_sum.numpy(), counts.sum(axis=-1))
+    assert counts.shape[2] * counts.shape[3] > 2 * kc.SCAN_CHUNK
+    flat = counts.reshape(6, -1)
+    run_count = wp.array(flat, dtype=wp.int32, device=device)
+    run_offset = wp.full(flat.shape, -1, dtype=wp.int32, device=device)
+    wp.launch_tiled(kc.scan_camera_runs, dim=(6,), inputs=[run_count], outputs=[run_offset],
+                    block_dim=kc.SCAN_BLOCK, device=device)
+    np.testing.assert_array_equal(run_offset.numpy(), np.cumsum(flat, axis=-1) - flat)
 
 
 def test_mask_boundary_definition(rng):

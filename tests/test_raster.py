@@ -318,41 +318,51 @@ def test_camera_groups_on_host_threads_equal_one_launch(rng, monkeypatch):
 
 
 def test_block_bounds_equal_model_bounds(device, rng):
-    """CUDA's boxes of the projected vertices (``model_bounds_blocks``, a block reduction,
-    then ``finish_bounds``) are ``model_bounds``' (one thread a view), call after call (the
-    previous box moved along, the running extremes emptied again): a view inside the image,
-    one partly outside, one whose vertices are all nearer than the near plane (empty), one
-    with a non-finite projection (the whole image), one of a single point (a degenerate box),
-    over several blocks of vertices."""
+    """CUDA's projection with the boxes of the projected vertices (``project_vertices_bounds``,
+    a block reduction, then ``finish_bounds``) gives ``project_vertices``' projections and
+    ``model_bounds``' boxes (one thread a view), call after call (the previous box moved
+    along, the running extremes emptied again): a cloud partly outside the images, one with
+    a non-finite vertex (the whole image), one of a single point (a degenerate box), one
+    just behind a camera (that view empty), over several blocks of vertices."""
+    from mocap.camera import device_cameras
     from mocap.kernels import raster as kr
 
-    B, C, V, W, H = 2, 3, 2 * kr.BOUNDS_BLOCK + 37, 656, 490
-    uvz = rng.uniform([-50.0, -40.0, 0.5], [700.0, 520.0, 5.0], size=(B, C, V, 3)).astype(np.float32)
-    uvz[0, 0, :, :2] = rng.uniform(100.0, 300.0, size=(V, 2))
-    uvz[0, 1, :, 2] = 0.01
-    uvz[1, 0, 5, 0] = np.nan
-    uvz[1, 2] = [3.5, 7.2, 2.0]
+    cams = [Camera.look_at(f"c{i}", [3.0 * np.cos(a), 3.0 * np.sin(a), 0.5], [0.0, 0.0, 0.0], focal=600.0,
+                           size=(656, 490)) for i, a in enumerate((0.0, 2.0, 4.0))]
+    W, H = cams[0].size
+    B, C, V = 4, len(cams), 2 * kr.BOUNDS_BLOCK + 37
+    pts = rng.normal(0.0, 0.6, size=(B, V, 3))
+    pts[1, 5] = np.nan
+    pts[2] = [0.1, -0.2, 0.3]
+    behind = cams[0].center + 0.05 * (cams[0].center / np.linalg.norm(cams[0].center))
+    pts[3] = behind + rng.uniform(-0.01, 0.01, size=(V, 3))
+    dc = device_cameras(cams, device)
     far = 1 << 30
     start = np.tile(np.arange(8, dtype=np.int32), (B, C, 1))
     ref = wp.array(start, dtype=wp.int32, device=device)
     got = wp.array(start, dtype=wp.int32, device=device)
     extent = wp.array(np.broadcast_to(np.array([far, -far, far, -far, 0, 0], np.int32), (B, C, 6)).copy(),
                       dtype=wp.int32, device=device)
+    uvz_ref = wp.zeros((B, C, V), dtype=wp.vec3, device=device)
+    uvz = wp.zeros((B, C, V), dtype=wp.vec3, device=device)
     blk = kr.BOUNDS_BLOCK
     for k in range(3):
-        pts = uvz.copy()
-        pts[..., :2] += 7.0 * k  # the model moves: the previous box differs from the current
-        u = wp.array(pts, dtype=wp.vec3, device=device)
-        wp.launch(kr.model_bounds, dim=(B, C), inputs=[u, W, H, 0.1], outputs=[ref], device=device)
-        wp.launch(kr.model_bounds_blocks, dim=(B, C, -(-V // blk) * blk), inputs=[u, W, H, 0.1],
-                  outputs=[extent], device=device, block_dim=blk)
+        verts = wp.array((pts + [0.05 * k, 0.0, 0.0]).astype(np.float32), dtype=wp.vec3, device=device)
+        cam_args = [dc["K"], dc["dist"], dc["R"], dc["t"]]
+        wp.launch(kr.project_vertices, dim=(B, C, V), inputs=[verts] + cam_args, outputs=[uvz_ref], device=device)
+        wp.launch(kr.model_bounds, dim=(B, C), inputs=[uvz_ref, W, H, 0.1], outputs=[ref], device=device)
+        wp.launch(kr.project_vertices_bounds, dim=(B, C, -(-V // blk) * blk),
+                  inputs=[verts] + cam_args + [W, H, 0.1], outputs=[uvz, extent], device=device, block_dim=blk)
         wp.launch(kr.finish_bounds, dim=(B, C), inputs=[W, H], outputs=[extent, got], device=device)
+        a, b = uvz.numpy(), uvz_ref.numpy()
+        assert np.array_equal(np.isnan(a), np.isnan(b)) and np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
         assert np.array_equal(got.numpy(), ref.numpy()), k
         assert np.all(extent.numpy() == [far, -far, far, -far, 0, 0])
     box = ref.numpy()[:, :, :4]
-    assert box[0, 1, 0] > box[0, 1, 1]  # empty
-    assert list(box[1, 0]) == [0, H - 1, 0, W - 1]  # non-finite: the whole image
-    assert 0 < box[0, 0, 0] <= box[0, 0, 1] < H - 1  # inside
+    assert box[0, 0, 0] == 0 or box[0, 0, 1] == H - 1  # partly outside: clamped
+    assert all(list(box[1, c]) == [0, H - 1, 0, W - 1] for c in range(C))  # non-finite: the whole image
+    assert box[2, 0, 0] >= box[2, 0, 1] - 1  # a point: at most a pixel's box
+    assert box[3, 0, 0] > box[3, 0, 1]  # behind camera 0: empty
 
 
 def test_rim_by_pixels_equals_rim_by_runs(device, rng):
