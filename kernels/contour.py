@@ -95,8 +95,8 @@ def count_boundary_runs(
 ):
     """One thread per (batch, camera, row, ``per`` runs). The CPU backend runs the grid on one
     thread, where a thread's dispatch costs about as much as a run outside the model's box:
-    there a thread takes a whole row. ``run_bits`` lets ``write_rim_pixels`` rank a pixel
-    without walking its run."""
+    there a thread takes a whole row. ``run_bits`` lets ``write_rim`` visit a run's boundary
+    pixels without testing its pixels again."""
     batch, cam, row, t = wp.tid()
     r1 = wp.min(t * per + per, run_count.shape[3])
     for run in range(t * per, r1):
@@ -119,8 +119,8 @@ def count_boundary_runs(
 
 
 # runs one step of scan_camera_runs scans (its tile), and the threads of its block
-SCAN_CHUNK = 2048
-SCAN_BLOCK = 256
+SCAN_CHUNK = 4096
+SCAN_BLOCK = 1024
 
 
 @wp.kernel
@@ -200,10 +200,18 @@ def write_boundary(
             rank += 1
 
 
+@wp.func
+def popcount32(x: wp.uint32) -> int:
+    """Set bits of x (the SWAR sum of bit pairs, nibbles and bytes)."""
+    x = x - ((x >> wp.uint32(1)) & wp.uint32(0x55555555))
+    x = (x & wp.uint32(0x33333333)) + ((x >> wp.uint32(2)) & wp.uint32(0x33333333))
+    x = (x + (x >> wp.uint32(4))) & wp.uint32(0x0F0F0F0F)
+    return int((x * wp.uint32(0x01010101)) >> wp.uint32(24))
+
+
 @wp.kernel
 def write_rim(
-    mask: wp.array4d(dtype=wp.uint8),  # (B, C, H, W) model silhouette (NodeBuffer.mask)
-    run_count: wp.array4d(dtype=wp.int32),  # (B, C, H, R) from count_boundary_runs
+    run_bits: wp.array4d(dtype=wp.uint32),  # (B, C, H, R) from count_boundary_runs
     run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
     base: wp.array2d(dtype=wp.int32),  # (B, C)
     total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels before subsampling
@@ -222,102 +230,45 @@ def write_rim(
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) node buffer (b1, b2), written at the rim's pixels
     node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) node buffer nodes, written likewise
 ):
-    """One thread per (batch, camera, row, ``per`` runs); runs without boundary pixels are
-    skipped at once. A kept rim pixel's barycentrics and node are computed here, by the
-    functions of ``kernels.raster.resolve`` (so bit for bit its values), and written into the
-    node buffer at that pixel too: a buffer made without per-pixel attributes
-    (``NodeBuffer.attributes`` off) then holds them where the constraint rows read them."""
+    """One thread per (batch, camera, row, ``per`` runs); a run's boundary pixels are its set
+    ``run_bits``, visited lowest first (its pixels in row-major order), so a run without any
+    costs one load and no pixel is tested again (the runs' walk of 32 pixels, each tested
+    with its four neighbours, took 43 us a launch on an H100, bench/NOTES.md section 51). A
+    kept rim pixel's barycentrics and node are computed here, by the functions of
+    ``kernels.raster.resolve`` (so bit for bit its values), and written into the node buffer
+    at that pixel too: a buffer made without per-pixel attributes (``NodeBuffer.attributes``
+    off) then holds them where the constraint rows read them."""
     batch, cam, row, t = wp.tid()
     s = stride[batch, cam]
     n_total = total[batch, cam]
-    r1 = wp.min(t * per + per, run_count.shape[3])
+    r1 = wp.min(t * per + per, run_bits.shape[3])
     for run in range(t * per, r1):
-        if run_count[batch, cam, row, run] == 0:
+        bits = run_bits[batch, cam, row, run]
+        if bits == wp.uint32(0):
             continue
         rank = run_offset[batch, cam, row, run] - base[batch, cam]
-        col0 = run * RUN
-        for col in range(col0, wp.min(col0 + RUN, mask.shape[3])):
-            if is_boundary(mask, batch, cam, row, col):
-                slot = keep_slot(rank, n_total, s)
-                if slot >= 0:
-                    f = faces[face_id[batch, cam, row, col]]
-                    sm = face_sample(uvz[batch, cam, f[0]], uvz[batch, cam, f[1]], uvz[batch, cam, f[2]],
-                                     float(col), float(row))
-                    b = wp.vec2(sm[1], sm[2])
-                    X0 = vertices[batch, f[0]]
-                    X1 = vertices[batch, f[1]]
-                    X2 = vertices[batch, f[2]]
-                    X = (1.0 - b[0] - b[1]) * X0 + b[0] * X1 + b[1] * X2
-                    n = nearest_corner(sm, f, X0, X1, X2)
-                    bary[batch, cam, row, col] = b
-                    node_id[batch, cam, row, col] = n
-                    uv[batch, cam, slot] = wp.vec2(float(col), float(row))
-                    points[batch, cam, slot] = X
-                    node[batch, cam, slot] = n
-                    segment[batch, cam, slot] = vertex_segment[n]
-                rank += 1
-
-
-@wp.func
-def popcount32(x: wp.uint32) -> int:
-    """Set bits of x (the SWAR sum of bit pairs, nibbles and bytes)."""
-    x = x - ((x >> wp.uint32(1)) & wp.uint32(0x55555555))
-    x = (x & wp.uint32(0x33333333)) + ((x >> wp.uint32(2)) & wp.uint32(0x33333333))
-    x = (x + (x >> wp.uint32(4))) & wp.uint32(0x0F0F0F0F)
-    return int((x * wp.uint32(0x01010101)) >> wp.uint32(24))
-
-
-@wp.kernel
-def write_rim_pixels(
-    run_bits: wp.array4d(dtype=wp.uint32),  # (B, C, H, R) from count_boundary_runs
-    run_offset: wp.array4d(dtype=wp.int32),  # (B, C, H, R)
-    base: wp.array2d(dtype=wp.int32),  # (B, C)
-    total: wp.array2d(dtype=wp.int32),  # (B, C) boundary pixels before subsampling
-    stride: wp.array2d(dtype=wp.int32),  # (B, C)
-    face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) from kernels.raster.resolve
-    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) projected vertices of that raster pass
-    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
-    faces: wp.array(dtype=wp.vec3i),  # (F,)
-    vertex_segment: wp.array(dtype=wp.int32),  # (V,) dominant segment of each vertex
-    # outputs
-    uv: wp.array3d(dtype=wp.vec2),  # (B, C, cap) pixel centres (u, v)
-    points: wp.array3d(dtype=wp.vec3),  # (B, C, cap) 3D rim points, world, metres
-    node: wp.array3d(dtype=wp.int32),  # (B, C, cap) node (vertex) of each rim pixel
-    segment: wp.array3d(dtype=wp.int32),  # (B, C, cap) segment of each rim point
-    bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) node buffer (b1, b2), written at the rim's pixels
-    node_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) node buffer nodes, written likewise
-):
-    """``write_rim`` one thread per pixel (CUDA): a pixel's rank is its run's offset plus the
-    boundary pixels before it in the run (the set bits of ``run_bits`` below its own), so no
-    thread walks a run; the same slots and values as ``write_rim``. A warp's 32 threads are
-    one run's pixels and read one word; the others return at once. write_rim's thread a
-    run, walking its pixels in turn, took 43 us a launch on an H100 (bench/NOTES.md
-    section 51)."""
-    batch, cam, row, col = wp.tid()
-    run = col / RUN
-    bits = run_bits[batch, cam, row, run]
-    k = wp.uint32(col - run * RUN)
-    if ((bits >> k) & wp.uint32(1)) == wp.uint32(0):
-        return
-    rank = run_offset[batch, cam, row, run] - base[batch, cam] + popcount32(bits & ((wp.uint32(1) << k) - wp.uint32(1)))
-    slot = keep_slot(rank, total[batch, cam], stride[batch, cam])
-    if slot < 0:
-        return
-    f = faces[face_id[batch, cam, row, col]]
-    sm = face_sample(uvz[batch, cam, f[0]], uvz[batch, cam, f[1]], uvz[batch, cam, f[2]], float(col), float(row))
-    b = wp.vec2(sm[1], sm[2])
-    X0 = vertices[batch, f[0]]
-    X1 = vertices[batch, f[1]]
-    X2 = vertices[batch, f[2]]
-    X = (1.0 - b[0] - b[1]) * X0 + b[0] * X1 + b[1] * X2
-    n = nearest_corner(sm, f, X0, X1, X2)
-    bary[batch, cam, row, col] = b
-    node_id[batch, cam, row, col] = n
-    uv[batch, cam, slot] = wp.vec2(float(col), float(row))
-    points[batch, cam, slot] = X
-    node[batch, cam, slot] = n
-    segment[batch, cam, slot] = vertex_segment[n]
-
+        while bits != wp.uint32(0):
+            low = bits & (wp.uint32(0) - bits)  # the lowest set bit
+            bits = bits ^ low
+            col = run * RUN + popcount32(low - wp.uint32(1))
+            slot = keep_slot(rank, n_total, s)
+            rank += 1
+            if slot >= 0:
+                f = faces[face_id[batch, cam, row, col]]
+                sm = face_sample(uvz[batch, cam, f[0]], uvz[batch, cam, f[1]], uvz[batch, cam, f[2]],
+                                 float(col), float(row))
+                b = wp.vec2(sm[1], sm[2])
+                X0 = vertices[batch, f[0]]
+                X1 = vertices[batch, f[1]]
+                X2 = vertices[batch, f[2]]
+                X = (1.0 - b[0] - b[1]) * X0 + b[0] * X1 + b[1] * X2
+                n = nearest_corner(sm, f, X0, X1, X2)
+                bary[batch, cam, row, col] = b
+                node_id[batch, cam, row, col] = n
+                uv[batch, cam, slot] = wp.vec2(float(col), float(row))
+                points[batch, cam, slot] = X
+                node[batch, cam, slot] = n
+                segment[batch, cam, slot] = vertex_segment[n]
 
 # --- Fourier low-pass of traced boundaries (mocap.lowpass.ContourLevels, paper 3.15) ------
 #

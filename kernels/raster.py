@@ -389,7 +389,8 @@ def raster_faces(
                 s4 = face_sample(p0, p1, p2, float(col), float(row))
                 if s4[3] > 0.0:
                     key = (wp.uint64(float_bits(s4[3])) << wp.uint64(32)) | face_bits
-                    wp.atomic_min(keys, hyp, cam, row, col, key)
+                    if key < keys[hyp, cam, row, col]:  # (a stale read is larger: no key is lost)
+                        wp.atomic_min(keys, hyp, cam, row, col, key)
         return
     ncols = col1 - col0 + 1
     if ncols <= 0 or row1 < row0:
@@ -401,7 +402,11 @@ def raster_faces(
         s = face_sample(p0, p1, p2, float(col), float(row))
         if s[3] > 0.0:
             key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
-            wp.atomic_min(keys, hyp, cam, row, col, key)
+            # the atomic only where this face is nearer than the key read: keys only fall, so
+            # a stale read is larger and the pixel still gets its minimum; behind a nearer
+            # face (the body's far side) no atomic is spent
+            if key < keys[hyp, cam, row, col]:
+                wp.atomic_min(keys, hyp, cam, row, col, key)
 
 
 @wp.kernel
@@ -414,6 +419,8 @@ def resolve(
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) from model_bounds
     use_bounds: int,  # 1: visit only the union of the current and previous box, emptying keys
     attributes: int,  # 1: bary, depth and node_id at every pixel; 0: face_id and mask only
+    lanes: int,  # > 0 (with use_bounds): the last launch dimension is lanes, each taking every
+    # lanes-th column of its row's box from its own
     # outputs
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) front-most face, -1 = background
     bary: wp.array4d(dtype=wp.vec2),  # (B, C, H, W) (b1, b2); (0, 0) on background
@@ -424,19 +431,30 @@ def resolve(
     """One thread per (hypothesis, camera, row, run of ``run`` columns): 1 on CUDA; on the
     CPU backend, where a thread costs tens of nanoseconds and most pixels are background,
     a row segment per thread, and only inside the boxes of ``model_bounds`` (module
-    docstring)."""
+    docstring). CUDA with the boxes: ``lanes`` threads a row, side by side along the box's
+    columns (coalesced), so the launch is not a thread per pixel of the image (16 problems'
+    20 million threads, most of them outside the boxes, were 251 us a launch on an H100,
+    bench/NOTES.md section 51)."""
     hyp, cam, row, chunk = wp.tid()
     c0 = chunk * run
     c1 = wp.min(c0 + run, keys.shape[3])
+    step = int(1)
     if use_bounds != 0:
         # the union of the current and the previous box
         r0 = wp.min(bounds[hyp, cam, 0], bounds[hyp, cam, 4])
         r1 = wp.max(bounds[hyp, cam, 1], bounds[hyp, cam, 5])
         if row < r0 or row > r1:
             return
-        c0 = wp.max(c0, wp.min(bounds[hyp, cam, 2], bounds[hyp, cam, 6]))
-        c1 = wp.min(c1, wp.max(bounds[hyp, cam, 3], bounds[hyp, cam, 7]) + 1)
-    for col in range(c0, c1):
+        b0 = wp.max(wp.min(bounds[hyp, cam, 2], bounds[hyp, cam, 6]), 0)
+        b1 = wp.min(wp.max(bounds[hyp, cam, 3], bounds[hyp, cam, 7]) + 1, keys.shape[3])
+        if lanes > 0:
+            c0 = b0 + chunk
+            c1 = b1
+            step = lanes
+        else:
+            c0 = wp.max(c0, b0)
+            c1 = wp.min(c1, b1)
+    for col in range(c0, c1, step):
         key = keys[hyp, cam, row, col]
         if use_bounds != 0:
             keys[hyp, cam, row, col] = EMPTY_KEY

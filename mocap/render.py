@@ -137,6 +137,8 @@ class NodeBuffer:
     # CUDA finds the boxes by a block reduction (kernels.raster.project_vertices_bounds): with
     # the CPU's one thread a view it doubled the frame (bench/NOTES.md sections 42, 51)
     CUDA_BOUNDS = True
+    # ... and resolve those boxes with this many threads a row (kernels.raster.resolve's lanes)
+    CUDA_LANES = 64
 
     def __init__(self, cameras, *, batch: int = 1, device="cpu", near: float = DEFAULT_NEAR):
         cams = list(cameras)
@@ -316,9 +318,10 @@ class NodeBuffer:
             if dev.is_cpu and self.use_bounds and not self.attributes and sys.byteorder == "little":
                 self._resolve_host(c0, c1)
             else:
-                launch(raster.resolve, dim=(B, c1 - c0, H, (W + run - 1) // run),
+                lanes = self.CUDA_LANES if dev.is_cuda and self.use_bounds else 0
+                launch(raster.resolve, dim=(B, c1 - c0, H, lanes if lanes else (W + run - 1) // run),
                           inputs=[cams(self._keys), cams(self._uvz), verts, faces, run, cams(self._bounds),
-                                  int(self.use_bounds), int(self.attributes)],
+                                  int(self.use_bounds), int(self.attributes), lanes],
                           outputs=[cams(self._face_id), cams(self._bary), cams(self._depth), cams(self._node_id),
                                    cams(self._mask)],
                           device=dev)
@@ -507,19 +510,10 @@ class RimBuffer:
         bufs = nb.batched
         self._scan.scan(bufs["mask"], nb._bounds if nb.use_bounds else None)
 
-        if nb.device.is_cuda:
-            # a thread per pixel, ranked by its run's bits (contour.write_rim_pixels)
-            sc = self._scan
-            launch(contour.write_rim_pixels, dim=bufs["mask"].shape,
-                   inputs=[sc._run_bits, sc._run_offset, sc._base, sc._total, sc._stride, bufs["face_id"], nb._uvz,
-                           nb.vertices4, nb.faces, vertex_segment],
-                   outputs=[self._uv, self._points, self._node, self._segment, bufs["bary"], bufs["node_id"]],
-                   device=nb.device)
-            return self
-
         def write(cams, n):
             launch(contour.write_rim, dim=self._scan.thread_shape(n),
-                   inputs=[cams(bufs["mask"]), *[cams(a) for a in self._scan.offsets()], cams(bufs["face_id"]),
+                   inputs=[cams(self._scan._run_bits), *[cams(a) for a in self._scan.offsets()[1:]],
+                           cams(bufs["face_id"]),
                            cams(nb._uvz), nb.vertices4, nb.faces, vertex_segment, self._scan.per],
                    outputs=[cams(a) for a in (self._uv, self._points, self._node, self._segment, bufs["bary"],
                                               bufs["node_id"])],

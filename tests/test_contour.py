@@ -81,7 +81,7 @@ def test_per_camera_run_scan_equals_numpy(device, rng):
     its tiles."""
     from mocap.kernels import contour as kc
 
-    counts = rng.integers(0, 5, (2, 3, 170, 29)).astype(np.int32)  # 4930 runs a view: three tiles
+    counts = rng.integers(0, 5, (2, 3, 300, 29)).astype(np.int32)  # 8700 runs a view: three tiles
     counts[1, 2] = 0  # an empty camera
     assert counts.shape[2] * counts.shape[3] > 2 * kc.SCAN_CHUNK
     flat = counts.reshape(6, -1)

@@ -365,42 +365,34 @@ def test_block_bounds_equal_model_bounds(device, rng):
     assert box[3, 0, 0] > box[3, 0, 1]  # behind camera 0: empty
 
 
-def test_rim_by_pixels_equals_rim_by_runs(device, rng):
-    """CUDA's rim writer (``write_rim_pixels``: a thread per pixel, ranked by its run's
-    boundary bits) writes the same slots, points, nodes and segments, and the same
-    barycentrics and nodes at the rim's pixels, as the CPU's (``write_rim``: a thread per
-    run walking its pixels), also when the rim is subsampled to the capacity."""
-    from mocap.kernels import contour as kt
-    from mocap.render import RimBuffer
 
-    if wp.get_device(device).is_cuda:
-        pytest.skip("the CPU's writer is the reference; on CUDA extract runs write_rim_pixels")
+def test_resolve_by_lanes_equals_resolve_by_runs(device, rng):
+    """CUDA's resolve of the boxes by ``lanes`` threads a row (each every lanes-th column of
+    the box) writes what the resolve by runs of columns writes, and empties the same keys."""
+    from mocap.kernels import raster as kr
+
     V, F = _scene(rng)
     cams = _cameras(rng, n=2)
-    seg = wp.array(np.arange(len(V), dtype=np.int32) % 5, dtype=wp.int32, device=device)
-    for capacity in (400, 37):
-        nb = NodeBuffer(cams, batch=1, device=device)
-        nb.rasterize(V.astype(np.float32), F)
-        rim = RimBuffer(nb, capacity=capacity)
-        rim.extract(seg)
-        ref = [rim._uv.numpy(), rim._points.numpy(), rim._node.numpy(), rim._segment.numpy()]
-        bufs = nb.batched
-        bary_ref, node_ref = bufs["bary"].numpy().copy(), bufs["node_id"].numpy().copy()
-        assert int(rim._scan._total.numpy().max()) > 37  # the small capacity subsamples
-        outs = [wp.zeros_like(a) for a in (rim._uv, rim._points, rim._node, rim._segment)]
-        bary = wp.zeros_like(bufs["bary"])
-        node_id = wp.full(bufs["node_id"].shape, -7, dtype=wp.int32, device=device)
-        sc = rim._scan
-        wp.launch(kt.write_rim_pixels, dim=bufs["mask"].shape,
-                  inputs=[sc._run_bits, sc._run_offset, sc._base, sc._total, sc._stride, bufs["face_id"], nb._uvz,
-                          nb.vertices4, nb.faces, seg], outputs=outs + [bary, node_id], device=device)
-        cnt = sc._count.numpy()
-        for b in range(1):
-            for c in range(len(cams)):
-                n = int(cnt[b, c])
-                for got, want in zip(outs, ref):
-                    assert np.array_equal(got.numpy()[b, c, :n], want[b, c, :n])
-        written = node_id.numpy() != -7
-        assert written.sum() == cnt.sum()
-        assert np.array_equal(node_id.numpy()[written], node_ref[written])
-        assert np.array_equal(bary.numpy()[written], bary_ref[written])
+    nb = NodeBuffer(cams, batch=1, device=device)
+    nb.use_bounds = True
+    small = (V - V.mean(0)) * 0.3 + V.mean(0)  # a box inside the image
+    verts = wp.array(small.astype(np.float32)[None], dtype=wp.vec3, device=device)
+    faces = wp.array(F, dtype=wp.vec3i, device=device)
+    for _ in range(2):  # the projections and the boxes (the second: no whole-image first box)
+        nb.rasterize(verts, faces)
+    B, C, H, W = nb._keys.shape
+    outs = []
+    for lanes, dim4 in ((0, W), (7, 7)):
+        keys = wp.full((B, C, H, W), wp.uint64(0xFFFFFFFFFFFFFFFF), dtype=wp.uint64, device=device)
+        wp.launch(kr.raster_faces, dim=(B, C, len(F), 1), inputs=[nb._uvz, faces, W, H, nb.near, 1],
+                  outputs=[keys], device=device)
+        assert (keys.numpy() != np.uint64(0xFFFFFFFFFFFFFFFF)).any()
+        bufs = [wp.full((B, C, H, W), -5, dtype=wp.int32, device=device), wp.zeros((B, C, H, W), dtype=wp.vec2, device=device),
+                wp.zeros((B, C, H, W), dtype=wp.float32, device=device), wp.full((B, C, H, W), -5, dtype=wp.int32, device=device),
+                wp.zeros((B, C, H, W), dtype=wp.uint8, device=device)]
+        wp.launch(kr.resolve, dim=(B, C, H, dim4), inputs=[keys, nb._uvz, verts, faces, 1, nb._bounds, 1, 1, lanes],
+                  outputs=bufs, device=device)
+        outs.append([keys.numpy()] + [b.numpy() for b in bufs])
+    for a, b in zip(*outs):
+        assert np.array_equal(a, b)
+    assert (outs[0][1] >= 0).any() and (outs[0][1] == -5).any()  # the boxes only, and something seen
