@@ -523,18 +523,22 @@ def pair_thresholds(
 def silhouette_overlap(
     image_mask: wp.array4d(dtype=wp.uint8),  # (Bi, C, H, W) image silhouette, 0 / nonzero; Bi = B or 1
     face_id: wp.array4d(dtype=wp.int32),  # (B, C, H, W) model node buffer, -1 background
+    parts: int,  # threads a row (the launch's last dimension), each a share of its columns
     # outputs
     counts: wp.array3d(dtype=wp.int32),  # (B, C, 3): [intersection, union, image area] (accumulated)
 ):
     """Overlap of the image and model silhouettes, for camera plausibility and hypothesis
-    scores. One thread per (problem, camera, pixel row); rows keep atomics few. With one
-    image mask (Bi = 1) every problem (a pose hypothesis) is scored against it."""
-    b, c, y = wp.tid()
+    scores. One thread per (problem, camera, pixel row, part of the row): rows keep atomics
+    few; CUDA splits a row into parts (a thread walking a 656-pixel row was 90 us a launch on
+    an H100, bench/NOTES.md section 51), the CPU takes a row a thread. With one image mask
+    (Bi = 1) every problem (a pose hypothesis) is scored against it."""
+    b, c, y, part = wp.tid()
     bi = b % image_mask.shape[0]
     inter = int(0)
     union = int(0)
     area = int(0)
-    for x in range(image_mask.shape[3]):
+    W = image_mask.shape[3]
+    for x in range(part, W, parts):
         a = image_mask[bi, c, y, x] != wp.uint8(0)
         m = face_id[b, c, y, x] >= 0
         if a and m:

@@ -486,6 +486,12 @@ class TrackResult:
         return out
 
 
+def _overlap_parts(device) -> int:
+    """Threads a pixel row of ``silhouette_overlap``: 8 on CUDA (a thread a row walked 656
+    pixels in turn), 1 on the CPU (a thread's dispatch is its cost there)."""
+    return 8 if device.is_cuda else 1
+
+
 def predict_pose(model, hist, velocity_damping: float):
     """The prediction of the next frame from the tracked ones ``hist`` [(M, theta), ...]:
     damped constant velocity (DESIGN section 3 step 1), joint angles clamped to the limits."""
@@ -927,8 +933,10 @@ class _IcpState:
     def _overlap_counts(self, batch: int = 1) -> np.ndarray:
         """(B, C, 3) ``silhouette_overlap`` counts of ``img_mask`` against the node buffer."""
         self.overlap.zero_()
-        wp.launch(kk.silhouette_overlap, dim=(batch, len(self.cameras), self.size[1]),
-                  inputs=[self.img_mask, self.nb.batched["face_id"]], outputs=[self.overlap], device=self.device)
+        parts = _overlap_parts(self.device)
+        wp.launch(kk.silhouette_overlap, dim=(batch, len(self.cameras), self.size[1], parts),
+                  inputs=[self.img_mask, self.nb.batched["face_id"], parts], outputs=[self.overlap],
+                  device=self.device)
         return self.overlap.numpy()
 
     def _agreement(self, counts: np.ndarray) -> np.ndarray:
@@ -1386,8 +1394,9 @@ class Tracker(_IcpState):
         out = poser.pose(Ms, thetas)
         nb.rasterize(out.vertices, self.faces)
         counts.zero_()
-        wp.launch(kk.silhouette_overlap, dim=(len(Ms), len(self.cameras), h),
-                  inputs=[wp.array(small, dtype=wp.uint8, device=self.device), nb.batched["face_id"]],
+        parts = _overlap_parts(self.device)
+        wp.launch(kk.silhouette_overlap, dim=(len(Ms), len(self.cameras), h, parts),
+                  inputs=[wp.array(small, dtype=wp.uint8, device=self.device), nb.batched["face_id"], parts],
                   outputs=[counts], device=self.device)
         score = self._agreement(counts.numpy())
         if used is not None:

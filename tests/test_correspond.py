@@ -1,6 +1,7 @@
 """Contour correspondences (kernels/correspond.py) against NumPy references."""
 
 import numpy as np
+import pytest
 import warp as wp
 
 from mocap.camera import Camera, device_cameras
@@ -242,13 +243,15 @@ def test_threshold_is_floored_median(device, rng):
     np.testing.assert_allclose(thr.numpy()[0], [500.0, 500.0])
 
 
-def test_silhouette_overlap_counts(device, rng):
+@pytest.mark.parametrize("parts", [1, 8])
+def test_silhouette_overlap_counts(device, rng, parts):
+    """The counts, a row a thread (the CPU's) and a row in parts (CUDA's)."""
     img = (rng.random((2, 3, 20, 30)) > 0.5).astype(np.uint8)
     face = np.where(rng.random((2, 3, 20, 30)) > 0.4, 7, -1).astype(np.int32)
     counts = wp.zeros((2, 3, 3), dtype=wp.int32, device=device)
-    wp.launch(kk.silhouette_overlap, dim=(2, 3, 20),
-              inputs=[wp.array(img, dtype=wp.uint8, device=device), wp.array(face, dtype=wp.int32, device=device)],
-              outputs=[counts], device=device)
+    wp.launch(kk.silhouette_overlap, dim=(2, 3, 20, parts),
+              inputs=[wp.array(img, dtype=wp.uint8, device=device), wp.array(face, dtype=wp.int32, device=device),
+                      parts], outputs=[counts], device=device)
     a, m = img > 0, face >= 0
     ref = np.stack([(a & m).sum((2, 3)), (a | m).sum((2, 3)), a.sum((2, 3))], axis=-1)
     np.testing.assert_array_equal(counts.numpy(), ref)
@@ -258,8 +261,8 @@ def test_silhouette_overlap_shared_image(device, rng):
     img = (rng.random((1, 2, 12, 16)) > 0.5).astype(np.uint8)
     face = np.where(rng.random((3, 2, 12, 16)) > 0.5, 1, -1).astype(np.int32)
     counts = wp.zeros((3, 2, 3), dtype=wp.int32, device=device)
-    wp.launch(kk.silhouette_overlap, dim=(3, 2, 12),
-              inputs=[wp.array(img, dtype=wp.uint8, device=device), wp.array(face, dtype=wp.int32, device=device)],
+    wp.launch(kk.silhouette_overlap, dim=(3, 2, 12, 1),
+              inputs=[wp.array(img, dtype=wp.uint8, device=device), wp.array(face, dtype=wp.int32, device=device), 1],
               outputs=[counts], device=device)
     a, m = img > 0, face >= 0
     np.testing.assert_array_equal(counts.numpy()[..., 0], (a & m).sum((2, 3)))
