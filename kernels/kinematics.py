@@ -25,10 +25,6 @@ from mocap.kernels.common import exp_so3
 wp.set_module_options({"enable_backward": False})
 
 
-# chain levels joint_transforms unrolls (the bundled models' chains are 10 deep)
-CHAIN_DEPTH = wp.constant(12)
-
-
 @wp.func
 def morph_weight(
     theta: wp.array2d(dtype=wp.float32),  # (B, J) radians
@@ -101,12 +97,7 @@ def joint_transforms(
     points: wp.array2d(dtype=wp.vec3),  # (B, J) world point T_pre q_j, metres
     solver_axes: wp.array2d(dtype=wp.vec3),  # (B, J) R_pre[group first] a_j
 ):
-    """One thread per (pose, joint): walk the chain, product of exponentials (3.11). The first
-    CHAIN_DEPTH levels are unrolled, each level's loads and exponential made whatever its
-    joint (the padding's -1 reads joint 0 and is not applied), so that the levels' loads are
-    in flight together: a loop over the levels waited out each level's loads in turn (18 us
-    a launch on an H100, bench/NOTES.md section 51). ``joint_chain`` has at least
-    CHAIN_DEPTH columns (``Poser`` pads it); deeper chains walk the rest in a loop."""
+    """One thread per (pose, joint): walk the chain, product of exponentials (3.11)."""
     pose, joint = wp.tid()
     R = M_R[pose]
     t = M_t[pose]
@@ -115,22 +106,7 @@ def joint_transforms(
     R_first = R
     q_own = joint_point[joint]
     first = joint_group[joint]
-    for d in range(CHAIN_DEPTH):
-        k = joint_chain[joint, d]
-        kk = wp.max(k, 0)
-        q = morphed_point(joint_point, kk, weights, pose, n_morph, morph_joint_offset)
-        Rk = exp_so3(joint_axis[kk] * theta[pose, kk])
-        if k >= 0:
-            if k == first:
-                R_first = R
-            if k == joint:
-                R_pre = R
-                t_pre = t
-                q_own = q
-            # exp(theta xi) with xi = (a, -a x q) is (Rk, (I - Rk) q) (3.9)
-            t = R @ (q - Rk @ q) + t
-            R = R @ Rk
-    for d in range(CHAIN_DEPTH, joint_chain.shape[1]):
+    for d in range(joint_chain.shape[1]):
         k = joint_chain[joint, d]
         if k >= 0:
             if k == first:
@@ -141,6 +117,7 @@ def joint_transforms(
                 t_pre = t
                 q_own = q
             Rk = exp_so3(joint_axis[k] * theta[pose, k])
+            # exp(theta xi) with xi = (a, -a x q) is (Rk, (I - Rk) q) (3.9)
             t = R @ (q - Rk @ q) + t
             R = R @ Rk
     R_post[pose, joint] = R

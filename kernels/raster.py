@@ -389,8 +389,7 @@ def raster_faces(
                 s4 = face_sample(p0, p1, p2, float(col), float(row))
                 if s4[3] > 0.0:
                     key = (wp.uint64(float_bits(s4[3])) << wp.uint64(32)) | face_bits
-                    if key < keys[hyp, cam, row, col]:  # (a stale read is larger: no key is lost)
-                        wp.atomic_min(keys, hyp, cam, row, col, key)
+                    wp.atomic_min(keys, hyp, cam, row, col, key)
         return
     ncols = col1 - col0 + 1
     if ncols <= 0 or row1 < row0:
@@ -402,11 +401,7 @@ def raster_faces(
         s = face_sample(p0, p1, p2, float(col), float(row))
         if s[3] > 0.0:
             key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
-            # the atomic only where this face is nearer than the key read: keys only fall, so
-            # a stale read is larger and the pixel still gets its minimum; behind a nearer
-            # face (the body's far side) no atomic is spent
-            if key < keys[hyp, cam, row, col]:
-                wp.atomic_min(keys, hyp, cam, row, col, key)
+            wp.atomic_min(keys, hyp, cam, row, col, key)
 
 
 @wp.kernel

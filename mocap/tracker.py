@@ -486,10 +486,12 @@ class TrackResult:
         return out
 
 
-def _overlap_parts(device) -> int:
-    """Threads a pixel row of ``silhouette_overlap``: 8 on CUDA (a thread a row walked 656
-    pixels in turn), 1 on the CPU (a thread's dispatch is its cost there)."""
-    return 8 if device.is_cuda else 1
+def _overlap_parts(device, batch: int = 1) -> int:
+    """Threads a pixel row of ``silhouette_overlap``: on CUDA 8 for one problem (a thread a
+    row walked 656 pixels in turn: 90 -> 54 us a launch on an H100), fewer for a batch (16
+    problems' 8 parts a row contended on their atomics: 105 -> 379 us), 1 on the CPU (a
+    thread's dispatch is its cost there); bench/NOTES.md section 51."""
+    return max(1, 8 // max(int(batch), 1)) if device.is_cuda else 1
 
 
 def predict_pose(model, hist, velocity_damping: float):
@@ -933,7 +935,7 @@ class _IcpState:
     def _overlap_counts(self, batch: int = 1) -> np.ndarray:
         """(B, C, 3) ``silhouette_overlap`` counts of ``img_mask`` against the node buffer."""
         self.overlap.zero_()
-        parts = _overlap_parts(self.device)
+        parts = _overlap_parts(self.device, batch)
         wp.launch(kk.silhouette_overlap, dim=(batch, len(self.cameras), self.size[1], parts),
                   inputs=[self.img_mask, self.nb.batched["face_id"], parts], outputs=[self.overlap],
                   device=self.device)
@@ -1394,7 +1396,7 @@ class Tracker(_IcpState):
         out = poser.pose(Ms, thetas)
         nb.rasterize(out.vertices, self.faces)
         counts.zero_()
-        parts = _overlap_parts(self.device)
+        parts = _overlap_parts(self.device, len(Ms))
         wp.launch(kk.silhouette_overlap, dim=(len(Ms), len(self.cameras), h, parts),
                   inputs=[wp.array(small, dtype=wp.uint8, device=self.device), nb.batched["face_id"], parts],
                   outputs=[counts], device=self.device)

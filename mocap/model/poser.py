@@ -58,11 +58,7 @@ class Poser:
         self.segment_joint = wp.array(model.segment_joint, dtype=wp.int32, device=d)  # (S,)
         self.joint_axis = wp.array(model.joint_axis, dtype=wp.vec3, device=d)  # (J,)
         self.joint_point = wp.array(model.joint_point, dtype=wp.vec3, device=d)  # (J,)
-        # (J, D) root .. joint, -1 padded to at least the levels joint_transforms unrolls
-        chains = model.joint_chains()
-        pad = max(int(_k.CHAIN_DEPTH) - chains.shape[1], 0)
-        chains = np.pad(chains, ((0, 0), (0, pad)), constant_values=-1)
-        self.joint_chain = wp.array(np.ascontiguousarray(chains, np.int32), dtype=wp.int32, device=d)
+        self.joint_chain = wp.array(model.joint_chains(), dtype=wp.int32, device=d)  # (J, D)
         self.joint_group = wp.array(model.joint_group, dtype=wp.int32, device=d)  # (J,)
         self.centre_rest = wp.array(model.centre_rest.reshape(-1, 3), dtype=wp.vec3, device=d)  # (N,)
         self.centre_segment = wp.array(model.centre_segment, dtype=wp.int32, device=d)  # (N,)
