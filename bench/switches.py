@@ -8,8 +8,8 @@ set of kernel modules):
 - ``ChainSolver.tile``: the tiled solve's tile size (old: 64);
 - ``NodeBuffer.attributes``: the tracker's node buffer resolving face ids and the mask only
   (old: True, every per-pixel attribute);
-- ``NodeBuffer.CUDA_BOUNDS``: the box-only raster and rim passes on CUDA (off by default; to
-  be decided by this measurement).
+- ``NodeBuffer.CUDA_BOUNDS``: the box-only raster and rim passes on CUDA (on since
+  bench/NOTES.md section 51, where the boxes are found by a block reduction; old: off).
 
 Parts (``--parts``, comma-separated):
 
@@ -67,21 +67,24 @@ def _settings(tracker, old: bool):
     return tracker
 
 
-def _build(model, seq, device, *, old=False, bounds=False, **config):
+def _build(model, seq, device, *, old=False, bounds=None, **config):
+    """A tracker with the new settings, or with ``old`` the old ones; ``bounds`` sets
+    ``NodeBuffer.CUDA_BOUNDS`` for it (default: off with ``old``, else the class's)."""
     from mocap.render import NodeBuffer
     from mocap.tracker import Tracker, TrackerConfig
 
-    NodeBuffer.CUDA_BOUNDS = bounds
+    default = NodeBuffer.CUDA_BOUNDS
+    NodeBuffer.CUDA_BOUNDS = (not old and default) if bounds is None else bool(bounds)
     try:
         return _settings(Tracker(model, seq.cameras, config=TrackerConfig(**config), device=device), old)
     finally:
-        NodeBuffer.CUDA_BOUNDS = False
+        NodeBuffer.CUDA_BOUNDS = default
 
 
 def e2e(model, seq, device, frames):
     from bench_accuracy import errors
 
-    for tag, kw in (("new", {}), ("old", {"old": True}), ("new", {}), ("new + box passes", {"bounds": True})):
+    for tag, kw in (("new", {}), ("old", {"old": True}), ("new", {}), ("new, no box passes", {"bounds": False})):
         tr = _build(model, seq, device, **kw)
         tr.track(seq, frames=[0])  # module loads, graph captures
         res = tr.track(seq, frames=list(range(frames)))
@@ -96,7 +99,7 @@ def e2e(model, seq, device, frames):
 def kernels(model, seq, device):
     from profile_frame import kernels as kernel_times
 
-    for tag, kw in (("new", {}), ("old", {"old": True}), ("new + box passes", {"bounds": True})):
+    for tag, kw in (("new", {}), ("old", {"old": True}), ("new, no box passes", {"bounds": False})):
         tr = _build(model, seq, device, cuda_graph=False, fit_build=False, **kw)
         total, rows = kernel_times(tr, seq)
         print(f"kernels {tag}: {total:.2f} ms a frame of device time")

@@ -7,7 +7,7 @@ Boundary pixels are written into fixed-capacity buffers (cap per camera) in row-
 with a device-side count, without a host round trip. The image is cut into runs of ``RUN``
 pixels of one row, so that every stage is parallel over (batch, camera, row, run):
 
-1. ``count_boundary_runs`` — boundary pixels per run.
+1. ``count_boundary_runs`` — boundary pixels per run, and which of the run's pixels they are.
 2. An exclusive prefix sum over all runs of all cameras (``wp.utils.array_scan`` on the CPU;
    on CUDA each camera's own, ``scan_camera_runs``, which allocates nothing).
 3. ``finish_boundary_scan`` — one thread per (batch, camera): the camera's base offset, its
@@ -19,9 +19,10 @@ pixels of one row, so that every stage is parallel over (batch, camera, row, run
    the first pixel of every block was the left edge of every span and the right edges went
    unsampled (measured on a walking body: 139 left-edge and 610 right-edge rim points kept of
    748 each), which biased the pose by millimetres.
-4. ``write_boundary`` (image silhouettes: pixel positions) or ``write_rim`` (model silhouette:
-   pixel positions, the 3D surface point, its node and segment), walking each run from its
-   offset.
+4. ``write_boundary`` (image silhouettes: pixel positions; walking each run from its offset)
+   or ``write_rim`` (model silhouette: pixel positions, the 3D surface point, its node and
+   segment; visiting the boundary pixels that ``count_boundary_runs`` marked in each run's
+   bits).
 
 Row-major order makes the result deterministic (the same on CPU, CUDA and the NumPy
 reference). Pixel positions are (u, v) = (col, row), the pixel centre in ``Camera``'s

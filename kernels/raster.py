@@ -14,12 +14,13 @@ Three kernels, launched by ``mocap.render.NodeBuffer``:
    the winning face's perspective-correct barycentrics and depth with the same function the
    raster pass used (so the depth is bit-identical to the one that won), and picks the node.
 
-On the CPU backend, where one thread runs the whole grid and the per-pixel passes are bound
-by memory traffic (the body covers a fifth of a lab camera's image), ``model_bounds`` first
-finds each view's box of projected vertices; ``resolve`` then only visits the union of that
-box and the previous one (outside both every buffer already holds background) and hands the
-keys it read back as empty, so no full-image clear is needed before the next raster pass.
-The buffers are the same as with the full-image passes.
+The per-pixel passes visit only the model's boxes (the body covers a fifth of a lab camera's
+image): ``model_bounds`` (the CPU backend, a thread a view) or ``project_vertices_bounds`` +
+``finish_bounds`` (CUDA, a block reduction within the projection) find each view's box of
+projected vertices; ``resolve`` then only visits the union of that box and the previous one
+(outside both every buffer already holds background) and hands the keys it read back as
+empty, so no full-image clear is needed before the next raster pass. The buffers are the
+same as with the full-image passes (``NodeBuffer.CUDA_BOUNDS`` off).
 
 Conventions:
 - Pixel (row, col) is sampled at its centre, (u, v) = (col, row) — OpenCV's convention and

@@ -253,8 +253,8 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
 
 @pytest.mark.parametrize("problems", [1, 3])
 def test_solver_normal_equations_equal_float64_reference(device, rng, problems):
-    """``ChainSolver.normal_equations`` (CUDA: the chunked kernel; the CPU: NumPy's BLAS on
-    one thread) over rows shaped as ``chain_rows`` leaves them: about half of them zero
+    """``ChainSolver.normal_equations`` (CUDA: the tiled kernel, without slot counts here; the
+    CPU: NumPy's BLAS on one thread) over rows shaped as ``chain_rows`` leaves them: about half of them zero
     (rejected or absent pairs), the rest non-zero in the root's six columns and a chain's.
     The BLAS thread setting outside the call is left as it was."""
     from threadpoolctl import threadpool_info
