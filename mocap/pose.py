@@ -282,10 +282,10 @@ class ChainSolver:
         CUDA: with ``tiled`` (n <= ``kernels.constraints.TILE_DOFS``)
         ``constraints.normal_equations_tiled``, blocks of rows staged in shared memory, the
         blocks whose rows hold no slot in use skipped (the other rows past the counts are
-        zero: ``step`` zeroes ``A`` and ``chain_rows`` writes used pairs' rows only); else ``constraints.normal_equations``,
-        chunks of rows summed by a thread per entry (upper triangle). The CPU: NumPy's BLAS
-        (``A`` and ``rhs`` are host memory there, viewed without a copy), the whole symmetric
-        matrix. A kernel walking the rows and skipping
+        zero: ``step`` zeroes ``A`` and ``chain_rows`` writes used pairs' rows only); else
+        ``constraints.normal_equations``, chunks of rows summed by a thread per entry (upper
+        triangle). The CPU: NumPy's BLAS (``A`` and ``rhs`` are host memory there, viewed
+        without a copy), the whole symmetric matrix. A kernel walking the rows and skipping
         zeros took 4.1 ms a call on this 2-core machine against 0.7 ms for the two products
         (upper_torso's 25,200 x 26 rows, half of them used; bench/NOTES.md section 39), and
         its float32 running sums over ~12,000 rows were 20x less exact (relative error

@@ -387,9 +387,10 @@ def test_resolve_by_lanes_equals_resolve_by_runs(device, rng):
         wp.launch(kr.raster_faces, dim=(B, C, len(F), 1), inputs=[nb._uvz, faces, W, H, nb.near, 1],
                   outputs=[keys], device=device)
         assert (keys.numpy() != np.uint64(0xFFFFFFFFFFFFFFFF)).any()
-        bufs = [wp.full((B, C, H, W), -5, dtype=wp.int32, device=device), wp.zeros((B, C, H, W), dtype=wp.vec2, device=device),
-                wp.zeros((B, C, H, W), dtype=wp.float32, device=device), wp.full((B, C, H, W), -5, dtype=wp.int32, device=device),
-                wp.zeros((B, C, H, W), dtype=wp.uint8, device=device)]
+        shape = (B, C, H, W)
+        bufs = [wp.full(shape, -5, dtype=wp.int32, device=device), wp.zeros(shape, dtype=wp.vec2, device=device),
+                wp.zeros(shape, dtype=wp.float32, device=device), wp.full(shape, -5, dtype=wp.int32, device=device),
+                wp.zeros(shape, dtype=wp.uint8, device=device)]
         wp.launch(kr.resolve, dim=(B, C, H, dim4), inputs=[keys, nb._uvz, verts, faces, 1, nb._bounds, 1, 1, lanes],
                   outputs=bufs, device=device)
         outs.append([keys.numpy()] + [b.numpy() for b in bufs])
