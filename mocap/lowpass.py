@@ -204,6 +204,41 @@ def _levels_of_plan(plan, capacity: int, L: int):
     return pts, counts
 
 
+def _stacked_tables(tables, n_masks) -> tuple:
+    """``ContourLevels._table`` of a stack from its parts' (``tables``: each that tuple, or ()
+    for a part without a boundary; ``n_masks``: each part's masks), without redoing them:
+    the points, arc lengths and rows side by side, each part's rows shifted by the points,
+    samples, coefficients and masks before it (a segment's sample and coefficient offsets
+    only where it is filtered: 0 stays 0 elsewhere). The batch's main thread stacked its
+    slots' levels by remaking the whole table, 15-19 ms a 16-slot step on an H100 machine's
+    host while the reading threads ran (bench/NOTES.md section 52)."""
+    closed, arcs, rows = [], [], []
+    p_off = z_off = c_off = m_off = 0
+    n_z = n_c = wide = n_k = 0
+    for t, n in zip(tables, n_masks):
+        if t:
+            pts, arc, table, tz, tc, w, k = t
+            table = table.copy()
+            filtered = table[:, 3] >= 0
+            table[:, 0] += p_off
+            table[filtered, 4] += z_off
+            table[filtered, 5] += c_off
+            table[:, 9] += m_off
+            closed.append(pts)
+            arcs.append(arc)
+            rows.append(table)
+            p_off += len(pts)
+            z_off += tz
+            c_off += tc
+            n_z, n_c = n_z + tz, n_c + tc
+            wide, n_k = max(wide, w), max(n_k, k)
+        m_off += n
+    if not rows:
+        return ()
+    return (np.concatenate(closed), np.concatenate(arcs), np.concatenate(rows), int(n_z), int(n_c), int(wide),
+            int(n_k))
+
+
 class ContourLevels:
     """The contour levels (:func:`contour_levels`) of a stack of masks, made either on the
     host (NumPy's FFT, :meth:`arrays`) or by the ``contour.lowpass_*`` kernels on a Warp
@@ -254,6 +289,8 @@ class ContourLevels:
         out._arrays = out._kernel_inputs = None
         if all(p._arrays is not None for p in parts):
             out._arrays = tuple(np.concatenate([p._arrays[i] for p in parts], axis=1) for i in range(2))
+        elif all(p._kernel_inputs is not None for p in parts):
+            out._kernel_inputs = _stacked_tables([p._kernel_inputs for p in parts], [len(p._plans) for p in parts])
         else:
             out._table()
         return out
@@ -309,7 +346,13 @@ class ContourLevels:
         step = np.zeros(len(closed))
         step[1:] = np.linalg.norm(np.diff(closed, axis=0), axis=1)
         step[starts] = 0.0  # each boundary's arc length starts at its first point
-        arc = np.cumsum(step)
+        # summed within each mask's own points, so that the table of a stack is its parts'
+        # tables side by side, bit for bit (:meth:`stack` concatenates them)
+        arc = np.empty_like(step)
+        first = np.flatnonzero(np.r_[True, mask_of[1:] != mask_of[:-1]])  # each mask's first boundary
+        bounds = np.r_[starts[first], len(closed)]
+        for p0, p1 in zip(bounds[:-1], bounds[1:]):
+            arc[p0:p1] = np.cumsum(step[p0:p1])
         arc -= np.repeat(arc[starts], npix + 1)
         h = np.asarray(cuts, np.int64).reshape(G, L)
         filtered = h >= 0

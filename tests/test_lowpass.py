@@ -139,16 +139,22 @@ def test_device_levels_equal_the_host_levels(device):
 
 def test_stacked_levels_equal_the_levels_of_the_stack():
     """``ContourLevels.stack`` (the batch's slots, levels made on their reading threads) is
-    the levels of the stacked masks: the host arrays and the kernels' segment table."""
+    the levels of the stacked masks: the host arrays and the kernels' segment table, bit for
+    bit (the parts' tables side by side, without remaking them), also past a slot with no
+    silhouette at all."""
     from mocap.lowpass import ContourLevels
 
-    masks = np.stack([_disc(r) for r in (6, 12, 20, 9)]).reshape(2, 2, 60, 80)
+    masks = np.stack([_disc(r) for r in (6, 12, 20, 9, 14, 7, 11, 17)]).reshape(4, 2, 60, 80)
     masks[1, 0] = 0  # a slot's camera with no silhouette
+    masks[2] = 0  # a slot with none
     levels = [4, 30, None]
     whole = ContourLevels(masks, 120, levels)
     for host in (True, False):
-        parts = ContourLevels.stack([ContourLevels(masks[b:b + 1], 120, levels, host=host) for b in range(2)])
-        assert parts.shape == (2, 2)
+        slots = [ContourLevels(masks[b:b + 1], 120, levels, host=host) for b in range(4)]
+        parts = ContourLevels.stack(slots)
+        assert parts.shape == (4, 2)
+        if not host:
+            assert parts._kernel_inputs is not None  # stacked, not remade
         for a, b in zip(parts.arrays(), whole.arrays()):
             np.testing.assert_array_equal(a, b)
         for a, b in zip(parts._table(), whole._table()):
