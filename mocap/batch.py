@@ -337,6 +337,7 @@ class BatchTracker(_IcpState):
                 masks = stack
             self._pose_and_render()
             iou_pred = self._rendered_agreement(masks)
+            on_device = True  # img_mask holds ``masks`` (the agreements and the rim rule read it)
             used = np.zeros((B, C), bool)
             for b in np.flatnonzero(live):
                 one.history = slots[b].history
@@ -347,6 +348,7 @@ class BatchTracker(_IcpState):
                 if live.any():
                     if r > 0:  # re-segmented: the partial model's rim rule reads the new silhouettes
                         self._upload_masks(masks)
+                        on_device = True
                     first = None
                     if r == 0 and not segmenting:
                         first = self._first_levels(contours, live, masks.shape[1:])
@@ -358,11 +360,14 @@ class BatchTracker(_IcpState):
                     a, c = new[ok] > 0, masks[ok] > 0
                     change = 1.0 - (a & c).sum(axis=(2, 3)) / np.maximum((a | c).sum(axis=(2, 3)), 1)
                     masks[ok] = new[ok]
+                    on_device = False
                     if np.all(change < cfg.segmentation_tol):
                         break
             M, theta = self._download_poses()
             self._pose_and_render()
-            iou = self._rendered_agreement(masks)
+            # the masks again only where re-segmenting changed them since their upload (a
+            # 16-slot step's 64 masks are 20 MB)
+            iou = self._rendered_agreement(masks, upload=not on_device)
             centres = self.poser.out.centres.numpy().astype(np.float64)  # posed by the agreement's render
             if segmenting:
                 self._learn_background(images, masks, used, live)
