@@ -144,7 +144,7 @@ class ChainSolver:
         self.segment_joint = poser.segment_joint
         self.chain = wp.array(np.asarray(model.chain, np.int32), dtype=wp.int32, device=dev)
         self.on_chain = wp.array(_on_chain(model.chain, model.n_joints), dtype=wp.int32, device=dev)
-        seg, seg_w = _face_segments(model.faces, poser.skin_index.numpy(), poser.skin_weight.numpy())
+        seg, seg_w = _face_segments_cached(model.faces, poser.skin_index.numpy(), poser.skin_weight.numpy())
         self.face_seg = wp.array(seg, dtype=wp.int32, device=dev)
         self.face_seg_w = wp.array(seg_w, dtype=wp.vec3, device=dev)
         # chain_rows' threads a pair: CUDA one per joint column (and one for the rest), the
@@ -464,6 +464,34 @@ def _one_blas_thread():
 
         _BLAS = ThreadpoolController()
     return _BLAS.limit(limits=1, user_api="blas")
+
+
+_FACE_SEGMENTS: dict = {}  # content key -> (_face_segments' tables), the latest few
+
+
+def _face_segments_cached(faces, skin_index, skin_weight) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_face_segments`, kept for the last few meshes and skinnings by their content: a
+    track's build fit makes 32 solvers of one mesh and skinning (builds change the vertices
+    only), and each table took ~16 ms on the 2-core CPU (~0.5 s of the first frame; a content
+    key is ~0.4 ms). The tables are read-only; the solver copies them to the device."""
+    import hashlib
+
+    arrays = [np.ascontiguousarray(faces, np.int64), np.ascontiguousarray(skin_index, np.int64),
+              np.ascontiguousarray(skin_weight, np.float32)]
+    h = hashlib.blake2b(digest_size=16)
+    for a in arrays:
+        h.update(repr(a.shape).encode())
+        h.update(a.view(np.uint8).data)
+    key = h.hexdigest()
+    hit = _FACE_SEGMENTS.get(key)
+    if hit is None:
+        hit = _face_segments(*arrays)
+        for a in hit:
+            a.setflags(write=False)
+        if len(_FACE_SEGMENTS) >= 8:
+            _FACE_SEGMENTS.pop(next(iter(_FACE_SEGMENTS)))
+        _FACE_SEGMENTS[key] = hit
+    return hit
 
 
 def _face_segments(faces, skin_index, skin_weight) -> tuple[np.ndarray, np.ndarray]:

@@ -439,3 +439,26 @@ def test_face_segments_groups_weighted_slots_by_segment():
     assert seg.tolist() == [[4, 1, 7], [7, 0, -1]]
     np.testing.assert_array_equal(seg_w[0], [[0.75, 0, 0], [0.25, 1.0, 0], [0, 0, 1.0]])
     np.testing.assert_array_equal(seg_w[1], [[1.0, 0, 0], [0, 1.0, 1.0], [0, 0, 0]])
+
+
+def test_face_segments_cached_by_content():
+    """The solver's per-face segment tables, kept by the mesh's and skinning's content: the
+    same tables as made afresh, the same object for an equal copy, others for another
+    skinning; read-only."""
+    from mocap.model import Poser
+    from mocap.pose import _face_segments, _face_segments_cached
+
+    model = load_model("upper_torso")
+    poser = Poser(model, device="cpu")
+    si, sw = poser.skin_index.numpy(), poser.skin_weight.numpy()
+    fresh = _face_segments(model.faces, si, sw)
+    first = _face_segments_cached(model.faces, si, sw)
+    again = _face_segments_cached(np.array(model.faces), si.copy(), sw.copy())
+    assert again is first
+    assert all(np.array_equal(a, b) for a, b in zip(first, fresh))
+    assert not first[0].flags.writeable
+    w2 = sw.copy()
+    w2[0] = w2[0][::-1]  # another skinning of one vertex
+    other = _face_segments_cached(model.faces, si, w2)
+    assert other is not first
+    assert all(np.array_equal(a, b) for a, b in zip(other, _face_segments(model.faces, si, w2)))
