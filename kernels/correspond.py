@@ -119,6 +119,10 @@ LINE_CHUNK = wp.constant(16)
 RIM_SUPER = wp.constant(8)
 # relative slack of the chunks' lower bounds, far above float32 rounding (~1e-6 relative)
 BOUND_SLACK = wp.constant(1.0e-4)
+# match_pairs' rim -> image search keeps the first rays' distances of this many line chunks
+# (the default image capacity's 600 points are 38 chunks of LINE_CHUNK)
+FIRST_KEPT = wp.constant(64)
+_first_rays = wp.types.vector(length=64, dtype=wp.float32)
 
 
 @wp.func
@@ -345,10 +349,15 @@ def match_pairs(
             slack = BOUND_SLACK * wp.length(X)
             n_chunks = (ni_count + LINE_CHUNK - 1) // LINE_CHUNK
             best_k = int(-1)
-            # a first nearest distance from each chunk's first ray
+            # a first nearest distance from each chunk's first ray; those distances kept for
+            # the chunks' bounds below (the first FIRST_KEPT; a larger capacity's others are
+            # made again)
+            firsts = _first_rays()
             for k in range(n_chunks):
                 i = k * LINE_CHUNK
                 d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
+                if k < FIRST_KEPT:
+                    firsts[k] = d
                 if d < best_d or (d == best_d and i < best_k):
                     best_d = d
                     best_k = i
@@ -357,7 +366,12 @@ def match_pairs(
                 i0 = k * LINE_CHUNK
                 ab = line_spread[b, c, k]
                 reach = far * ab[0] + ab[1] + slack + best_dist
-                if wp.length_sq(wp.cross(X, img_n[b, c, i0]) - img_m[b, c, i0]) > reach * reach:
+                d0 = float(0.0)
+                if k < FIRST_KEPT:
+                    d0 = firsts[k]
+                else:
+                    d0 = wp.length_sq(wp.cross(X, img_n[b, c, i0]) - img_m[b, c, i0])
+                if d0 > reach * reach:
                     continue
                 for i in range(i0 + 1, wp.min(i0 + LINE_CHUNK, ni_count)):
                     d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
