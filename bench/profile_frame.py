@@ -84,6 +84,21 @@ def phases(tracker, seq, frames: int, *, steps=STEPS, frame_fn="track_frame", wa
     return {k: (1000 * v / n, cnt[k] / n) for k, v in sorted(acc.items(), key=lambda kv: -kv[1])}
 
 
+def _activities(per: int) -> tuple[float, list]:
+    """Ends the CUDA activity timing begun by the caller (after a synchronize): the device
+    time over ``per`` frames (or steps) and rows (name, ms a frame, launches a frame, us
+    each), largest first."""
+    import warp as wp
+
+    wp.synchronize()
+    agg = collections.defaultdict(lambda: [0.0, 0])
+    for r in wp.timing_end():
+        agg[r.name][0] += r.elapsed
+        agg[r.name][1] += 1
+    rows = sorted(((name, t / per, n / per, 1000 * t / n) for name, (t, n) in agg.items()), key=lambda r: -r[1])
+    return sum(r[1] for r in rows), rows
+
+
 def kernels(tracker, seq) -> tuple[float, list]:
     """Device time a frame of every CUDA activity over frames 1-4 (eager launches)."""
     import warp as wp
@@ -96,13 +111,7 @@ def kernels(tracker, seq) -> tuple[float, list]:
     for f in range(1, 5):
         data = {"masks": seq.masks(f)} if seq.has_masks else {"images": seq.frame(f)}
         M, th, _ = tracker.track_frame(M, th, **data)
-    wp.synchronize()
-    agg = collections.defaultdict(lambda: [0.0, 0])
-    for r in wp.timing_end():
-        agg[r.name][0] += r.elapsed
-        agg[r.name][1] += 1
-    rows = sorted(((name, t / 4, n / 4, 1000 * t / n) for name, (t, n) in agg.items()), key=lambda r: -r[1])
-    return sum(r[1] for r in rows), rows
+    return _activities(4)
 
 
 def batch_windows(slots: int, frames: int) -> list:
@@ -119,13 +128,7 @@ def batch_kernels(bt, seq, windows) -> tuple[float, list]:
     wp.synchronize()
     wp.timing_begin(cuda_filter=wp.TIMING_ALL)
     bt.track([seq] * bt.slots, frames=[w[1:3] for w in windows])
-    wp.synchronize()
-    agg = collections.defaultdict(lambda: [0.0, 0])
-    for r in wp.timing_end():
-        agg[r.name][0] += r.elapsed
-        agg[r.name][1] += 1
-    rows = sorted(((name, t / 2, n / 2, 1000 * t / n) for name, (t, n) in agg.items()), key=lambda r: -r[1])
-    return sum(r[1] for r in rows), rows
+    return _activities(2)
 
 
 def cpu_kernels(tracker, seq, frames: int) -> tuple[float, list]:

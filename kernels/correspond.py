@@ -122,7 +122,7 @@ BOUND_SLACK = wp.constant(1.0e-4)
 # match_pairs' rim -> image search keeps the first rays' distances of this many line chunks
 # (the default image capacity's 600 points are 38 chunks of LINE_CHUNK)
 FIRST_KEPT = wp.constant(64)
-_first_rays = wp.types.vector(length=64, dtype=wp.float32)
+_first_rays = wp.types.vector(length=int(FIRST_KEPT), dtype=wp.float32)
 
 
 @wp.func
@@ -508,19 +508,11 @@ def pair_thresholds(
     n_pairs: wp.array2d(dtype=wp.int32),  # (B, C) pairs with a partner
 ):
     """Outlier threshold from the median pair distance. One thread per (problem, camera).
-    The total is summed in four running sums, so that four loads are in flight at a time
-    (one sum waited out each of the 128 loads in turn)."""
+    (Four running sums for the total measured no faster on an H100, bench/NOTES.md section 51.)"""
     b, c = wp.tid()
-    s0 = int(0)
-    s1 = int(0)
-    s2 = int(0)
-    s3 = int(0)
-    for i in range(0, HIST_BINS, 4):
-        s0 += hist[b, c, i]
-        s1 += hist[b, c, i + 1]
-        s2 += hist[b, c, i + 2]
-        s3 += hist[b, c, i + 3]
-    total = (s0 + s1) + (s2 + s3)
+    total = int(0)
+    for i in range(HIST_BINS):
+        total += hist[b, c, i]
     n_pairs[b, c] = total
     half = (total + 1) / 2
     acc = int(0)

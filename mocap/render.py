@@ -191,9 +191,12 @@ class NodeBuffer:
             clear_keys(self._keys)
         # CUDA's running extremes of the projected vertices (kernels.raster.project_vertices_bounds),
         # emptied again by each finish_bounds
-        far = 1 << 30
-        self._extent = wp.array(np.broadcast_to(np.array([far, -far, far, -far, 0, 0], np.int32),
-                                                (self.batch, self.n_cameras, 6)).copy(), dtype=wp.int32, device=dev)
+        self._extent = None
+        if dev.is_cuda:
+            far = int(_raster_module().FAR_INT)
+            empty = np.array([far, -far, far, -far, 0, 0], np.int32)
+            self._extent = wp.array(np.broadcast_to(empty, (self.batch, self.n_cameras, 6)).copy(), dtype=wp.int32,
+                                    device=dev)
         self._uvz = None  # (B, C, V) vec3, allocated on the first rasterize
         self.vertices4 = None  # (B, V) vec3 view of the last vertices rasterised
         self.faces = None  # (F,) vec3i of the last faces rasterised
