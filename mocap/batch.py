@@ -165,7 +165,7 @@ class BatchTracker(_IcpState):
 
         self._pose_and_render()
         B, C = self.slots, len(self.cameras)
-        init = (self.nb.batched["face_id"].numpy() >= 0).astype(np.uint8) * 255
+        init = np.array(self.nb.batched["mask"].numpy())  # 255 / 0, as Tracker._segment
         seg = self.one.segmenters()[1 if refine else 0]
         failed = np.zeros(B, bool)
         try:

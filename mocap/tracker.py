@@ -35,7 +35,7 @@ import numpy as np
 import warp as wp
 
 from . import geometry
-from .hostpool import ViewCache, run_parallel
+from .hostpool import ViewCache, camera_groups, run_parallel
 from .kernels import constraints as ck
 from .kernels import correspond as kk
 from .lowpass import ContourLevels, harmonic_schedule
@@ -524,35 +524,54 @@ def grow_into_foreground(init, foreground, radius: float) -> np.ndarray:
     """``init`` ((C, H, W), nonzero inside: the model's silhouettes) grown by the pixels of
     ``foreground`` ((C, H, W) bool) within ``radius`` pixels of it and connected to it
     (8-connected, after removing single-pixel speckle from ``foreground``); (C, H, W) uint8,
-    255 inside. Foreground away from the model (a bystander, a moved chair) stays out."""
+    255 inside. Foreground away from the model (a bystander, a moved chair) stays out.
+
+    The cameras are independent: they run side by side on the host pool (OpenCV releases
+    the interpreter lock), a frame's segmentation rounds call this once each (bench/NOTES.md
+    section 53)."""
     init = np.asarray(init)
     fg = np.asarray(foreground, bool)
     if fg.shape != init.shape:
         raise TrackerError(f"foreground of shape {fg.shape} for silhouettes of shape {init.shape}")
-    k3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
-    out = np.where(init > 0, 255, 0).astype(np.uint8)
-    H, W = init.shape[1:]
-    # every pixel that can join lies within radius of the model: work in the model's box
-    # grown by the radius and the 3 x 3 opening's reach (the same result as on the whole
-    # image: the box holds every pixel of the components and each distance's path)
-    grow = int(np.ceil(max(float(radius), 0.0))) + 3
-    for c in range(init.shape[0]):
-        model_full = init[c] > 0
-        if radius <= 0 or not model_full.any():
-            continue
-        rows = np.flatnonzero(model_full.any(axis=1))
-        cols = np.flatnonzero(model_full.any(axis=0))
-        y0, y1 = max(int(rows[0]) - grow, 0), min(int(rows[-1]) + grow + 1, H)
-        x0, x1 = max(int(cols[0]) - grow, 0), min(int(cols[-1]) + grow + 1, W)
-        model = model_full[y0:y1, x0:x1]
-        f = cv2.morphologyEx(np.ascontiguousarray(fg[c, y0:y1, x0:x1], np.uint8), cv2.MORPH_OPEN, k3) > 0
-        near = cv2.distanceTransform((~model).astype(np.uint8), cv2.DIST_L2, 3) <= float(radius)
-        n, lab = cv2.connectedComponents(((f & near) | model).astype(np.uint8), connectivity=8)
-        keep = np.zeros(n, bool)
-        keep[np.unique(lab[model])] = True
-        keep[0] = False
-        out[c, y0:y1, x0:x1][keep[lab]] = 255
+    out = np.empty(init.shape, np.uint8)
+    C = init.shape[0]
+    groups = camera_groups(wp.get_device("cpu"), C) if C > 1 else [(0, C)]
+
+    def group(c0, c1):
+        for c in range(c0, c1):
+            _grow_camera(init[c], fg[c], float(radius), out[c])
+
+    run_parallel([lambda g=g: group(*g) for g in groups])
     return out
+
+
+_K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+
+
+def _grow_camera(init, fg, radius: float, out) -> None:
+    """One camera of :func:`grow_into_foreground`, written into ``out`` (H, W) uint8."""
+    model_full = np.greater(init, 0, out=out.view(bool))  # 0 / 1, made 0 / 255 below
+    x0, y0, w, h = cv2.boundingRect(out)
+    if radius > 0 and w > 0:
+        H, W = init.shape
+        # every pixel that can join lies within radius of the model: work in the model's box
+        # grown by the radius and the 3 x 3 opening's reach (the same result as on the whole
+        # image: the box holds every pixel of the components and each distance's path)
+        grow = int(np.ceil(radius)) + 3
+        y1, x1 = min(y0 + h + grow, H), min(x0 + w + grow, W)
+        y0, x0 = max(y0 - grow, 0), max(x0 - grow, 0)
+        model = model_full[y0:y1, x0:x1]
+        box = out[y0:y1, x0:x1]  # 0 / 1
+        f = cv2.morphologyEx(np.ascontiguousarray(fg[y0:y1, x0:x1]).view(np.uint8), cv2.MORPH_OPEN, _K3)
+        outside = cv2.compare(box, 0, cv2.CMP_EQ)
+        near = (cv2.distanceTransform(outside, cv2.DIST_L2, 3) <= radius).view(np.uint8)
+        joined = cv2.bitwise_or(cv2.bitwise_and(f, near), box)
+        n, lab = cv2.connectedComponents(joined, connectivity=8)
+        keep = np.zeros(n, np.uint8)
+        keep[lab[model]] = 1
+        keep[0] = 0
+        np.take(keep, lab, out=box, mode="clip")  # the model's pixels are in kept components
+    out *= np.uint8(255)
 
 
 def scene_samples(sequence, n_samples: int = 25) -> list:
@@ -1204,7 +1223,9 @@ class Tracker(_IcpState):
         (Fig. 24), whose pose already fits, with the stronger ``segment_refine_lambda``
         shape pull so that low-contrast parts (dark clothes on a dark floor) are kept."""
         self._pose_and_render()
-        init = (self.nb.face_id.numpy() >= 0).astype(np.uint8) * 255
+        # the raster pass's own silhouette (255 / 0): a quarter of face_id's bytes to read
+        # back and no host pass over it
+        init = np.array(self.nb.silhouette.numpy())
         seg = self.segmenters()[1 if refine else 0]
         bg, terms = self.background, None
         if bg is not None:
@@ -1294,7 +1315,7 @@ class Tracker(_IcpState):
                                                     device=self.device)
         if render:
             self._pose_and_render()
-        person = (masks > 0) | (self.nb.face_id.numpy() >= 0)
+        person = (masks > 0) | (self.nb.silhouette.numpy() > 0)
         person[~np.asarray(used, bool)] = True  # a camera skipped this frame (corrupted) teaches nothing
         bgm.update(images, person)
 

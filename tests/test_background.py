@@ -229,6 +229,10 @@ def test_model_silhouette_grows_into_connected_foreground():
     np.testing.assert_array_equal(grow_into_foreground(init, fg, radius=0), init)
     with pytest.raises(TrackerError, match="shape"):
         grow_into_foreground(init, fg[:, :-1], radius=10)
+    # a camera without the model keeps nothing of its foreground; the others are as alone
+    three = grow_into_foreground(np.concatenate([init, init[:1] * 0]), np.concatenate([fg, fg[:1]]), radius=60)
+    np.testing.assert_array_equal(three[:2], out)
+    assert not three[2].any()
 
 
 def test_grey_images_and_bad_inputs(rng):
