@@ -188,3 +188,188 @@ def pose_centres(
         centres[pose, centre] = M_R[pose] @ c + M_t[pose]
     else:
         centres[pose, centre] = R_post[pose, j] @ c + t_post[pose, j]
+
+
+# The four kernels above as one launch (``pose_all``): a block per (pose, POSE_ITEMS vertices
+# and centres), each block making the morph weights and the chain's transforms in shared
+# memory before posing its items. On CUDA the four were ~41 us an ICP iteration for one
+# pose, mostly their dependent loads one after the other (bench/NOTES.md section 53).
+POSE_BLOCK = 256  # threads a block on CUDA
+POSE_ITEMS = 256  # vertices (then centres) a block
+POSE_MAX_JOINTS = 64  # models with more joints, or more morphs, use the four kernels
+POSE_MAX_MORPHS = 16
+
+
+def _has_builtin(name: str) -> bool:
+    """Whether this Warp's kernels know the built-in ``name`` (kernel built-ins are not
+    attributes of the ``warp`` module)."""
+    try:
+        from warp._src.context import builtin_functions
+    except ImportError:  # an older layout
+        from warp.context import builtin_functions
+    return name in builtin_functions
+
+
+HAS_POSE_ALL = _has_builtin("tile_scatter_masked")  # Warp >= 1.18
+
+
+if HAS_POSE_ALL:
+
+    @wp.kernel
+    def pose_all(
+        M_R: wp.array(dtype=wp.mat33),  # (B,)
+        M_t: wp.array(dtype=wp.vec3),  # (B,)
+        theta: wp.array2d(dtype=wp.float32),  # (B, J) radians
+        joint_axis: wp.array(dtype=wp.vec3),  # (J,) J <= POSE_MAX_JOINTS
+        joint_point: wp.array(dtype=wp.vec3),  # (J,)
+        joint_chain: wp.array2d(dtype=wp.int32),  # (J, D)
+        joint_group: wp.array(dtype=wp.int32),  # (J,)
+        n_morph: int,  # <= POSE_MAX_MORPHS
+        morph_dof: wp.array(dtype=wp.int32),
+        morph_range: wp.array(dtype=wp.vec2),
+        morph_weighting: wp.array(dtype=wp.int32),
+        morph_joint_offset: wp.array2d(dtype=wp.vec3),  # (nM, J)
+        morph_vertex_offset: wp.array2d(dtype=wp.vec3),  # (nM, V)
+        rest: wp.array(dtype=wp.vec3),  # (V,)
+        skin_index: wp.array2d(dtype=wp.int32),  # (V, K)
+        skin_weight: wp.array2d(dtype=wp.float32),  # (V, K)
+        segment_joint: wp.array(dtype=wp.int32),  # (S,)
+        centre_rest: wp.array(dtype=wp.vec3),  # (N,)
+        centre_segment: wp.array(dtype=wp.int32),  # (N,)
+        centre_joint: wp.array(dtype=wp.int32),  # (N,)
+        # outputs
+        R_post: wp.array2d(dtype=wp.mat33),  # (B, J)
+        t_post: wp.array2d(dtype=wp.vec3),  # (B, J)
+        axes: wp.array2d(dtype=wp.vec3),  # (B, J)
+        points: wp.array2d(dtype=wp.vec3),  # (B, J)
+        solver_axes: wp.array2d(dtype=wp.vec3),  # (B, J)
+        vertices: wp.array2d(dtype=wp.vec3),  # (B, V)
+        centres: wp.array2d(dtype=wp.vec3),  # (B, N)
+    ):
+        """``morph_weights``, ``joint_transforms``, ``pose_vertices`` and ``pose_centres`` in
+        one launch (``wp.launch_tiled``, dim (B, blocks)), the same values bit for bit: a
+        block makes the weights (4.26), then the chain's transforms one depth at a time,
+        each joint's from its parent's in shared memory by the same products as the chain
+        walk (3.9-3.11), and poses its POSE_ITEMS vertices and centres (4.28) from them;
+        block 0 writes the joints' outputs. Every thread takes part in each shared write
+        (``tile_scatter_masked`` holds the block's barrier). On the CPU (block width 1)
+        the one thread takes every role in turn."""
+        pose, blk, lane = wp.tid()
+        bd = wp.block_dim()
+        J = joint_axis.shape[0]
+        V = rest.shape[0]
+        N = centre_rest.shape[0]
+        R = M_R[pose]
+        t = M_t[pose]
+        w_tile = wp.tile_zeros(shape=POSE_MAX_MORPHS, dtype=wp.float32, storage="shared")
+        for r in range((POSE_MAX_MORPHS + bd - 1) // bd):
+            m = r * bd + lane
+            w = float(0.0)
+            if m < n_morph:
+                w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
+            wp.tile_scatter_masked(w_tile, m, w, m < POSE_MAX_MORPHS)
+        # each joint's own motion exp(theta_j xi_j) = (Rk, q - Rk q) (3.9), its place in its
+        # chain and its parent, all at once: the chain's walk below then waits only for the
+        # shared memory and the barrier at each depth (the loads and the exponential inside
+        # it were ~2 us a depth)
+        Rl = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.mat33, storage="shared")
+        tl = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.vec3, storage="shared")
+        level = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.int32, storage="shared")
+        parent = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.int32, storage="shared")
+        rounds = (J + bd - 1) // bd
+        for r in range(rounds):
+            j = r * bd + lane
+            Rk = wp.identity(n=3, dtype=float)
+            tk = wp.vec3(0.0, 0.0, 0.0)
+            dj = int(-1)
+            pj = int(-1)
+            if j < J:
+                q = joint_point[j]
+                for m in range(n_morph):
+                    q = q + w_tile[m] * morph_joint_offset[m, j]
+                Rk = exp_so3(joint_axis[j] * theta[pose, j])
+                tk = q - Rk @ q
+                for d in range(joint_chain.shape[1]):
+                    k = joint_chain[j, d]
+                    if k == j:
+                        dj = d
+                    if dj < 0 and k >= 0:
+                        pj = k
+            wp.tile_scatter_masked(Rl, j, Rk, j < J)
+            wp.tile_scatter_masked(tl, j, tk, j < J)
+            wp.tile_scatter_masked(level, j, dj, j < J)
+            wp.tile_scatter_masked(parent, j, pj, j < J)
+        Rs = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.mat33, storage="shared")
+        ts = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.vec3, storage="shared")
+        for d in range(joint_chain.shape[1]):
+            for r in range(rounds):
+                j = r * bd + lane
+                here = False
+                Rj = R
+                tj = t
+                if j < J:
+                    here = level[j] == d
+                if here:
+                    Rp = R
+                    tp = t
+                    p = parent[j]
+                    if p >= 0:
+                        Rp = Rs[p]
+                        tp = ts[p]
+                    # the chain walk's t = R (q - Rk q) + t, R = R Rk
+                    tj = Rp @ tl[j] + tp
+                    Rj = Rp @ Rl[j]
+                wp.tile_scatter_masked(Rs, j, Rj, here)
+                wp.tile_scatter_masked(ts, j, tj, here)
+        if blk == 0:
+            for j in range(lane, J, bd):
+                Rp = R
+                tp = t
+                p = parent[j]
+                if p >= 0:
+                    Rp = Rs[p]
+                    tp = ts[p]
+                first = joint_group[j]
+                R_first = R
+                pf = parent[first]
+                if first == j:
+                    R_first = Rp
+                elif pf >= 0:
+                    R_first = Rs[pf]
+                q = joint_point[j]
+                for m in range(n_morph):
+                    q = q + w_tile[m] * morph_joint_offset[m, j]
+                R_post[pose, j] = Rs[j]
+                t_post[pose, j] = ts[j]
+                axes[pose, j] = Rp @ joint_axis[j]
+                points[pose, j] = Rp @ q + tp
+                solver_axes[pose, j] = R_first @ joint_axis[j]
+        i0 = blk * POSE_ITEMS
+        for i in range(i0 + lane, wp.min(i0 + POSE_ITEMS, V + N), bd):
+            if i < V:
+                x = rest[i]
+                for m in range(n_morph):
+                    x = x + w_tile[m] * morph_vertex_offset[m, i]
+                out = wp.vec3(0.0, 0.0, 0.0)
+                for k in range(skin_index.shape[1]):
+                    wk = skin_weight[i, k]
+                    if wk > 0.0:
+                        j = segment_joint[skin_index[i, k]]
+                        if j < 0:
+                            out = out + wk * (R @ x + t)
+                        else:
+                            out = out + wk * (Rs[j] @ x + ts[j])
+                vertices[pose, i] = out
+            else:
+                c = i - V
+                x = centre_rest[c]
+                jc = centre_joint[c]
+                if jc >= 0:
+                    x = joint_point[jc]
+                    for m in range(n_morph):
+                        x = x + w_tile[m] * morph_joint_offset[m, jc]
+                j = segment_joint[centre_segment[c]]
+                if j < 0:
+                    centres[pose, c] = R @ x + t
+                else:
+                    centres[pose, c] = Rs[j] @ x + ts[j]

@@ -79,3 +79,38 @@ def test_poser_bad_input(device):
         poser.pose(np.eye(4), theta)
     with pytest.raises(PoseError, match="theta"):
         poser.pose(np.eye(4), np.zeros(3))
+
+
+@pytest.mark.skipif(not __import__("mocap.kernels.kinematics", fromlist=["x"]).HAS_POSE_ALL,
+                    reason="this Warp has no tile_scatter_masked")
+@pytest.mark.parametrize("dev", ["cpu", pytest.param("cuda:0", marks=pytest.mark.skipif(
+    not wp.is_cuda_available(), reason="no CUDA device"))])
+@pytest.mark.parametrize("name", ["upper_torso", "lower_body"])
+def test_one_launch_posing_equals_the_four_kernels(rng, name, dev):
+    """kinematics.pose_all (CUDA's posing) against the four kernels, bit for bit; on the CPU
+    a block has one lane (every shared write and each block's roles in turn)."""
+    from mocap.kernels import kinematics as k
+
+    model = load_model(name, skinning="blend")
+    B = 3
+    M, theta = random_poses(model, rng, B)
+    ref = Poser(model, dev)
+    ref.fused = False
+    want = {key: v.copy() for key, v in ref.pose(M, theta).numpy().items()}
+    out = ref.out
+    for a in (out.vertices, out.centres, out.R_post, out.t_post, out.axes, out.points, out.solver_axes):
+        a.zero_()
+    items = model.n_vertices + len(model.centre_names)
+    wp.launch_tiled(k.pose_all, dim=(B, -(-items // k.POSE_ITEMS)),
+                    inputs=[ref._M_R, ref._M_t, ref._theta, ref.joint_axis, ref.joint_point, ref.joint_chain,
+                            ref.joint_group, ref.n_morph, ref.morph_dof, ref.morph_range, ref.morph_weighting,
+                            ref.morph_joint_offset, ref.morph_vertex_offset, ref.rest, ref.skin_index,
+                            ref.skin_weight, ref.segment_joint, ref.centre_rest, ref.centre_segment,
+                            ref.centre_joint],
+                    outputs=[out.R_post, out.t_post, out.axes, out.points, out.solver_axes, out.vertices,
+                             out.centres], block_dim=k.POSE_BLOCK, device=dev)
+    got = out.numpy()
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    if dev != "cpu":
+        assert Poser(model, dev).fused  # the tracker's CUDA posing is this launch

@@ -2,8 +2,8 @@
 
 ``Poser(model, device)`` uploads the model once; ``pose(M, theta)`` takes host arrays,
 ``pose_device(M_R, M_t, theta)`` takes Warp arrays already on the device and writes into
-preallocated outputs, so a tracker can pose without host round trips (four launches,
-no synchronisation). Kernels: ``mocap.kernels.kinematics``; NumPy reference:
+preallocated outputs, so a tracker can pose without host round trips (four launches, one
+on CUDA; no synchronisation). Kernels: ``mocap.kernels.kinematics``; NumPy reference:
 ``mocap.model.body.pose``.
 """
 
@@ -40,7 +40,11 @@ class PosedDevice:
 
 
 class Poser:
-    """Poses ``model`` on ``device`` for batches of poses (one launch per stage)."""
+    """Poses ``model`` on ``device`` for batches of poses (one launch per stage; on CUDA one
+    launch in all, ``FUSED_CUDA``)."""
+
+    # CUDA: kinematics.pose_all instead of its four kernels (the same values)
+    FUSED_CUDA = True
 
     def __init__(self, model: BodyModel, device: str = "cpu", *, batch: int = 1):
         model.validate()
@@ -81,6 +85,10 @@ class Poser:
         self.morph_vertex_offset = wp.array(voff, dtype=wp.vec3, device=d)  # (nM, V)
         self.morph_joint_offset = wp.array(joff, dtype=wp.vec3, device=d)  # (nM, J)
         self._weights = {}  # batch size -> (B, slots) morph weights (kinematics.morph_weights)
+        # CUDA poses by one launch (kinematics.pose_all, the four kernels' values) where the
+        # model fits its shared tables; the CPU, where a launch is no latency, by the four
+        self.fused = (self.FUSED_CUDA and d.is_cuda and _k.HAS_POSE_ALL and J <= _k.POSE_MAX_JOINTS
+                      and nM <= _k.POSE_MAX_MORPHS)
         self._alloc(batch)
 
     def _alloc(self, batch: int):
@@ -134,6 +142,18 @@ class Poser:
                 self._alloc(B)
             out = self.out
         d = self.device
+        if self.fused:
+            items = self._V + self._N
+            wp.launch_tiled(_k.pose_all, dim=(B, -(-items // _k.POSE_ITEMS)),
+                            inputs=[M_R, M_t, theta, self.joint_axis, self.joint_point, self.joint_chain,
+                                    self.joint_group, self.n_morph, self.morph_dof, self.morph_range,
+                                    self.morph_weighting, self.morph_joint_offset, self.morph_vertex_offset,
+                                    self.rest, self.skin_index, self.skin_weight, self.segment_joint,
+                                    self.centre_rest, self.centre_segment, self.centre_joint],
+                            outputs=[out.R_post, out.t_post, out.axes, out.points, out.solver_axes,
+                                     out.vertices, out.centres],
+                            block_dim=_k.POSE_BLOCK, device=d)
+            return out
         weights = self._weights.get(B)
         if weights is None:
             weights = self._weights[B] = wp.zeros((B, self.morph_dof.shape[0]), dtype=wp.float32, device=d)
