@@ -563,18 +563,51 @@ def _tiled_solver(T: int):
         A: wp.array3d(dtype=wp.float32),  # (B, T, T) from assemble_damped
         g: wp.array2d(dtype=wp.float32),  # (B, T)
         max_step: float,
+        apply: int,  # 1: apply the step as update_pose does (the arguments below); 0: delta only
+        pivot_rest: wp.vec3,
+        joint_axis: wp.array(dtype=wp.vec3),  # (J,)
+        joint_group: wp.array(dtype=wp.int32),  # (J,)
+        joint_limits: wp.array2d(dtype=wp.float32),  # (J, 2)
         # outputs
         delta: wp.array2d(dtype=wp.float32),  # (B, T) update (padding 0)
+        M_R: wp.array(dtype=wp.mat33),  # (B,) with apply: updated in place
+        M_t: wp.array(dtype=wp.vec3),  # (B,)
+        theta: wp.array2d(dtype=wp.float32),  # (B, J)
+        step_norm: wp.array(dtype=wp.float32),  # (B,)
     ):
         """Cholesky solve of the damped system by one thread block per problem (cooperative
-        tile Cholesky: cuSolverDx where Warp has it). Launched with ``wp.launch_tiled``."""
-        b = wp.tid()
+        tile Cholesky: cuSolverDx where Warp has it). Launched with ``wp.launch_tiled``. With
+        ``apply`` the block then applies the step (``update_pose``'s roles, the same
+        functions, the step read from shared memory): one launch less an iteration (the
+        separate kernel was ~10 us an ICP iteration on an H100/H200, bench/NOTES.md
+        section 53)."""
+        b, lane = wp.tid()
         a = wp.tile_load(A[b], shape=(T, T))
         r = wp.tile_load(g[b], shape=T)
         L = wp.tile_cholesky(a)
         x = wp.tile_cholesky_solve(L, r)
         m = wp.tile_ones(shape=T, dtype=float) * max_step
-        wp.tile_store(delta[b], wp.tile_map(_clamp_abs, x, m))
+        xs = wp.tile_map(_clamp_abs, x, m)
+        wp.tile_store(delta[b], xs)
+        if apply != 0:
+            d = wp.tile_zeros(shape=T, dtype=wp.float32, storage="shared")
+            wp.tile_assign(d, xs, offset=(0,))
+            J = theta.shape[1]
+            for j in range(lane, J + 1, wp.block_dim()):
+                if j == J:
+                    _update_root(b, wp.vec3(d[0], d[1], d[2]), wp.vec3(d[3], d[4], d[5]), pivot_rest, M_R, M_t)
+                    mx = float(0.0)
+                    for i in range(T):
+                        mx = wp.max(mx, wp.abs(d[i]))
+                    step_norm[b] = mx
+                elif joint_group[j] == j:
+                    gr = _joint_is_group(j, joint_group)
+                    d2 = float(0.0)
+                    d3 = float(0.0)
+                    if gr != 0:
+                        d2 = d[7 + j]
+                        d3 = d[8 + j]
+                    _update_joint(b, j, gr, d[6 + j], d2, d3, joint_axis, joint_limits, theta)
 
     return solve_tiled
 
@@ -590,6 +623,54 @@ normal_equations_by_size = {T: _tiled_products(T) for T in TILE_SIZES}
 @wp.func
 def _axis_rotation(a: wp.vec3, angle: float) -> wp.mat33:
     return exp_so3(a * angle)
+
+
+@wp.func
+def _update_root(b: int, w: wp.vec3, v: wp.vec3, pivot_rest: wp.vec3, M_R: wp.array(dtype=wp.mat33),
+                 M_t: wp.array(dtype=wp.vec3)):
+    """Root M <- exp(xi^) M about the pivot (3.9), xi = (w, v)."""
+    Rw = exp_so3(w)
+    c = M_R[b] @ pivot_rest + M_t[b]
+    M_R[b] = Rw @ M_R[b]
+    M_t[b] = Rw @ (M_t[b] - c) + c + v
+
+
+@wp.func
+def _joint_is_group(j: int, joint_group: wp.array(dtype=wp.int32)) -> int:
+    """1 where joint j is the first of a three-axis group (j, j + 1, j + 2)."""
+    if j + 2 < joint_group.shape[0]:
+        if joint_group[j + 1] == j and joint_group[j + 2] == j:
+            return 1
+    return 0
+
+
+@wp.func
+def _update_joint(b: int, j: int, is_group: int, d1: float, d2: float, d3: float,
+                  joint_axis: wp.array(dtype=wp.vec3), joint_limits: wp.array2d(dtype=wp.float32),
+                  theta: wp.array2d(dtype=wp.float32)):
+    """Joint j's step (d1; a group's d1, d2, d3 for j, j + 1, j + 2): clamped to its limits,
+    a group by a rotation increment about its rest axes."""
+    if is_group == 0:
+        theta[b, j] = wp.clamp(theta[b, j] + d1, joint_limits[j, 0], joint_limits[j, 1])
+        return
+    a1 = joint_axis[j]
+    a2 = joint_axis[j + 1]
+    a3 = joint_axis[j + 2]
+    Rl = (
+        _axis_rotation(a1, theta[b, j])
+        @ _axis_rotation(a2, theta[b, j + 1])
+        @ _axis_rotation(a3, theta[b, j + 2])
+    )
+    inc = a1 * d1 + a2 * d2 + a3 * d3
+    Rn = exp_so3(inc) @ Rl
+    Bm = wp.matrix_from_cols(a1, a2, a3)
+    Rp = wp.transpose(Bm) @ Rn @ Bm  # = Rx(t1) Ry(t2) Rz(t3)
+    t2 = wp.asin(wp.clamp(Rp[0, 2], -1.0, 1.0))
+    t1 = wp.atan2(-Rp[1, 2], Rp[2, 2])
+    t3 = wp.atan2(-Rp[0, 1], Rp[0, 0])
+    theta[b, j] = wp.clamp(t1, joint_limits[j, 0], joint_limits[j, 1])
+    theta[b, j + 1] = wp.clamp(t2, joint_limits[j + 1, 0], joint_limits[j + 1, 1])
+    theta[b, j + 2] = wp.clamp(t3, joint_limits[j + 2, 0], joint_limits[j + 2, 1])
 
 
 @wp.kernel
@@ -611,16 +692,13 @@ def update_pose(
     One thread per (problem, joint + 1): thread J takes the root and the step's norm, thread
     j < J joint j when it is a single joint or the first of a three-axis group (the group's
     other members return). One thread a problem walking every joint waited out each joint's
-    loads in turn (17 us a launch on an H100, bench/NOTES.md section 51)."""
+    loads in turn (17 us a launch on an H100, bench/NOTES.md section 51). CUDA's tiled solve
+    applies the same step itself (``solve_tiled``'s ``apply``)."""
     b, j = wp.tid()
     J = theta.shape[1]
     if j == J:
-        w = wp.vec3(delta[b, 0], delta[b, 1], delta[b, 2])
-        v = wp.vec3(delta[b, 3], delta[b, 4], delta[b, 5])
-        Rw = exp_so3(w)
-        c = M_R[b] @ pivot_rest + M_t[b]
-        M_R[b] = Rw @ M_R[b]
-        M_t[b] = Rw @ (M_t[b] - c) + c + v
+        _update_root(b, wp.vec3(delta[b, 0], delta[b, 1], delta[b, 2]), wp.vec3(delta[b, 3], delta[b, 4], delta[b, 5]),
+                     pivot_rest, M_R, M_t)
         # four running maxima, so that four loads are in flight at a time (max is exact:
         # the same norm as one running maximum)
         n = delta.shape[1]
@@ -640,31 +718,13 @@ def update_pose(
         return
     if joint_group[j] != j:
         return  # members 2 and 3 are handled with their group's first joint
-    is_group = int(0)
-    if j + 2 < J:
-        if joint_group[j + 1] == j and joint_group[j + 2] == j:
-            is_group = 1
-    if is_group == 0:
-        theta[b, j] = wp.clamp(theta[b, j] + delta[b, 6 + j], joint_limits[j, 0], joint_limits[j, 1])
-        return
-    a1 = joint_axis[j]
-    a2 = joint_axis[j + 1]
-    a3 = joint_axis[j + 2]
-    Rl = (
-        _axis_rotation(a1, theta[b, j])
-        @ _axis_rotation(a2, theta[b, j + 1])
-        @ _axis_rotation(a3, theta[b, j + 2])
-    )
-    inc = a1 * delta[b, 6 + j] + a2 * delta[b, 7 + j] + a3 * delta[b, 8 + j]
-    Rn = exp_so3(inc) @ Rl
-    Bm = wp.matrix_from_cols(a1, a2, a3)
-    Rp = wp.transpose(Bm) @ Rn @ Bm  # = Rx(t1) Ry(t2) Rz(t3)
-    t2 = wp.asin(wp.clamp(Rp[0, 2], -1.0, 1.0))
-    t1 = wp.atan2(-Rp[1, 2], Rp[2, 2])
-    t3 = wp.atan2(-Rp[0, 1], Rp[0, 0])
-    theta[b, j] = wp.clamp(t1, joint_limits[j, 0], joint_limits[j, 1])
-    theta[b, j + 1] = wp.clamp(t2, joint_limits[j + 1, 0], joint_limits[j + 1, 1])
-    theta[b, j + 2] = wp.clamp(t3, joint_limits[j + 2, 0], joint_limits[j + 2, 1])
+    g = _joint_is_group(j, joint_group)
+    d2 = float(0.0)
+    d3 = float(0.0)
+    if g != 0:
+        d2 = delta[b, 7 + j]
+        d3 = delta[b, 8 + j]
+    _update_joint(b, j, g, delta[b, 6 + j], d2, d3, joint_axis, joint_limits, theta)
 
 
 @wp.kernel

@@ -471,7 +471,9 @@ def match_finish(
     hist: wp.array3d(dtype=wp.int32),
 ):
     """The pairs of ``match_partial``'s keys, written as ``match_pairs`` writes them. One
-    thread per (problem, camera, pair slot)."""
+    thread per (problem, camera, pair slot). Each key read is put back to ``NO_KEY``, so
+    the next search starts from empty keys without a clearing launch (~5 us an ICP
+    iteration on an H200, bench/NOTES.md section 53)."""
     b, c, p = wp.tid()
     ni = img_n.shape[2]
     key = keys[b, c, p]
@@ -481,6 +483,7 @@ def match_finish(
         pair_n[b, c, p] = wp.vec3(0.0)
         pair_m[b, c, p] = wp.vec3(0.0)
         return
+    keys[b, c, p] = NO_KEY
     idx = int(key & wp.uint64(0xFFFFFFFF))
     best_d = bits_float(wp.uint32(key >> wp.uint64(32)))
     best = idx
@@ -508,7 +511,9 @@ def pair_thresholds(
     n_pairs: wp.array2d(dtype=wp.int32),  # (B, C) pairs with a partner
 ):
     """Outlier threshold from the median pair distance. One thread per (problem, camera).
-    (Four running sums for the total measured no faster on an H100, bench/NOTES.md section 51.)"""
+    (Four running sums for the total measured no faster on an H100, bench/NOTES.md section 51.)
+    The histogram is emptied after it is read, for the next iteration's pairs (no memset
+    an iteration; ``ChainSolver`` keeps track of it)."""
     b, c = wp.tid()
     total = int(0)
     for i in range(HIST_BINS):
@@ -523,6 +528,8 @@ def pair_thresholds(
             med = _bin_value(i)
             break
     threshold[b, c] = wp.max(k_median * med, floor_px)
+    for i in range(HIST_BINS):
+        hist[b, c, i] = 0
 
 
 @wp.kernel

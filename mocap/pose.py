@@ -9,9 +9,11 @@ launches, in order and without host synchronisation (so a CUDA graph can capture
 3. ``constraints.chain_rows``: three rows per pair for the root twist and the joints of
    the point's chain (DESIGN section 3 step 4e);
 4. ``constraints.normal_equations``: ``A^T A | A^T r`` of all cameras together;
-5. ``constraints.solve_damped``: damping, temporal prior, Cholesky solve on the device;
+5. ``constraints.solve_damped``: damping, temporal prior, Cholesky solve on the device
+   (CUDA: ``assemble_damped`` and the tiled ``solve_tiled``, a block per problem);
 6. ``constraints.update_pose``: ``M <- exp(xi^) M``, joint angles clamped to limits,
-   three-axis joints by a rotation increment (no gimbal lock).
+   three-axis joints by a rotation increment (no gimbal lock); CUDA's ``solve_tiled``
+   applies it in the same block.
 
 The NumPy functions at the bottom are the references the tests compare the kernels with.
 """
@@ -161,6 +163,7 @@ class ChainSolver:
         self.pair_m = wp.zeros((B, C, NP), dtype=wp.vec3, device=dev)
         self.pair_dist = wp.zeros((B, C, NP), dtype=wp.float32, device=dev)
         self.hist = wp.zeros((B, C, kk.HIST_BINS), dtype=wp.int32, device=dev)
+        self._hist_clean = True  # hist all zero (``step``'s pair_thresholds empties it again)
         self.threshold = wp.zeros((B, C), dtype=wp.float32, device=dev)
         self.n_pairs = wp.zeros((B, C), dtype=wp.int32, device=dev)
         self.A = wp.zeros((B, self.n_rows, n), dtype=wp.float32, device=dev)
@@ -229,7 +232,6 @@ class ChainSolver:
         o = self.options
         dev = self.device
         n = self.model.n_dofs
-        self.hist.zero_()
         self.n_used.zero_()
         self.A.zero_()  # chain_rows writes only the rows of used pairs
         self.rhs.zero_()
@@ -237,6 +239,7 @@ class ChainSolver:
         launch(kk.pair_thresholds, dim=(B, C),
                   inputs=[self.hist, float(o.k_median), float(o.floor_px if floor_px is None else floor_px)],
                   outputs=[self.threshold, self.n_pairs], device=dev)
+        self._hist_clean = True  # pair_thresholds empties the histogram it read
         shared = [self.faces, self.face_open, self.rest_vertices, self.segment_joint, R_post, t_post,
                   self.face_seg, self.face_seg_w, self.chain, self.on_chain, axis_w, point_w, M_R, M_t,
                   wp.vec3(*pivot_rest), vertices, float(o.tangent_weight), self.row_parts]
@@ -268,6 +271,9 @@ class ChainSolver:
             self.normal_equations(img_count, rim_count)
         if len(self._groups) > 1:
             self.n_used.numpy()[:] = self._used_per_group.numpy().sum(axis=0)  # host views of the CPU's memory
+        if self.tiled:  # the tiled solve applies the step itself
+            self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest, apply=True)
+            return
         delta = self.solve(theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest)
         launch(kc.update_pose, dim=(B, theta.shape[1] + 1),
                   inputs=[delta, wp.vec3(*pivot_rest), self.joint_axis, self.joint_group,
@@ -358,7 +364,7 @@ class ChainSolver:
 
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram
-        (accumulated into ``hist``): one thread per pair, skipping the chunks of partners
+        (``hist``, from empty): one thread per pair, skipping the chunks of partners
         whose bounds (``match_bounds``) rule them out, or with ``match_chunk`` the partner
         loops split into chunks merged by an atomic minimum (the same pairs)."""
         B, C, NI, NR = self.shape
@@ -366,6 +372,9 @@ class ChainSolver:
         rule = self.rule
         rule.uv, rule.M_R, rule.M_t = rim_uv, M_R, M_t
         outs = [self.pair_rim, self.pair_n, self.pair_m, self.pair_dist, self.hist]
+        if not self._hist_clean:  # a search whose histogram no pair_thresholds emptied
+            self.hist.zero_()
+        self._hist_clean = False
         if not self.match_chunk:
             if self._bounds is None:
                 ncr = (NR + kk.RIM_CHUNK - 1) // kk.RIM_CHUNK
@@ -412,8 +421,9 @@ class ChainSolver:
             return
         ch = self.match_chunk
         if self._keys is None:
+            # every key kk.NO_KEY once: match_finish empties each key it reads
             self._keys = wp.zeros((B, C, NI + NR), dtype=wp.uint64, device=dev)
-        clear_keys(self._keys)  # every key kk.NO_KEY
+            clear_keys(self._keys)
         launch(kk.match_partial, dim=(B, C, NI + NR, (max(NI, NR) + ch - 1) // ch),
                   inputs=[self.img_n, self.img_m, img_count, rim_point, rim_count, int(o.two_sided), rule, ch],
                   outputs=[self._keys], device=dev)
@@ -421,14 +431,18 @@ class ChainSolver:
                   inputs=[self._keys, self.img_n, self.img_m, rim_point, cams["R"], cams["t"], cams["focal"]],
                   outputs=outs, device=dev)
 
-    def solve(self, theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest) -> wp.array:
+    def solve(self, theta, theta_prior, M_R, M_t, prior_R, prior_t, pivot_rest, apply: bool = False) -> wp.array:
         """The damped normal equations ``H`` with the temporal and root priors, solved on the
         device (one thread per problem, or with ``tiled`` one block per problem). Returns the
-        (B, n) or (B, T) update (T: the tile size, zero padding), bounded by ``max_step``."""
+        (B, n) or (B, T) update (T: the tile size, zero padding), bounded by ``max_step``.
+        ``apply`` (``tiled`` only): the solve's block also applies the update to ``M_R``,
+        ``M_t`` and ``theta`` and writes ``step_norm``, as ``update_pose`` does."""
         B = self.shape[0]
         o, dev = self.options, self.device
         root_w = wp.vec2(float(o.root_prior_rotation), float(o.root_prior_translation))
         piv = wp.vec3(*pivot_rest)
+        if apply and not self.tiled:
+            raise ValueError("ChainSolver.solve(apply=True) needs the tiled solve; launch update_pose after it")
         if not self.tiled:
             launch(kc.solve_damped, dim=B,
                       inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
@@ -443,8 +457,10 @@ class ChainSolver:
                   inputs=[self.H, self.n_used, theta, theta_prior, self.prior_weight, float(o.damping),
                           float(o.damping_abs), M_R, M_t, prior_R, prior_t, piv, root_w],
                   outputs=[A, g], device=dev)
-        wp.launch_tiled(kc.solve_tiled_by_size[T], dim=B, inputs=[A, g, float(o.max_step)], outputs=[delta],
-                        block_dim=T, device=dev)
+        wp.launch_tiled(kc.solve_tiled_by_size[T], dim=B,
+                        inputs=[A, g, float(o.max_step), int(bool(apply)), piv, self.joint_axis, self.joint_group,
+                                self.joint_limits],
+                        outputs=[delta, M_R, M_t, theta, self.step_norm], block_dim=T, device=dev)
         return delta
 
 

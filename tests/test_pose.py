@@ -242,12 +242,19 @@ def test_chain_rows_and_solve_warp_equal_reference(device, rng):
             _wp(Mpf[None, :3, :3], wp.mat33, device), _wp(Mpf[None, :3, 3], wp.vec3, device),
             wp.vec3(*pivot.astype(np.float32)), wp.vec2(*rw)], outputs=[A_t, g_t], device=device)
         solve = kc.solve_tiled_by_size[T]
-        wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 10.0], outputs=[d_t], block_dim=T, device=device)
+        # apply 0: the step alone (the pose arguments are not read)
+        idle = [wp.vec3(), wp.zeros(1, dtype=wp.vec3, device=device), wp.zeros(1, dtype=wp.int32, device=device),
+                wp.zeros((1, 2), dtype=wp.float32, device=device)]
+        idle_out = [wp.zeros(1, dtype=wp.mat33, device=device), wp.zeros(1, dtype=wp.vec3, device=device),
+                    wp.zeros((1, 1), dtype=wp.float32, device=device), wp.zeros(1, dtype=wp.float32, device=device)]
+        wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 10.0, 0, *idle], outputs=[d_t, *idle_out], block_dim=T,
+                        device=device)
         d = d_t.numpy()[0]
         np.testing.assert_allclose(d[:n_dofs], ref, rtol=2e-3, atol=2e-4 * np.abs(ref).max())
         assert np.all(d[n_dofs:] == 0.0)
         # the step bound applies as in solve_damped
-        wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 1e-3], outputs=[d_t], block_dim=T, device=device)
+        wp.launch_tiled(solve, dim=1, inputs=[A_t, g_t, 1e-3, 0, *idle], outputs=[d_t, *idle_out], block_dim=T,
+                        device=device)
         np.testing.assert_allclose(d_t.numpy()[0][:n_dofs], np.clip(ref, -1e-3, 1e-3), rtol=2e-3, atol=1e-7)
 
 
@@ -403,6 +410,46 @@ def test_update_pose_warp_equals_reference(device, rng):
     np.testing.assert_allclose(M_t.numpy()[0], M_ref[:3, 3], atol=2e-6)
     np.testing.assert_allclose(th.numpy()[0], th_ref, atol=2e-5)
     assert step.numpy()[0] == pytest.approx(np.abs(delta).max(), rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["upper_torso", "full_body"])
+def test_tiled_solve_applies_the_step_as_update_pose(device, rng, name):
+    """``solve_tiled`` with ``apply`` (CUDA's ICP step) leaves the pose, the joint angles and
+    the step's norm as ``solve_tiled`` then ``update_pose`` do, bit for bit."""
+    model = load_model(name)
+    n = 6 + model.n_joints
+    T = next(t for t in kc.TILE_SIZES if t >= n)
+    B = 2
+    Q = rng.normal(size=(B, T, T)).astype(np.float32)
+    A = np.einsum("bij,bkj->bik", Q, Q) + T * np.eye(T, dtype=np.float32)
+    g = rng.normal(0, 0.3, (B, T)).astype(np.float32)
+    g[:, n:] = 0.0
+    A[:, n:, :n] = A[:, :n, n:] = 0.0
+    poses = [_random_pose(model, rng, spread=0.4) for _ in range(B)]
+    Ms = np.stack([p[0] for p in poses])
+    pivot = wp.vec3(*model.rest_vertices.mean(axis=0).astype(np.float32))
+    axes = _wp(model.joint_axis, wp.vec3, device)
+    group = _wp(model.joint_group.astype(np.int32), wp.int32, device)
+    limits = _wp(model.joint_limits, wp.float32, device)
+
+    def state():
+        return (_wp(Ms[:, :3, :3].astype(np.float32), wp.mat33, device), _wp(Ms[:, :3, 3].astype(np.float32), wp.vec3, device),
+                _wp(np.stack([p[1] for p in poses]).astype(np.float32), wp.float32, device),
+                wp.zeros(B, dtype=wp.float32, device=device), wp.zeros((B, T), dtype=wp.float32, device=device))
+
+    A_d, g_d = _wp(A, wp.float32, device), _wp(g, wp.float32, device)
+    solve = kc.solve_tiled_by_size[T]
+    ref = state()
+    wp.launch_tiled(solve, dim=B, inputs=[A_d, g_d, 0.05, 0, pivot, axes, group, limits],
+                    outputs=[ref[4], *ref[:3], ref[3]], block_dim=T, device=device)
+    wp.launch(kc.update_pose, dim=(B, model.n_joints + 1), inputs=[ref[4], pivot, axes, group, limits],
+              outputs=list(ref[:4]), device=device)
+    got = state()
+    wp.launch_tiled(solve, dim=B, inputs=[A_d, g_d, 0.05, 1, pivot, axes, group, limits],
+                    outputs=[got[4], *got[:3], got[3]], block_dim=T, device=device)
+    assert np.abs(ref[4].numpy()).max() > 0.0
+    for a, b in zip(ref, got):
+        np.testing.assert_array_equal(b.numpy(), a.numpy())
 
 
 def test_outlier_floor_holds_over_the_lowpass_then_falls():
