@@ -248,9 +248,9 @@ if HAS_POSE_ALL:
     ):
         """``morph_weights``, ``joint_transforms``, ``pose_vertices`` and ``pose_centres`` in
         one launch (``wp.launch_tiled``, dim (B, blocks)), the same values bit for bit: a
-        block makes the weights (4.26), then the chain's transforms one depth at a time,
-        each joint's from its parent's in shared memory by the same products as the chain
-        walk (3.9-3.11), and poses its POSE_ITEMS vertices and centres (4.28) from them;
+        block makes the weights (4.26) and every joint's own motion, walks each joint's
+        chain over them by the same products as ``joint_transforms`` (3.9-3.11), and poses
+        its POSE_ITEMS vertices and centres (4.28) from the results in shared memory;
         block 0 writes the joints' outputs. Every thread takes part in each shared write
         (``tile_scatter_masked`` holds the block's barrier). On the CPU (block width 1)
         the one thread takes every role in turn."""
@@ -268,82 +268,57 @@ if HAS_POSE_ALL:
             if m < n_morph:
                 w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
             wp.tile_scatter_masked(w_tile, m, w, m < POSE_MAX_MORPHS)
-        # each joint's own motion exp(theta_j xi_j) = (Rk, q - Rk q) (3.9), its place in its
-        # chain and its parent, all at once: the chain's walk below then waits only for the
-        # shared memory and the barrier at each depth (the loads and the exponential inside
-        # it were ~2 us a depth)
+        # each joint's own motion exp(theta_j xi_j) = (Rk, q - Rk q) (3.9) at once, into
+        # shared memory; then each joint's thread walks its chain from the root over them,
+        # the chain walk's products (joint_transforms) without its loads and exponentials
+        # inside (a depth at a time with a barrier each was 17.8 us a launch on an H100)
         Rl = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.mat33, storage="shared")
         tl = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.vec3, storage="shared")
-        level = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.int32, storage="shared")
-        parent = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.int32, storage="shared")
         rounds = (J + bd - 1) // bd
         for r in range(rounds):
             j = r * bd + lane
             Rk = wp.identity(n=3, dtype=float)
             tk = wp.vec3(0.0, 0.0, 0.0)
-            dj = int(-1)
-            pj = int(-1)
             if j < J:
                 q = joint_point[j]
                 for m in range(n_morph):
                     q = q + w_tile[m] * morph_joint_offset[m, j]
                 Rk = exp_so3(joint_axis[j] * theta[pose, j])
                 tk = q - Rk @ q
-                for d in range(joint_chain.shape[1]):
-                    k = joint_chain[j, d]
-                    if k == j:
-                        dj = d
-                    if dj < 0 and k >= 0:
-                        pj = k
             wp.tile_scatter_masked(Rl, j, Rk, j < J)
             wp.tile_scatter_masked(tl, j, tk, j < J)
-            wp.tile_scatter_masked(level, j, dj, j < J)
-            wp.tile_scatter_masked(parent, j, pj, j < J)
         Rs = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.mat33, storage="shared")
         ts = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.vec3, storage="shared")
-        for d in range(joint_chain.shape[1]):
-            for r in range(rounds):
-                j = r * bd + lane
-                here = False
-                Rj = R
-                tj = t
-                if j < J:
-                    here = level[j] == d
-                if here:
-                    Rp = R
-                    tp = t
-                    p = parent[j]
-                    if p >= 0:
-                        Rp = Rs[p]
-                        tp = ts[p]
-                    # the chain walk's t = R (q - Rk q) + t, R = R Rk
-                    tj = Rp @ tl[j] + tp
-                    Rj = Rp @ Rl[j]
-                wp.tile_scatter_masked(Rs, j, Rj, here)
-                wp.tile_scatter_masked(ts, j, tj, here)
-        if blk == 0:
-            for j in range(lane, J, bd):
-                Rp = R
-                tp = t
-                p = parent[j]
-                if p >= 0:
-                    Rp = Rs[p]
-                    tp = ts[p]
-                first = joint_group[j]
+        for r in range(rounds):
+            j = r * bd + lane
+            Rw = R
+            tw = t
+            if j < J:
+                R_pre = R
+                t_pre = t
                 R_first = R
-                pf = parent[first]
-                if first == j:
-                    R_first = Rp
-                elif pf >= 0:
-                    R_first = Rs[pf]
-                q = joint_point[j]
-                for m in range(n_morph):
-                    q = q + w_tile[m] * morph_joint_offset[m, j]
-                R_post[pose, j] = Rs[j]
-                t_post[pose, j] = ts[j]
-                axes[pose, j] = Rp @ joint_axis[j]
-                points[pose, j] = Rp @ q + tp
-                solver_axes[pose, j] = R_first @ joint_axis[j]
+                first = joint_group[j]
+                for d in range(joint_chain.shape[1]):
+                    k = joint_chain[j, d]
+                    if k >= 0:
+                        if k == first:
+                            R_first = Rw
+                        if k == j:
+                            R_pre = Rw
+                            t_pre = tw
+                        tw = Rw @ tl[k] + tw
+                        Rw = Rw @ Rl[k]
+                if blk == 0:
+                    q = joint_point[j]
+                    for m in range(n_morph):
+                        q = q + w_tile[m] * morph_joint_offset[m, j]
+                    R_post[pose, j] = Rw
+                    t_post[pose, j] = tw
+                    axes[pose, j] = R_pre @ joint_axis[j]
+                    points[pose, j] = R_pre @ q + t_pre
+                    solver_axes[pose, j] = R_first @ joint_axis[j]
+            wp.tile_scatter_masked(Rs, j, Rw, j < J)
+            wp.tile_scatter_masked(ts, j, tw, j < J)
         i0 = blk * POSE_ITEMS
         for i in range(i0 + lane, wp.min(i0 + POSE_ITEMS, V + N), bd):
             if i < V:
