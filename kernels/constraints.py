@@ -314,10 +314,11 @@ def normal_equations(
         wp.atomic_add(H, b, i, j, acc)
 
 
-# rows of A that one block of ``normal_equations_tiled`` stages in shared memory: each
-# thread walks them in turn, so a block's time grows with them (128: 66 us a launch for one
-# problem on an H100, the blocks' row walks the time; bench/NOTES.md section 51)
+# rows of A that one thread of ``normal_equations_tiled`` walks in turn, so a block's time
+# grows with them (128: 66 us a launch for one problem on an H100, bench/NOTES.md section 51)
 NE_ROWS = 32
+# slices of NE_ROWS rows a block takes, each by its own threads (bench/NOTES.md section 53)
+NE_SLICES = 4
 # columns of [A | rhs] one thread of it sums (its accumulators, unrolled)
 NE_COLS = 8
 _vec_ne = wp.types.vector(length=NE_COLS, dtype=wp.float32)
@@ -347,14 +348,104 @@ def _rows_live(img_count: wp.array2d(dtype=wp.int32), rim_count: wp.array2d(dtyp
     return live
 
 
-def _tiled_products(T: int):
+def ne_layout(T: int, slices: int | None = None) -> tuple[int, int]:
+    """(roles, slices) of ``normal_equations_tiled`` for tile size T: a role is one row i of
+    H's upper triangle and NE_COLS of its columns; a slice is NE_ROWS of the block's rows.
+    A block has roles x slices threads and NE_ROWS x slices rows (``slices`` default
+    NE_SLICES, fewer where the threads would pass 1024). ``normal_equations_direct`` is
+    one slice of roles threads."""
+    roles = ((T + 1 + NE_COLS - 1) // NE_COLS) * T
+    want = NE_SLICES if slices is None else int(slices)
+    return roles, max(1, min(want, 1024 // roles))
+
+
+def _tiled_products(T: int, slices: int | None = None):
+    """``normal_equations`` for n <= T unknowns by blocks of NE_ROWS x slices rows staged in
+    shared memory (the tile shapes are compile-time constants)."""
+    W = ((T + 1 + NE_COLS - 1) // NE_COLS) * NE_COLS  # columns of [A | rhs] the roles cover
+    ROLES, S = ne_layout(T, slices)
+    ROWS = NE_ROWS * S
+    HS = T * W  # the block's copy of H, row-major T x W
+
+    @wp.kernel
+    def normal_equations_tiled(
+        A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows, n <= T
+        rhs: wp.array2d(dtype=wp.float32),  # (B, R)
+        img_count: wp.array2d(dtype=wp.int32),  # (B, C) image slots in use (with n_img > 0)
+        rim_count: wp.array2d(dtype=wp.int32),  # (B, C) rim slots in use
+        n_img: int,  # image slots a camera (NI); 0 with n_rim 0: every row may be used
+        n_rim: int,  # rim slots a camera (NR)
+        # outputs
+        H: wp.array3d(dtype=wp.float32),  # (B, n, n + 1): [A^T A | A^T rhs], upper triangle (accumulated)
+    ):
+        """One block per (problem, ROWS rows), launched by ``wp.launch_tiled`` with ROLES x S
+        threads: the rows and their right-hand sides are loaded into shared memory once (one
+        coalesced load, where ``normal_equations``' thread per (i, j) read every row of
+        columns i and j from global memory: 41 us a launch on an H100 for one problem, 497 us
+        for 16, bench/NOTES.md section 51); each thread sums NE_COLS columns j >= i of one row
+        i of the upper triangle over one slice of NE_ROWS rows, the slices' sums meet in a
+        shared copy of H, and the block adds that to H with one atomic an entry. (A block of
+        one slice added its sums straight to H: ~400 blocks' atomics on the same ~400
+        entries, a few cache slices' worth of addresses, section 53.) A block whose rows
+        cannot hold a pair (``_rows_live``) returns before loading them; inside a block every
+        row is summed, so rows of slots past the counts must be zero (as ``chain_rows`` leaves
+        them). On the CPU (block width 1) the one thread takes every task in turn."""
+        b, ch, lane = wp.tid()
+        n = A.shape[2]
+        r0 = ch * ROWS
+        r1 = wp.min(r0 + ROWS, A.shape[1])
+        if not _rows_live(img_count, rim_count, b, n_img, n_rim, r0, r1):
+            return
+        bd = wp.block_dim()
+        a = wp.tile_load(A[b], shape=(ROWS, T), offset=(r0, 0), storage="shared")
+        g = wp.tile_load(rhs[b], shape=ROWS, offset=r0, storage="shared")
+        hs = wp.tile_zeros(shape=HS, dtype=wp.float32, storage="shared")
+        for t0 in range(0, ROLES * S, bd):
+            task = t0 + lane
+            role = task % ROLES
+            i = role % T
+            j0 = (role / T) * NE_COLS
+            q0 = (task / ROLES) * NE_ROWS
+            q1 = wp.min(q0 + NE_ROWS, r1 - r0)
+            acc = _vec_ne()
+            if task < ROLES * S and i < n and j0 + NE_COLS > i and j0 <= n:
+                for r in range(q0, q1):
+                    ai = a[r, i]
+                    if ai != 0.0:
+                        for k in range(NE_COLS):
+                            j = j0 + k
+                            v = float(0.0)
+                            if j < n:
+                                v = a[r, j]
+                            elif j == n:
+                                v = g[r]
+                            acc[k] = acc[k] + ai * v
+            for k in range(NE_COLS):
+                wp.tile_scatter_add(hs, i * W + j0 + k, acc[k], acc[k] != 0.0)
+        for e0 in range(0, HS, bd):
+            e = e0 + lane
+            if e < HS:
+                i = e / W
+                j = e % W
+                if i < n and j >= i and j <= n:
+                    v = hs[e]
+                    if v != 0.0:
+                        wp.atomic_add(H, b, i, j, v)
+
+    return normal_equations_tiled
+
+
+def _direct_products(T: int):
     """``normal_equations`` for n <= T unknowns by blocks of NE_ROWS rows staged in shared
-    memory (the tile shape is a compile-time constant)."""
+    memory, each thread adding its sums to H itself (the tile shape is a compile-time
+    constant). The batch's kernel: for 16 problems it measured faster than the sliced one
+    (bench/NOTES.md section 53); one problem's ~400 blocks all add to the same few hundred
+    entries, and there the sliced one halves the time."""
     NJ = (T + 1 + NE_COLS - 1) // NE_COLS  # column blocks of [A | rhs]
     ROLES = NJ * T
 
     @wp.kernel
-    def normal_equations_tiled(
+    def normal_equations_direct(
         A: wp.array3d(dtype=wp.float32),  # (B, R, n) constraint rows, n <= T
         rhs: wp.array2d(dtype=wp.float32),  # (B, R)
         img_count: wp.array2d(dtype=wp.int32),  # (B, C) image slots in use (with n_img > 0)
@@ -402,7 +493,7 @@ def _tiled_products(T: int):
                     if j >= i and j <= n and acc[k] != 0.0:
                         wp.atomic_add(H, b, i, j, acc[k])
 
-    return normal_equations_tiled
+    return normal_equations_direct
 
 
 @wp.kernel
@@ -616,8 +707,10 @@ def _tiled_solver(T: int):
 # an H200, most of it the factorisation's 64 column steps
 solve_tiled_by_size = {T: _tiled_solver(T) for T in TILE_SIZES}
 solve_tiled = solve_tiled_by_size[TILE_SIZES[-1]]
-# the normal equations by blocks of rows in shared memory, one kernel per tile size
+# the normal equations by blocks of rows in shared memory, one kernel per tile size: sliced
+# blocks summing in a shared H (one problem), and blocks adding to H directly (batches)
 normal_equations_by_size = {T: _tiled_products(T) for T in TILE_SIZES}
+normal_equations_direct_by_size = {T: _direct_products(T) for T in TILE_SIZES}
 
 
 @wp.func

@@ -286,8 +286,10 @@ class ChainSolver:
         when given, the slots in use, whose rows alone can be non-zero.
 
         CUDA: with ``tiled`` (n <= ``kernels.constraints.TILE_DOFS``)
-        ``constraints.normal_equations_tiled``, blocks of rows staged in shared memory, the
-        blocks whose rows hold no slot in use skipped (the other rows past the counts are
+        ``constraints.normal_equations_tiled`` (one problem: blocks of row slices summed
+        in a shared copy of H) or ``normal_equations_direct`` (a batch: each thread adds
+        to H), blocks of rows staged in shared memory, the blocks whose rows hold no slot
+        in use skipped (the other rows past the counts are
         zero: ``step`` zeroes ``A`` and ``chain_rows`` writes used pairs' rows only); else
         ``constraints.normal_equations``, chunks of rows summed by a thread per entry (upper
         triangle). The CPU: NumPy's BLAS (``A`` and ``rhs`` are host memory there, viewed
@@ -315,10 +317,16 @@ class ChainSolver:
             else:
                 img_count = rim_count = self._zero_counts
                 NI = NR = 0
-            roles = ((T + kc.NE_COLS) // kc.NE_COLS) * T
-            wp.launch_tiled(kc.normal_equations_by_size[T], dim=(B, -(-self.n_rows // kc.NE_ROWS)),
+            # one problem: sliced blocks meeting in a shared H (its ~400 blocks' atomics on
+            # the same entries were half the launch); a batch: the blocks add to H directly
+            # (measured faster for 16 problems; bench/NOTES.md section 53)
+            if B == 1:
+                kernel, (roles, slices) = kc.normal_equations_by_size[T], kc.ne_layout(T)
+            else:
+                kernel, roles, slices = kc.normal_equations_direct_by_size[T], kc.ne_layout(T)[0], 1
+            wp.launch_tiled(kernel, dim=(B, -(-self.n_rows // (kc.NE_ROWS * slices))),
                             inputs=[self.A, self.rhs, img_count, rim_count, int(NI), int(NR)], outputs=[self.H],
-                            block_dim=roles, device=self.device)
+                            block_dim=roles * slices, device=self.device)
             return
         launch(kc.normal_equations, dim=(B, self.n_chunks, n, n + 1),
                inputs=[self.A, self.rhs, self.chunk], outputs=[self.H], device=self.device)

@@ -294,14 +294,15 @@ def test_solver_normal_equations_equal_float64_reference(device, rng, problems):
         np.testing.assert_allclose(H[b][upper], ref[b][upper], rtol=1e-5, atol=1e-4)
 
 
+@pytest.mark.parametrize("direct", [False, True])
 @pytest.mark.parametrize("T,n", [(32, 26), (64, 38)])
-def test_tiled_normal_equations_equal_float64_reference(device, rng, T, n):
-    """CUDA's normal equations by blocks of rows in shared memory
-    (``normal_equations_tiled``) against float64 sums. Rows of slots past a camera's image
-    and rim counts are zero, as ``chain_rows`` leaves them, except in the blocks of
-    NE_ROWS rows that hold no slot in use: there they hold values that would show, and with
-    the counts those blocks are skipped; without them every row counts. The lower triangle
-    is left alone."""
+def test_tiled_normal_equations_equal_float64_reference(device, rng, T, n, direct):
+    """CUDA's normal equations by blocks of rows in shared memory (``normal_equations_tiled``,
+    slices meeting in a shared H; ``direct``: the batch's ``normal_equations_direct``)
+    against float64 sums. Rows of slots past a camera's image and rim counts are zero, as
+    ``chain_rows`` leaves them, except in the blocks that hold no slot in use: there they
+    hold values that would show, and with the counts those blocks are skipped; without them
+    every row counts. The lower triangle is left alone."""
     B, C, NI, NR = 2, 3, 50, 70
     NP = NI + NR
     R = 3 * C * NP
@@ -313,16 +314,19 @@ def test_tiled_normal_equations_equal_float64_reference(device, rng, T, n):
         for c in range(C):
             live[b, 3 * c * NP:3 * (c * NP + img_count[b, c])] = True
             live[b, 3 * (c * NP + NI):3 * (c * NP + NI + rim_count[b, c])] = True
-    blocks = -(-R // kc.NE_ROWS)
-    dead_block = ~np.pad(live, ((0, 0), (0, blocks * kc.NE_ROWS - R))).reshape(B, blocks, -1).any(axis=2)
-    shown = live | np.repeat(dead_block, kc.NE_ROWS, axis=1)[:, :R]
+    roles, slices = kc.ne_layout(T)
+    if direct:  # the batch's kernel: a slice a block, each thread adding to H
+        slices = 1
+    rows = kc.NE_ROWS * slices  # a block's rows
+    blocks = -(-R // rows)
+    dead_block = ~np.pad(live, ((0, 0), (0, blocks * rows - R))).reshape(B, blocks, -1).any(axis=2)
+    shown = live | np.repeat(dead_block, rows, axis=1)[:, :R]
     assert dead_block.any() and not dead_block.all()
     A = (rng.normal(size=(B, R, n)) * (rng.random((B, R, 1)) < 0.7) * shown[:, :, None]).astype(np.float32)
     rhs = (rng.normal(size=(B, R)) * shown).astype(np.float32)
     upper = np.triu(np.ones((n, n + 1), bool))
     upper[:, n] = True
-    kernel = kc.normal_equations_by_size[T]
-    roles = ((T + kc.NE_COLS) // kc.NE_COLS) * T
+    kernel = (kc.normal_equations_direct_by_size if direct else kc.normal_equations_by_size)[T]
     for counted in (True, False):
         H = wp.full((B, n, n + 1), 0.0, dtype=wp.float32, device=device)
         if counted:
@@ -332,7 +336,7 @@ def test_tiled_normal_equations_equal_float64_reference(device, rng, T, n):
             counts = [z, z, 0, 0]
         wp.launch_tiled(kernel, dim=(B, blocks),
                         inputs=[_wp(A, wp.float32, device), _wp(rhs, wp.float32, device)] + counts, outputs=[H],
-                        block_dim=roles, device=device)
+                        block_dim=roles * slices, device=device)
         keep = live if counted else np.ones_like(live)
         A64 = np.where(keep[:, :, None], A, 0.0).astype(np.float64)
         r64 = np.where(keep, rhs, 0.0).astype(np.float64)
