@@ -1019,3 +1019,35 @@ def test_limb_lengths_from_joints_of_the_template_with_its_arms_down(seq_dir):
     tr = Tracker(model, seq.cameras, device="cpu")
     tr._limb_lengths_from_joints(dict(zip(longer.centre_names, pose(longer, M, theta).centres)))
     assert tr.build["length"]["l_upperarm"] == pytest.approx(1.08, abs=0.015)
+
+
+def test_pair_search_starts_from_empty_keys_and_histogram(seq_dir):
+    """The pair search's buffers are emptied by their readers (``match_finish`` its keys,
+    ``pair_thresholds`` the histogram) instead of cleared before each search: a search run
+    on its own again, after a tracked frame, gives the same pairs and the same histogram
+    (not twice it), the chunked search (CUDA's, run here on the CPU) the same pairs as the
+    bounded one, and leaves every key empty."""
+    from mocap.kernels import correspond as kk
+
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("full_body")
+    tr = Tracker(model, seq.cameras, config=TrackerConfig(iterations=6, sampling=False), device="cpu")
+    M0, th0 = tr.initial_pose(seq, None, 0)
+    tr.track_frame(M0, th0, masks=seq.masks(0))
+    sv = tr.solver
+    tr._pose_and_render()
+
+    def search(chunk):
+        sv.match_chunk = chunk
+        sv.match(tr.dcams, tr.img_count, tr.rim.batched["points"], tr.rim.batched["count"], tr.rim.batched["uv"],
+                 tr.M_R, tr.M_t)
+        return [a.numpy().copy() for a in (sv.pair_rim, sv.pair_dist, sv.hist)]
+
+    first = search(0)
+    assert first[2].sum() > 100
+    for chunk in (0, 64, 64):
+        again = search(chunk)
+        np.testing.assert_array_equal(again[0], first[0])
+        np.testing.assert_allclose(again[1], first[1], rtol=1e-6)
+        np.testing.assert_array_equal(again[2], first[2])
+    assert np.all(sv._keys.numpy() == kk.NO_KEY)
