@@ -354,26 +354,34 @@ def hist_blur_lines(
     """:func:`hist_blur` with one thread per (camera, region, line of ``bins`` bins along
     the blurred axis), for the CPU backend, where a thread costs tens of nanoseconds and
     the per-bin kernel's 2 x 32768 threads a camera cost more than their taps. The same
-    sums in the same order: bit for bit the per-bin kernel's result. A line of empty bins
-    (most of a joint colour histogram's) is written as zeros without its taps: the taps'
-    sum of zeros is exactly zero."""
+    sums in the same order: bit for bit the per-bin kernel's result. Only the bins within
+    ``radius`` of the line's first and last non-empty bins take their taps; the others (a
+    whole empty line, most of a joint colour histogram's) are written as zeros: their taps'
+    sum of zeros is exactly zero (bench/NOTES.md section 54)."""
     cam, region, line = wp.tid()
     b0 = (line // stride) * (stride * bins) + line % stride
-    empty = bool(True)
+    lo = int(bins)
     for coord in range(bins):
         if hist_in[cam, region, b0 + coord * stride] != 0.0:
-            empty = False
+            lo = coord
             break
-    if empty:
+    if lo == bins:
         for coord in range(bins):
             hist_out[cam, region, b0 + coord * stride] = 0.0
         return
+    hi = lo
+    for back in range(bins - 1 - lo):
+        coord = bins - 1 - back
+        if hist_in[cam, region, b0 + coord * stride] != 0.0:
+            hi = coord
+            break
     for coord in range(bins):
         acc = float(0.0)
-        for k in range(-radius, radius + 1):
-            c = coord + k
-            if c >= 0 and c < bins:
-                acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
+        if coord >= lo - radius and coord <= hi + radius:
+            for k in range(-radius, radius + 1):
+                c = coord + k
+                if c >= 0 and c < bins:
+                    acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
         hist_out[cam, region, b0 + coord * stride] = acc
 
 
