@@ -409,18 +409,36 @@ def hist_log_density(
     hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) smoothed counts
     total: wp.array2d(dtype=wp.float32),  # (C, 2) their sums
     floor: float,  # fraction of a uniform density mixed in, in (0, 1)
+    run: int,  # bins per thread (1 on CUDA; more on the CPU, where a thread costs more)
     # outputs
     log_p: wp.array3d(dtype=wp.float32),  # (C, 2, NB) log p_1, log p_2
 ):
     """M-step: log density ``log((1 - floor) h / N + floor / NB)``; an empty region gets the
-    uniform density, so log p is always finite. One thread per (camera, region, bin)."""
-    cam, region, b = wp.tid()
+    uniform density, so log p is always finite. One thread per (camera, region, run of
+    ``run`` bins). An empty bin's density is the same for every empty bin of the region, so
+    a run takes its logarithm once (the same expression: the same value) for its empty bins,
+    most of a joint colour histogram's (bench/NOTES.md section 54)."""
+    cam, region, chunk = wp.tid()
     nb = float(hist.shape[2])
     n = total[cam, region]
-    p = 1.0 / nb
-    if n > 0.5:
-        p = (1.0 - floor) * hist[cam, region, b] / n + floor / nb
-    log_p[cam, region, b] = wp.log(p)
+    b0 = chunk * run
+    b1 = wp.min(b0 + run, hist.shape[2])
+    if n <= 0.5:
+        u = wp.log(1.0 / nb)
+        for b in range(b0, b1):
+            log_p[cam, region, b] = u
+        return
+    log_empty = float(0.0)
+    have_empty = int(0)
+    for b in range(b0, b1):
+        h = hist[cam, region, b]
+        if h == 0.0:
+            if have_empty == 0:
+                log_empty = wp.log((1.0 - floor) * h / n + floor / nb)
+                have_empty = 1
+            log_p[cam, region, b] = log_empty
+        else:
+            log_p[cam, region, b] = wp.log((1.0 - floor) * h / n + floor / nb)
 
 
 @wp.func

@@ -716,8 +716,9 @@ class SegmentState:
         chunk = 256
         wp.launch(K.hist_total, dim=(C, 2, (nb + chunk - 1) // chunk), inputs=[h_cur, chunk], outputs=[self._total],
                   device=self.device)
-        wp.launch(K.hist_log_density, dim=(C, 2, nb), inputs=[h_cur, self._total, self.config.floor],
-                  outputs=[self.log_p], device=self.device)
+        run = 1 if self.device.is_cuda else 64  # bins a thread
+        wp.launch(K.hist_log_density, dim=(C, 2, (nb + run - 1) // run),
+                  inputs=[h_cur, self._total, self.config.floor, run], outputs=[self.log_p], device=self.device)
         if self.local.weight > 0.0:
             wp.launch(K.local_accumulate, dim=self._grid_blocks,
                       inputs=[self.colour, self.phi, float(cfg.local_margin), cfg.bg_band, self.local.block],
