@@ -289,8 +289,8 @@ class ChainSolver:
         ``constraints.normal_equations_tiled`` (one problem: blocks of row slices summed
         in a shared copy of H) or ``normal_equations_direct`` (a batch: each thread adds
         to H), blocks of rows staged in shared memory, the blocks whose rows hold no slot
-        in use skipped (the other rows past the counts are
-        zero: ``step`` zeroes ``A`` and ``chain_rows`` writes used pairs' rows only); else
+        in use skipped (the other rows past the counts are zero: ``step`` zeroes ``A`` and
+        ``chain_rows`` writes used pairs' rows only); else
         ``constraints.normal_equations``, chunks of rows summed by a thread per entry (upper
         triangle). The CPU: NumPy's BLAS (``A`` and ``rhs`` are host memory there, viewed
         without a copy), the whole symmetric matrix. A kernel walking the rows and skipping
