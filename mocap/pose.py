@@ -370,6 +370,14 @@ class ChainSolver:
         for c in range(1, self._H_cam.shape[0]):
             h += self._H_cam[c]
 
+    def settle(self):
+        """Before a replay of captured steps: the histogram empty, as a captured ``step``
+        expects it (its ``pair_thresholds`` empties it for the next; a search run on its own
+        since, as the benchmarks do, leaves it full)."""
+        if not self._hist_clean:
+            self.hist.zero_()
+            self._hist_clean = True
+
     def match(self, cams, img_count, rim_point, rim_count, rim_uv, M_R, M_t):
         """The pairs of both directions (3.4) into ``pair_*`` and their distance histogram
         (``hist``, from empty): one thread per pair, skipping the chunks of partners

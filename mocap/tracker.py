@@ -865,6 +865,7 @@ class ScheduleGraph:
                 k = self.ops(sched, levels, floors, stop)
             entry = self.graphs[key] = (cap.graph, k)
         graph, k = entry
+        self.owner.solver.settle()
         wp.capture_launch(graph)
         return self.iterations(sched, k)
 
@@ -1042,7 +1043,9 @@ class _IcpState:
     def iterate(self):
         """Run one ICP iteration: a CUDA-graph replay on CUDA (when enabled), else eager."""
         if self.device.is_cuda and self.config.cuda_graph:
-            wp.capture_launch(self.capture_iteration())
+            graph = self.capture_iteration()
+            self.solver.settle()
+            wp.capture_launch(graph)
         else:
             self._iteration()
 
