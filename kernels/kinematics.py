@@ -268,15 +268,18 @@ if HAS_POSE_ALL:
             if m < n_morph:
                 w = morph_weight(theta, pose, morph_dof[m], morph_range[m], morph_weighting[m])
             wp.tile_scatter_masked(w_tile, m, w, m < POSE_MAX_MORPHS)
-        # each joint's own motion exp(theta_j xi_j) = (Rk, q - Rk q) (3.9) at once, into
-        # shared memory; then each joint's thread walks its chain from the root over them,
-        # the chain walk's products (joint_transforms) without its loads and exponentials
-        # inside (a depth at a time with a barrier each was 17.8 us a launch on an H100)
+        # each joint's (morphed) point q and own motion exp(theta_j xi_j) = (Rk, q - Rk q)
+        # (3.9) at once, into shared memory; then each joint's thread walks its chain from
+        # the root over them, the chain walk's products (joint_transforms) without its loads
+        # and exponentials inside (a depth at a time with a barrier each was 17.8 us a launch
+        # on an H100); the joints' outputs and the centres read the same points
+        qs = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.vec3, storage="shared")
         Rl = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.mat33, storage="shared")
         tl = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.vec3, storage="shared")
         rounds = (J + bd - 1) // bd
         for r in range(rounds):
             j = r * bd + lane
+            q = wp.vec3(0.0, 0.0, 0.0)
             Rk = wp.identity(n=3, dtype=float)
             tk = wp.vec3(0.0, 0.0, 0.0)
             if j < J:
@@ -285,6 +288,7 @@ if HAS_POSE_ALL:
                     q = q + w_tile[m] * morph_joint_offset[m, j]
                 Rk = exp_so3(joint_axis[j] * theta[pose, j])
                 tk = q - Rk @ q
+            wp.tile_scatter_masked(qs, j, q, j < J)
             wp.tile_scatter_masked(Rl, j, Rk, j < J)
             wp.tile_scatter_masked(tl, j, tk, j < J)
         Rs = wp.tile_zeros(shape=POSE_MAX_JOINTS, dtype=wp.mat33, storage="shared")
@@ -309,13 +313,10 @@ if HAS_POSE_ALL:
                         tw = Rw @ tl[k] + tw
                         Rw = Rw @ Rl[k]
                 if blk == 0:
-                    q = joint_point[j]
-                    for m in range(n_morph):
-                        q = q + w_tile[m] * morph_joint_offset[m, j]
                     R_post[pose, j] = Rw
                     t_post[pose, j] = tw
                     axes[pose, j] = R_pre @ joint_axis[j]
-                    points[pose, j] = R_pre @ q + t_pre
+                    points[pose, j] = R_pre @ qs[j] + t_pre
                     solver_axes[pose, j] = R_first @ joint_axis[j]
             wp.tile_scatter_masked(Rs, j, Rw, j < J)
             wp.tile_scatter_masked(ts, j, tw, j < J)
@@ -340,9 +341,7 @@ if HAS_POSE_ALL:
                 x = centre_rest[c]
                 jc = centre_joint[c]
                 if jc >= 0:
-                    x = joint_point[jc]
-                    for m in range(n_morph):
-                        x = x + w_tile[m] * morph_joint_offset[m, jc]
+                    x = qs[jc]
                 j = segment_joint[centre_segment[c]]
                 if j < 0:
                     centres[pose, c] = R @ x + t

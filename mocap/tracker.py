@@ -534,8 +534,7 @@ def grow_into_foreground(init, foreground, radius: float) -> np.ndarray:
     if fg.shape != init.shape:
         raise TrackerError(f"foreground of shape {fg.shape} for silhouettes of shape {init.shape}")
     out = np.empty(init.shape, np.uint8)
-    C = init.shape[0]
-    groups = camera_groups(wp.get_device("cpu"), C) if C > 1 else [(0, C)]
+    groups = camera_groups(wp.get_device("cpu"), init.shape[0])  # host threads, whatever the device
 
     def group(c0, c1):
         for c in range(c0, c1):
