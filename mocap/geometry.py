@@ -94,31 +94,33 @@ def exp_so3(w) -> np.ndarray:
 
 
 def log_so3(R) -> np.ndarray:
-    """Rotation vector of a rotation matrix; angles in [0, pi]. Inverse of :func:`exp_so3`."""
+    """Rotation vector of a rotation matrix; angles in [0, pi]. Inverse of :func:`exp_so3`.
+
+    The angle is ``atan2(sin, cos)`` (``arccos`` of the trace alone loses digits near 0 and
+    pi, and ``theta / sin(theta)`` then magnifies them); past pi/2 the axis comes from the
+    symmetric part ``R + R^T = 2 cos I + 2 (1 - cos) a a^T``, which is well conditioned
+    there, and only its sign from the skew part."""
     R = _f64(R)
     cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
-    theta = np.arccos(cos)
     s = vee(R)  # sin(theta) * axis
+    sin = np.linalg.norm(s, axis=-1)
+    theta = np.arctan2(sin, cos)
     out = np.empty(R.shape[:-2] + (3,))
     small = theta < 1e-4
-    near_pi = theta > np.pi - 1e-3
-    mid = ~(small | near_pi)
-    # generic case
-    out[mid] = (theta[mid] / np.sin(theta[mid]))[..., None] * s[mid]
+    wide = theta > 0.5 * np.pi
+    mid = ~(small | wide)
+    out[mid] = (theta[mid] / sin[mid])[..., None] * s[mid]
     # small angles: theta/sin(theta) ~ 1 + theta^2/6
     out[small] = (1.0 + theta[small] ** 2 / 6.0)[..., None] * s[small]
-    if np.any(near_pi):
-        # R + R^T = 2 cos I + 2 (1 - cos) a a^T: take the best-conditioned column
-        Rp = R[near_pi]
-        th = theta[near_pi]
-        S = 0.5 * (Rp + np.swapaxes(Rp, -1, -2)) - cos[near_pi][..., None, None] * np.eye(3)
+    if np.any(wide):
+        Rp = R[wide]
+        S = 0.5 * (Rp + np.swapaxes(Rp, -1, -2)) - cos[wide][..., None, None] * np.eye(3)
         diag = np.diagonal(S, axis1=-2, axis2=-1)
         k = np.argmax(diag, axis=-1)
         col = np.take_along_axis(S, k[..., None, None].repeat(3, axis=-1), axis=-2)[..., 0, :]
         axis = col / np.linalg.norm(col, axis=-1, keepdims=True)
-        # fix the sign of the axis from the (small) skew part
-        sign = np.where(np.sum(axis * s[near_pi], axis=-1) < 0, -1.0, 1.0)
-        out[near_pi] = (sign * th)[..., None] * axis
+        sign = np.where(np.sum(axis * s[wide], axis=-1) < 0, -1.0, 1.0)
+        out[wide] = (sign * theta[wide])[..., None] * axis
     return out
 
 

@@ -49,7 +49,11 @@ def test_exp_so3_small_and_regular_angles(rng, angle):
 
 def test_log_so3_round_trip(rng):
     w = _random_rotvecs(rng, 500, 0.0, np.pi - 1e-3)
-    np.testing.assert_allclose(g.log_so3(g.exp_so3(w)), w, atol=1e-10)
+    # the angle from atan2 and the axis from the better-conditioned part keep this to a few
+    # ulps everywhere; arccos of the trace alone lost ~1e-9 within a degree of pi
+    np.testing.assert_allclose(g.log_so3(g.exp_so3(w)), w, atol=1e-13)
+    many = g.exp_so3(rng.normal(size=(20000, 3)))
+    np.testing.assert_allclose(g.exp_so3(g.log_so3(many)), many, rtol=0, atol=1e-14)
     R = Rotation.random(200, random_state=int(rng.integers(2**31))).as_matrix()
     np.testing.assert_allclose(g.log_so3(R), Rotation.from_matrix(R).as_rotvec(), atol=1e-9)
 
@@ -58,11 +62,11 @@ def test_log_so3_round_trip(rng):
 def test_log_so3_near_pi(rng, gap):
     w = _random_rotvecs(rng, 50, np.pi - gap, np.pi - gap)
     got = g.log_so3(g.exp_so3(w))
-    # near pi the angle is found from the symmetric part: accuracy ~ sqrt(eps) in the axis
-    assert np.allclose(np.linalg.norm(got, axis=1), np.pi - gap, atol=1e-7)
-    np.testing.assert_allclose(g.exp_so3(got), g.exp_so3(w), atol=1e-7)
+    # the angle is atan2(|skew|, cos) and the axis comes from the symmetric part
+    assert np.allclose(np.linalg.norm(got, axis=1), np.pi - gap, atol=1e-13)
+    np.testing.assert_allclose(g.exp_so3(got), g.exp_so3(w), rtol=0, atol=1e-14)
     if gap >= 1e-5:  # away from exactly pi the sign of the axis is determined
-        np.testing.assert_allclose(got, w, atol=1e-6)
+        np.testing.assert_allclose(got, w, atol=1e-12)
 
 
 def test_exp_twist_matches_expm(rng):
