@@ -131,21 +131,52 @@ def project_vertices(
     uvz[hyp, cam, vert] = project(vertices[hyp, vert], K, dist, R, t, cam)
 
 
+@wp.func
+def opening_box(uvz: wp.array3d(dtype=wp.vec3), rim: wp.array(dtype=wp.int32), near: float, hyp: int, cam: int,
+                box: wp.array3d(dtype=wp.float32)):
+    """The box (u0, u1, v0, v1) of the projected vertices ``rim`` on the mesh's openings, for
+    ``raster_faces``' back faces: empty (u0 > u1) without openings, the whole plane when
+    one of them is nearer than ``near`` (its projection bounds nothing)."""
+    u0 = float(3.0e38)
+    u1 = float(-3.0e38)
+    v0 = float(3.0e38)
+    v1 = float(-3.0e38)
+    for k in range(rim.shape[0]):
+        p = uvz[hyp, cam, rim[k]]
+        if p[2] < near or wp.isnan(p[0]) or wp.isnan(p[1]):
+            u0 = float(-3.0e38)
+            u1 = float(3.0e38)
+            v0 = float(-3.0e38)
+            v1 = float(3.0e38)
+            break
+        u0 = wp.min(u0, p[0])
+        u1 = wp.max(u1, p[0])
+        v0 = wp.min(v0, p[1])
+        v1 = wp.max(v1, p[1])
+    box[hyp, cam, 0] = u0
+    box[hyp, cam, 1] = u1
+    box[hyp, cam, 2] = v0
+    box[hyp, cam, 3] = v1
+
+
 @wp.kernel
 def model_bounds(
     uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
     width: int,
     height: int,
     near: float,  # vertices nearer than this belong to skipped triangles
+    rim: wp.array(dtype=wp.int32),  # (R,) vertices on the mesh's openings (R may be 0)
     # in and out
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8): rows [0, 1] and columns [2, 3] of the
     # current box (inclusive; empty: row0 > row1), [4:8] the previous box
+    openings: wp.array3d(dtype=wp.float32),  # (B, C, 4) out: opening_box
 ):
     """One thread per (hypothesis, camera): move the box to the previous slots, then the
     pixel box that raster_faces can write for this projection (the clamped extent of every
     vertex at depth >= near, as raster_faces clamps a triangle's; the whole image when a
-    projection is not finite)."""
+    projection is not finite); and the openings' box."""
     hyp, cam = wp.tid()
+    opening_box(uvz, rim, near, hyp, cam, openings)
     for k in range(4):
         bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
     wf = float(width)
@@ -252,13 +283,19 @@ def project_vertices_bounds(
 def finish_bounds(
     width: int,
     height: int,
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices_bounds
+    rim: wp.array(dtype=wp.int32),  # (R,) vertices on the mesh's openings (R may be 0)
+    near: float,
     # in and out
     extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) from project_vertices_bounds; emptied for the next call
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) as model_bounds'
+    openings: wp.array3d(dtype=wp.float32),  # (B, C, 4) out: opening_box
 ):
     """One thread per (hypothesis, camera): ``model_bounds``' box from the extremes of
-    ``project_vertices_bounds`` (the same box, the previous one moved to slots 4-7)."""
+    ``project_vertices_bounds`` (the same box, the previous one moved to slots 4-7), and
+    the openings' box."""
     hyp, cam = wp.tid()
+    opening_box(uvz, rim, near, hyp, cam, openings)
     for k in range(4):
         bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
     if extent[hyp, cam, 5] != 0:  # a non-finite projection: the whole image
@@ -324,6 +361,10 @@ def raster_faces(
     height: int,
     near: float,  # metres; triangles with a vertex nearer than this are skipped
     split: int,  # threads per triangle: the launch's fourth dimension
+    cull: int,  # 0: both sides; 1: skip triangles whose image area is > 0 (back faces of an
+    # outward-wound mesh), -1: those whose area is < 0 (an inward-wound one) ...
+    openings: wp.array3d(dtype=wp.float32),  # (B, C, 4) ... unless their extent meets this box
+    # (u0, u1, v0, v1) of the mesh's openings (opening_bounds); u0 > u1: none
     # outputs
     keys: wp.array4d(dtype=wp.uint64),  # (B, C, H, W) depth bits << 32 | face; EMPTY_KEY cleared
 ):
@@ -340,7 +381,13 @@ def raster_faces(
     less ``tol``, a bound on ``face_sample``'s float32 rounding of the same sub-area (products
     of coordinates within the box's extent D of the pixel, and their subtractions from
     coordinates up to Mx); ``face_sample`` still decides every pixel visited, so the keys
-    are those of the whole box, bit for bit (a test against split > 1)."""
+    are those of the whole box, bit for bit (a test against split > 1).
+
+    With ``cull`` the pass skips back faces (half the samples): on a consistently wound mesh
+    the front-most surface along a ray from outside is a front face unless the ray entered
+    the inside through an opening (a partial model's cut), which it crosses within the
+    convex hull of the opening's vertices; so a back face is kept where its extent meets the
+    box of the openings' projected vertices, and the keys are those of both sides."""
     hyp, cam, face, part = wp.tid()
     f = faces[face]
     p0 = uvz[hyp, cam, f[0]]
@@ -359,11 +406,21 @@ def raster_faces(
     col1 = wp.min(int(wp.floor(umax)), width - 1)
     row0 = wp.max(int(wp.ceil(vmin)), 0)
     row1 = wp.min(int(wp.floor(vmax)), height - 1)
+    area = cross2(wp.vec2(p1[0], p1[1]) - wp.vec2(p0[0], p0[1]), wp.vec2(p2[0], p2[1]) - wp.vec2(p0[0], p0[1]))
+    if float(cull) * area > 0.0:
+        u0 = openings[hyp, cam, 0]
+        u1 = openings[hyp, cam, 1]
+        if u0 > u1:
+            return
+        if wp.max(wp.max(p0[0], p1[0]), p2[0]) < u0 or wp.min(wp.min(p0[0], p1[0]), p2[0]) > u1:
+            return
+        if wp.max(wp.max(p0[1], p1[1]), p2[1]) < openings[hyp, cam, 2] or \
+                wp.min(wp.min(p0[1], p1[1]), p2[1]) > openings[hyp, cam, 3]:
+            return
     face_bits = wp.uint64(face)
     if split == 1:
         if col1 < col0 or row1 < row0:
             return
-        area = cross2(wp.vec2(p1[0], p1[1]) - wp.vec2(p0[0], p0[1]), wp.vec2(p2[0], p2[1]) - wp.vec2(p0[0], p0[1]))
         if wp.abs(area) < MIN_AREA:  # face_sample rejects every pixel
             return
         sgn = wp.float64(1.0)
@@ -403,6 +460,19 @@ def raster_faces(
         if s[3] > 0.0:
             key = (wp.uint64(float_bits(s[3])) << wp.uint64(32)) | face_bits
             wp.atomic_min(keys, hyp, cam, row, col, key)
+
+
+@wp.kernel
+def opening_bounds(
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
+    rim: wp.array(dtype=wp.int32),  # (R,) vertices on the mesh's openings
+    near: float,
+    # outputs
+    openings: wp.array3d(dtype=wp.float32),  # (B, C, 4) opening_box
+):
+    """``opening_box`` a view, where no bounds kernel makes it (``use_bounds`` off)."""
+    hyp, cam = wp.tid()
+    opening_box(uvz, rim, near, hyp, cam, openings)
 
 
 @wp.kernel

@@ -112,6 +112,7 @@ class BatchTracker(_IcpState):
         self.solver = ChainSolver(self.poser, n_problems=B, n_cameras=C, image_capacity=cfg.image_capacity,
                                   rim_capacity=self.rim.capacity, options=cfg.solver)
         self.faces, self.vertex_segment = one.faces, one.vertex_segment
+        self.raster_faces = one.raster_faces
         self.partial, self.pivot_rest = one.partial, one.pivot_rest
         self.cut = one.cut  # a partial model's cut plane (contour clipping)
         z = lambda *shape, dtype=wp.float32: wp.zeros(shape, dtype=dtype, device=dev)  # noqa: E731

@@ -35,6 +35,8 @@ __all__ = [
     "NodeBufferArrays",
     "RimBuffer",
     "ContourBuffer",
+    "FrontFaces",
+    "front_faces",
     "raycast_reference",
     "boundary_reference",
     "rim_reference",
@@ -107,6 +109,73 @@ def _faces_array(faces, device) -> wp.array:
     if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
         raise RenderError(f"faces must be an integer (F, 3) array, got {f.dtype} {f.shape}")
     return wp.array(f.astype(np.int32), dtype=wp.vec3i, device=device)
+
+
+def _openings(faces) -> tuple[np.ndarray, np.ndarray] | None:
+    """The vertices on a triangle mesh's openings (its edges used by one face only: a partial
+    model's cut), and faces that close them (a fan over each loop, wound against the loop's
+    edges). None when the mesh is not wound consistently (an edge used by more than two
+    faces, or twice in one direction) or its open edges do not form loops."""
+    f = np.asarray(faces, np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise RenderError(f"faces must be an integer (F, 3) array, got shape {f.shape}")
+    if f.size == 0:
+        return None
+    n_v = int(f.max()) + 1
+    start, end = f.ravel(), f[:, [1, 2, 0]].ravel()
+    directed = np.unique(start * n_v + end, return_counts=True)
+    if directed[1].max() > 1:
+        return None
+    if np.unique(np.minimum(start, end) * n_v + np.maximum(start, end), return_counts=True)[1].max() > 2:
+        return None
+    open_edge = ~np.isin(end * n_v + start, directed[0])
+    b_start, b_end = start[open_edge], end[open_edge]
+    if len(np.unique(b_start)) != len(b_start) or set(b_start.tolist()) != set(b_end.tolist()):
+        return None
+    nxt = dict(zip(b_start.tolist(), b_end.tolist()))
+    caps, seen = [], set()
+    for v0 in b_start.tolist():
+        if v0 in seen:
+            continue
+        loop = [v0]
+        seen.add(v0)
+        while (v := nxt[loop[-1]]) != v0:
+            loop.append(v)
+            seen.add(v)
+        caps += [(loop[0], loop[i + 1], loop[i]) for i in range(1, len(loop) - 1)]
+    return np.unique(b_start).astype(np.int32), np.asarray(caps, np.int64).reshape(-1, 3)
+
+
+@dataclass(frozen=True)
+class FrontFaces:
+    """A consistently wound mesh for a ``NodeBuffer`` that skips its back faces (made by
+    ``front_faces``; ``kernels.raster.raster_faces``' ``cull``). The buffers are those of
+    the whole mesh: a back face is drawn where it may show through an opening.
+
+    faces: (F,) vec3i; cull: 1 for an outward-wound mesh, -1 for an inward-wound one;
+    opening: (R,) int32 vertices on the mesh's openings, or None for a closed mesh."""
+
+    faces: wp.array
+    cull: int
+    opening: wp.array | None
+
+
+def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
+    """The ``FrontFaces`` of a mesh, its winding's sense from its signed volume at rest (its
+    openings closed by fans), or None where it is not wound consistently or encloses no
+    volume (then every face is drawn from both sides)."""
+    f = np.asarray(faces, np.int64)
+    found = _openings(f)
+    if found is None:
+        return None
+    rim, caps = found
+    V = np.asarray(rest_vertices, np.float64)
+    allf = np.concatenate([f, caps])
+    volume = np.einsum("ij,ij->i", V[allf[:, 0]], np.cross(V[allf[:, 1]], V[allf[:, 2]])).sum() / 6.0
+    if not abs(volume) > 1e-6 * np.ptp(V, axis=0).prod():
+        return None
+    return FrontFaces(faces=_faces_array(f, device), cull=1 if volume > 0 else -1,
+                      opening=wp.array(rim, dtype=wp.int32, device=device) if len(rim) else None)
 
 
 class NodeBuffer:
@@ -197,6 +266,11 @@ class NodeBuffer:
             empty = np.array([far, -far, far, -far, 0, 0], np.int32)
             self._extent = wp.array(np.broadcast_to(empty, (self.batch, self.n_cameras, 6)).copy(), dtype=wp.int32,
                                     device=dev)
+        # raster_faces' box of a FrontFaces' openings (kernels.raster.opening_box); empty (u0 >
+        # u1) without openings, as it starts
+        self._openings = wp.array(np.broadcast_to(np.array([1, 0, 1, 0], np.float32),
+                                                  (self.batch, self.n_cameras, 4)).copy(), dtype=wp.float32, device=dev)
+        self._no_rim = wp.zeros(0, dtype=wp.int32, device=dev)
         self._uvz = None  # (B, C, V) vec3, allocated on the first rasterize
         self.vertices4 = None  # (B, V) vec3 view of the last vertices rasterised
         self.faces = None  # (F,) vec3i of the last faces rasterised
@@ -269,13 +343,24 @@ class NodeBuffer:
         Args:
             vertices: posed vertices, world metres: wp.array (V,) vec3 for batch 1 or (B, V)
                 vec3 (a NumPy (V, 3) / (B, V, 3) array is copied over, which synchronises).
-            faces: wp.array (F,) vec3i or (F, 3) int32 (or a NumPy (F, 3) integer array).
+            faces: wp.array (F,) vec3i or (F, 3) int32 (or a NumPy (F, 3) integer array),
+                every face drawn from both sides; or a ``FrontFaces``, its back faces skipped
+                where they cannot be seen (the same buffers).
 
         No host synchronisation; allocation only when the vertex count changes.
         """
         raster = _raster_module()
         verts = self._vertices2d(vertices)
-        faces = _faces_array(faces, self.device)
+        cull, opening = 0, None
+        if isinstance(faces, FrontFaces):
+            cull, opening = faces.cull, faces.opening
+            faces = _faces_array(faces.faces, self.device)
+        else:
+            faces = _faces_array(faces, self.device)
+        # the vertices on the mesh's openings (none: an empty box), whose box raster_faces'
+        # back faces are drawn within; the box comes with the model's box
+        rim = self._no_rim if opening is None else opening
+        holes = self._openings
         n_vert = verts.shape[1]
         if self._uvz is None or self._uvz.shape[2] != n_vert:
             self._uvz = wp.zeros((self.batch, self.n_cameras, n_vert), dtype=wp.vec3, device=self.device)
@@ -304,19 +389,23 @@ class NodeBuffer:
                 wp.launch(raster.project_vertices_bounds, dim=(B, c1 - c0, -(-n_vert // blk) * blk),
                           inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t), W, H, self.near],
                           outputs=[cams(self._uvz), cams(self._extent)], device=dev, block_dim=blk)
-                launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H],
-                       outputs=[cams(self._extent), cams(self._bounds)], device=dev)
+                launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H, cams(self._uvz), rim, self.near],
+                       outputs=[cams(self._extent), cams(self._bounds), cams(holes)], device=dev)
             else:
                 launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
                        inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
                        device=dev)
             if self.use_bounds and not dev.is_cuda:
-                launch(raster.model_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), W, H, self.near],
-                       outputs=[cams(self._bounds)], device=dev)
+                launch(raster.model_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), W, H, self.near, rim],
+                       outputs=[cams(self._bounds), cams(holes)], device=dev)
+            if not self.use_bounds and opening is not None:
+                launch(raster.opening_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), rim, self.near],
+                       outputs=[cams(holes)], device=dev)
             if faces.shape[0] > 0:
                 split = self.split
                 launch(raster.raster_faces, dim=(B, c1 - c0, faces.shape[0], split),
-                          inputs=[cams(self._uvz), faces, W, H, self.near, split], outputs=[cams(self._keys)],
+                          inputs=[cams(self._uvz), faces, W, H, self.near, split, cull, cams(holes)],
+                          outputs=[cams(self._keys)],
                           device=dev)
             if dev.is_cpu and self.use_bounds and not self.attributes and sys.byteorder == "little":
                 self._resolve_host(c0, c1)

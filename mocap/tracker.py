@@ -246,6 +246,10 @@ class TrackerConfig:
             (girth x1.12) gains ~0.013 per 0.06 step on segmented silhouettes.
         cuda_graph: on CUDA, capture the ICP iterations of a frame's schedule as one graph
             (``ScheduleGraph``) and replay it per frame.
+        cull_back_faces: the raster passes skip the model's back faces except where they may
+            show through its openings (a partial model's cut; ``render.FrontFaces``): the
+            same buffers, and back faces are half the raster's samples. False, or a mesh not
+            wound consistently, draws every face from both sides.
         levels_on_device: make the low-pass contour levels (3.15) by kernels on the
             tracker's device, straight into the ICP's buffers (``lowpass.ContourLevels``),
             instead of NumPy's FFT on the host; the boundaries are traced on the host either
@@ -298,6 +302,7 @@ class TrackerConfig:
     max_joint_speed: float = 25.0
     max_body_speed: float = 12.0
     cuda_graph: bool = True
+    cull_back_faces: bool = True
     levels_on_device: bool | None = None
     fit_scale: bool = True
     scale_tolerance: float = 0.01
@@ -934,7 +939,7 @@ class _IcpState:
 
     def _pose_and_render(self):
         out = self.poser.pose_device(self.M_R, self.M_t, self.theta)
-        self.nb.rasterize(out.vertices, self.faces)
+        self.nb.rasterize(out.vertices, self.raster_faces)
         self.rim.extract(self.vertex_segment)
         return out
 
@@ -1143,6 +1148,12 @@ class Tracker(_IcpState):
                                   rim_capacity=self.rim.capacity, options=cfg.solver)
         self.vertex_segment = wp.array(np.asarray(model.vertex_segment, np.int32), dtype=wp.int32, device=dev)
         self.faces = self.solver.faces  # (F,) vec3i, shared with the constraint rows
+        # what the raster passes draw: the mesh without the back faces that cannot be seen
+        # (render.FrontFaces), where it is wound consistently; else every face from both sides
+        from .render import front_faces
+
+        front = front_faces(model.faces, model.rest_vertices, dev) if cfg.cull_back_faces else None
+        self.raster_faces = self.faces if front is None else front
         J = model.n_joints
         if getattr(self, "theta", None) is None or self.theta.shape[1] != J:
             self.M_R = wp.zeros(1, dtype=wp.mat33, device=dev)
@@ -1417,7 +1428,7 @@ class Tracker(_IcpState):
         w, h = nb.width, nb.height
         small = np.stack([_resize_mask(m, (w, h)) for m in masks])[None]
         out = poser.pose(Ms, thetas)
-        nb.rasterize(out.vertices, self.faces)
+        nb.rasterize(out.vertices, self.raster_faces)
         counts.zero_()
         parts = _overlap_parts(self.device, len(Ms))
         wp.launch(kk.silhouette_overlap, dim=(len(Ms), len(self.cameras), h, parts),
@@ -2282,7 +2293,7 @@ class Tracker(_IcpState):
         t = _floor_point(V) if floor_pivot else M[:3, 3]
         best = (-1.0, 1.0)
         for s in self.SCALE_SEARCH:
-            self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.faces)
+            self.nb.rasterize((t + s * (V - t)).astype(np.float32), self.raster_faces)
             score = float(np.mean(self._rendered_agreement(masks[None])[0]))
             if score > best[0]:
                 best = (score, float(s))

@@ -181,20 +181,33 @@ def test_cpu_row_spans_keep_every_pixel_of_the_box_walk(device, rng):
     z = rng.uniform(1.0, 5.0, size=(len(uv), 1)).astype(np.float32)
     uvz = wp.array(np.concatenate([uv, z], axis=1)[None, None], dtype=wp.vec3, device=device)
     faces = wp.array(np.arange(len(uv), dtype=np.int32).reshape(-1, 3), dtype=wp.vec3i, device=device)
-    keys = []
+    keys = {}
+    none = wp.array(np.array([[[1, 0, 1, 0]]], np.float32), dtype=wp.float32, device=device)  # no openings
     for split in (1, 2):
-        k = wp.full((1, 1, H, W), value=raster.EMPTY_KEY, dtype=wp.uint64, device=device)
-        # one triangle at a time: the keys of each, not only the front-most
-        per_face = []
-        for f0 in range(0, faces.shape[0], 50):
-            k.fill_(raster.EMPTY_KEY)
-            wp.launch(raster.raster_faces, dim=(1, 1, 50, split), inputs=[uvz, faces[f0:f0 + 50], W, H, 0.1, split],
-                      outputs=[k], device=device)
-            per_face.append(k.numpy().copy())
-        keys.append(np.stack(per_face))
-    covered = keys[0] != np.uint64(0xFFFFFFFFFFFFFFFF)
+        for cull in (0, 1, -1):
+            k = wp.full((1, 1, H, W), value=raster.EMPTY_KEY, dtype=wp.uint64, device=device)
+            # one triangle at a time: the keys of each, not only the front-most
+            per_face = []
+            for f0 in range(0, faces.shape[0], 50):
+                k.fill_(raster.EMPTY_KEY)
+                wp.launch(raster.raster_faces, dim=(1, 1, 50, split),
+                          inputs=[uvz, faces[f0:f0 + 50], W, H, 0.1, split, cull, none], outputs=[k],
+                          device=device)
+                per_face.append(k.numpy().copy())
+            keys[split, cull] = np.stack(per_face)
+    empty = np.uint64(0xFFFFFFFFFFFFFFFF)
+    covered = keys[1, 0] != empty
     assert covered.sum() > 1000
-    assert np.array_equal(keys[0], keys[1])
+    for cull in (0, 1, -1):
+        assert np.array_equal(keys[1, cull], keys[2, cull])
+    # each side's pass keeps a triangle whole or drops it whole, and the two sides' triangles
+    # are apart: their keys' minimum is the unculled keys
+    assert np.array_equal(np.minimum(keys[1, 1], keys[1, -1]), keys[1, 0])
+    first = (50 * np.arange(len(keys[1, 0]), dtype=np.uint64)).reshape(-1, 1, 1, 1, 1)  # each launch's first face
+    ids = {cull: set(((keys[1, cull] & np.uint64(0xFFFFFFFF)) + first)[keys[1, cull] != empty].tolist())
+           for cull in (1, -1)}
+    assert not ids[1] & ids[-1]
+    assert len(ids[1]) > 20 and len(ids[-1]) > 20
 
 
 def test_reused_buffer_equals_fresh_and_whole_image_passes(device, rng):
@@ -323,7 +336,8 @@ def test_block_bounds_equal_model_bounds(device, rng):
     ``model_bounds``' boxes (one thread a view), call after call (the previous box moved
     along, the running extremes emptied again): a cloud partly outside the images, one with
     a non-finite vertex (the whole image), one of a single point (a degenerate box), one
-    just behind a camera (that view empty), over several blocks of vertices."""
+    just behind a camera (that view empty), over several blocks of vertices; and the box of
+    the vertices on a mesh's openings (``opening_box``) alike, against NumPy."""
     from mocap.camera import device_cameras
     from mocap.kernels import raster as kr
 
@@ -346,18 +360,35 @@ def test_block_bounds_equal_model_bounds(device, rng):
     uvz_ref = wp.zeros((B, C, V), dtype=wp.vec3, device=device)
     uvz = wp.zeros((B, C, V), dtype=wp.vec3, device=device)
     blk = kr.BOUNDS_BLOCK
+    # the openings' box of a few vertices (the non-finite one among them), and of none
+    rim_np = np.concatenate([[5], rng.choice(np.arange(6, V), size=20, replace=False)]).astype(np.int32)
+    rims = [wp.array(rim_np, dtype=wp.int32, device=device), wp.zeros(0, dtype=wp.int32, device=device)]
+    holes_ref = wp.zeros((B, C, 4), dtype=wp.float32, device=device)
+    holes = wp.zeros((B, C, 4), dtype=wp.float32, device=device)
     for k in range(3):
         verts = wp.array((pts + [0.05 * k, 0.0, 0.0]).astype(np.float32), dtype=wp.vec3, device=device)
         cam_args = [dc["K"], dc["dist"], dc["R"], dc["t"]]
         wp.launch(kr.project_vertices, dim=(B, C, V), inputs=[verts] + cam_args, outputs=[uvz_ref], device=device)
-        wp.launch(kr.model_bounds, dim=(B, C), inputs=[uvz_ref, W, H, 0.1], outputs=[ref], device=device)
+        rim = rims[k % 2]
+        wp.launch(kr.model_bounds, dim=(B, C), inputs=[uvz_ref, W, H, 0.1, rim], outputs=[ref, holes_ref],
+                  device=device)
         wp.launch(kr.project_vertices_bounds, dim=(B, C, -(-V // blk) * blk),
                   inputs=[verts] + cam_args + [W, H, 0.1], outputs=[uvz, extent], device=device, block_dim=blk)
-        wp.launch(kr.finish_bounds, dim=(B, C), inputs=[W, H], outputs=[extent, got], device=device)
+        wp.launch(kr.finish_bounds, dim=(B, C), inputs=[W, H, uvz, rim, 0.1], outputs=[extent, got, holes],
+                  device=device)
         a, b = uvz.numpy(), uvz_ref.numpy()
         assert np.array_equal(np.isnan(a), np.isnan(b)) and np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
         assert np.array_equal(got.numpy(), ref.numpy()), k
         assert np.all(extent.numpy() == [far, -far, far, -far, 0, 0])
+        assert np.array_equal(holes.numpy(), holes_ref.numpy())
+        want = np.tile(np.float32(3e38) * np.array([1, -1, 1, -1], np.float32), (B, C, 1))  # none: empty
+        if k % 2 == 0:
+            q = b[:, :, rim_np]
+            bad = np.any(np.isnan(q[..., :2]) | (q[..., 2:] < 0.1), axis=(2, 3))
+            with np.errstate(invalid="ignore"):
+                want = np.stack([q[..., 0].min(-1), q[..., 0].max(-1), q[..., 1].min(-1), q[..., 1].max(-1)], -1)
+            want[bad] = np.float32(3e38) * np.array([-1, 1, -1, 1], np.float32)
+        np.testing.assert_array_equal(holes_ref.numpy(), want)
     box = ref.numpy()[:, :, :4]
     assert box[0, 0, 0] == 0 or box[0, 0, 1] == H - 1  # partly outside: clamped
     assert all(list(box[1, c]) == [0, H - 1, 0, W - 1] for c in range(C))  # non-finite: the whole image
@@ -384,8 +415,8 @@ def test_resolve_by_lanes_equals_resolve_by_runs(device, rng):
     outs = []
     for lanes, dim4 in ((0, W), (7, 7)):
         keys = wp.full((B, C, H, W), wp.uint64(0xFFFFFFFFFFFFFFFF), dtype=wp.uint64, device=device)
-        wp.launch(kr.raster_faces, dim=(B, C, len(F), 1), inputs=[nb._uvz, faces, W, H, nb.near, 1],
-                  outputs=[keys], device=device)
+        wp.launch(kr.raster_faces, dim=(B, C, len(F), 1), inputs=[nb._uvz, faces, W, H, nb.near, 1, 0,
+                                                                          nb._openings], outputs=[keys], device=device)
         assert (keys.numpy() != np.uint64(0xFFFFFFFFFFFFFFFF)).any()
         shape = (B, C, H, W)
         bufs = [wp.full(shape, -5, dtype=wp.int32, device=device), wp.zeros(shape, dtype=wp.vec2, device=device),
@@ -397,3 +428,67 @@ def test_resolve_by_lanes_equals_resolve_by_runs(device, rng):
     for a, b in zip(*outs):
         assert np.array_equal(a, b)
     assert (outs[0][1] >= 0).any() and (outs[0][1] == -5).any()  # the boxes only, and something seen
+
+
+def _open_tube():
+    """A closed cylinder with its top cap's faces removed (an open, outward-wound tube)."""
+    cyl = trimesh.creation.cylinder(radius=0.3, height=1.0, sections=24)
+    V, F = np.asarray(cyl.vertices), np.asarray(cyl.faces)
+    top = np.all(V[F][:, :, 2] > 0.49, axis=1)
+    return V, F[~top].astype(np.int32)
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_front_faces_draw_what_both_sides_draw(device, rng, flip):
+    """A ``FrontFaces`` skips back faces except where they may show through the mesh's
+    openings: an open tube seen from all round, into its opening from above and from below
+    (its inside, back faces, fills the opening's pixels), gives the buffers of both sides;
+    the same wound inwards (cull -1); the bundled closed and cut models are recognised."""
+    from mocap.render import FrontFaces, front_faces
+
+    V, F = _open_tube()
+    if flip:
+        F = F[:, ::-1].copy()
+    ff = front_faces(F, V, device)
+    assert ff is not None and ff.cull == (-1 if flip else 1)
+    assert ff.opening is not None and len(ff.opening) == 24
+    eyes = [[2.5 * np.cos(a), 2.5 * np.sin(a), h] for a, h in zip(rng.uniform(0, 2 * np.pi, 6), (-1, 0, 0.4, 1, 2, 3))]
+    eyes += [[0.05, 0.02, 2.5], [0.3, -0.1, 1.8]]  # looking down into the opening
+    cams = [Camera.look_at(f"c{i}", e, [0.0, 0.0, 0.0], focal=150.0, size=(96, 80)) for i, e in enumerate(eyes)]
+    both = NodeBuffer(cams, device=device).rasterize(V.astype(np.float32), F).to_numpy()
+    front = NodeBuffer(cams, device=device).rasterize(V.astype(np.float32), ff).to_numpy()
+    np.testing.assert_array_equal(front.face_id >= 0, both.face_id >= 0)
+    # a pixel may change where a front and a back face meet at the same depth (the silhouette)
+    assert np.mean(front.face_id != both.face_id) < 1e-3
+    # the cameras above see the inside: back faces are what those pixels show
+    normal = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]) * (-1 if flip else 1)
+    inside = 0
+    for c in (6, 7):
+        fid = both.face_id[c]
+        seen = fid[fid >= 0]
+        inside += int(np.sum(np.einsum("ij,ij->i", normal[seen], V[F[seen, 0]] - cams[c].center) > 0))
+    assert inside > 200
+    # taken for a closed mesh (no openings' box) the tube would show holes there
+    blind = NodeBuffer(cams, device=device).rasterize(V.astype(np.float32), FrontFaces(ff.faces, ff.cull, None))
+    lost = (both.face_id >= 0) & (blind.face_id.numpy() < 0)
+    assert lost[6:].sum() > 200 and not lost[0].any()  # the one from below sees no inside
+    cyl = trimesh.creation.cylinder(radius=0.3, height=1.0, sections=24)
+    assert front_faces(cyl.faces, cyl.vertices, device).opening is None
+    bad = F.copy()
+    bad[0] = bad[0, ::-1]  # one face wound the other way
+    assert front_faces(bad, V, device) is None
+
+
+def test_front_faces_of_the_bundled_models(device):
+    """full_body is closed; upper_torso is open at its cut (two loops of vertices)."""
+    import mocap
+    from mocap.render import front_faces
+
+    full = mocap.load_model("full_body")
+    assert front_faces(full.faces, full.rest_vertices, device).opening is None
+    upper = mocap.load_model("upper_torso")
+    ff = front_faces(upper.faces, upper.rest_vertices, device)
+    rim = ff.opening.numpy()
+    assert ff.cull == 1 and len(rim) > 10
+    open_faces = np.asarray(upper.faces)[np.asarray(upper.face_open, bool)]
+    assert set(rim.tolist()) <= set(open_faces.ravel().tolist())
