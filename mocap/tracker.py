@@ -249,7 +249,10 @@ class TrackerConfig:
         cull_back_faces: the raster passes skip the model's back faces except where they may
             show through its openings (a partial model's cut; ``render.FrontFaces``): the
             same buffers, and back faces are half the raster's samples. False, or a mesh not
-            wound consistently, draws every face from both sides.
+            wound consistently, draws every face from both sides. None (default): on the CPU
+            device only, where it was measured (``raster_faces`` 2.45 -> 1.53-1.60 ms a
+            launch, bench/NOTES.md section 55); on CUDA the openings' box is one thread's
+            walk over their vertices in ``finish_bounds``, not yet timed on a card.
         levels_on_device: make the low-pass contour levels (3.15) by kernels on the
             tracker's device, straight into the ICP's buffers (``lowpass.ContourLevels``),
             instead of NumPy's FFT on the host; the boundaries are traced on the host either
@@ -302,7 +305,7 @@ class TrackerConfig:
     max_joint_speed: float = 25.0
     max_body_speed: float = 12.0
     cuda_graph: bool = True
-    cull_back_faces: bool = True
+    cull_back_faces: bool | None = None
     levels_on_device: bool | None = None
     fit_scale: bool = True
     scale_tolerance: float = 0.01
@@ -1152,7 +1155,8 @@ class Tracker(_IcpState):
         # (render.FrontFaces), where it is wound consistently; else every face from both sides
         from .render import front_faces
 
-        front = front_faces(model.faces, model.rest_vertices, dev) if cfg.cull_back_faces else None
+        cull = cfg.cull_back_faces if cfg.cull_back_faces is not None else not dev.is_cuda
+        front = front_faces(model.faces, model.rest_vertices, dev) if cull else None
         self.raster_faces = self.faces if front is None else front
         J = model.n_joints
         if getattr(self, "theta", None) is None or self.theta.shape[1] != J:

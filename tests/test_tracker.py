@@ -210,6 +210,42 @@ def test_contour_levels_made_on_the_device_fit_as_the_host_levels(seq_dir):
     np.testing.assert_allclose(out[1][2], out[0][2], atol=1e-6)
 
 
+def test_back_face_cull_renders_and_fits_as_both_sides(seq_dir):
+    """``cull_back_faces`` (the default on the CPU device) skips back faces that cannot be
+    seen: each of the ICP's renders covers the pixels that drawing both sides covers (a
+    pixel's face may change where a front and a back face tie in depth, at the silhouette),
+    and the fit ends where drawing both sides ends."""
+    from mocap.render import FrontFaces, NodeBuffer
+
+    seq = mocap.open_sequence(seq_dir, use_masks=True)
+    model = mocap.load_model("upper_torso")
+    masks = seq.masks(1)
+    out = []
+    for on in (False, True):
+        cfg = TrackerConfig(iterations=12, sampling=False, cull_back_faces=on)
+        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+        assert isinstance(tr.raster_faces, FrontFaces) is on
+        _start_icp(tr, seq)
+        if on:
+            both = NodeBuffer(tr.cameras, device="cpu")
+            changed = []
+            rasterize = tr.nb.rasterize
+
+            def spy(vertices, faces):
+                rasterize(vertices, faces)
+                both.rasterize(vertices, tr.faces)
+                a, b = tr.nb.face_id.numpy(), both.face_id.numpy()
+                assert np.array_equal(a >= 0, b >= 0)
+                changed.append(int(np.sum(a != b)))
+
+            tr.nb.rasterize = spy
+        n = tr._icp(masks, cfg.iterations)
+        out.append((n, tr.theta.numpy()[0].copy(), tr.M_t.numpy()[0].copy()))
+    assert len(changed) >= out[1][0] and max(changed) <= 5
+    np.testing.assert_allclose(out[1][1], out[0][1], atol=0.01)
+    np.testing.assert_allclose(out[1][2], out[0][2], atol=1e-3)
+
+
 def test_icp_stop_rule_on_the_device_equals_the_host_rule(seq_dir, device):
     """The ICP's stop rule runs as a kernel, so that a CUDA graph can hold it as a loop: it
     stops after the iteration, and at the pose, that the documented rule asked on the host
