@@ -161,9 +161,9 @@ class FrontFaces:
 
 
 def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
-    """The ``FrontFaces`` of a mesh, its winding's sense from its signed volume at rest (its
-    openings closed by fans), or None where it is not wound consistently or encloses no
-    volume (then every face is drawn from both sides)."""
+    """The ``FrontFaces`` of a mesh, its winding's sense from its parts' signed volumes at
+    rest (their openings closed by fans), or None where it is not wound consistently, its
+    parts disagree, or none encloses a volume (then every face is drawn from both sides)."""
     f = np.asarray(faces, np.int64)
     found = _openings(f)
     if found is None:
@@ -171,10 +171,28 @@ def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
     rim, caps = found
     V = np.asarray(rest_vertices, np.float64)
     allf = np.concatenate([f, caps])
-    volume = np.einsum("ij,ij->i", V[allf[:, 0]], np.cross(V[allf[:, 1]], V[allf[:, 2]])).sum() / 6.0
-    if not abs(volume) > 1e-6 * np.ptp(V, axis=0).prod():
+    # each connected part's signed volume: the parts that enclose one must agree (a part wound
+    # the other way would lose its front faces); a sheet's (none) either way, as every pixel
+    # of it lies within its opening's hull, where back faces are kept
+    label = np.arange(len(V))
+    a, b = allf.ravel(), allf[:, [1, 2, 0]].ravel()
+    while True:
+        low = np.minimum(label[a], label[b])
+        new = label.copy()
+        np.minimum.at(new, a, low)
+        np.minimum.at(new, b, low)
+        new = new[new]
+        if np.array_equal(new, label):
+            break
+        label = new
+    tet = np.einsum("ij,ij->i", V[allf[:, 0]], np.cross(V[allf[:, 1]], V[allf[:, 2]])) / 6.0
+    parts, part = np.unique(label[allf[:, 0]], return_inverse=True)
+    volume = np.bincount(part, weights=tet, minlength=len(parts))
+    enclosing = np.abs(volume) > 1e-6 * np.ptp(V, axis=0).prod()
+    signs = np.unique(np.sign(volume[enclosing]))
+    if len(signs) != 1:
         return None
-    return FrontFaces(faces=_faces_array(f, device), cull=1 if volume > 0 else -1,
+    return FrontFaces(faces=_faces_array(f, device), cull=int(signs[0]),
                       opening=wp.array(rim, dtype=wp.int32, device=device) if len(rim) else None)
 
 

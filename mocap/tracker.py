@@ -1156,7 +1156,15 @@ class Tracker(_IcpState):
         from .render import front_faces
 
         cull = cfg.cull_back_faces if cfg.cull_back_faces is not None else not dev.is_cuda
-        front = front_faces(model.faces, model.rest_vertices, dev) if cull else None
+        faces_np = np.asarray(model.faces)
+        known = getattr(self, "_front", None)
+        if not cull:
+            front = None
+        elif known is not None and np.array_equal(known[0], faces_np):
+            front = known[1]  # a build or scale of the same mesh: its openings and winding as they were
+        else:
+            front = front_faces(faces_np, model.rest_vertices, dev)
+            self._front = (faces_np.copy(), front)
         self.raster_faces = self.faces if front is None else front
         J = model.n_joints
         if getattr(self, "theta", None) is None or self.theta.shape[1] != J:

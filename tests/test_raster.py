@@ -477,6 +477,16 @@ def test_front_faces_draw_what_both_sides_draw(device, rng, flip):
     bad = F.copy()
     bad[0] = bad[0, ::-1]  # one face wound the other way
     assert front_faces(bad, V, device) is None
+    # a second part wound the other way: no common sense; a flat sheet beside: any sense
+    box = trimesh.creation.box(extents=[0.2, 0.2, 0.2])
+    other = (np.asarray(box.faces) if flip else np.asarray(box.faces)[:, ::-1]) + len(V)  # against the tube
+    V2 = np.concatenate([V, np.asarray(box.vertices) + [1.0, 0.0, 0.0]])
+    assert front_faces(np.concatenate([F, other]), V2, device) is None
+    assert front_faces(np.concatenate([F, other[:, ::-1]]), V2, device).cull == (-1 if flip else 1)
+    sheet = np.array([[0, 1, 2]]) + len(V)
+    V3 = np.concatenate([V, [[2.0, 0.0, 0.0], [2.0, 0.3, 0.0], [2.0, 0.0, 0.3]]])
+    for s in (sheet, sheet[:, ::-1]):
+        assert front_faces(np.concatenate([F, s]), V3, device).cull == (-1 if flip else 1)
 
 
 def test_front_faces_of_the_bundled_models(device):
