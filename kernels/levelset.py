@@ -949,23 +949,31 @@ def background_stats(
     free: wp.array3d(dtype=wp.uint8),  # (C, H, W) 1 = away from the person this frame
     sigma: wp.array(dtype=wp.float32),  # (C,) current noise estimate
     min_count: int,
+    run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
     # outputs
     sums: wp.array2d(dtype=wp.float32),  # (C, 2) [sum of |residual|, pixels], zeroed by the caller
 ):
     """Residuals of the learnt pixels seen again this frame: the mean absolute difference
     over the channels between the frame and the learnt colour, clipped at 4 sigma (a pixel
     the person's margin missed counts as a 4-sigma residual, not as its full difference).
-    One thread per (camera, pixel)."""
-    cam, row, col = wp.tid()
-    if free[cam, row, col] == wp.uint8(0) or count[cam, row, col] < min_count:
-        return
+    One thread per (camera, row, run of ``run`` columns), adding its run's sums (a pixel a
+    thread on the CPU was 9.9 ms a launch for two cameras, mostly threads and atomics)."""
+    cam, row, chunk = wp.tid()
     ch = image.shape[3]
-    r = float(0.0)
-    for k in range(ch):
-        r += wp.abs(float(image[cam, row, col, k]) - mean[cam, row, col, k])
-    r = wp.min(r / float(ch), 4.0 * sigma[cam])
-    wp.atomic_add(sums, cam, 0, r)
-    wp.atomic_add(sums, cam, 1, 1.0)
+    limit = 4.0 * sigma[cam]
+    total = float(0.0)
+    pixels = float(0.0)
+    c0 = chunk * run
+    for col in range(c0, wp.min(c0 + run, count.shape[2])):
+        if free[cam, row, col] != wp.uint8(0) and count[cam, row, col] >= min_count:
+            r = float(0.0)
+            for k in range(ch):
+                r += wp.abs(float(image[cam, row, col, k]) - mean[cam, row, col, k])
+            total += wp.min(r / float(ch), limit)
+            pixels += 1.0
+    if pixels > 0.0:
+        wp.atomic_add(sums, cam, 0, total)
+        wp.atomic_add(sums, cam, 1, pixels)
 
 
 @wp.kernel
@@ -1008,19 +1016,6 @@ def background_update(
             count[cam, row, col] = n
 
 
-@wp.func
-def _background_term(image: wp.array4d(dtype=wp.uint8), mean: wp.array4d(dtype=wp.float32), n: int, s: float,
-                     log_weight: float, log_bin: float, cam: int, row: int, col: int) -> float:
-    """x of :func:`background_terms` at a learnt pixel (``n`` observations, noise ``s``)."""
-    ch = image.shape[3]
-    var = s * s * (1.0 + 1.0 / float(n))
-    d2 = float(0.0)
-    for k in range(ch):
-        d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
-        d2 += d * d
-    return log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var) - 0.5 * d2 / var
-
-
 @wp.kernel
 def background_terms(
     image: wp.array4d(dtype=wp.uint8),  # (C, H, W, ch)
@@ -1042,13 +1037,26 @@ def background_terms(
     cam, row, chunk = wp.tid()
     s = sigma[cam]
     c0 = chunk * run
+    ch = image.shape[3]
+    # the count's part of the term, made again only when the count changes along the run
+    # (the pixels' counts are mostly equal: one logarithm a run, not a pixel)
+    last_n = int(-1)
+    var = float(1.0)
+    head = float(0.0)
     for col in range(c0, wp.min(c0 + run, count.shape[2])):
         n = count[cam, row, col]
         if n < min_count:
             terms[cam, row, col] = wp.vec2(-1.0e4, 0.0)
         else:
-            terms[cam, row, col] = wp.vec2(_background_term(image, mean, n, s, log_weight, log_bin, cam, row, col),
-                                           log_rest)
+            if n != last_n:
+                last_n = n
+                var = s * s * (1.0 + 1.0 / float(n))
+                head = log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var)
+            d2 = float(0.0)
+            for k in range(ch):
+                d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
+                d2 += d * d
+            terms[cam, row, col] = wp.vec2(head - 0.5 * d2 / var, log_rest)
 
 
 @wp.func

@@ -104,23 +104,22 @@ class BackgroundModel:
         self._groups = camera_groups(dev, C)  # one on CUDA, one per core on the CPU
         self._slices = ViewCache()  # the groups' sliced views, made once
 
-    def _launch(self, kernel, inputs, outputs, *, runs: bool = True) -> None:
+    def _launch(self, kernel, inputs, outputs) -> None:
         """``kernel``, whose every array argument leads with the camera axis and whose
         cameras are independent: one launch on CUDA, a group of cameras per core on the CPU
         device (views sliced along that axis, the same results bit for bit;
-        :mod:`mocap.hostpool`). ``runs``: a thread per (camera, row, run of columns), the
-        run's length as the last input (32 columns on the CPU, where a thread costs tens of
-        nanoseconds, 1 on CUDA); else a thread per (camera, row, column)."""
+        :mod:`mocap.hostpool`). A thread per (camera, row, run of columns), the run's length
+        as the last input (32 columns on the CPU, where a thread costs tens of nanoseconds,
+        1 on CUDA)."""
         C, H, W = self.shape
         run = 1 if self.device.is_cuda else 32
-        if runs:
-            inputs = list(inputs) + [run]
+        inputs = list(inputs) + [run]
 
         def group(c0, c1):
             def cams(a):
                 return self._slices(a, c0, c1) if isinstance(a, wp.array) else a
 
-            dim = (c1 - c0, H, (W + run - 1) // run) if runs else (c1 - c0, H, W)
+            dim = (c1 - c0, H, (W + run - 1) // run)
             wp.launch(kernel, dim=dim, inputs=[cams(a) for a in inputs],
                       outputs=[cams(a) for a in outputs], device=self.device)
 
@@ -187,9 +186,8 @@ class BackgroundModel:
         dev = self.device
         # camera noise from the residuals of the pixels learnt before this frame
         self._sums.zero_()
-        # a pixel a thread: the residuals' atomic sums keep their order
         self._launch(K.background_stats, [img, self.mean, self.count, self._free, self.sigma_device, self.min_count],
-                     [self._sums], runs=False)
+                     [self._sums])
         wp.launch(K.background_sigma, dim=C, inputs=[self._sums, self.min_sigma, 500.0],
                   outputs=[self.sigma_device], device=dev)
         self._launch(K.background_update, [img, self._free, self.max_count], [self.mean, self.count])
