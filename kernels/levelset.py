@@ -65,28 +65,39 @@ def clamp_phi(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int) -
 
 
 @wp.func
-def curvature(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int, kappa_max: float) -> float:
-    """div(grad Phi / |grad Phi|) of (4.20) by central differences, clamped to +-kappa_max
-    (no pixel contour bends faster than 1/pixel; the clamp keeps ridges of Phi, where the
-    gradient vanishes, from blowing up)."""
-    c0 = clamp_phi(phi, cam, row, col)
-    xm = clamp_phi(phi, cam, row, col - 1)
-    xp = clamp_phi(phi, cam, row, col + 1)
-    ym = clamp_phi(phi, cam, row - 1, col)
-    yp = clamp_phi(phi, cam, row + 1, col)
+def curvature_of(c0: float, xm: float, xp: float, ym: float, yp: float, pp: float, mp: float, pm: float, mm: float,
+                 kappa_max: float) -> float:
+    """div(grad Phi / |grad Phi|) of (4.20) by central differences from a pixel's Phi and its
+    neighbours' (x -/+, y -/+, then the diagonals (+1, +1), (-1, +1), (+1, -1), (-1, -1) as
+    (row, col) offsets), clamped to +-kappa_max (no pixel contour bends faster than 1/pixel;
+    the clamp keeps ridges of Phi, where the gradient vanishes, from blowing up)."""
     fx = 0.5 * (xp - xm)
     fy = 0.5 * (yp - ym)
     fxx = xp - 2.0 * c0 + xm
     fyy = yp - 2.0 * c0 + ym
-    fxy = 0.25 * (
-        clamp_phi(phi, cam, row + 1, col + 1)
-        - clamp_phi(phi, cam, row - 1, col + 1)
-        - clamp_phi(phi, cam, row + 1, col - 1)
-        + clamp_phi(phi, cam, row - 1, col - 1)
-    )
+    fxy = 0.25 * (pp - mp - pm + mm)
     g2 = fx * fx + fy * fy + 1.0e-8
     k = (fxx * fy * fy - 2.0 * fx * fy * fxy + fyy * fx * fx) / (g2 * wp.sqrt(g2))
     return wp.clamp(k, -kappa_max, kappa_max)
+
+
+@wp.func
+def curvature(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int, kappa_max: float) -> float:
+    """:func:`curvature_of` at a pixel, with replicated borders (:func:`clamp_phi`)."""
+    return curvature_of(clamp_phi(phi, cam, row, col), clamp_phi(phi, cam, row, col - 1),
+                        clamp_phi(phi, cam, row, col + 1), clamp_phi(phi, cam, row - 1, col),
+                        clamp_phi(phi, cam, row + 1, col), clamp_phi(phi, cam, row + 1, col + 1),
+                        clamp_phi(phi, cam, row - 1, col + 1), clamp_phi(phi, cam, row + 1, col - 1),
+                        clamp_phi(phi, cam, row - 1, col - 1), kappa_max)
+
+
+@wp.func
+def curvature_inner(phi: wp.array3d(dtype=wp.float32), cam: int, row: int, col: int, kappa_max: float) -> float:
+    """:func:`curvature` at a pixel whose eight neighbours are in the image: no clamping
+    (7 % of a CPU ``evolve_step``)."""
+    return curvature_of(phi[cam, row, col], phi[cam, row, col - 1], phi[cam, row, col + 1], phi[cam, row - 1, col],
+                        phi[cam, row + 1, col], phi[cam, row + 1, col + 1], phi[cam, row - 1, col + 1],
+                        phi[cam, row + 1, col - 1], phi[cam, row - 1, col - 1], kappa_max)
 
 
 @wp.kernel
@@ -747,12 +758,19 @@ def evolve_step(
     pixel could reach the zero level before the next re-initialisation."""
     cam, row, chunk = wp.tid()
     c0 = chunk * run
-    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+    w = phi.shape[2]
+    inner_row = row > 0 and row < phi.shape[1] - 1
+    for col in range(c0, wp.min(c0 + run, w)):
         p = phi[cam, row, col]
         if band > 0.0 and wp.abs(p) > band:
             phi_out[cam, row, col] = p
             continue
-        f = force[cam, row, col] + nu * curvature(phi, cam, row, col, 1.0)
+        k = float(0.0)
+        if inner_row and col > 0 and col < w - 1:
+            k = curvature_inner(phi, cam, row, col, 1.0)
+        else:
+            k = curvature(phi, cam, row, col, 1.0)
+        f = force[cam, row, col] + nu * k
         phi_out[cam, row, col] = p + dt * heaviside_prime(p, eps) * f
 
 
