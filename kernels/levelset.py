@@ -457,6 +457,14 @@ def mix_background(lp2: float, t: wp.vec2) -> float:
     """``log(exp(t.x) + exp(t.y + lp2))``: the per-pixel background model's terms ``t`` (see
     :func:`log_p2`) mixed into a region density ``lp2``, without overflow."""
     h = lp2 + t[1]
+    # a term below the other by more than 20 adds exp(-20) to 1, nothing in float32: the
+    # larger one itself, bit for bit, without the two exponentials and the logarithm (the
+    # pixels the model has not learnt, and the person's, are all such)
+    d = t[0] - h
+    if d < -20.0:
+        return h
+    if d > 20.0:
+        return t[0]
     m = wp.max(t[0], h)
     return m + wp.log(wp.exp(t[0] - m) + wp.exp(h - m))
 
