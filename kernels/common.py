@@ -107,6 +107,10 @@ def undistort(xd: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.v
     p1 = dist[cam, 2]
     p2 = dist[cam, 3]
     k3 = dist[cam, 4]
+    if k1 == 0.0 and k2 == 0.0 and p1 == 0.0 and p2 == 0.0 and k3 == 0.0:
+        # no distortion: the iterations below return xd itself (their every correction is
+        # an exact zero), at ~25 divisions' cost
+        return xd
     x = xd[0]
     y = xd[1]
     for _it in range(20):
