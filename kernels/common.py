@@ -118,8 +118,12 @@ def undistort(xd: wp.vec2, dist: wp.array2d(dtype=wp.float32), cam: int) -> wp.v
         icdist = 1.0 / (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
         dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        x = (xd[0] - dx) * icdist
-        y = (xd[1] - dy) * icdist
+        xn = (xd[0] - dx) * icdist
+        yn = (xd[1] - dy) * icdist
+        if xn == x and yn == y:
+            break  # a fixed point of the float32 map: every further iteration returns it
+        x = xn
+        y = yn
     for _it in range(3):
         r2 = x * x + y * y
         c = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
