@@ -963,9 +963,19 @@ class _IcpState:
         """(B, C, 3) ``silhouette_overlap`` counts of ``img_mask`` against the node buffer."""
         self.overlap.zero_()
         parts = _overlap_parts(self.device, batch)
-        wp.launch(kk.silhouette_overlap, dim=(batch, len(self.cameras), self.size[1], parts),
-                  inputs=[self.img_mask, self.nb.batched["face_id"], parts], outputs=[self.overlap],
-                  device=self.device)
+        sl = self._clip_slices
+
+        def count(c0, c1):
+            # a camera's rows add only to its own counts: groups of cameras side by side on
+            # the CPU's host threads (one group on CUDA)
+            def cams(a):
+                return sl(a, c0, c1, axis=1)
+
+            wp.launch(kk.silhouette_overlap, dim=(batch, c1 - c0, self.size[1], parts),
+                      inputs=[cams(self.img_mask), cams(self.nb.batched["face_id"]), parts],
+                      outputs=[cams(self.overlap)], device=self.device)
+
+        run_parallel([lambda g=g: count(*g) for g in self.nb._groups])
         return self.overlap.numpy()
 
     def _agreement(self, counts: np.ndarray) -> np.ndarray:
