@@ -20,10 +20,14 @@ Parts (``--parts``, comma-separated):
 - ``reader``: ``profile_frame.phases`` with the read-ahead thread and with every read made
   inline on the tracking thread (is the agreements' host cost the reader's hand-offs of the
   interpreter lock?), and one agreement (``_silhouette_iou``) timed alone;
-- ``batch``: a ``BatchTracker`` of 16 slots, 8-frame windows: the median step.
+- ``batch``: a ``BatchTracker`` of 16 slots, 8-frame windows: the median step;
+- ``cull``: ``TrackerConfig.cull_back_faces`` off / on / off / on (the raster pass drawing
+  both sides, or skipping the back faces that cannot be seen; on by default on the CPU
+  only): 16 tracked frames each, and on CUDA the raster passes' device time a frame.
 
     python bench/switches.py --device cuda:0
     python bench/switches.py --parts e2e,kernels --frames 16
+    python bench/switches.py --parts cull --device cuda:0
 
 Prints its rows; the NOTES cite them.
 """
@@ -145,6 +149,35 @@ def batch(model, seq, device, frames, slots=16):
           flush=True)
 
 
+def cull(model, seq, device, frames):
+    import warp as wp
+
+    from bench_accuracy import errors
+    from profile_frame import kernels as kernel_times
+
+    for on in (False, True, False, True):
+        tag = "front faces" if on else "both sides"
+        tr = _build(model, seq, device, cull_back_faces=on)
+        tr.track(seq, frames=[0])  # module loads, graph captures
+        res = tr.track(seq, frames=list(range(frames)))
+        ms = np.asarray(res.diagnostics["seconds"][1:]) * 1e3
+        e = errors(res, seq)
+        elbow = [round(v["rms"], 3) for k, v in e["angles_deg"].items() if "elbow" in k]
+        print(f"cull {tag:12s} median {np.median(ms):7.2f} ms  mean {np.mean(ms):7.2f} ms  iterations "
+              f"{int(np.sum(res.diagnostics['iterations']))}  joints {e['mean_joint_mm']:.3f} mm  elbow {elbow}",
+              flush=True)
+    if not wp.get_device(device).is_cuda:
+        return
+    for on in (False, True):
+        tr = _build(model, seq, device, cuda_graph=False, fit_build=False, cull_back_faces=on)
+        total, rows = kernel_times(tr, seq)
+        print(f"cull kernels, {'front faces' if on else 'both sides'}: {total:.2f} ms a frame of device time")
+        for name, ms, n, us in rows:
+            if any(k in name for k in ("raster_faces", "finish_bounds", "project_vertices_bounds", "resolve")):
+                print(f"  {name.split()[-1][:40]:40s} {ms:7.3f} ms a frame {n:6.1f} a frame {us:7.1f} us each",
+                      flush=True)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda:0")
@@ -173,6 +206,8 @@ def main(argv=None):
         reader(model, seq, args.device, args.frames)
     if "batch" in parts:
         batch(model, seq, args.device, args.frames)
+    if "cull" in parts:
+        cull(model, seq, args.device, args.frames)
 
 
 if __name__ == "__main__":
