@@ -345,6 +345,26 @@ def contour_seeds(phi: np.ndarray):
     other pixels hold NO_SEED."""
     phi = np.asarray(phi, np.float32)
     inside = phi > 0.0
+    # every pixel with a seed, and the neighbour it crosses to, lies in the box of the rows and
+    # columns where two neighbours differ: the rest runs on that box (a pair never straddles
+    # its edge, so the neighbours read are the same pixels)
+    across = np.not_equal(inside[:, :-1, :], inside[:, 1:, :])
+    along = np.not_equal(inside[:, :, :-1], inside[:, :, 1:])
+    r_across, c_across = np.flatnonzero(across.any(axis=(0, 2))), np.flatnonzero(across.any(axis=(0, 1)))
+    r_along, c_along = np.flatnonzero(along.any(axis=(0, 2))), np.flatnonzero(along.any(axis=(0, 1)))
+    if r_across.size == 0 and r_along.size == 0:
+        none = np.zeros(0, np.int64)
+        return none, none, none, np.zeros((0, 2), np.float32)
+    y0 = min(r_across[0] if r_across.size else phi.shape[1], r_along[0] if r_along.size else phi.shape[1])
+    y1 = max(r_across[-1] + 1 if r_across.size else -1, r_along[-1] if r_along.size else -1) + 1
+    x0 = min(c_along[0] if c_along.size else phi.shape[2], c_across[0] if c_across.size else phi.shape[2])
+    x1 = max(c_along[-1] + 1 if c_along.size else -1, c_across[-1] if c_across.size else -1) + 1
+    return _contour_seeds_box(phi[:, y0:y1, x0:x1], inside[:, y0:y1, x0:x1], int(y0), int(x0))
+
+
+def _contour_seeds_box(phi: np.ndarray, inside: np.ndarray, y0: int, x0: int):
+    """:func:`contour_seeds` on a box of the image (first row ``y0``, column ``x0``) that
+    holds every crossing pair; rows, columns and seeds in the image's coordinates."""
     C, H, W = phi.shape
     right = np.zeros(phi.shape, bool)  # the right neighbour on the other side
     np.not_equal(inside[:, :, :-1], inside[:, :, 1:], out=right[:, :, :-1])
@@ -385,6 +405,7 @@ def contour_seeds(phi: np.ndarray):
         off_r = np.where(both, np.where(near, zero, sy * iy / den), np.where(sy != zero, sy * ty, zero))
         off_c = np.where(both, np.where(near, zero, sx * ix / den), np.where(sx != zero, sx * tx, zero))
     found = (sx != zero) | (sy != zero)
+    row, col = row + y0, col + x0
     seeds = np.stack([row.astype(np.float32) + off_r, col.astype(np.float32) + off_c], axis=-1)[found]
     return cam[found], row[found], col[found], seeds
 

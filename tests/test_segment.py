@@ -650,16 +650,20 @@ def test_label_changes_counts(device, rng):
 
 
 def test_contour_seeds_equal_the_seed_kernel(rng):
-    """The CPU signed distance's seeds (NumPy, at the contour's pixels) are the jfa_seed
-    kernel's, bit for bit: noise, a disc, NaN pixels, an exact zero, the image border."""
+    """The CPU signed distance's seeds (NumPy, at the contour's pixels, found in the box of
+    the crossings) are the jfa_seed kernel's, bit for bit: noise, a disc at the border, small
+    discs inside the image (the box away from its edges), NaN pixels, an exact zero, the
+    image border, and no contour at all."""
     from mocap.kernels import levelset as K
     from mocap.segment import contour_seeds
 
     C, H, W = 3, 41, 67
     yy, xx = np.mgrid[:H, :W]
+    small = np.stack([5.2 - np.hypot(yy - 20.3 - 3 * c, xx - 30.6 + 5 * c) for c in range(C)]).astype(np.float32)
     for phi in ((rng.normal(size=(C, H, W)) * 3).astype(np.float32),
                 (15.5 - np.hypot(yy - 20.3, xx - 2.7))[None].repeat(C, 0).astype(np.float32)
-                + rng.normal(0.0, 0.3, (C, H, W)).astype(np.float32)):
+                + rng.normal(0.0, 0.3, (C, H, W)).astype(np.float32),
+                small + rng.normal(0.0, 0.3, (C, H, W)).astype(np.float32)):
         phi[0, 5, 7] = np.nan
         phi[1, 0, :] = np.nan
         phi[2, 10, 10] = 0.0
@@ -670,6 +674,9 @@ def test_contour_seeds_equal_the_seed_kernel(rng):
         mine[cams, rows, cols] = seeds
         np.testing.assert_array_equal(mine, out.numpy())
         assert len(cams) > 0 and np.all(np.diff(cams) >= 0)
+    for flat in (np.ones((C, H, W), np.float32), -np.ones((C, H, W), np.float32)):
+        cams, rows, cols, seeds = contour_seeds(flat)
+        assert len(cams) == len(rows) == len(cols) == len(seeds) == 0 and seeds.shape == (0, 2)
 
 
 def test_cpu_mask_signs_equal_the_kernel(rng):
