@@ -615,6 +615,7 @@ class SegmentState:
             self._box5 = np.ones((5, 5), np.uint8)
             # the 3 x 3 neighbours in the order the unit pass tries them: the pixel itself first
             self._steps3 = [(0, 0)] + [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx]
+            self._steps3_yx = tuple(np.array([s[k] for s in self._steps3])[:, None] for k in (0, 1))
         rows, cols = self._grid
         cfg = self.config
         # beyond this distance from the contour every use of Phi is saturated: H'(Phi) ~ 0,
@@ -647,8 +648,9 @@ class SegmentState:
             ry, rx = np.nonzero(cv2.dilate(valid.view(np.uint8), self._box5))
             here = np.stack([ry + y0, rx + x0], axis=-1).astype(np.float32)
             near2 = near.reshape(h * w, 2)
-            cand = np.stack([np.take(near2, np.clip(ry + dy, 0, h - 1) * w + np.clip(rx + dx, 0, w - 1), axis=0)
-                             for dy, dx in self._steps3])
+            dy, dx = self._steps3_yx
+            at3 = np.clip(ry + dy, 0, h - 1) * w + np.clip(rx + dx, 0, w - 1)  # (9, ring): one gather
+            cand = np.take(near2, at3, axis=0)
             diff = cand - here
             # the squared distance as dy^2 + dx^2 in float32 (a sum over the last axis is the
             # same two-term sum, but many times slower)
