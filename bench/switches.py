@@ -85,19 +85,24 @@ def _build(model, seq, device, *, old=False, bounds=None, **config):
         NodeBuffer.CUDA_BOUNDS = default
 
 
-def e2e(model, seq, device, frames):
+def _tracked_row(label, tr, seq, frames):
+    """Track ``frames`` frames after a first warm-up track and print the median and mean
+    frame, the ICP iterations and the errors against the truth, after ``label``."""
     from bench_accuracy import errors
 
+    tr.track(seq, frames=[0])  # module loads, graph captures
+    res = tr.track(seq, frames=list(range(frames)))
+    ms = np.asarray(res.diagnostics["seconds"][1:]) * 1e3
+    e = errors(res, seq)
+    elbow = [round(v["rms"], 3) for k, v in e["angles_deg"].items() if "elbow" in k]
+    print(f"{label} median {np.median(ms):7.2f} ms  mean {np.mean(ms):7.2f} ms  iterations "
+          f"{int(np.sum(res.diagnostics['iterations']))}  joints {e['mean_joint_mm']:.3f} mm  elbow {elbow}",
+          flush=True)
+
+
+def e2e(model, seq, device, frames):
     for tag, kw in (("new", {}), ("old", {"old": True}), ("new", {}), ("new, no box passes", {"bounds": False})):
-        tr = _build(model, seq, device, **kw)
-        tr.track(seq, frames=[0])  # module loads, graph captures
-        res = tr.track(seq, frames=list(range(frames)))
-        ms = np.asarray(res.diagnostics["seconds"][1:]) * 1e3
-        e = errors(res, seq)
-        elbow = [round(v["rms"], 3) for k, v in e["angles_deg"].items() if "elbow" in k]
-        print(f"e2e {tag:18s} median {np.median(ms):7.2f} ms  mean {np.mean(ms):7.2f} ms  iterations "
-              f"{int(np.sum(res.diagnostics['iterations']))}  joints {e['mean_joint_mm']:.3f} mm  elbow {elbow}",
-              flush=True)
+        _tracked_row(f"e2e {tag:18s}", _build(model, seq, device, **kw), seq, frames)
 
 
 def kernels(model, seq, device):
@@ -152,20 +157,11 @@ def batch(model, seq, device, frames, slots=16):
 def cull(model, seq, device, frames):
     import warp as wp
 
-    from bench_accuracy import errors
     from profile_frame import kernels as kernel_times
 
     for on in (False, True, False, True):
         tag = "front faces" if on else "both sides"
-        tr = _build(model, seq, device, cull_back_faces=on)
-        tr.track(seq, frames=[0])  # module loads, graph captures
-        res = tr.track(seq, frames=list(range(frames)))
-        ms = np.asarray(res.diagnostics["seconds"][1:]) * 1e3
-        e = errors(res, seq)
-        elbow = [round(v["rms"], 3) for k, v in e["angles_deg"].items() if "elbow" in k]
-        print(f"cull {tag:12s} median {np.median(ms):7.2f} ms  mean {np.mean(ms):7.2f} ms  iterations "
-              f"{int(np.sum(res.diagnostics['iterations']))}  joints {e['mean_joint_mm']:.3f} mm  elbow {elbow}",
-              flush=True)
+        _tracked_row(f"cull {tag:12s}", _build(model, seq, device, cull_back_faces=on), seq, frames)
     if not wp.get_device(device).is_cuda:
         return
     for on in (False, True):

@@ -174,20 +174,13 @@ def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
     # each connected part's signed volume: the parts that enclose one must agree (a part wound
     # the other way would lose its front faces); a sheet's (none) either way, as every pixel
     # of it lies within its opening's hull, where back faces are kept
-    label = np.arange(len(V))
-    a, b = allf.ravel(), allf[:, [1, 2, 0]].ravel()
-    while True:
-        low = np.minimum(label[a], label[b])
-        new = label.copy()
-        np.minimum.at(new, a, low)
-        np.minimum.at(new, b, low)
-        new = new[new]
-        if np.array_equal(new, label):
-            break
-        label = new
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = coo_matrix((np.ones(allf.size), (allf.ravel(), allf[:, [1, 2, 0]].ravel())), shape=(len(V), len(V)))
+    n_parts, label = connected_components(edges, directed=False)
     tet = np.einsum("ij,ij->i", V[allf[:, 0]], np.cross(V[allf[:, 1]], V[allf[:, 2]])) / 6.0
-    parts, part = np.unique(label[allf[:, 0]], return_inverse=True)
-    volume = np.bincount(part, weights=tet, minlength=len(parts))
+    volume = np.bincount(label[allf[:, 0]], weights=tet, minlength=n_parts)
     enclosing = np.abs(volume) > 1e-6 * np.ptp(V, axis=0).prod()
     signs = np.unique(np.sign(volume[enclosing]))
     if len(signs) != 1:

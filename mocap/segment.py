@@ -348,18 +348,23 @@ def contour_seeds(phi: np.ndarray):
     # every pixel with a seed, and the neighbour it crosses to, lies in the box of the rows and
     # columns where two neighbours differ: the rest runs on that box (a pair never straddles
     # its edge, so the neighbours read are the same pixels)
-    across = np.not_equal(inside[:, :-1, :], inside[:, 1:, :])
-    along = np.not_equal(inside[:, :, :-1], inside[:, :, 1:])
-    r_across, c_across = np.flatnonzero(across.any(axis=(0, 2))), np.flatnonzero(across.any(axis=(0, 1)))
-    r_along, c_along = np.flatnonzero(along.any(axis=(0, 2))), np.flatnonzero(along.any(axis=(0, 1)))
-    if r_across.size == 0 and r_along.size == 0:
+    _, H, W = phi.shape
+    across = np.not_equal(inside[:, :-1, :], inside[:, 1:, :])  # row r against row r + 1
+    along = np.not_equal(inside[:, :, :-1], inside[:, :, 1:])  # column c against column c + 1
+    rows, cols = np.zeros(H, bool), np.zeros(W, bool)
+    r, c = across.any(axis=(0, 2)), along.any(axis=(0, 1))
+    rows[:-1] |= r
+    rows[1:] |= r
+    rows |= along.any(axis=(0, 2))
+    cols[:-1] |= c
+    cols[1:] |= c
+    cols |= across.any(axis=(0, 1))
+    rows, cols = np.flatnonzero(rows), np.flatnonzero(cols)
+    if rows.size == 0:
         none = np.zeros(0, np.int64)
         return none, none, none, np.zeros((0, 2), np.float32)
-    y0 = min(r_across[0] if r_across.size else phi.shape[1], r_along[0] if r_along.size else phi.shape[1])
-    y1 = max(r_across[-1] + 1 if r_across.size else -1, r_along[-1] if r_along.size else -1) + 1
-    x0 = min(c_along[0] if c_along.size else phi.shape[2], c_across[0] if c_across.size else phi.shape[2])
-    x1 = max(c_along[-1] + 1 if c_along.size else -1, c_across[-1] if c_across.size else -1) + 1
-    return _contour_seeds_box(phi[:, y0:y1, x0:x1], inside[:, y0:y1, x0:x1], int(y0), int(x0))
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    return _contour_seeds_box(phi[:, y0:y1, x0:x1], inside[:, y0:y1, x0:x1], y0, x0)
 
 
 def _contour_seeds_box(phi: np.ndarray, inside: np.ndarray, y0: int, x0: int):

@@ -190,21 +190,34 @@ def _start_icp(tr, seq):
     tr.M_t_prior.assign(tr.M_t)
 
 
-def test_contour_levels_made_on_the_device_fit_as_the_host_levels(seq_dir):
-    """``levels_on_device`` (the default on CUDA) changes where the low-pass levels are made,
-    not the fit: on the CPU device the kernels' points equal NumPy's, so the same ICP rounds
-    give the same pose."""
+def _fit_both(seq_dir, check=None, **switch):
+    """The ICP rounds of frame 1 (upper_torso, given masks, 12 iterations) with a switch of
+    ``TrackerConfig`` off and on: [(iterations, theta, M_t)] of each; ``check(tracker, on)``
+    sees each tracker before its fit."""
+    (name, _), = switch.items()
     seq = mocap.open_sequence(seq_dir, use_masks=True)
     model = mocap.load_model("upper_torso")
     masks = seq.masks(1)
     out = []
     for on in (False, True):
-        cfg = TrackerConfig(iterations=12, sampling=False, levels_on_device=on)
+        cfg = TrackerConfig(iterations=12, sampling=False, **{name: on})
         tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
-        assert tr._levels_on_device() is on
         _start_icp(tr, seq)
+        if check is not None:
+            check(tr, on)
         n = tr._icp(masks, cfg.iterations)
         out.append((n, tr.theta.numpy()[0].copy(), tr.M_t.numpy()[0].copy()))
+    return out
+
+
+def test_contour_levels_made_on_the_device_fit_as_the_host_levels(seq_dir):
+    """``levels_on_device`` (the default on CUDA) changes where the low-pass levels are made,
+    not the fit: on the CPU device the kernels' points equal NumPy's, so the same ICP rounds
+    give the same pose."""
+    def check(tr, on):
+        assert tr._levels_on_device() is on
+
+    out = _fit_both(seq_dir, check, levels_on_device=True)
     assert out[0][0] == out[1][0]
     np.testing.assert_allclose(out[1][1], out[0][1], atol=1e-5)
     np.testing.assert_allclose(out[1][2], out[0][2], atol=1e-6)
@@ -217,30 +230,25 @@ def test_back_face_cull_renders_and_fits_as_both_sides(seq_dir):
     and the fit ends where drawing both sides ends."""
     from mocap.render import FrontFaces, NodeBuffer
 
-    seq = mocap.open_sequence(seq_dir, use_masks=True)
-    model = mocap.load_model("upper_torso")
-    masks = seq.masks(1)
-    out = []
-    for on in (False, True):
-        cfg = TrackerConfig(iterations=12, sampling=False, cull_back_faces=on)
-        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+    changed = []
+
+    def check(tr, on):
         assert isinstance(tr.raster_faces, FrontFaces) is on
-        _start_icp(tr, seq)
-        if on:
-            both = NodeBuffer(tr.cameras, device="cpu")
-            changed = []
-            rasterize = tr.nb.rasterize
+        if not on:
+            return
+        both = NodeBuffer(tr.cameras, device="cpu")
+        rasterize = tr.nb.rasterize
 
-            def spy(vertices, faces):
-                rasterize(vertices, faces)
-                both.rasterize(vertices, tr.faces)
-                a, b = tr.nb.face_id.numpy(), both.face_id.numpy()
-                assert np.array_equal(a >= 0, b >= 0)
-                changed.append(int(np.sum(a != b)))
+        def spy(vertices, faces):
+            rasterize(vertices, faces)
+            both.rasterize(vertices, tr.faces)
+            a, b = tr.nb.face_id.numpy(), both.face_id.numpy()
+            assert np.array_equal(a >= 0, b >= 0)
+            changed.append(int(np.sum(a != b)))
 
-            tr.nb.rasterize = spy
-        n = tr._icp(masks, cfg.iterations)
-        out.append((n, tr.theta.numpy()[0].copy(), tr.M_t.numpy()[0].copy()))
+        tr.nb.rasterize = spy
+
+    out = _fit_both(seq_dir, check, cull_back_faces=True)
     assert len(changed) >= out[1][0] and max(changed) <= 5
     np.testing.assert_allclose(out[1][1], out[0][1], atol=0.01)
     np.testing.assert_allclose(out[1][2], out[0][2], atol=1e-3)
