@@ -23,7 +23,8 @@ Parts (``--parts``, comma-separated):
 - ``batch``: a ``BatchTracker`` of 16 slots, 8-frame windows: the median step;
 - ``cull``: ``TrackerConfig.cull_back_faces`` off / on / off / on (the raster pass drawing
   both sides, or skipping the back faces that cannot be seen; on by default on the CPU
-  only): 16 tracked frames each, and on CUDA the raster passes' device time a frame.
+  only): 16 tracked frames each, a batch of 16 slots each way, and on CUDA the raster
+  passes' device time a frame.
 
     python bench/switches.py --device cuda:0
     python bench/switches.py --parts e2e,kernels --frames 16
@@ -140,18 +141,18 @@ def reader(model, seq, device, frames):
     print(f"one agreement alone (render, upload, counts): {1e3 * (time.perf_counter() - t0) / 50:.3f} ms", flush=True)
 
 
-def batch(model, seq, device, frames, slots=16):
+def batch(model, seq, device, frames, slots=16, label="", **config):
     from mocap.batch import BatchTracker
     from mocap.tracker import TrackerConfig
 
     window = max(2, min(8, frames // 2))
     windows = [list(range(i % (frames - window + 1), i % (frames - window + 1) + window)) for i in range(slots)]
-    bt = BatchTracker(model, seq.cameras, slots=slots, config=TrackerConfig(), device=device)
+    bt = BatchTracker(model, seq.cameras, slots=slots, config=TrackerConfig(**config), device=device)
     bt.track([seq] * slots, frames=[w[:1] for w in windows])
     res = bt.track([seq] * slots, frames=windows)
     step = np.median(np.concatenate([np.asarray(r.diagnostics["seconds"][1:]) for r in res])) * slots * 1e3
-    print(f"batch x{slots}: median step {step:.1f} ms, {slots * len(seq.cameras) * 1e3 / step:.0f} camera-frames/s",
-          flush=True)
+    print(f"batch x{slots}{label}: median step {step:.1f} ms, {slots * len(seq.cameras) * 1e3 / step:.0f} "
+          f"camera-frames/s", flush=True)
 
 
 def cull(model, seq, device, frames):
@@ -162,6 +163,8 @@ def cull(model, seq, device, frames):
     for on in (False, True, False, True):
         tag = "front faces" if on else "both sides"
         _tracked_row(f"cull {tag:12s}", _build(model, seq, device, cull_back_faces=on), seq, frames)
+    for on in (False, True):
+        batch(model, seq, device, frames, label=f", {'front faces' if on else 'both sides'}", cull_back_faces=on)
     if not wp.get_device(device).is_cuda:
         return
     for on in (False, True):

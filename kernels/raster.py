@@ -228,10 +228,13 @@ def project_vertices_bounds(
     width: int,
     height: int,
     near: float,  # vertices nearer than this belong to skipped triangles
+    on_opening: wp.array(dtype=wp.int32),  # (V,) 1 at the vertices on the mesh's openings, or (0,): none
     # outputs
     uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) as project_vertices
     extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) running min row, max row, min col, max col,
     # any vertex, any non-finite one (FAR_INT, -FAR_INT, FAR_INT, -FAR_INT, 0, 0 when empty)
+    hole_extent: wp.array3d(dtype=wp.float32),  # (B, C, 4) running opening_box (3e38, -3e38,
+    # 3e38, -3e38 when empty)
 ):
     """``project_vertices`` and ``model_bounds``' box in parallel (CUDA): one thread per
     (hypothesis, camera, vertex), the launch's last dimension padded to whole blocks of
@@ -240,7 +243,12 @@ def project_vertices_bounds(
     both monotone, so the extremes are model_bounds' ceil(min) and floor(max)) and its
     first thread adds them atomically; ``finish_bounds`` then writes the box.
     model_bounds' one thread a view walking every vertex took ~0.5 ms a call on an H100
-    (bench/NOTES.md section 42). On the CPU (block width 1) every thread is its own block."""
+    (bench/NOTES.md section 42). On the CPU (block width 1) every thread is its own block.
+
+    The openings' vertices (a few dozen) add their coordinates to ``opening_box``' running
+    extremes by atomics of their own (a minimum of floats is exact in any order, so the box
+    is opening_box's bit for bit): finish_bounds' one thread a view walking them was a chain
+    of dependent loads (bench/NOTES.md section 57)."""
     hyp, cam, i = wp.tid()
     r0 = FAR_INT
     r1 = -FAR_INT
@@ -262,6 +270,18 @@ def project_vertices_bounds(
                 c0 = int(wp.ceil(u))
                 c1 = int(wp.floor(u))
                 seen = 1
+        if on_opening.shape[0] > 0:
+            if on_opening[i] != 0:
+                if p[2] < near or wp.isnan(p[0]) or wp.isnan(p[1]):  # opening_box's whole plane
+                    wp.atomic_min(hole_extent, hyp, cam, 0, -3.0e38)
+                    wp.atomic_max(hole_extent, hyp, cam, 1, 3.0e38)
+                    wp.atomic_min(hole_extent, hyp, cam, 2, -3.0e38)
+                    wp.atomic_max(hole_extent, hyp, cam, 3, 3.0e38)
+                else:
+                    wp.atomic_min(hole_extent, hyp, cam, 0, p[0])
+                    wp.atomic_max(hole_extent, hyp, cam, 1, p[0])
+                    wp.atomic_min(hole_extent, hyp, cam, 2, p[1])
+                    wp.atomic_max(hole_extent, hyp, cam, 3, p[1])
     t_r0 = wp.tile_min(wp.tile(r0))
     t_r1 = wp.tile_max(wp.tile(r1))
     t_c0 = wp.tile_min(wp.tile(c0))
@@ -283,19 +303,22 @@ def project_vertices_bounds(
 def finish_bounds(
     width: int,
     height: int,
-    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices_bounds
-    rim: wp.array(dtype=wp.int32),  # (R,) vertices on the mesh's openings (R may be 0)
-    near: float,
     # in and out
     extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) from project_vertices_bounds; emptied for the next call
+    hole_extent: wp.array3d(dtype=wp.float32),  # (B, C, 4) from project_vertices_bounds; emptied likewise
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) as model_bounds'
     openings: wp.array3d(dtype=wp.float32),  # (B, C, 4) out: opening_box
 ):
     """One thread per (hypothesis, camera): ``model_bounds``' box from the extremes of
     ``project_vertices_bounds`` (the same box, the previous one moved to slots 4-7), and
-    the openings' box."""
+    the openings' box (``opening_box``'s)."""
     hyp, cam = wp.tid()
-    opening_box(uvz, rim, near, hyp, cam, openings)
+    for k in range(4):
+        openings[hyp, cam, k] = hole_extent[hyp, cam, k]
+    hole_extent[hyp, cam, 0] = 3.0e38
+    hole_extent[hyp, cam, 1] = -3.0e38
+    hole_extent[hyp, cam, 2] = 3.0e38
+    hole_extent[hyp, cam, 3] = -3.0e38
     for k in range(4):
         bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
     if extent[hyp, cam, 5] != 0:  # a non-finite projection: the whole image

@@ -153,11 +153,14 @@ class FrontFaces:
     the whole mesh: a back face is drawn where it may show through an opening.
 
     faces: (F,) vec3i; cull: 1 for an outward-wound mesh, -1 for an inward-wound one;
-    opening: (R,) int32 vertices on the mesh's openings, or None for a closed mesh."""
+    opening: (R,) int32 vertices on the mesh's openings, or None for a closed mesh;
+    on_opening: (V,) int32, 1 at those vertices (CUDA's bounds pass reads it; a
+    ``NodeBuffer`` makes it from ``opening`` where it is None)."""
 
     faces: wp.array
     cull: int
     opening: wp.array | None
+    on_opening: wp.array | None = None
 
 
 def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
@@ -185,8 +188,13 @@ def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
     signs = np.unique(np.sign(volume[enclosing]))
     if len(signs) != 1:
         return None
+    if not len(rim):
+        return FrontFaces(faces=_faces_array(f, device), cull=int(signs[0]), opening=None)
+    flags = np.zeros(len(V), np.int32)
+    flags[rim] = 1
     return FrontFaces(faces=_faces_array(f, device), cull=int(signs[0]),
-                      opening=wp.array(rim, dtype=wp.int32, device=device) if len(rim) else None)
+                      opening=wp.array(rim, dtype=wp.int32, device=device),
+                      on_opening=wp.array(flags, dtype=wp.int32, device=device))
 
 
 class NodeBuffer:
@@ -277,6 +285,10 @@ class NodeBuffer:
             empty = np.array([far, -far, far, -far, 0, 0], np.int32)
             self._extent = wp.array(np.broadcast_to(empty, (self.batch, self.n_cameras, 6)).copy(), dtype=wp.int32,
                                     device=dev)
+            # ... and of the openings' vertices (kernels.raster.opening_box), emptied likewise
+            none = np.array([3e38, -3e38, 3e38, -3e38], np.float32)
+            self._hole_extent = wp.array(np.broadcast_to(none, (self.batch, self.n_cameras, 4)).copy(),
+                                         dtype=wp.float32, device=dev)
         # raster_faces' box of a FrontFaces' openings (kernels.raster.opening_box); empty (u0 >
         # u1) without openings, as it starts
         self._openings = wp.array(np.broadcast_to(np.array([1, 0, 1, 0], np.float32),
@@ -362,9 +374,11 @@ class NodeBuffer:
         """
         raster = _raster_module()
         verts = self._vertices2d(vertices)
-        cull, opening = 0, None
+        cull, opening, on_opening = 0, None, None
         if isinstance(faces, FrontFaces):
             cull, opening = faces.cull, faces.opening
+            if opening is not None and self.device.is_cuda:
+                on_opening = self._opening_flags(faces, verts.shape[1])
             faces = _faces_array(faces.faces, self.device)
         else:
             faces = _faces_array(faces, self.device)
@@ -397,11 +411,15 @@ class NodeBuffer:
                 # shared memory (a thread a view walking every vertex, the CPU's way, cost CUDA
                 # ~0.5 ms a call)
                 blk = raster.BOUNDS_BLOCK
+                flags = self._no_rim if on_opening is None else on_opening
                 wp.launch(raster.project_vertices_bounds, dim=(B, c1 - c0, -(-n_vert // blk) * blk),
-                          inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t), W, H, self.near],
-                          outputs=[cams(self._uvz), cams(self._extent)], device=dev, block_dim=blk)
-                launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H, cams(self._uvz), rim, self.near],
-                       outputs=[cams(self._extent), cams(self._bounds), cams(holes)], device=dev)
+                          inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t), W, H, self.near,
+                                  flags],
+                          outputs=[cams(self._uvz), cams(self._extent), cams(self._hole_extent)], device=dev,
+                          block_dim=blk)
+                launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H],
+                       outputs=[cams(self._extent), cams(self._hole_extent), cams(self._bounds), cams(holes)],
+                       device=dev)
             else:
                 launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
                        inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
@@ -433,6 +451,24 @@ class NodeBuffer:
         # device: a group of cameras per core (mocap.hostpool)
         run_parallel([lambda g=g: draw(*g) for g in self._groups])
         return self
+
+    def _opening_flags(self, front: FrontFaces, n_vert: int) -> wp.array:
+        """``front.on_opening``, or where it is missing (a FrontFaces made by hand) or is not
+        of this mesh's vertex count, flags made once from ``front.opening`` (this reads the
+        openings back: do it before a graph capture, as a first rasterize does)."""
+        flags = front.on_opening
+        if flags is not None and flags.shape[0] == n_vert:
+            return flags
+        known = getattr(self, "_made_flags", None)
+        if known is not None and known[0] is front.opening and known[1].shape[0] == n_vert:
+            return known[1]
+        rim = front.opening.numpy()
+        if rim.size and (rim.min() < 0 or rim.max() >= n_vert):
+            raise RenderError(f"FrontFaces.opening names vertices outside 0..{n_vert - 1}: it is not of this mesh")
+        made = np.zeros(n_vert, np.int32)
+        made[rim] = 1
+        self._made_flags = (front.opening, wp.array(made, dtype=wp.int32, device=self.device))
+        return self._made_flags[1]
 
     def _resolve_host(self, c0: int, c1: int):
         """``raster.resolve`` without attributes (face id and mask only) over the boxes, for

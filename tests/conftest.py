@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 
 import numpy as np
 import pytest
@@ -12,6 +13,10 @@ wp.config.log_level = wp.LOG_WARNING  # no start-up banner or per-module load li
 wp.init()
 
 _DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+# MOCAP_TEST_DEVICES=cuda:0 (comma-separated) runs the device-parametrised tests on those only,
+# and compiles the kernel modules for those only (a GPU machine need not build the CPU's)
+if os.environ.get("MOCAP_TEST_DEVICES"):
+    _DEVICES = [d for d in os.environ["MOCAP_TEST_DEVICES"].split(",") if d in _DEVICES] or _DEVICES
 
 # kernel modules under mocap.kernels; each is loaded (compiled) once per test run
 _KERNEL_MODULES = ["constraints", "kinematics", "raster", "contour", "levelset", "correspond"]

@@ -363,8 +363,13 @@ def test_block_bounds_equal_model_bounds(device, rng):
     # the openings' box of a few vertices (the non-finite one among them), and of none
     rim_np = np.concatenate([[5], rng.choice(np.arange(6, V), size=20, replace=False)]).astype(np.int32)
     rims = [wp.array(rim_np, dtype=wp.int32, device=device), wp.zeros(0, dtype=wp.int32, device=device)]
+    flags_np = np.zeros(V, np.int32)
+    flags_np[rim_np] = 1
+    flags = [wp.array(flags_np, dtype=wp.int32, device=device), rims[1]]
     holes_ref = wp.zeros((B, C, 4), dtype=wp.float32, device=device)
     holes = wp.zeros((B, C, 4), dtype=wp.float32, device=device)
+    none = np.float32(3e38) * np.array([1, -1, 1, -1], np.float32)
+    hole_extent = wp.array(np.tile(none, (B, C, 1)), dtype=wp.float32, device=device)
     for k in range(3):
         verts = wp.array((pts + [0.05 * k, 0.0, 0.0]).astype(np.float32), dtype=wp.vec3, device=device)
         cam_args = [dc["K"], dc["dist"], dc["R"], dc["t"]]
@@ -373,15 +378,17 @@ def test_block_bounds_equal_model_bounds(device, rng):
         wp.launch(kr.model_bounds, dim=(B, C), inputs=[uvz_ref, W, H, 0.1, rim], outputs=[ref, holes_ref],
                   device=device)
         wp.launch(kr.project_vertices_bounds, dim=(B, C, -(-V // blk) * blk),
-                  inputs=[verts] + cam_args + [W, H, 0.1], outputs=[uvz, extent], device=device, block_dim=blk)
-        wp.launch(kr.finish_bounds, dim=(B, C), inputs=[W, H, uvz, rim, 0.1], outputs=[extent, got, holes],
+                  inputs=[verts] + cam_args + [W, H, 0.1, flags[k % 2]], outputs=[uvz, extent, hole_extent],
+                  device=device, block_dim=blk)
+        wp.launch(kr.finish_bounds, dim=(B, C), inputs=[W, H], outputs=[extent, hole_extent, got, holes],
                   device=device)
         a, b = uvz.numpy(), uvz_ref.numpy()
         assert np.array_equal(np.isnan(a), np.isnan(b)) and np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
         assert np.array_equal(got.numpy(), ref.numpy()), k
         assert np.all(extent.numpy() == [far, -far, far, -far, 0, 0])
+        assert np.all(hole_extent.numpy() == none)
         assert np.array_equal(holes.numpy(), holes_ref.numpy())
-        want = np.tile(np.float32(3e38) * np.array([1, -1, 1, -1], np.float32), (B, C, 1))  # none: empty
+        want = np.tile(none, (B, C, 1))  # none: empty
         if k % 2 == 0:
             q = b[:, :, rim_np]
             bad = np.any(np.isnan(q[..., :2]) | (q[..., 2:] < 0.1), axis=(2, 3))
@@ -458,6 +465,10 @@ def test_front_faces_draw_what_both_sides_draw(device, rng, flip):
     both = NodeBuffer(cams, device=device).rasterize(V.astype(np.float32), F).to_numpy()
     front = NodeBuffer(cams, device=device).rasterize(V.astype(np.float32), ff).to_numpy()
     np.testing.assert_array_equal(front.face_id >= 0, both.face_id >= 0)
+    assert np.array_equal(ff.on_opening.numpy(), np.isin(np.arange(len(V)), ff.opening.numpy()).astype(np.int32))
+    # made by hand without the per-vertex flags: the buffer makes them (CUDA reads them)
+    hand = NodeBuffer(cams, device=device).rasterize(V.astype(np.float32), FrontFaces(ff.faces, ff.cull, ff.opening))
+    np.testing.assert_array_equal(hand.face_id.numpy(), front.face_id)
     # a pixel may change where a front and a back face meet at the same depth (the silhouette)
     assert np.mean(front.face_id != both.face_id) < 1e-3
     # the cameras above see the inside: back faces are what those pixels show
