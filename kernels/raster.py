@@ -43,7 +43,7 @@ Conventions:
 
 import warp as wp
 
-from .common import float_bits, project
+from .common import bits_float, float_bits, project
 
 # forward launches only (nothing differentiates through these kernels): no adjoint code
 # to compile, about half of a cold compile
@@ -218,6 +218,25 @@ BOUNDS_BLOCK = 256
 FAR_INT = wp.constant(1 << 30)
 
 
+@wp.func
+def ordered_int(x: float) -> int:
+    """An int32 in the order of the float32 ``x`` (its bits for x >= 0, minus its magnitude's
+    bits less one below), so that integer atomics keep float extremes: CUDA's float atomic
+    minimum is a compare-and-swap loop, which a few dozen threads on one address serialise."""
+    u = float_bits(x)
+    if u < wp.uint32(0x80000000):
+        return int(u)
+    return -int(u & wp.uint32(0x7FFFFFFF)) - 1
+
+
+@wp.func
+def ordered_float(k: int) -> float:
+    """The float32 of ``ordered_int`` (-0.0 for 0.0 below zero's key)."""
+    if k >= 0:
+        return bits_float(wp.uint32(k))
+    return bits_float(wp.uint32(-(k + 1)) | wp.uint32(0x80000000))
+
+
 @wp.kernel
 def project_vertices_bounds(
     vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices, world, metres
@@ -233,8 +252,8 @@ def project_vertices_bounds(
     uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) as project_vertices
     extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) running min row, max row, min col, max col,
     # any vertex, any non-finite one (FAR_INT, -FAR_INT, FAR_INT, -FAR_INT, 0, 0 when empty)
-    hole_extent: wp.array3d(dtype=wp.float32),  # (B, C, 4) running opening_box (3e38, -3e38,
-    # 3e38, -3e38 when empty)
+    hole_extent: wp.array3d(dtype=wp.int32),  # (B, C, 4) running opening_box as ordered_int
+    # (those of 3e38, -3e38, 3e38, -3e38 when empty)
 ):
     """``project_vertices`` and ``model_bounds``' box in parallel (CUDA): one thread per
     (hypothesis, camera, vertex), the launch's last dimension padded to whole blocks of
@@ -246,9 +265,9 @@ def project_vertices_bounds(
     (bench/NOTES.md section 42). On the CPU (block width 1) every thread is its own block.
 
     The openings' vertices (a few dozen) add their coordinates to ``opening_box``' running
-    extremes by atomics of their own (a minimum of floats is exact in any order, so the box
-    is opening_box's bit for bit): finish_bounds' one thread a view walking them was a chain
-    of dependent loads (bench/NOTES.md section 57)."""
+    extremes by integer atomics of their own on ``ordered_int`` keys (exact in any order, so
+    the box is opening_box's bit for bit): finish_bounds' one thread a view walking them was
+    a chain of dependent loads (bench/NOTES.md section 57)."""
     hyp, cam, i = wp.tid()
     r0 = FAR_INT
     r1 = -FAR_INT
@@ -272,16 +291,15 @@ def project_vertices_bounds(
                 seen = 1
         if on_opening.shape[0] > 0:
             if on_opening[i] != 0:
+                lo = wp.vec2(p[0], p[1])
+                hi = lo
                 if p[2] < near or wp.isnan(p[0]) or wp.isnan(p[1]):  # opening_box's whole plane
-                    wp.atomic_min(hole_extent, hyp, cam, 0, -3.0e38)
-                    wp.atomic_max(hole_extent, hyp, cam, 1, 3.0e38)
-                    wp.atomic_min(hole_extent, hyp, cam, 2, -3.0e38)
-                    wp.atomic_max(hole_extent, hyp, cam, 3, 3.0e38)
-                else:
-                    wp.atomic_min(hole_extent, hyp, cam, 0, p[0])
-                    wp.atomic_max(hole_extent, hyp, cam, 1, p[0])
-                    wp.atomic_min(hole_extent, hyp, cam, 2, p[1])
-                    wp.atomic_max(hole_extent, hyp, cam, 3, p[1])
+                    lo = wp.vec2(-3.0e38, -3.0e38)
+                    hi = wp.vec2(3.0e38, 3.0e38)
+                wp.atomic_min(hole_extent, hyp, cam, 0, ordered_int(lo[0]))
+                wp.atomic_max(hole_extent, hyp, cam, 1, ordered_int(hi[0]))
+                wp.atomic_min(hole_extent, hyp, cam, 2, ordered_int(lo[1]))
+                wp.atomic_max(hole_extent, hyp, cam, 3, ordered_int(hi[1]))
     t_r0 = wp.tile_min(wp.tile(r0))
     t_r1 = wp.tile_max(wp.tile(r1))
     t_c0 = wp.tile_min(wp.tile(c0))
@@ -305,7 +323,7 @@ def finish_bounds(
     height: int,
     # in and out
     extent: wp.array3d(dtype=wp.int32),  # (B, C, 6) from project_vertices_bounds; emptied for the next call
-    hole_extent: wp.array3d(dtype=wp.float32),  # (B, C, 4) from project_vertices_bounds; emptied likewise
+    hole_extent: wp.array3d(dtype=wp.int32),  # (B, C, 4) from project_vertices_bounds; emptied likewise
     bounds: wp.array3d(dtype=wp.int32),  # (B, C, 8) as model_bounds'
     openings: wp.array3d(dtype=wp.float32),  # (B, C, 4) out: opening_box
 ):
@@ -314,11 +332,11 @@ def finish_bounds(
     the openings' box (``opening_box``'s)."""
     hyp, cam = wp.tid()
     for k in range(4):
-        openings[hyp, cam, k] = hole_extent[hyp, cam, k]
-    hole_extent[hyp, cam, 0] = 3.0e38
-    hole_extent[hyp, cam, 1] = -3.0e38
-    hole_extent[hyp, cam, 2] = 3.0e38
-    hole_extent[hyp, cam, 3] = -3.0e38
+        openings[hyp, cam, k] = ordered_float(hole_extent[hyp, cam, k])
+    hole_extent[hyp, cam, 0] = ordered_int(3.0e38)
+    hole_extent[hyp, cam, 1] = ordered_int(-3.0e38)
+    hole_extent[hyp, cam, 2] = ordered_int(3.0e38)
+    hole_extent[hyp, cam, 3] = ordered_int(-3.0e38)
     for k in range(4):
         bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
     if extent[hyp, cam, 5] != 0:  # a non-finite projection: the whole image

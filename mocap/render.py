@@ -197,6 +197,12 @@ def front_faces(faces, rest_vertices, device) -> FrontFaces | None:
                       on_opening=wp.array(flags, dtype=wp.int32, device=device))
 
 
+def _ordered_int(x: np.ndarray) -> np.ndarray:
+    """kernels.raster.ordered_int of float32 values: int32 keys in the floats' order."""
+    u = np.asarray(x, np.float32).view(np.uint32).astype(np.int64)
+    return np.where(u < 0x80000000, u, -(u & 0x7FFFFFFF) - 1).astype(np.int32)
+
+
 class NodeBuffer:
     """Per-pixel front-most face, barycentrics, depth and node for C cameras (and B poses).
 
@@ -286,9 +292,9 @@ class NodeBuffer:
             self._extent = wp.array(np.broadcast_to(empty, (self.batch, self.n_cameras, 6)).copy(), dtype=wp.int32,
                                     device=dev)
             # ... and of the openings' vertices (kernels.raster.opening_box), emptied likewise
-            none = np.array([3e38, -3e38, 3e38, -3e38], np.float32)
+            none = _ordered_int(np.array([3e38, -3e38, 3e38, -3e38], np.float32))
             self._hole_extent = wp.array(np.broadcast_to(none, (self.batch, self.n_cameras, 4)).copy(),
-                                         dtype=wp.float32, device=dev)
+                                         dtype=wp.int32, device=dev)
         # raster_faces' box of a FrontFaces' openings (kernels.raster.opening_box); empty (u0 >
         # u1) without openings, as it starts
         self._openings = wp.array(np.broadcast_to(np.array([1, 0, 1, 0], np.float32),

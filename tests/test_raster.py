@@ -340,6 +340,11 @@ def test_block_bounds_equal_model_bounds(device, rng):
     the vertices on a mesh's openings (``opening_box``) alike, against NumPy."""
     from mocap.camera import device_cameras
     from mocap.kernels import raster as kr
+    from mocap.render import _ordered_int
+
+    # the integer keys of the openings' extremes keep the floats' order
+    x = np.sort(np.concatenate([rng.normal(0, 100, 500), [-3e38, 3e38, 0.0, -1e-40, 1e-40]]).astype(np.float32))
+    assert np.all(np.diff(_ordered_int(x).astype(np.int64)) > 0)
 
     cams = [Camera.look_at(f"c{i}", [3.0 * np.cos(a), 3.0 * np.sin(a), 0.5], [0.0, 0.0, 0.0], focal=600.0,
                            size=(656, 490)) for i, a in enumerate((0.0, 2.0, 4.0))]
@@ -369,7 +374,7 @@ def test_block_bounds_equal_model_bounds(device, rng):
     holes_ref = wp.zeros((B, C, 4), dtype=wp.float32, device=device)
     holes = wp.zeros((B, C, 4), dtype=wp.float32, device=device)
     none = np.float32(3e38) * np.array([1, -1, 1, -1], np.float32)
-    hole_extent = wp.array(np.tile(none, (B, C, 1)), dtype=wp.float32, device=device)
+    hole_extent = wp.array(np.tile(_ordered_int(none), (B, C, 1)), dtype=wp.int32, device=device)
     for k in range(3):
         verts = wp.array((pts + [0.05 * k, 0.0, 0.0]).astype(np.float32), dtype=wp.vec3, device=device)
         cam_args = [dc["K"], dc["dist"], dc["R"], dc["t"]]
@@ -386,7 +391,7 @@ def test_block_bounds_equal_model_bounds(device, rng):
         assert np.array_equal(np.isnan(a), np.isnan(b)) and np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
         assert np.array_equal(got.numpy(), ref.numpy()), k
         assert np.all(extent.numpy() == [far, -far, far, -far, 0, 0])
-        assert np.all(hole_extent.numpy() == none)
+        assert np.all(hole_extent.numpy() == _ordered_int(none))
         assert np.array_equal(holes.numpy(), holes_ref.numpy())
         want = np.tile(none, (B, C, 1))  # none: empty
         if k % 2 == 0:
