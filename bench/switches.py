@@ -22,8 +22,8 @@ Parts (``--parts``, comma-separated):
   interpreter lock?), and one agreement (``_silhouette_iou``) timed alone;
 - ``batch``: a ``BatchTracker`` of 16 slots, 8-frame windows: the median step;
 - ``cull``: ``TrackerConfig.cull_back_faces`` off / on / off / on (the raster pass drawing
-  both sides, or skipping the back faces that cannot be seen; on by default on the CPU
-  only): 16 tracked frames each, a batch of 16 slots each way, and on CUDA the raster
+  both sides, or skipping the back faces that cannot be seen; on by default): 16 tracked
+  frames each, a batch of 16 slots each way, and on CUDA the raster
   passes' device time a frame.
 
     python bench/switches.py --device cuda:0

@@ -909,6 +909,17 @@ class SegmentState:
                   outputs=[self._labels, self.counts], device=self.device)
 
 
+def _count_nonzero(masks: np.ndarray) -> np.ndarray:
+    """(C,) nonzero pixels of each of the (C, H, W) uint8 ``masks`` (OpenCV's count: a
+    tenth of NumPy's sum of a boolean copy, which the tracker's frame made twice a
+    segmentation on the card's host; bench/NOTES.md section 57)."""
+    import cv2
+
+    if masks.dtype == np.uint8 and masks.ndim == 3 and masks[0].flags.c_contiguous:
+        return np.array([cv2.countNonZero(m) for m in masks], np.int64)
+    return np.count_nonzero(masks.reshape(len(masks), -1), axis=1)
+
+
 class Segmenter:
     """Level-set segmentation of C same-size camera images at once (section 4.1).
 
@@ -970,7 +981,7 @@ class Segmenter:
             raise SegmentError(f"images of shape {dims}; expected (C, H, W, 3) RGB or (C, H, W) grey")
         shape = dims[:3]
         init = self._as_mask(init_masks, shape, "init_masks")
-        fg = init.reshape(shape[0], -1).astype(bool).sum(axis=1)
+        fg = _count_nonzero(init)
         for cam, n in enumerate(fg):
             if n == 0 or n == shape[1] * shape[2]:
                 what = "empty" if n == 0 else "full"
@@ -1057,5 +1068,6 @@ class Segmenter:
         if m.shape != tuple(shape):
             raise SegmentError(f"{name} has shape {m.shape}; expected {tuple(shape)} (C, H, W) like the images")
         if m.dtype == np.bool_ or np.issubdtype(m.dtype, np.number):
-            return np.ascontiguousarray((m != 0).astype(np.uint8))
+            # a new contiguous bool array's bytes are 0 / 1: one pass, no second copy
+            return np.not_equal(m, 0).view(np.uint8)
         raise SegmentError(f"{name} has dtype {m.dtype}; give a boolean or numeric mask")

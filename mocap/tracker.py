@@ -249,10 +249,10 @@ class TrackerConfig:
         cull_back_faces: the raster passes skip the model's back faces except where they may
             show through its openings (a partial model's cut; ``render.FrontFaces``): the
             same buffers, and back faces are half the raster's samples. False, or a mesh not
-            wound consistently, draws every face from both sides. None (default): on the CPU
-            device only, where it was measured (``raster_faces`` 2.45 -> 1.53-1.60 ms a
-            launch, bench/NOTES.md section 55); on CUDA the openings' box is one thread's
-            walk over their vertices in ``finish_bounds``, not yet timed on a card.
+            wound consistently, draws every face from both sides. None (default): on (the
+            CPU's ``raster_faces`` 2.45 -> 1.53-1.60 ms a launch, bench/NOTES.md section 55;
+            an H100's 41.1-41.2 -> 36.8-37.0 us, the openings' box +0.4 us in the
+            projection, section 57).
         levels_on_device: make the low-pass contour levels (3.15) by kernels on the
             tracker's device, straight into the ICP's buffers (``lowpass.ContourLevels``),
             instead of NumPy's FFT on the host; the boundaries are traced on the host either
@@ -664,6 +664,21 @@ def median_foreground(sequence, frame: int, *, n_samples: int = 25, threshold: f
             m = (lab == big).astype(np.uint8)
         out[c] = m * 255
     return out
+
+
+def _mask_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(C,) intersection over union of the nonzero pixels of two (C, H, W) mask stacks (0
+    where both are empty). uint8 masks by OpenCV (the minimum is nonzero where both are,
+    the maximum where either is): NumPy's boolean passes and sums took ~3 ms a comparison
+    on the card's host (bench/NOTES.md section 57)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype == b.dtype == np.uint8 and a.shape == b.shape and a.ndim == 3:
+        inter = np.array([cv2.countNonZero(cv2.min(x, y)) for x, y in zip(a, b)], np.float64)
+        union = np.array([cv2.countNonZero(cv2.max(x, y)) for x, y in zip(a, b)], np.float64)
+    else:
+        p, q = a > 0, b > 0
+        inter, union = (p & q).sum(axis=(1, 2)), (p | q).sum(axis=(1, 2))
+    return inter / np.maximum(union, 1)
 
 
 def _resize_mask(mask, size):
@@ -1165,7 +1180,7 @@ class Tracker(_IcpState):
         # (render.FrontFaces), where it is wound consistently; else every face from both sides
         from .render import front_faces
 
-        cull = cfg.cull_back_faces if cfg.cull_back_faces is not None else not dev.is_cuda
+        cull = cfg.cull_back_faces is not False  # None: the default, on
         faces_np = np.asarray(model.faces)
         known = getattr(self, "_front", None)
         if not cull:
@@ -1610,8 +1625,7 @@ class Tracker(_IcpState):
                 # Fig. 24: re-segment from the new pose; stop alternating once the
                 # silhouettes no longer change
                 new = self._segment(images, refine=True)
-                a, b = new > 0, masks > 0
-                change = 1.0 - (a & b).sum(axis=(1, 2)) / np.maximum((a | b).sum(axis=(1, 2)), 1)
+                change = 1.0 - _mask_overlap(new, masks)
                 masks = new
                 if np.all(change < cfg.segmentation_tol):
                     break
