@@ -823,22 +823,24 @@ class ScheduleGraph:
             return 0
         return k
 
-    def ops(self, sched, levels, floors=None, stop: bool = True) -> int:
+    def ops(self, sched, levels, floors=None, stop: bool = True, rendered: bool = False) -> int:
         """The launches of the schedule (what the graph holds), ``floors`` the outlier floor
         of each iteration (default ``TrackerConfig.floors``); with ``stop`` the iterations
         after :meth:`first_check` as the loop of the stop rule. Returns that first check
-        (0: no loop; :meth:`iterations` tells how many ran)."""
+        (0: no loop; :meth:`iterations` tells how many ran). ``rendered``: the poser, node
+        buffer and rim already hold the device pose's render (eager launches only: a graph
+        renders its own start)."""
         o = self.owner
         if floors is None:
             floors = o.config.floors(len(sched))
         n = len(sched)
         k = self.first_check(sched, floors) if stop else 0
-        rendered = o.cut is not None
-        if rendered:
+        if o.cut is not None:
             # a partial model drops the contour of the parts it lacks, for the frame's
             # starting pose, on the device (part of the graph); its render serves the
             # first iteration
-            o._clip_levels(self.pts, self.count, self.keep)
+            o._clip_levels(self.pts, self.count, self.keep, render=not rendered)
+            rendered = True
         current = None
         for it, h in enumerate(sched[:k] if k else sched, start=1):
             li = levels.index(h)
@@ -1010,18 +1012,19 @@ class _IcpState:
                                   wp.zeros((B, C), dtype=wp.int32, device=self.device))
         return self._clip_scratch
 
-    def _clip_levels(self, pts, count, keep=None):
+    def _clip_levels(self, pts, count, keep=None, render: bool = True):
         """Clip contour levels (L, B, C, NI) / (L, B, C) on the device for the device poses
-        of a partial model (cut plane ``self.cut``): renders the poses, marks the faces
-        beyond the cut and drops the image-contour points the model cannot explain
-        (:func:`clip_contours_reference` states the rules). Launches only."""
+        of a partial model (cut plane ``self.cut``): renders the poses (``render=False``:
+        the node buffer holds their render), marks the faces beyond the cut and drops the
+        image-contour points the model cannot explain (:func:`clip_contours_reference`
+        states the rules). Launches only."""
         cfg = self.config
         z_cut, side = self.cut
         L, B, C, NI = pts.shape
         if keep is None:
             keep = wp.empty((L, B, C, NI), dtype=wp.int32, device=self.device)
         beyond, n_far = self._clip_buffers(B, C)
-        out = self._pose_and_render()
+        out = self._pose_and_render() if render else self.poser.out
         dc = self.dcams
         wp.launch(kk.faces_beyond_cut, dim=(B, len(self.faces)),
                   inputs=[out.vertices, self.faces, self.M_R, self.M_t, float(z_cut), float(side), float(cfg.cut_margin)],
@@ -1092,19 +1095,20 @@ class _IcpState:
         on = self.config.levels_on_device
         return self.device.is_cuda if on is None else bool(on)
 
-    def _run_schedule(self, sched, levels, contours, active, floors=None) -> int:
+    def _run_schedule(self, sched, levels, contours, active, floors=None, rendered: bool = False) -> int:
         """The ICP iterations of ``sched`` against the level contours (a ``ContourLevels`` of
         (B, C) masks): one graph launch on CUDA, elsewhere the same launches eagerly;
         stopped once every ``active`` problem's update is below ``tol`` (checked every third
         iteration at the last cut-off, :meth:`ScheduleGraph.first_check`). Returns the
-        iterations run."""
+        iterations run. ``rendered``: the node buffer holds the device poses' render, which
+        the eager launches' first iteration then takes (the graph renders its own)."""
         g = self.schedule_graph()
         if floors is None:
             floors = self.config.floors(len(sched))
         if self.device.is_cuda and self.config.cuda_graph:
             return g.run(sched, levels, contours, floors, active)
         g.upload(contours, active)
-        return g.iterations(sched, g.ops(sched, levels, floors))
+        return g.iterations(sched, g.ops(sched, levels, floors, rendered=rendered))
 
 
 class Tracker(_IcpState):
@@ -1230,12 +1234,13 @@ class Tracker(_IcpState):
         M, theta = self._download_poses()
         return M[0], theta[0]
 
-    def _icp(self, masks, n_iter, contours=None, floors=None):
+    def _icp(self, masks, n_iter, contours=None, floors=None, rendered: bool = False):
         """ICP rounds against fixed image silhouettes (C, H, W); returns iterations run.
         ``contours``: their levels from :meth:`_contour_levels` when already computed;
-        ``floors``: the iterations' outlier floors (default ``TrackerConfig.floors``)."""
+        ``floors``: the iterations' outlier floors (default ``TrackerConfig.floors``);
+        ``rendered``: the node buffer holds the device pose's render (see _run_schedule)."""
         sched, levels, lv = contours if contours is not None else self._contour_levels(masks, n_iter)
-        return self._run_schedule(sched, levels, lv, [0], floors)
+        return self._run_schedule(sched, levels, lv, [0], floors, rendered=rendered)
 
     def _contour_levels(self, masks, n_iter):
         """The low-pass schedule of ``n_iter`` ICP iterations, its distinct cut-offs, and the
@@ -1261,10 +1266,12 @@ class Tracker(_IcpState):
         pts[:] = lp.numpy()[:, 0]
         cnt[:] = lc.numpy()[:, 0]
 
-    def _silhouette_iou(self, masks, upload: bool = True):
+    def _silhouette_iou(self, masks, upload: bool = True, render: bool = True):
         """(C,) agreement (:meth:`_agreement`) of the image masks (C, H, W) and the model at
-        the current device pose; counted on the device, only the counts are read back."""
-        self._pose_and_render()
+        the current device pose; counted on the device, only the counts are read back.
+        ``render=False``: the node buffer already holds the device pose's render."""
+        if render:
+            self._pose_and_render()
         return self._rendered_agreement(masks[None], upload)[0]
 
     def _segment(self, images, refine: bool = False):
@@ -1610,7 +1617,12 @@ class Tracker(_IcpState):
             masks = self._segment(images)
             rounds = max(1, cfg.segmentation_rounds)
         # camera plausibility against the prediction (paper Fig. 33)
-        iou_pred = self._silhouette_iou(masks)
+        # whether the poser, node buffer and rim hold the device pose's render (the
+        # segmentation's, or the agreement's): the next agreement or eager ICP start takes it
+        # instead of rendering the same pose again (bench/NOTES.md section 58)
+        fresh = images is not None
+        iou_pred = self._silhouette_iou(masks, render=not fresh)
+        fresh = True
         on_device = masks  # what img_mask holds
         used = self._plausible_cameras(iou_pred)
         self._upload(self.cam_weight, used[None])
@@ -1620,17 +1632,19 @@ class Tracker(_IcpState):
             if masks is not on_device:  # re-segmented: the rim rule reads the new silhouettes
                 self._upload_masks(masks[None])
                 on_device = masks
-            iters += self._icp(masks, n_iter, contours if r == 0 else None)
+            iters += self._icp(masks, n_iter, contours if r == 0 else None, rendered=fresh)
+            fresh = False
             if r + 1 < rounds:
                 # Fig. 24: re-segment from the new pose; stop alternating once the
                 # silhouettes no longer change
                 new = self._segment(images, refine=True)
+                fresh = True
                 change = 1.0 - _mask_overlap(new, masks)
                 masks = new
                 if np.all(change < cfg.segmentation_tol):
                     break
         M, theta = self._download_pose()
-        iou = self._silhouette_iou(masks, upload=masks is not on_device)
+        iou = self._silhouette_iou(masks, upload=masks is not on_device, render=not fresh)
         centres = self.poser.out.centres.numpy()[0].astype(np.float64)  # posed by that render
         M, theta, iou, sampled, extra = self._sampling_step(masks, M, theta, iou, used, theta_pred)
         if images is not None:
