@@ -310,6 +310,9 @@ def hist_accumulate(
     margin: float,  # weight ramps from 0 at the contour to 1 at this distance, pixels (0: all 1)
     band: float,  # background pixels farther than this from the contour are left out, pixels (0: none)
     run: int,  # columns per thread (1 on CUDA; more on the CPU, as in evolve_step)
+    y0: int,  # the launch's rows start at row y0 ...
+    x0: int,  # ... and its runs at column x0 ...
+    x1: int,  # ... and end before column x1 (a box holding every pixel of weight > 0)
     # outputs
     hist: wp.array3d(dtype=wp.float32),  # (C, 2, NB) weighted counts, zeroed by the caller
 ):
@@ -317,10 +320,13 @@ def hist_accumulate(
     currently assigned to (Phi > 0: region 0), weighted by its confidence min(|Phi| / margin, 1):
     pixels next to the contour are the ones whose side is in doubt. With ``band`` > 0 the
     background density is that of the surroundings of the contour (the pixels a moving contour
-    can reach), not of the whole image. One thread per (camera, row, run of ``run`` columns)."""
-    cam, row, chunk = wp.tid()
-    c0 = chunk * run
-    for col in range(c0, wp.min(c0 + run, phi.shape[2])):
+    can reach), not of the whole image. One thread per (camera, row, run of ``run`` columns)
+    of the box from (y0, x0) to column x1: on the CPU the box of Phi >= -band (the pixels
+    outside it weigh 0, and the weighted counts are added in the same order either way)."""
+    cam, r, chunk = wp.tid()
+    row = y0 + r
+    c0 = x0 + chunk * run
+    for col in range(c0, wp.min(c0 + run, x1)):
         p = phi[cam, row, col]
         region = 1
         if p > 0.0:
@@ -515,15 +521,18 @@ def local_accumulate(
     margin: float,  # region_weight's, pixels
     band: float,  # region_weight's, pixels
     block: int,  # block side, pixels
+    box: wp.vec4i,  # (y0, y1, x0, x1): every pixel of weight > 0 lies inside (the image: all)
     # outputs
     stats: wp.array4d(dtype=wp.float32),  # (C, GH, GW, 20): per region w, sum w x (3), sum w x x^T (6)
 ):
     """E-step of the local statistics: per block of ``block`` x ``block`` pixels and region,
     the weighted count, colour sum and sum of colour products (weights: :func:`region_weight`).
-    One thread per (camera, block row, block column); no atomics."""
+    One thread per (camera, block row, block column); no atomics. Only the block's pixels
+    inside ``box`` are visited (on the CPU the box of Phi >= -band; the others weigh 0: the
+    same sums)."""
     cam, by, bx = wp.tid()
-    h = phi.shape[1]
-    w = phi.shape[2]
+    h = wp.min(phi.shape[1], box[1])
+    w = wp.min(phi.shape[2], box[3])
     n0 = float(0.0)
     n1 = float(0.0)
     s0 = wp.vec3(0.0)
@@ -532,8 +541,8 @@ def local_accumulate(
     d1 = wp.vec3(0.0)
     o0 = wp.vec3(0.0)  # xy, xz, yz
     o1 = wp.vec3(0.0)
-    for row in range(by * block, wp.min((by + 1) * block, h)):
-        for col in range(bx * block, wp.min((bx + 1) * block, w)):
+    for row in range(wp.max(by * block, box[0]), wp.min((by + 1) * block, h)):
+        for col in range(wp.max(bx * block, box[2]), wp.min((bx + 1) * block, w)):
             p = phi[cam, row, col]
             wt = region_weight(p, margin, band)
             if wt > 0.0:

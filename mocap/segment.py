@@ -727,9 +727,13 @@ class SegmentState:
         h_cur.zero_()
         cfg = self.config
         self._force_stale = True
-        wp.launch(K.hist_accumulate, dim=self._run_dim,
-                  inputs=[self.bin_index, self.phi, cfg.hist_margin, cfg.bg_band, self._run], outputs=[h_cur],
-                  device=self.device)
+        # the pixels of weight > 0: on the CPU those of Phi >= -bg_band (region_weight)
+        _, H, W = self.shape
+        y0, y1, x0, x1 = self._near_box(-cfg.bg_band, 0) if cfg.bg_band > 0.0 else (0, H, 0, W)
+        if y1 > y0 and x1 > x0:
+            wp.launch(K.hist_accumulate, dim=(C, y1 - y0, (x1 - x0 + self._run - 1) // self._run),
+                      inputs=[self.bin_index, self.phi, cfg.hist_margin, cfg.bg_band, self._run, y0, x0, x1],
+                      outputs=[h_cur], device=self.device)
         if self._taps is not None:
             radius = (self._taps.shape[0] - 1) // 2
             for bins, stride in self._blur_axes:
@@ -749,7 +753,8 @@ class SegmentState:
                   inputs=[h_cur, self._total, self.config.floor, run], outputs=[self.log_p], device=self.device)
         if self.local.weight > 0.0:
             wp.launch(K.local_accumulate, dim=self._grid_blocks,
-                      inputs=[self.colour, self.phi, float(cfg.local_margin), cfg.bg_band, self.local.block],
+                      inputs=[self.colour, self.phi, float(cfg.local_margin), cfg.bg_band, self.local.block,
+                              wp.vec4i(y0, y1, x0, x1)],
                       outputs=[self._local_stats], device=self.device)
             wp.launch(K.local_density, dim=self._grid_blocks + (2,),
                       inputs=[self._local_stats, int(cfg.local_radius), float(cfg.local_reg),
