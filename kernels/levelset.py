@@ -846,6 +846,9 @@ def nucleate_holes(
     threshold: float,  # nats: open a hole where the mean force is below -threshold
     radius: int,  # the mean is over the (2 radius + 1)^2 window (inside the image)
     run: int,  # columns per thread, as in evolve_step
+    y0: int,  # the launch's rows start at row y0 ...
+    x0: int,  # ... and its runs at column x0 ...
+    x1: int,  # ... and end before column x1 (a box holding every pixel with Phi > 0)
     # in and out
     phi: wp.array3d(dtype=wp.float32),  # (C, H, W)
 ):
@@ -859,12 +862,15 @@ def nucleate_holes(
     window of radius r outweighs its curvature cost 2 pi r nu when the mean exceeds 2 nu / r
     in magnitude. The force is mapped once per pixel first: each window overlaps
     (2 radius + 1)^2 others, and the force's logarithm is most of a pixel's cost. One thread
-    per (camera, row, run of ``run`` columns); reads Phi only at its own pixel, so in place."""
-    cam, row, chunk = wp.tid()
+    per (camera, row, run of ``run`` columns) of the box from (y0, x0) to column x1 (on the
+    CPU the force map's box, which holds every inside pixel); reads Phi only at its own
+    pixel, so in place."""
+    cam, r0, chunk = wp.tid()
+    row = y0 + r0
     h = phi.shape[1]
     w = phi.shape[2]
-    c0 = chunk * run
-    for col in range(c0, wp.min(c0 + run, w)):
+    c0 = x0 + chunk * run
+    for col in range(c0, wp.min(c0 + run, x1)):
         if phi[cam, row, col] <= 0.0:
             continue
         total = float(0.0)

@@ -682,6 +682,9 @@ class SegmentState:
             level = -self.band if self.band > 0.0 else -3.0e38
             radius = int(max(cfg.hole_radius, 0))
             box = self._near_box(level, radius)
+            # every pixel with Phi >= level until the next re-estimation or re-initialisation
+            # (the steps change the band's pixels only): the inside ones among them
+            self._force_box = box
             if box[1] > box[0]:
                 y0, y1, x0, x1 = box
                 wp.launch(K.force_map, dim=(self.shape[0], y1 - y0, (x1 - x0 + self._run - 1) // self._run),
@@ -714,9 +717,11 @@ class SegmentState:
         if cfg.hole_threshold <= 0.0:
             return
         force = self._data_force()
-        wp.launch(K.nucleate_holes, dim=self._run_dim,
-                  inputs=[force, cfg.hole_threshold, int(cfg.hole_radius), self._run],
-                  outputs=[self.phi], device=self.device)
+        y0, y1, x0, x1 = self._force_box  # holds every pixel with Phi > 0 (_data_force)
+        if y1 > y0 and x1 > x0:
+            wp.launch(K.nucleate_holes, dim=(self.shape[0], y1 - y0, (x1 - x0 + self._run - 1) // self._run),
+                      inputs=[force, cfg.hole_threshold, int(cfg.hole_radius), self._run, y0, x0, x1],
+                      outputs=[self.phi], device=self.device)
         self._force_stale = True  # Phi changed outside the band
 
     def update_histograms(self):

@@ -433,8 +433,16 @@ def test_nucleate_holes_matches_numpy(device, rng):
                           out, 0.0, radius, run, 0, 0],
                   outputs=[force], device=device)
         assert np.isnan(force.numpy()).any()  # some run was far from every inside pixel
-        wp.launch(K.nucleate_holes, dim=dim, inputs=[force, threshold, radius, run], outputs=[out], device=device)
+        wp.launch(K.nucleate_holes, dim=dim, inputs=[force, threshold, radius, run, 0, 0, W], outputs=[out],
+                  device=device)
         np.testing.assert_array_equal(out.numpy(), ref.astype(np.float32))
+        # over a box holding every inside pixel only (the CPU's force box): the same holes
+        rows, cols = np.flatnonzero((phi > 0).any(axis=(0, 2))), np.flatnonzero((phi > 0).any(axis=(0, 1)))
+        y0, y1, x0, x1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        boxed = wp.array(phi, device=device)
+        wp.launch(K.nucleate_holes, dim=(C, y1 - y0, (x1 - x0 + run - 1) // run),
+                  inputs=[force, threshold, radius, run, y0, x0, x1], outputs=[boxed], device=device)
+        np.testing.assert_array_equal(boxed.numpy(), ref.astype(np.float32))
 
 
 def test_holes_open_where_the_initial_mask_closed_a_gap(rng):
