@@ -161,7 +161,13 @@ def opening_box(uvz: wp.array3d(dtype=wp.vec3), rim: wp.array(dtype=wp.int32), n
 
 @wp.kernel
 def model_bounds(
-    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) from project_vertices
+    vertices: wp.array2d(dtype=wp.vec3),  # (B, V) posed vertices (with project_first)
+    K: wp.array(dtype=wp.mat33),  # (C,) ... and the cameras, as project_vertices'
+    dist: wp.array2d(dtype=wp.float32),  # (C, 5)
+    R: wp.array(dtype=wp.mat33),  # (C,)
+    t: wp.array(dtype=wp.vec3),  # (C,)
+    project_first: int,  # 1: write uvz as project_vertices does, then bound it; 0: uvz is given
+    uvz: wp.array3d(dtype=wp.vec3),  # (B, C, V) in, from project_vertices, or out
     width: int,
     height: int,
     near: float,  # vertices nearer than this belong to skipped triangles
@@ -174,9 +180,10 @@ def model_bounds(
     """One thread per (hypothesis, camera): move the box to the previous slots, then the
     pixel box that raster_faces can write for this projection (the clamped extent of every
     vertex at depth >= near, as raster_faces clamps a triangle's; the whole image when a
-    projection is not finite); and the openings' box."""
+    projection is not finite); and the openings' box. With ``project_first`` (the CPU
+    backend's render) the thread projects each vertex as it bounds it: one pass over the
+    vertices instead of project_vertices' and this one's (bench/NOTES.md section 58)."""
     hyp, cam = wp.tid()
-    opening_box(uvz, rim, near, hyp, cam, openings)
     for k in range(4):
         bounds[hyp, cam, 4 + k] = bounds[hyp, cam, k]
     wf = float(width)
@@ -187,7 +194,12 @@ def model_bounds(
     vmax = float(-1.0e30)
     finite = bool(True)
     for i in range(uvz.shape[2]):
-        p = uvz[hyp, cam, i]
+        p = wp.vec3(0.0)
+        if project_first != 0:
+            p = project(vertices[hyp, i], K, dist, R, t, cam)
+            uvz[hyp, cam, i] = p
+        else:
+            p = uvz[hyp, cam, i]
         if p[2] < near:
             continue
         if wp.isnan(p[0]) or wp.isnan(p[1]) or wp.isnan(p[2]):
@@ -211,6 +223,7 @@ def model_bounds(
         bounds[hyp, cam, 1] = wp.min(int(wp.floor(vmax)), height - 1)
         bounds[hyp, cam, 2] = wp.max(int(wp.ceil(umin)), 0)
         bounds[hyp, cam, 3] = wp.min(int(wp.floor(umax)), width - 1)
+    opening_box(uvz, rim, near, hyp, cam, openings)
 
 
 # threads a block of project_vertices_bounds; the neutral values of its running extremes

@@ -426,13 +426,17 @@ class NodeBuffer:
                 launch(raster.finish_bounds, dim=(B, c1 - c0), inputs=[W, H],
                        outputs=[cams(self._extent), cams(self._hole_extent), cams(self._bounds), cams(holes)],
                        device=dev)
+            elif self.use_bounds:
+                # the CPU backend: a thread a view projects its vertices and bounds them in one
+                # pass (kernels.raster.model_bounds' project_first)
+                launch(raster.model_bounds, dim=(B, c1 - c0),
+                       inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t), 1, cams(self._uvz), W, H,
+                               self.near, rim],
+                       outputs=[cams(self._bounds), cams(holes)], device=dev)
             else:
                 launch(raster.project_vertices, dim=(B, c1 - c0, n_vert),
                        inputs=[verts, rig(self.K), rig(self.dist), rig(self.R), rig(self.t)], outputs=[cams(self._uvz)],
                        device=dev)
-            if self.use_bounds and not dev.is_cuda:
-                launch(raster.model_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), W, H, self.near, rim],
-                       outputs=[cams(self._bounds), cams(holes)], device=dev)
             if not self.use_bounds and opening is not None:
                 launch(raster.opening_bounds, dim=(B, c1 - c0), inputs=[cams(self._uvz), rim, self.near],
                        outputs=[cams(holes)], device=dev)

@@ -380,8 +380,16 @@ def test_block_bounds_equal_model_bounds(device, rng):
         cam_args = [dc["K"], dc["dist"], dc["R"], dc["t"]]
         wp.launch(kr.project_vertices, dim=(B, C, V), inputs=[verts] + cam_args, outputs=[uvz_ref], device=device)
         rim = rims[k % 2]
-        wp.launch(kr.model_bounds, dim=(B, C), inputs=[uvz_ref, W, H, 0.1, rim], outputs=[ref, holes_ref],
-                  device=device)
+        before = wp.array(ref.numpy(), dtype=wp.int32, device=device)
+        wp.launch(kr.model_bounds, dim=(B, C), inputs=[verts] + cam_args + [0, uvz_ref, W, H, 0.1, rim],
+                  outputs=[ref, holes_ref], device=device)
+        # projecting as it bounds (the CPU's render): the same projections, boxes and openings
+        uvz_one, holes_one = wp.zeros_like(uvz_ref), wp.zeros_like(holes_ref)
+        wp.launch(kr.model_bounds, dim=(B, C), inputs=[verts] + cam_args + [1, uvz_one, W, H, 0.1, rim],
+                  outputs=[before, holes_one], device=device)
+        a, b = uvz_one.numpy(), uvz_ref.numpy()
+        assert np.array_equal(np.isnan(a), np.isnan(b)) and np.array_equal(a[~np.isnan(a)], b[~np.isnan(b)])
+        assert np.array_equal(before.numpy(), ref.numpy()) and np.array_equal(holes_one.numpy(), holes_ref.numpy())
         wp.launch(kr.project_vertices_bounds, dim=(B, C, -(-V // blk) * blk),
                   inputs=[verts] + cam_args + [W, H, 0.1, flags[k % 2]], outputs=[uvz, extent, hole_extent],
                   device=device, block_dim=blk)
