@@ -322,6 +322,18 @@ def match_pairs(
                 if d < best_d or (d == best_d and j < best):
                     best_d = d
                     best = j
+            # ... and the previous contour point's partner, a few pixels away along the
+            # contour: on the CPU backend its thread has just run (a launch's threads run in
+            # order), so its pair is this search's and usually near this point's nearest; on
+            # CUDA it may be an older search's, an index like any other (any candidate only
+            # tightens the bounds: the result is the same)
+            if p > 0:
+                jp = pair_rim[b, c, p - 1]
+                if jp >= 0 and jp < nr_count:
+                    d = wp.length_sq(wp.cross(rim_point[b, c, jp], n) - m)
+                    if d < best_d or (d == best_d and jp < best):
+                        best_d = d
+                        best = jp
             best_dist = wp.sqrt(best_d)
             for s in range(n_super):
                 # a super-chunk, then a chunk, is skipped when |c x n - m| > its radius +
