@@ -1094,9 +1094,15 @@ def background_terms(
                 var = s * s * (1.0 + 1.0 / float(n))
                 head = log_weight + log_bin - 0.5 * float(ch) * wp.log(2.0 * PI * var)
             d2 = float(0.0)
-            for k in range(ch):
-                d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
-                d2 += d * d
+            if ch == 3:  # RGB written out: the loop of three was most of a pixel's time on the CPU
+                d0 = float(image[cam, row, col, 0]) - mean[cam, row, col, 0]
+                d1 = float(image[cam, row, col, 1]) - mean[cam, row, col, 1]
+                dd = float(image[cam, row, col, 2]) - mean[cam, row, col, 2]
+                d2 = ((d2 + d0 * d0) + d1 * d1) + dd * dd
+            else:
+                for k in range(ch):
+                    d = float(image[cam, row, col, k]) - mean[cam, row, col, k]
+                    d2 += d * d
             terms[cam, row, col] = wp.vec2(head - 0.5 * d2 / var, log_rest)
 
 
@@ -1109,12 +1115,23 @@ def _clearly_foreground(image: wp.array4d(dtype=wp.uint8), mean: wp.array4d(dtyp
     diff = float(0.0)
     ib = float(0.0)
     bb = float(0.0)
-    for c in range(ch):
-        v = float(image[cam, row, col, c])
-        b = mean[cam, row, col, c]
-        diff = wp.max(diff, wp.abs(v - b))
-        ib += v * b
-        bb += b * b
+    if ch == 3:  # RGB written out (the same sums in the same order), as in background_terms
+        v0 = float(image[cam, row, col, 0])
+        v1 = float(image[cam, row, col, 1])
+        v2 = float(image[cam, row, col, 2])
+        b0 = mean[cam, row, col, 0]
+        b1 = mean[cam, row, col, 1]
+        b2 = mean[cam, row, col, 2]
+        diff = wp.max(wp.max(wp.max(diff, wp.abs(v0 - b0)), wp.abs(v1 - b1)), wp.abs(v2 - b2))
+        ib = ((ib + v0 * b0) + v1 * b1) + v2 * b2
+        bb = ((bb + b0 * b0) + b1 * b1) + b2 * b2
+    else:
+        for c in range(ch):
+            v = float(image[cam, row, col, c])
+            b = mean[cam, row, col, c]
+            diff = wp.max(diff, wp.abs(v - b))
+            ib += v * b
+            bb += b * b
     if diff <= wp.max(k * s, min_diff):
         return False
     if ch == 3:
