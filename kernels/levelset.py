@@ -576,6 +576,8 @@ def local_density(
     radius: int,  # the window is (2 radius + 1)^2 blocks around the block
     reg: float,  # variance floor added to the covariance's diagonal, grey levels^2
     min_weight: float,  # a region with less weight in the window gets no local density
+    blocks: wp.vec4i,  # (row0, row1, col0, col1): the blocks outside hold no weight
+    # (local_accumulate's box in blocks; the whole grid: all may)
     # outputs
     mean: wp.array4d(dtype=wp.vec3),  # (C, GH, GW, 2)
     inv: wp.array4d(dtype=wp.mat33),  # (C, GH, GW, 2)
@@ -587,11 +589,15 @@ def local_density(
     = -sum log L_ii). Camera colour channels are strongly correlated (a grey image's are
     equal), so the covariance is near-singular but for ``reg``: the cofactor determinant and
     inverse lose ~3 digits to cancellation in float32, the factorisation does not.
-    One thread per (camera, block row, block column, region)."""
+    One thread per (camera, block row, block column, region); a window without a block of
+    ``blocks`` has no weight (as the sum of its zeros finds) and is written so at once."""
     cam, by, bx, region = wp.tid()
     gh = stats.shape[1]
     gw = stats.shape[2]
     o = region * 10
+    if by + radius < blocks[0] or by - radius >= blocks[1] or bx + radius < blocks[2] or bx - radius >= blocks[3]:
+        norm[cam, by, bx, region] = NO_LOCAL  # mean and inv are not read there
+        return
     n = float(0.0)
     s = wp.vec3(0.0)
     d = wp.vec3(0.0)

@@ -761,9 +761,12 @@ class SegmentState:
                       inputs=[self.colour, self.phi, float(cfg.local_margin), cfg.bg_band, self.local.block,
                               wp.vec4i(y0, y1, x0, x1)],
                       outputs=[self._local_stats], device=self.device)
+            blk = self.local.block
+            blocks = (y0 // blk, (y1 - 1) // blk + 1, x0 // blk, (x1 - 1) // blk + 1) if y1 > y0 and x1 > x0 \
+                else (0, 0, 0, 0)
             wp.launch(K.local_density, dim=self._grid_blocks + (2,),
                       inputs=[self._local_stats, int(cfg.local_radius), float(cfg.local_reg),
-                              float(cfg.local_min_weight)],
+                              float(cfg.local_min_weight), wp.vec4i(*blocks)],
                       outputs=[self.local.mean, self.local.inv, self.local.norm], device=self.device)
 
     def step(self, box=None):
