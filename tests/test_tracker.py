@@ -965,6 +965,44 @@ def test_rounds_of_a_frame_make_the_background_results_once(tmp_path, monkeypatc
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 
 
+def test_frame_takes_the_render_already_made_at_its_pose(tmp_path, monkeypatch):
+    """A segmented frame's agreements and its eager ICP start take the render made at the
+    same pose (by the segmentation or the agreement before them) instead of rendering it
+    again: three renders fewer, and the same pose, agreements and silhouettes bit for bit."""
+    out = tmp_path / "reuse"
+    mocap.synthesize(out, bvh=BVH, frames=2, size=(328, 245), resolution="paper", seed=6,
+                     background="noise", noise=4.0, empty_frames=2)
+    seq = mocap.open_sequence(out, use_masks=False)
+    gt = np.load(out / "ground_truth" / "pose.npz")
+    model = mocap.load_model("full_body", resolution="paper")
+    # a loose tolerance: the alternation stops after its first re-segmentation, so the final
+    # agreement follows a segmentation at the same pose
+    cfg = TrackerConfig(iterations=8, segmentation_rounds=3, segmentation_tol=1.0, sampling=False)
+    runs = []
+    for reuse in (True, False):
+        tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
+        tr.background = tr.background_model(seq.background_images())
+        if not reuse:
+            iou, icp = tr._silhouette_iou, tr._icp
+            monkeypatch.setattr(tr, "_silhouette_iou", lambda masks, upload=True, render=True: iou(masks, upload))
+            monkeypatch.setattr(tr, "_icp", lambda *a, rendered=False, **k: icp(*a, **k))
+        renders = [0]
+
+        def counted(*args, _f=tr.nb.rasterize, **kwargs):
+            renders[0] += 1
+            return _f(*args, **kwargs)
+
+        monkeypatch.setattr(tr.nb, "rasterize", counted)
+        M, theta, info = tr.track_frame(gt["M"][1], gt["theta"][1], images=seq.frame(1))
+        runs.append((M, theta, info, renders[0]))
+    (M1, th1, i1, n1), (M2, th2, i2, n2) = runs
+    assert n1 == n2 - 3, (n1, n2)
+    np.testing.assert_array_equal(M1, M2)
+    np.testing.assert_array_equal(th1, th2)
+    for key in ("iou", "prediction_iou", "silhouettes"):
+        np.testing.assert_array_equal(i1[key], i2[key])
+
+
 def test_background_from_frames_learns_where_the_subject_walks_through(seq_dir, tmp_path):
     """No images of the empty scene: a subject walking 1 m/s across the rig. The background
     sampled from the sequence's own frames is learnt where they pass (and equals the empty
