@@ -392,6 +392,32 @@ def hist_blur_lines(
         if hist_in[cam, region, b0 + coord * stride] != 0.0:
             hi = coord
             break
+    if radius == 3:
+        # the default sigma's seven taps written out (the same sums in the same order) where
+        # the window lies inside the line; a loop over dynamic taps was most of the pass
+        w0 = weights[0]
+        w1 = weights[1]
+        w2 = weights[2]
+        w3 = weights[3]
+        w4 = weights[4]
+        w5 = weights[5]
+        w6 = weights[6]
+        for coord in range(bins):
+            acc = float(0.0)
+            if coord >= lo - radius and coord <= hi + radius:
+                if coord >= 3 and coord + 3 < bins:
+                    b = b0 + (coord - 3) * stride
+                    acc = (((((((acc + w0 * hist_in[cam, region, b]) + w1 * hist_in[cam, region, b + stride])
+                                + w2 * hist_in[cam, region, b + 2 * stride]) + w3 * hist_in[cam, region, b + 3 * stride])
+                              + w4 * hist_in[cam, region, b + 4 * stride]) + w5 * hist_in[cam, region, b + 5 * stride])
+                            + w6 * hist_in[cam, region, b + 6 * stride])
+                else:
+                    for k in range(-radius, radius + 1):
+                        c = coord + k
+                        if c >= 0 and c < bins:
+                            acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
+            hist_out[cam, region, b0 + coord * stride] = acc
+        return
     for coord in range(bins):
         acc = float(0.0)
         if coord >= lo - radius and coord <= hi + radius:
