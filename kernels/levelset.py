@@ -907,6 +907,16 @@ def nucleate_holes(
             continue
         total = float(0.0)
         n = float(0.0)
+        if radius == 2 and row >= 2 and row + 2 < h and col >= 2 and col + 2 < w:
+            # the default window inside the image written out, row by row in the loop's order
+            # (the same sum; n is 25)
+            for dy in range(5):
+                r = row - 2 + dy
+                total = ((((total + force[cam, r, col - 2]) + force[cam, r, col - 1]) + force[cam, r, col])
+                         + force[cam, r, col + 1]) + force[cam, r, col + 2]
+            if total < -threshold * 25.0:
+                phi[cam, row, col] = -1.0
+            continue
         for dy in range(-radius, radius + 1):
             r = row + dy
             if r < 0 or r >= h:
