@@ -928,7 +928,7 @@ def _count_nonzero(masks: np.ndarray) -> np.ndarray:
     segmentation on the card's host; bench/NOTES.md section 57)."""
     import cv2
 
-    if masks.dtype == np.uint8 and masks.ndim == 3 and masks[0].flags.c_contiguous:
+    if masks.dtype == np.uint8 and masks.ndim == 3 and len(masks) and masks[0].flags.c_contiguous:
         return np.array([cv2.countNonZero(m) for m in masks], np.int64)
     return np.count_nonzero(masks.reshape(len(masks), -1), axis=1)
 
