@@ -346,19 +346,11 @@ def match_pairs(
                     if wp.length_sq(wp.cross(rim_centre[b, c, k], n) - m) > reach * reach:
                         continue
                     # from the chunk's first point: only the nearest super-chunk's were tried
-                    q0 = k * RIM_CHUNK
-                    if q0 + RIM_CHUNK <= nr_count:
-                        # a whole chunk: a loop of constant length, which the compiler unrolls
-                        # (the same comparisons in the same order)
-                        for qq in range(RIM_CHUNK):
-                            j = order[b, c, q0 + qq]
-                            d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
-                            if d < best_d or (d == best_d and j < best):
-                                best_d = d
-                                best = j
-                                best_dist = wp.sqrt(best_d)
-                    else:
-                        for q in range(q0, nr_count):
+                    # a loop of the chunk's constant length, which the compiler unrolls (the
+                    # last chunk's slots past the count skipped; the comparisons in order)
+                    for qq in range(RIM_CHUNK):
+                        q = k * RIM_CHUNK + qq
+                        if q < nr_count:
                             j = order[b, c, q]
                             d = wp.length_sq(wp.cross(rim_point[b, c, j], n) - m)
                             if d < best_d or (d == best_d and j < best):
@@ -397,16 +389,9 @@ def match_pairs(
                     d0 = wp.length_sq(wp.cross(X, img_n[b, c, i0]) - img_m[b, c, i0])
                 if d0 > reach * reach:
                     continue
-                if i0 + LINE_CHUNK <= ni_count:  # a whole chunk, unrolled as above
-                    for ii in range(1, LINE_CHUNK):
-                        i = i0 + ii
-                        d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
-                        if d < best_d or (d == best_d and i < best_k):
-                            best_d = d
-                            best_k = i
-                            best_dist = wp.sqrt(best_d)
-                else:
-                    for i in range(i0 + 1, ni_count):
+                for ii in range(1, LINE_CHUNK):  # unrolled as above
+                    i = i0 + ii
+                    if i < ni_count:
                         d = wp.length_sq(wp.cross(X, img_n[b, c, i]) - img_m[b, c, i])
                         if d < best_d or (d == best_d and i < best_k):
                             best_d = d

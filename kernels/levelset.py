@@ -392,9 +392,17 @@ def hist_blur_lines(
         if hist_in[cam, region, b0 + coord * stride] != 0.0:
             hi = coord
             break
-    if radius == 3:
-        # the default sigma's seven taps written out (the same sums in the same order) where
-        # the window lies inside the line; a loop over dynamic taps was most of the pass
+    # the default sigma's seven taps, written out where the window lies inside the line (the
+    # same sums in the same order): a loop over dynamic taps was most of the pass
+    seven = radius == 3
+    w0 = float(0.0)
+    w1 = float(0.0)
+    w2 = float(0.0)
+    w3 = float(0.0)
+    w4 = float(0.0)
+    w5 = float(0.0)
+    w6 = float(0.0)
+    if seven:
         w0 = weights[0]
         w1 = weights[1]
         w2 = weights[2]
@@ -402,29 +410,20 @@ def hist_blur_lines(
         w4 = weights[4]
         w5 = weights[5]
         w6 = weights[6]
-        for coord in range(bins):
-            acc = float(0.0)
-            if coord >= lo - radius and coord <= hi + radius:
-                if coord >= 3 and coord + 3 < bins:
-                    b = b0 + (coord - 3) * stride
-                    acc = (((((((acc + w0 * hist_in[cam, region, b]) + w1 * hist_in[cam, region, b + stride])
-                                + w2 * hist_in[cam, region, b + 2 * stride]) + w3 * hist_in[cam, region, b + 3 * stride])
-                              + w4 * hist_in[cam, region, b + 4 * stride]) + w5 * hist_in[cam, region, b + 5 * stride])
-                            + w6 * hist_in[cam, region, b + 6 * stride])
-                else:
-                    for k in range(-radius, radius + 1):
-                        c = coord + k
-                        if c >= 0 and c < bins:
-                            acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
-            hist_out[cam, region, b0 + coord * stride] = acc
-        return
     for coord in range(bins):
         acc = float(0.0)
         if coord >= lo - radius and coord <= hi + radius:
-            for k in range(-radius, radius + 1):
-                c = coord + k
-                if c >= 0 and c < bins:
-                    acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
+            if seven and coord >= 3 and coord + 3 < bins:
+                b = b0 + (coord - 3) * stride
+                acc = (((((((acc + w0 * hist_in[cam, region, b]) + w1 * hist_in[cam, region, b + stride])
+                            + w2 * hist_in[cam, region, b + 2 * stride]) + w3 * hist_in[cam, region, b + 3 * stride])
+                          + w4 * hist_in[cam, region, b + 4 * stride]) + w5 * hist_in[cam, region, b + 5 * stride])
+                        + w6 * hist_in[cam, region, b + 6 * stride])
+            else:
+                for k in range(-radius, radius + 1):
+                    c = coord + k
+                    if c >= 0 and c < bins:
+                        acc += weights[k + radius] * hist_in[cam, region, b0 + c * stride]
         hist_out[cam, region, b0 + coord * stride] = acc
 
 
@@ -909,24 +908,23 @@ def nucleate_holes(
         n = float(0.0)
         if radius == 2 and row >= 2 and row + 2 < h and col >= 2 and col + 2 < w:
             # the default window inside the image written out, row by row in the loop's order
-            # (the same sum; n is 25)
+            # (the same sum and count)
             for dy in range(5):
                 r = row - 2 + dy
                 total = ((((total + force[cam, r, col - 2]) + force[cam, r, col - 1]) + force[cam, r, col])
                          + force[cam, r, col + 1]) + force[cam, r, col + 2]
-            if total < -threshold * 25.0:
-                phi[cam, row, col] = -1.0
-            continue
-        for dy in range(-radius, radius + 1):
-            r = row + dy
-            if r < 0 or r >= h:
-                continue
-            for dx in range(-radius, radius + 1):
-                c = col + dx
-                if c < 0 or c >= w:
+            n = 25.0
+        else:
+            for dy in range(-radius, radius + 1):
+                r = row + dy
+                if r < 0 or r >= h:
                     continue
-                total += force[cam, r, c]
-                n += 1.0
+                for dx in range(-radius, radius + 1):
+                    c = col + dx
+                    if c < 0 or c >= w:
+                        continue
+                    total += force[cam, r, c]
+                    n += 1.0
         if total < -threshold * n:
             phi[cam, row, col] = -1.0
 
