@@ -933,29 +933,39 @@ def test_background_model_from_empty_frames_and_tracked_frames(tmp_path):
     assert np.all(np.abs(tr.background.sigma - 4.0) < 1.5), tr.background.sigma
 
 
+def _segmented_case(out, seed, empty_frames):
+    """A two-frame synthetic sequence for segmentation (noise background, images of the empty
+    scene), its ground-truth poses and the full_body model."""
+    mocap.synthesize(out, bvh=BVH, frames=2, size=(328, 245), resolution="paper", seed=seed,
+                     background="noise", noise=4.0, empty_frames=empty_frames)
+    seq = mocap.open_sequence(out, use_masks=False)
+    return seq, np.load(out / "ground_truth" / "pose.npz"), mocap.load_model("full_body", resolution="paper")
+
+
+def _count_calls(monkeypatch, obj, names) -> dict:
+    """Wrap each method ``names`` of ``obj`` to count its calls: {name: calls so far}."""
+    calls = dict.fromkeys(names, 0)
+    for name in names:
+        def counted(*args, _f=getattr(obj, name), _name=name, **kwargs):
+            calls[_name] += 1
+            return _f(*args, **kwargs)
+
+        monkeypatch.setattr(obj, name, counted)
+    return calls
+
+
 def test_rounds_of_a_frame_make_the_background_results_once(tmp_path, monkeypatch):
     """The alternation's rounds (Fig. 24) segment one frame's images against one background
     model: its foreground test and level-set terms are made once a frame, with the pose of
     making them every round, bit for bit."""
-    out = tmp_path / "bg"
-    mocap.synthesize(out, bvh=BVH, frames=2, size=(328, 245), resolution="paper", seed=5,
-                     background="noise", noise=4.0, empty_frames=3)
-    seq = mocap.open_sequence(out, use_masks=False)
-    gt = np.load(out / "ground_truth" / "pose.npz")
-    model = mocap.load_model("full_body", resolution="paper")
+    seq, gt, model = _segmented_case(tmp_path / "bg", seed=5, empty_frames=3)
     # segmentation_tol 0: every round runs
     cfg = TrackerConfig(iterations=8, segmentation_rounds=3, segmentation_tol=0.0, sampling=False)
     runs = []
     for cached in (True, False):
         tr = Tracker(model, seq.cameras, config=cfg, device="cpu")
         bgm = tr.background = tr.background_model(seq.background_images())
-        calls = dict.fromkeys(("terms", "foreground"), 0)
-        for name in calls:
-            def counted(*args, _f=getattr(bgm, name), _name=name, **kwargs):
-                calls[_name] += 1
-                return _f(*args, **kwargs)
-
-            monkeypatch.setattr(bgm, name, counted)
+        calls = _count_calls(monkeypatch, bgm, ("terms", "foreground"))
         if not cached:
             monkeypatch.setattr(tr, "_per_frame", lambda what, stamp, make: make())
         M, theta, info = tr.track_frame(gt["M"][1], gt["theta"][1], images=seq.frame(1))
@@ -969,12 +979,7 @@ def test_frame_takes_the_render_already_made_at_its_pose(tmp_path, monkeypatch):
     """A segmented frame's agreements and its eager ICP start take the render made at the
     same pose (by the segmentation or the agreement before them) instead of rendering it
     again: three renders fewer, and the same pose, agreements and silhouettes bit for bit."""
-    out = tmp_path / "reuse"
-    mocap.synthesize(out, bvh=BVH, frames=2, size=(328, 245), resolution="paper", seed=6,
-                     background="noise", noise=4.0, empty_frames=2)
-    seq = mocap.open_sequence(out, use_masks=False)
-    gt = np.load(out / "ground_truth" / "pose.npz")
-    model = mocap.load_model("full_body", resolution="paper")
+    seq, gt, model = _segmented_case(tmp_path / "reuse", seed=6, empty_frames=2)
     # a loose tolerance: the alternation stops after its first re-segmentation, so the final
     # agreement follows a segmentation at the same pose
     cfg = TrackerConfig(iterations=8, segmentation_rounds=3, segmentation_tol=1.0, sampling=False)
@@ -986,15 +991,9 @@ def test_frame_takes_the_render_already_made_at_its_pose(tmp_path, monkeypatch):
             iou, icp = tr._silhouette_iou, tr._icp
             monkeypatch.setattr(tr, "_silhouette_iou", lambda masks, upload=True, render=True: iou(masks, upload))
             monkeypatch.setattr(tr, "_icp", lambda *a, rendered=False, **k: icp(*a, **k))
-        renders = [0]
-
-        def counted(*args, _f=tr.nb.rasterize, **kwargs):
-            renders[0] += 1
-            return _f(*args, **kwargs)
-
-        monkeypatch.setattr(tr.nb, "rasterize", counted)
+        renders = _count_calls(monkeypatch, tr.nb, ("rasterize",))
         M, theta, info = tr.track_frame(gt["M"][1], gt["theta"][1], images=seq.frame(1))
-        runs.append((M, theta, info, renders[0]))
+        runs.append((M, theta, info, renders["rasterize"]))
     (M1, th1, i1, n1), (M2, th2, i2, n2) = runs
     assert n1 == n2 - 3, (n1, n2)
     np.testing.assert_array_equal(M1, M2)
