@@ -922,9 +922,9 @@ class SegmentState:
                   outputs=[self._labels, self.counts], device=self.device)
 
 
-def _count_nonzero(masks: np.ndarray) -> np.ndarray:
-    """(C,) nonzero pixels of each of the (C, H, W) uint8 ``masks`` (OpenCV's count: a
-    tenth of NumPy's sum of a boolean copy, which the tracker's frame made twice a
+def count_mask_pixels(masks: np.ndarray) -> np.ndarray:
+    """(C,) nonzero pixels of each of the (C, H, W) ``masks`` (uint8 by OpenCV's count: a
+    tenth of NumPy's sum of a boolean copy, which the tracker's frame made several times a
     segmentation on the card's host; bench/NOTES.md section 57)."""
     import cv2
 
@@ -994,7 +994,7 @@ class Segmenter:
             raise SegmentError(f"images of shape {dims}; expected (C, H, W, 3) RGB or (C, H, W) grey")
         shape = dims[:3]
         init = self._as_mask(init_masks, shape, "init_masks")
-        fg = _count_nonzero(init)
+        fg = count_mask_pixels(init)
         for cam, n in enumerate(fg):
             if n == 0 or n == shape[1] * shape[2]:
                 what = "empty" if n == 0 else "full"

@@ -671,10 +671,12 @@ def _mask_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     where both are empty). uint8 masks by OpenCV (the minimum is nonzero where both are,
     the maximum where either is): NumPy's boolean passes and sums took ~3 ms a comparison
     on the card's host (bench/NOTES.md section 57)."""
+    from .segment import count_mask_pixels
+
     a, b = np.asarray(a), np.asarray(b)
     if a.dtype == b.dtype == np.uint8 and a.shape == b.shape and a.ndim == 3:
-        inter = np.array([cv2.countNonZero(cv2.min(x, y)) for x, y in zip(a, b)], np.float64)
-        union = np.array([cv2.countNonZero(cv2.max(x, y)) for x, y in zip(a, b)], np.float64)
+        inter = count_mask_pixels(np.minimum(a, b)).astype(np.float64)
+        union = count_mask_pixels(np.maximum(a, b)).astype(np.float64)
     else:
         p, q = a > 0, b > 0
         inter, union = (p & q).sum(axis=(1, 2)), (p | q).sum(axis=(1, 2))
